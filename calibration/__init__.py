@@ -1,0 +1,1 @@
+"""Calibration of the second-stage loop: bases, interaction and command matrices, references."""

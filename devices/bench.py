@@ -1,0 +1,79 @@
+"""The optical train of the bench: SLM -> DM -> beam splitter -> WFS arm / science arm.
+
+Phases at the source wavelength (rad) are built from OPDs (nm):
+
+    phi_wfs = 2 pi / lambda * (OPD_slm(t) + OPD_common - 2 * surface_dm)
+    phi_sci = phi_wfs + 2 pi / lambda * OPD_ncpa
+
+The DM works in reflection, so its surface counts twice. ``OPD_common`` is
+the static bench aberration seen by both arms (the aberration on the Zernike
+mask that the first calibration step compensates); ``OPD_ncpa`` is the
+science-arm-only aberration (NCPA, ~20 nm RMS on 36 Zernikes).
+"""
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from .dm import DeformableMirror
+from .science import ScienceCamera
+from .slm import SLMPlayer
+
+
+class WavefrontSensorCamera(Protocol):
+    """What the loop needs from a WFS camera (ZWFS and PWFS both provide it)."""
+
+    valid: np.ndarray
+    frame_shape: tuple[int, int]
+
+    def expected(self, phase_rad: np.ndarray) -> np.ndarray: ...
+
+    def expose(self, phase_rad: np.ndarray, rng: np.random.Generator | None) -> np.ndarray: ...
+
+
+class OpticalBench:
+    """Composes the devices; holds no loop logic.
+
+    Parameters
+    ----------
+    slm, dm, wfs, science :
+        The devices.
+    wavelength_nm : float
+        Source wavelength (770 nm SLED).
+    common_opd_nm, ncpa_opd_nm : ndarray
+        Static aberrations on the propagation grid.
+    rng : numpy.random.Generator
+        Noise source of the WFS camera.
+    """
+
+    def __init__(self, slm: SLMPlayer, dm: DeformableMirror, wfs: WavefrontSensorCamera,
+                 science: ScienceCamera, wavelength_nm: float, common_opd_nm: np.ndarray,
+                 ncpa_opd_nm: np.ndarray, rng: np.random.Generator) -> None:
+        self.slm, self.dm, self.wfs, self.science = slm, dm, wfs, science
+        self.wavelength_nm = wavelength_nm
+        self.common_opd_nm = common_opd_nm
+        self.ncpa_opd_nm = ncpa_opd_nm
+        self.rng = rng
+        self._k = 2 * np.pi / wavelength_nm
+
+    def wfs_opd_nm(self, t_s: float, commands: np.ndarray) -> np.ndarray:
+        """OPD (nm) reaching the WFS at bench time t with the DM at ``commands``."""
+        return self.slm.opd_nm(t_s) + self.common_opd_nm - 2.0 * self.dm.surface_nm(commands)
+
+    def wfs_frame(self, t_s: float, commands: np.ndarray, noise: bool = True) -> np.ndarray:
+        """One WFS detector frame (uint16 ADU)."""
+        return self.wfs.expose(self._k * self.wfs_opd_nm(t_s, commands), self.rng if noise else None)
+
+    def science_phase(self, t_s: float, commands: np.ndarray) -> np.ndarray:
+        """Phase (rad) at the science camera."""
+        return self._k * (self.wfs_opd_nm(t_s, commands) + self.ncpa_opd_nm)
+
+    def science_integrate(self, t_s: float, commands: np.ndarray) -> None:
+        """Add the current science image to the exposure."""
+        self.science.integrate(self.science_phase(t_s, commands))
+
+    def zero_aberration_image(self) -> np.ndarray:
+        """Noiseless WFS image of a perfectly flat wavefront (Eq. 2 for the ZWFS)."""
+        n = self.common_opd_nm.shape[0]
+        return self.wfs.expected(np.zeros((n, n)))

@@ -1,0 +1,128 @@
+"""Typed configuration of the bench devices; defaults are the paper's nominal bench.
+
+Photon budget at dmag = 0: ``flux_photons_per_s`` = 1.0e9 photons/s reach
+the WFS, i.e. 2.86e6 photons per 350 Hz frame, about 2800 photo-electrons
+per valid pixel of the 36-pixel pupil: a camera running at ~30 % of a 10 ke-
+full well at the SLED's reference current, the "high flux regime" of the
+paper (Sect. 4.3). dmag scales it by 10^(-0.4 dmag); a faster loop gets
+proportionally fewer photons per frame.
+"""
+from __future__ import annotations
+
+from enum import Enum
+from math import pi
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .detector import Detector, photons_per_frame
+from .dm import DeformableMirror, bmc492
+from .pwfs import PwfsOptics, PyramidWFS
+from .science import CoronagraphOptics, ScienceCamera
+from .zwfs import ZernikeWFS, ZwfsOptics
+
+
+class Sensor(str, Enum):
+    zwfs = "zwfs"
+    pwfs = "pwfs"
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class SourceConfig(_Frozen):
+    """The SLED source."""
+
+    wavelength_nm: float = Field(770.0, gt=0)
+    dmag: float = Field(0.0, ge=-5.0, le=15.0, description="flux relative to the reference, magnitudes")
+    flux_photons_per_s: float = Field(1.0e9, gt=0, description="photons/s on the WFS at dmag 0")
+
+
+class DetectorConfig(_Frozen):
+    """WFS camera (Sony IMX CMOS): 2 e- read noise, 12-bit ADC, 10 ke- full well."""
+
+    read_noise_e: float = Field(2.0, ge=0)
+    gain_e_per_adu: float = Field(2.5, gt=0)
+    bits: int = Field(12, ge=8, le=16)
+    bias_adu: float = Field(100.0, ge=0)
+    photon_noise: bool = True
+
+    def build(self) -> Detector:
+        return Detector(self.read_noise_e, self.gain_e_per_adu, self.bits, self.bias_adu, self.photon_noise)
+
+
+class WfsConfig(_Frozen):
+    """Wavefront-sensing arm (ZWFS by default, modulated PWFS as the alternative)."""
+
+    sensor: Sensor = Sensor.zwfs
+    field_stop_lod: float | None = Field(35.0, gt=2.0, le=70.0, description="field stop diameter, lambda/D")
+    dot_diameter_lod: float = Field(1.05, gt=0)
+    phase_shift_rad: float = Field(pi / 2, gt=0, lt=2 * pi)
+    n_pix_prop: int = Field(72, ge=36)
+    n_pix_cam: int = Field(36, ge=8)
+    modulation_lod: float = Field(3.0, ge=0)
+    n_modulation: int = Field(16, ge=1)
+    detector: DetectorConfig = DetectorConfig()
+
+
+class DmConfig(_Frozen):
+    """BMC-492 deformable mirror."""
+
+    coupling: float = Field(0.15, gt=0, lt=1)
+    stroke_nm: float = Field(1500.0, gt=0)
+
+
+class ScienceConfig(_Frozen):
+    """Science arm: classical Lyot coronagraph and camera."""
+
+    fpm_diameter_lod: float = Field(4.0, gt=0)
+    lyot_stop_fraction: float = Field(0.84, gt=0, le=1)
+    px_per_lod: float = Field(3.22, gt=0)
+    n_pix_image: int = Field(129, ge=16)
+    ncpa_rms_nm: float = Field(20.0, ge=0)
+    ncpa_n_zernike: int = Field(36, ge=1)
+
+
+class StaticConfig(_Frozen):
+    """Static aberration common to both arms (SLM flatness, relay optics), seeded.
+
+    25 nm RMS on the first 36 Zernikes after piston: a flattened LCoS and a
+    few relay optics; it is what the first calibration step compensates.
+    """
+
+    common_rms_nm: float = Field(25.0, ge=0)
+    n_zernike: int = Field(36, ge=1)
+    seed: int = 2024
+
+
+def make_wfs(wfs: WfsConfig, source: SourceConfig, rate_hz: float) -> ZernikeWFS | PyramidWFS:
+    """The configured WFS camera with its photon budget for a loop at ``rate_hz``."""
+    n_ph = photons_per_frame(source.flux_photons_per_s, source.dmag, rate_hz)
+    det = wfs.detector.build()
+    if wfs.sensor is Sensor.zwfs:
+        optics = ZwfsOptics(wfs.dot_diameter_lod, wfs.phase_shift_rad, wfs.field_stop_lod,
+                            wfs.n_pix_prop, wfs.n_pix_cam)
+        return ZernikeWFS(optics, det, n_ph)
+    optics = PwfsOptics(wfs.modulation_lod, wfs.n_modulation, wfs.n_pix_cam, field_stop_lod=wfs.field_stop_lod)
+    return PyramidWFS(optics, det, n_ph, n_pix_prop=wfs.n_pix_prop)
+
+
+def make_dm(dm: DmConfig, n_pix: int) -> DeformableMirror:
+    return bmc492(n_pix, dm.coupling, dm.stroke_nm)
+
+
+def make_science(sci: ScienceConfig, n_pix: int) -> ScienceCamera:
+    optics = CoronagraphOptics(sci.fpm_diameter_lod, sci.lyot_stop_fraction, sci.px_per_lod, sci.n_pix_image)
+    return ScienceCamera(optics, n_pix)
+
+
+def valid_actuators(dm: DeformableMirror, pupil: np.ndarray, min_fraction: float = 0.5) -> np.ndarray:
+    """Actuators with at least ``min_fraction`` of their influence energy inside the pupil.
+
+    The full energy of an influence function is the largest over the grid
+    (an actuator whose IF lies wholly on the grid): all IFs are translates.
+    """
+    full = dm.influence_matrix()
+    inside = full[np.asarray(pupil, bool).ravel()]
+    return (inside**2).sum(axis=0) / np.max((full**2).sum(axis=0)) >= min_fraction

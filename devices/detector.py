@@ -1,0 +1,63 @@
+"""Detector model: photon noise, read noise, gain and ADC quantisation.
+
+``expected`` images are in photo-electrons per pixel (quantum efficiency is
+folded into the photon budget). ``read_out`` draws a noisy frame and returns
+ADU as uint16 with a bias offset, as a real CMOS camera does.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Detector:
+    """A camera's noise and digitisation.
+
+    Parameters
+    ----------
+    read_noise_e : float
+        Read noise, electrons RMS per pixel.
+    gain_e_per_adu : float
+        Conversion gain, electrons per ADU.
+    bits : int
+        ADC resolution; values saturate at 2**bits - 1.
+    bias_adu : float
+        Offset added before quantisation (so read noise is not clipped at 0).
+    photon_noise : bool
+        Draw Poisson photon noise.
+    """
+
+    read_noise_e: float = 2.0
+    gain_e_per_adu: float = 2.5
+    bits: int = 12
+    bias_adu: float = 100.0
+    photon_noise: bool = True
+
+    @property
+    def full_scale_adu(self) -> int:
+        return 2**self.bits - 1
+
+    def read_out(self, expected_e: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """Noisy, quantised frame (uint16 ADU) from expected electrons per pixel.
+
+        With ``rng=None`` no random noise is drawn (quantisation only).
+        """
+        e = np.asarray(expected_e, dtype=np.float64)
+        if rng is not None:
+            if self.photon_noise:
+                e = rng.poisson(np.maximum(e, 0.0)).astype(np.float64)
+            if self.read_noise_e > 0:
+                e = e + rng.normal(0.0, self.read_noise_e, size=e.shape)
+        adu = np.rint(e / self.gain_e_per_adu + self.bias_adu)
+        return np.clip(adu, 0, self.full_scale_adu).astype(np.uint16)
+
+    def to_electrons(self, frame_adu: np.ndarray) -> np.ndarray:
+        """Bias-subtracted frame in electrons (float32)."""
+        return (frame_adu.astype(np.float32) - np.float32(self.bias_adu)) * np.float32(self.gain_e_per_adu)
+
+
+def photons_per_frame(flux_photons_per_s: float, dmag: float, rate_hz: float) -> float:
+    """Photons reaching the WFS in one frame: F0 10^(-0.4 dmag) / rate."""
+    return flux_photons_per_s * 10 ** (-0.4 * dmag) / rate_hz

@@ -1,0 +1,39 @@
+"""Typed configuration of the RTC loop (validated once, at the edge)."""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SafetyConfig(BaseModel):
+    """When the loop counts as broken and opens itself.
+
+    The loop is declared broken when, over ``window`` consecutive frames,
+    the mean residual exceeds ``divergence_factor`` times the open-loop
+    residual measured just before closing, or more than
+    ``max_clipped_fraction`` of the actuators sit on a stroke limit, or the
+    RMS command offset from the flat exceeds ``max_command_rms`` (normalised
+    units; 0.1 = 150 nm surface, several times the ZWFS capture range), or a
+    non-finite value appears.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    window: int = Field(50, ge=1, description="frames averaged by the divergence test")
+    divergence_factor: float = Field(2.0, gt=1.0)
+    max_clipped_fraction: float = Field(0.05, gt=0.0, le=1.0)
+    max_command_rms: float = Field(0.1, gt=0.0)
+
+
+class LoopConfig(BaseModel):
+    """Leaky integrator and loop settings (defaults: the paper's nominal loop)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    gain: float = Field(0.8, gt=0.0, le=2.0, description="integrator gain")
+    leak: float = Field(0.99, ge=0.0, le=1.0, description="integrator leak (1 = pure integrator)")
+    n_modes: int = Field(350, ge=1, description="number of controlled KL modes")
+    modal_gains: tuple[float, ...] | None = Field(
+        None, description="optional per-mode gain multipliers (length >= n_modes)"
+    )
+    rate_hz: float = Field(350.0, gt=0.0, le=10000.0, description="loop rate")
+    safety: SafetyConfig = SafetyConfig()

@@ -1,0 +1,196 @@
+"""The ``ghost`` command line. Verbs are thin: arguments -> options model -> one library call."""
+from __future__ import annotations
+
+import json
+import logging
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+from pydantic import ValidationError
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from calibration.reference import ReferenceKind
+from devices.config import Sensor
+
+from .config import BenchConfig, ConfigError, describe_validation_error, load_config
+
+app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
+                  no_args_is_help=True, add_completion=False)
+experiment_app = typer.Typer(help="Run the paper's experiments in the in-process lockstep loop.",
+                             no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks; they print JSON.", no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
+app.add_typer(bench_app, name="bench")
+console = Console(stderr=True)
+
+
+class FieldStop(str, Enum):
+    fs35 = "35"
+    fs49 = "49"
+    fs63 = "63"
+    none = "none"
+
+
+def fail(message: str) -> None:
+    console.print(f"[red]error:[/red] {message}")
+    raise typer.Exit(2)
+
+
+def limit_threads(n: int) -> None:
+    """BLAS threads per process (1 by default: on 2 cores, pools fighting cost 10-100x)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=n)
+
+
+OPTION_NAMES = {"turbulence.wind_ms": "--wind", "turbulence.seeing_arcsec": "--seeing", "source.dmag": "--dmag",
+                "loop.n_modes": "--modes", "loop.gain": "--gain", "loop.leak": "--leak", "loop.rate_hz": "--rate",
+                "wfs.field_stop_lod": "--field-stop", "wfs.sensor": "--sensor",
+                "calibration.reference": "--reference", "seed": "--seed"}
+
+
+def bench_config(config: Optional[Path], wind: Optional[float], seeing: Optional[float], dmag: Optional[float],
+                 modes: Optional[int], gain: Optional[float], leak: Optional[float],
+                 field_stop: Optional[FieldStop], reference: Optional[ReferenceKind], sensor: Optional[Sensor],
+                 rate: Optional[float], seed: Optional[int]) -> BenchConfig:
+    """Options on top of a configuration file on top of the defaults; errors name the option."""
+    try:
+        cfg = load_config(config)
+    except ConfigError as exc:
+        fail(str(exc))
+    changes: dict[str, dict] = {"turbulence": {}, "source": {}, "loop": {}, "wfs": {}, "calibration": {}}
+    if wind is not None:
+        changes["turbulence"]["wind_ms"] = wind
+    if seeing is not None:
+        changes["turbulence"]["seeing_arcsec"] = seeing
+    if dmag is not None:
+        changes["source"]["dmag"] = dmag
+    if modes is not None:
+        changes["loop"]["n_modes"] = modes
+    if gain is not None:
+        changes["loop"]["gain"] = gain
+    if leak is not None:
+        changes["loop"]["leak"] = leak
+    if rate is not None:
+        changes["loop"]["rate_hz"] = rate
+    if field_stop is not None:
+        changes["wfs"]["field_stop_lod"] = None if field_stop is FieldStop.none else float(field_stop.value)
+    if sensor is not None:
+        changes["wfs"]["sensor"] = sensor
+        if sensor is Sensor.pwfs and reference is None:
+            changes["calibration"]["reference"] = ReferenceKind.dm_flat
+    if reference is not None:
+        changes["calibration"]["reference"] = reference
+    try:
+        cfg = cfg.with_changes(**{k: v for k, v in changes.items() if v})
+        if seed is not None:
+            cfg = cfg.model_copy(update={"seed": seed})
+    except ValidationError as exc:
+        fail(describe_validation_error(exc, OPTION_NAMES))
+    if cfg.calibration.reference is ReferenceKind.zwfs_flat and cfg.wfs.sensor is Sensor.pwfs:
+        fail("--reference zwfs-flat only applies to --sensor zwfs; the PWFS uses dm-flat")
+    return cfg
+
+
+def progress_bar() -> Progress:
+    return Progress(TextColumn("{task.description:<22}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TimeElapsedColumn(), console=console, transient=False)
+
+
+class StageProgress:
+    """Adapter from the library's progress(name, k, n) callbacks to one rich bar per stage."""
+
+    def __init__(self, bar: Progress) -> None:
+        self.bar = bar
+        self.tasks: dict[str, int] = {}
+
+    def __call__(self, name: str, k: int, n: int) -> None:
+        if name not in self.tasks:
+            self.tasks[name] = self.bar.add_task(name, total=n)
+        self.bar.update(self.tasks[name], completed=k, total=n)
+
+
+def print_result_table(res) -> None:
+    s = res.summary()
+    t = Table(title="open loop -> closed loop")
+    t.add_column("quantity")
+    t.add_column("open loop", justify="right")
+    t.add_column("closed loop", justify="right")
+    t.add_column("gain", justify="right")
+    t.add_row("residual WFE [V]", f"{res.wfe_ol:.2e} ± {res.wfe_ol_std:.1e}",
+              f"{res.wfe_cl:.2e} ± {res.wfe_cl_std:.1e}", f"{s['wfe_reduction']:.2f}")
+    t.add_row("per-mode gain (min..max)", "", "", f"{s['per_mode_gain_min']:.1f} .. {s['per_mode_gain_max']:.1f}")
+    for r, c in res.contrast.items():
+        t.add_row(f"contrast at {r} λ/D", f"{c['ol']:.2e}", f"{c['cl']:.2e}", f"{c['gain']:.2f}")
+    t.caption = (f"loop broken: {s['loop_broken']}   wall time {s['seconds']:.1f} s   "
+                 + ("events: " + "; ".join(e for _, e in res.events) if res.events else ""))
+    Console().print(t)
+
+
+@experiment_app.command("median")
+def experiment_median(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write the result keys to this JSON file"),
+    seconds: float = typer.Option(3.0, help="bench seconds of open loop and of closed loop", min=0.05),
+    seed: int = typer.Option(1, help="seed of turbulence and noise", min=0),
+    config: Optional[Path] = typer.Option(None, help="TOML bench configuration"),
+    wind: Optional[float] = typer.Option(None, help="first-stage wind speed [m/s] (default 10)"),
+    seeing: Optional[float] = typer.Option(None, help="seeing at 500 nm [arcsec] (default 0.7)"),
+    dmag: Optional[float] = typer.Option(None, help="source flux relative to the reference [mag] (default 0)"),
+    modes: Optional[int] = typer.Option(None, help="controlled KL modes (default 350)"),
+    gain: Optional[float] = typer.Option(None, help="integrator gain (default 0.8)"),
+    leak: Optional[float] = typer.Option(None, help="integrator leak (default 0.99)"),
+    field_stop: Optional[FieldStop] = typer.Option(None, help="field stop diameter [λ/D] (default 35)"),
+    reference: Optional[ReferenceKind] = typer.Option(None, help="loop reference (default zwfs-flat)"),
+    sensor: Optional[Sensor] = typer.Option(None, help="wavefront sensor (default zwfs)"),
+    rate: Optional[float] = typer.Option(None, help="loop rate [Hz] (default 350)"),
+    threads: int = typer.Option(1, help="BLAS threads", min=1),
+    no_cache: bool = typer.Option(False, "--no-cache", help="regenerate cubes and calibrations"),
+    verbose: bool = typer.Option(False, "-v", help="log progress details"),
+) -> None:
+    """The paper's nominal case (10 m/s, 0.7", 350 modes, gain 0.8, leak 0.99, 35 λ/D, ZWFS flat): OL then CL."""
+    from .experiment import run_experiment
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
+    limit_threads(threads)
+    cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed)
+    with progress_bar() as bar:
+        try:
+            res = run_experiment(cfg, seconds=seconds, progress=StageProgress(bar), use_cache=not no_cache)
+        except ValueError as exc:
+            fail(str(exc))
+    print_result_table(res)
+    if json_out is not None:
+        json_out.write_text(json.dumps(res.summary(), indent=2) + "\n")
+        console.print(f"wrote {json_out}")
+
+
+@bench_app.command("core")
+def bench_core(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+    repeats: int = typer.Option(300, help="timed repetitions per item", min=10),
+    threads: int = typer.Option(1, help="BLAS threads", min=1),
+    residual_seconds: float = typer.Option(10.0, help="bench seconds of residuals to generate (no cache)"),
+    memory: bool = typer.Option(True, help="also measure peak memory of a short median experiment"),
+) -> None:
+    """Median and p99 microseconds of the core kernels, residual generation time, peak memory."""
+    from .bench_core import run_core_bench
+
+    limit_threads(threads)
+    out = run_core_bench(repeats=repeats, residual_seconds=residual_seconds, memory=memory,
+                         log=lambda msg: console.print(msg))
+    text = json.dumps(out, indent=2)
+    print(text)
+    if json_out is not None:
+        json_out.write_text(text + "\n")
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,89 @@
+"""The in-process lockstep loop: one thread calls the parts in order, deterministic for a seed.
+
+Step k at bench time t_k = k / rate:
+
+1. the WFS exposes with the DM holding the commands of step k-1,
+2. the science camera integrates the same wavefront (if asked),
+3. the RTC pipeline turns the frame into the commands applied at step k+1.
+
+That is a one-frame loop delay, as on the bench (COSMIC's 110 us compute is
+far below one 2.9 ms frame).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from devices.bench import OpticalBench
+from rtc.pipeline import Pipeline
+
+
+@dataclass
+class Telemetry:
+    """Per-step records of a run (lists while running, arrays after ``freeze``)."""
+
+    t_s: list = field(default_factory=list)
+    wfe: list = field(default_factory=list)
+    residual: list = field(default_factory=list)
+    closed: list = field(default_factory=list)
+    n_clipped: list = field(default_factory=list)
+    events: list = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"t_s": np.asarray(self.t_s), "wfe": np.asarray(self.wfe),
+                "residual": np.asarray(self.residual), "closed": np.asarray(self.closed),
+                "n_clipped": np.asarray(self.n_clipped)}
+
+
+class LockstepLoop:
+    """Runs a bench and a pipeline in lockstep.
+
+    Parameters
+    ----------
+    bench : OpticalBench
+    pipeline : Pipeline
+    rate_hz : float
+        Loop rate; the SLM keeps its own rate.
+    """
+
+    def __init__(self, bench: OpticalBench, pipeline: Pipeline, rate_hz: float) -> None:
+        self.bench = bench
+        self.pipeline = pipeline
+        self.rate_hz = rate_hz
+        self.k = 0
+        self.applied = pipeline.commands.copy()
+
+    @property
+    def t_s(self) -> float:
+        return self.k / self.rate_hz
+
+    def step(self, science: bool = False):
+        """One loop step; returns the pipeline's StepResult."""
+        t = self.t_s
+        frame = self.bench.wfs_frame(t, self.applied)
+        if science:
+            self.bench.science_integrate(t, self.applied)
+        result = self.pipeline.step(frame)
+        self.applied = result.commands
+        self.k += 1
+        return result
+
+    def run(self, n_steps: int, telemetry: Telemetry | None = None, science: bool = False,
+            progress: Callable[[int, int], None] | None = None) -> Telemetry:
+        """Run ``n_steps`` steps, recording telemetry."""
+        tel = telemetry if telemetry is not None else Telemetry()
+        for i in range(n_steps):
+            t = self.t_s
+            r = self.step(science)
+            tel.t_s.append(t)
+            tel.wfe.append(r.wfe)
+            tel.residual.append(r.residual)
+            tel.closed.append(r.closed)
+            tel.n_clipped.append(r.n_clipped)
+            if r.event:
+                tel.events.append((t, r.event))
+            if progress is not None and (i % 25 == 0 or i == n_steps - 1):
+                progress(i + 1, n_steps)
+        return tel
