@@ -1,0 +1,175 @@
+"""Physical invariants of the optical models."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from devices.dm import bmc492, bmc492_layout
+from devices.optics import MFT, circular_pupil
+from devices.pwfs import PyramidWFS
+from devices.science import CoronagraphOptics, ScienceCamera
+from devices.slm import SLMPlayer
+from devices.zernike import random_static_aberration, zernike
+from devices.zwfs import ZernikeWFS, ZwfsOptics, zwfs_intensity_eq1
+
+
+def mid_frequency_phase(n: int, rms: float, seed: int = 0) -> np.ndarray:
+    """Random phase with spatial frequencies 4..12 cycles/pupil, RMS ``rms`` rad on the pupil."""
+    rng = np.random.default_rng(seed)
+    f = np.fft.fftfreq(n, 1 / n)
+    fr = np.hypot(f[None, :], f[:, None])
+    spec = (rng.normal(size=(n, n)) + 1j * rng.normal(size=(n, n))) * ((fr >= 4) & (fr <= 12))
+    ph = np.real(np.fft.ifft2(spec))
+    pupil = circular_pupil(n) > 0
+    return ph * rms / ph[pupil].std()
+
+
+def test_pupil_has_1020_valid_pixels_on_36():
+    # pi * 18^2 = 1017.9; pixel centres inside the disc: 1020
+    assert circular_pupil(36).sum() == 1020
+
+
+def test_mft_matches_fft_on_a_nyquist_grid():
+    n = 32
+    rng = np.random.default_rng(1)
+    e = rng.normal(size=(n, n)) + 1j * rng.normal(size=(n, n))
+    # odd focal grid at 2 px per lambda/D: its centre pixel is the optical axis, like FFT bin 0
+    mft = MFT(n, 2 * n - 1, (2 * n - 1) / 2, np.complex128)
+    pad = np.zeros((2 * n, 2 * n), complex)
+    pad[:n, :n] = e
+    ref = np.abs(np.fft.fftshift(np.fft.fft2(pad)))[1:, 1:] / n**2
+    assert np.allclose(np.abs(mft.forward(e)), ref, atol=1e-12)
+
+
+def test_zwfs_matches_eq1_in_the_small_phase_regime():
+    """Paper Eq. 1 with b from the unaberrated pupil, no field stop, phase 0.02 rad RMS."""
+    wfs = ZernikeWFS(ZwfsOptics(field_stop_lod=None), complex64=False)
+    phi = mid_frequency_phase(72, 0.02) * wfs.pupil
+    b = wfs.diffracted_wave()
+    m = wfs.pupil > 0
+    model = wfs.intensity(phi) - wfs.intensity(0 * phi)
+    eq1 = zwfs_intensity_eq1(wfs.pupil, b, phi, np.pi / 2) - zwfs_intensity_eq1(wfs.pupil, b, 0 * phi, np.pi / 2)
+    err = np.sqrt(np.mean((model - eq1)[m] ** 2)) / np.sqrt(np.mean(eq1[m] ** 2))
+    assert err < 0.01
+    # Eq. 2 (zero aberration) holds exactly
+    assert np.allclose(wfs.intensity(0 * phi)[m], zwfs_intensity_eq1(wfs.pupil, b, 0 * phi, np.pi / 2)[m])
+
+
+def coverage(n: int, px_per_lod: float, diameter_lod: float, sub: int) -> np.ndarray:
+    """Fraction of each pixel of an n x n grid centred between pixels covered by a disc."""
+    u = (np.arange(n * sub) - (n * sub - 1) / 2) / (sub * px_per_lod)
+    inside = np.hypot(u[None, :], u[:, None]) <= diameter_lod / 2
+    return inside.reshape(n, sub, n, sub).mean(axis=(1, 3))
+
+
+def brute_force_zwfs(phase: np.ndarray, pupil: np.ndarray, dot_lod: float, theta: float, fs_lod: float | None,
+                     q: int = 16) -> np.ndarray:
+    """Independent model: zero-pad by q, FFT, multiply by the (anti-aliased) focal mask, inverse FFT."""
+    n = pupil.shape[0]
+    big = n * q
+    e = np.zeros((big, big), complex)
+    e[:n, :n] = pupil * np.exp(1j * phase)
+    f = np.fft.fftshift(np.fft.fft2(e))
+    mask = 1 + (np.exp(1j * theta) - 1) * coverage(big, q, dot_lod, 4)
+    if fs_lod is not None:
+        mask = mask * coverage(big, q, fs_lod, 2)
+    out = np.fft.ifft2(np.fft.ifftshift(f * mask))
+    return np.abs(out[:n, :n]) ** 2
+
+
+@pytest.mark.parametrize("fs_lod", [None, 35.0])
+def test_zwfs_matches_brute_force_fft(fs_lod):
+    wfs = ZernikeWFS(ZwfsOptics(field_stop_lod=fs_lod, n_pix_dot=32), complex64=False)
+    phi = mid_frequency_phase(72, 0.3, seed=3) * wfs.pupil
+    n = 72
+    q = 16
+    big = n * q
+    # the masks are centred between focal pixels; FFT's zero frequency sits on pixel big/2,
+    # so tilt the pupil by half a focal pixel to put the PSF on the mask centre
+    x = np.arange(n)
+    tilt = np.exp(-1j * np.pi * (x[None, :] + x[:, None]) / big)
+    ref = brute_force_zwfs(np.angle(np.exp(1j * phi) * tilt) * (wfs.pupil > 0), wfs.pupil, 1.05, np.pi / 2, fs_lod,
+                           q)
+    model = wfs.intensity(phi)
+    m = wfs.pupil > 0
+    rel = np.sqrt(np.mean((model - ref)[m] ** 2)) / np.sqrt(np.mean(ref[m] ** 2))
+    assert rel < 0.01
+
+
+def test_fresh_dm_is_flat_and_influence_centroids_sit_on_actuators():
+    dm = bmc492(72)
+    assert dm.n_act == 492 and bmc492_layout().sum() == 492
+    assert np.abs(dm.surface_nm(dm.flat)).max() < 1e-12
+    inf = dm.influence_matrix().reshape(72, 72, -1)
+    x = (np.arange(72) - 35.5) / 72
+    central = np.flatnonzero(np.hypot(*dm.actuator_xy.T) < 0.3)
+    for a in central[:20]:
+        w = inf[:, :, a]
+        cx, cy = (w.sum(0) * x).sum() / w.sum(), (w.sum(1) * x).sum() / w.sum()
+        assert np.allclose((cx, cy), dm.actuator_xy[a], atol=1e-6)
+    # 15 % coupling: the influence at the neighbour's position
+    assert np.isclose(np.exp(np.log(dm.coupling)), 0.15)
+    c = dm.flat.copy()
+    c[central[0]] += 0.1
+    assert np.isclose(dm.surface_nm(c).max(), 0.1 * 1500, rtol=0.02)
+
+
+def test_dm_clips_commands_to_stroke():
+    dm = bmc492(72)
+    c = dm.flat.copy()
+    c[:3] = [1.5, -0.2, np.float64(0.7)]
+    clipped, n = dm.clip(c)
+    assert n == 2 and clipped.min() >= 0 and clipped.max() <= 1
+
+
+def test_pwfs_has_four_symmetric_pupils_and_responds_linearly_to_small_tilt():
+    p = PyramidWFS()
+    flat = p.expected(np.zeros((72, 72)))
+    assert p.valid.sum() == 4 * 1020
+    quads = [flat[:42, :42], flat[:42, 42:], flat[42:, :42], flat[42:, 42:]]
+    sums = [q.sum() for q in quads]
+    assert np.ptp(sums) / np.mean(sums) < 0.01
+    x = (np.arange(72) - 35.5) / 72
+    tilt = np.ones((72, 1)) * x[None, :] * 2 * np.pi  # 1 lambda/D peak-to-valley... scaled below
+    d1 = p.expected(0.01 * tilt) - flat
+    d2 = p.expected(0.02 * tilt) - flat
+    assert np.linalg.norm(d2 - 2 * d1) / np.linalg.norm(2 * d1) < 0.05
+
+
+def test_coronagraph_rejects_a_flat_wavefront_and_normalises_to_the_psf_peak():
+    sci = ScienceCamera()
+    im = sci.image(np.zeros((72, 72)))
+    assert im.max() < 1e-2
+    noncoro = ScienceCamera(CoronagraphOptics(coronagraph=False))
+    assert np.isclose(noncoro.image(np.zeros((72, 72))).max(), 1.0)
+    ab = 2 * np.pi / 770 * random_static_aberration(72, 20, 36, np.random.default_rng(0))
+    assert sci.image(ab)[(sci.radius_lod > 3) & (sci.radius_lod < 6)].mean() > im[
+        (sci.radius_lod > 3) & (sci.radius_lod < 6)].mean()
+
+
+def test_science_exposure_integrates_over_steps():
+    sci = ScienceCamera()
+    a = 2 * np.pi / 770 * random_static_aberration(72, 30, 10, np.random.default_rng(1))
+    sci.integrate(a)
+    sci.integrate(-a)
+    mean = sci.read_out()
+    assert np.allclose(mean, (sci.image(a) + sci.image(-a)) / 2)
+    with pytest.raises(RuntimeError):
+        sci.read_out()
+
+
+def test_slm_replays_at_its_own_rate():
+    cube = np.arange(10, dtype=np.float32)[:, None, None] * np.ones((1, 4, 4), np.float32)
+    slm = SLMPlayer(cube, rate_hz=350)
+    assert slm.opd_nm(0.0)[0, 0] == 0
+    assert slm.opd_nm(1 / 350)[0, 0] == 1
+    assert slm.opd_nm(1 / 5000)[0, 0] == 0  # a 5 kHz loop sees the same screen 14 times
+    assert slm.opd_nm(10 / 350)[0, 0] == 0  # wraps around
+    slm.flat = True
+    assert slm.opd_nm(3 / 350).max() == 0
+
+
+def test_static_aberration_has_requested_rms():
+    opd = random_static_aberration(72, 20.0, 36, np.random.default_rng(5))
+    m = zernike(1, 72) != 0
+    assert np.isclose(opd[m].std(), 20.0, rtol=1e-6)

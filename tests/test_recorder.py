@@ -1,0 +1,213 @@
+"""Recorder and recordings: bus -> MCAP -> numpy round trips, crash tolerance."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from rtc import bus, keys, wire
+from rtc.recorder import Recorder
+from tools.recording import RecordingWriter, open_recording
+
+REPO = Path(__file__).resolve().parents[1]
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def unique_root() -> str:
+    return f"test{uuid.uuid4().hex[:12]}"
+
+
+def wait_until(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+@pytest.fixture()
+def sessions():
+    port = bus.free_loopback_port()
+    a = bus.open_session(bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"]))
+    b = bus.open_session(bus.BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
+    yield a, b, port
+    b.close()
+    a.close()
+
+
+def test_record_and_read_back_is_lossless(sessions, tmp_path: Path) -> None:
+    a, b, _ = sessions
+    root = unique_root()
+    path = tmp_path / "run.mcap"
+    recorder = Recorder(RecordingWriter(path), flush_interval_s=0.2)
+    recorder.start(b, [keys.everything(root)])
+    recorder.add_metadata("bench", {"loop_rate_hz": "350", "gain": "0.8"})
+    fits = b"SIMPLE  =                    T" + bytes(2850)
+    recorder.add_attachment("cm.fits", fits, "application/fits")
+    rng = np.random.default_rng(3)
+    streams = {
+        keys.key("wfs", "frame", root=root):
+            [rng.normal(size=(36, 40)).astype(np.float32) for _ in range(5)],
+        keys.key("sci", "frame", root=root):
+            [rng.integers(0, 65535, (24, 30)).astype(np.uint16) for _ in range(4)],
+        keys.key("dm", "command", root=root):
+            [rng.random(492).astype(np.float32) for _ in range(6)],
+    }
+    streams[keys.key("wfs", "frame", root=root)][1][3, 4] = np.nan  # NaN survives the trip
+    publishers = {k: bus.Publisher.declare(a, k, congestion=BLOCK) for k in streams}
+    events_key = keys.key("rtc", "events", root=root)
+    events = bus.Publisher.declare(a, events_key, congestion=BLOCK)
+    stamps: dict[str, list[int]] = {k: [] for k in streams}
+    try:
+        assert all(p.wait_matched(5.0) for p in [*publishers.values(), events])
+        for key, arrays in streams.items():
+            for frame, array in enumerate(arrays):
+                stamps[key].append(publishers[key].put(array, frame, 1000 + frame, 2000 + frame, 7))
+        events.put_json({"event": "loop_closed", "frame": 2, "gain": 0.8})
+        publishers[keys.key("dm", "command", root=root)].put_encoded(b"abc", b"GHST")  # malformed
+        assert wait_until(lambda: recorder.received == 17, 5.0), recorder.stats()
+    finally:
+        for p in [*publishers.values(), events]:
+            p.close()
+        recorder.close()
+    assert recorder.stats()["written"] == 16 and recorder.rejects.as_dict() == {"bad_header": 1}
+
+    rec = open_recording(path)
+    info = {t.name: t for t in rec.topics()}
+    assert {k: t.count for k, t in info.items()} == {**{k: len(v) for k, v in streams.items()}, events_key: 1}
+    assert info[keys.key("wfs", "frame", root=root)].schema == "foxglove.RawImage"
+    assert info[keys.key("sci", "frame", root=root)].schema == "foxglove.RawImage"
+    assert info[keys.key("dm", "command", root=root)].schema == "ghost.Array"
+    assert info[events_key].schema == "ghost.Json"
+    assert rec.metadata() == {"bench": {"loop_rate_hz": "350", "gain": "0.8"}}
+    assert rec.attachments() == {"cm.fits": fits}
+    assert not rec.truncated
+    for key, arrays in streams.items():
+        messages = list(rec.messages([key]))
+        assert [m.frame for m in messages] == list(range(len(arrays)))
+        for m, array, t_pub in zip(messages, arrays, stamps[key], strict=True):
+            assert m.array is not None and m.array.dtype == array.dtype
+            np.testing.assert_array_equal(m.array, array)  # exact, NaN included
+            assert (m.t_exposure_ns, m.t_readout_ns, m.t_aux_ns) == (1000 + m.frame, 2000 + m.frame, 7)
+            assert m.publish_time_ns == m.t_publish_ns == t_pub <= m.log_time_ns
+    (event,) = rec.messages([events_key])
+    assert event.data == {"event": "loop_closed", "frame": 2, "gain": 0.8}
+
+
+def test_raw_image_messages_follow_the_foxglove_schema(tmp_path: Path) -> None:
+    writer = RecordingWriter(tmp_path / "img.mcap", compression="none")
+    writer.open()
+    image = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    writer.write("ghost/sci/frame", wire.Sample(image, 9, 1_500_000_000_000_000_001, 2, 3), 4)
+    writer.close()
+    with open(tmp_path / "img.mcap", "rb") as f:
+        schema, channel, message = next(make_reader(f).iter_messages())
+    assert (schema.name, schema.encoding) == ("foxglove.RawImage", "jsonschema")
+    assert channel.message_encoding == "json"
+    msg = json.loads(message.data)
+    assert msg["timestamp"] == {"sec": 1_500_000_000, "nsec": 1}
+    assert (msg["width"], msg["height"], msg["encoding"], msg["step"]) == (4, 3, "mono16", 8)
+    assert msg["frame_id"] == "ghost/sci/frame" and msg["ghost"]["frame"] == 9
+
+
+def test_non_image_arrays_are_exact(tmp_path: Path) -> None:
+    path = tmp_path / "arrays.mcap"
+    writer = RecordingWriter(path)
+    writer.open()
+    values = [np.random.default_rng(1).normal(size=(8, 8)),              # float64 2-D
+              np.arange(24, dtype=np.int32).reshape(2, 3, 4),
+              np.array([1 + 2j, np.nan], dtype=np.complex64),
+              np.array(np.uint32(7))]
+    for i, value in enumerate(values):
+        writer.write(f"t/{i}", wire.Sample(value, i, 0, 0, 0), 100 + i)
+    writer.close()
+    rec = open_recording(path)
+    assert {t.schema for t in rec.topics()} == {"ghost.Array"}
+    for m, value in zip(rec.messages(), values, strict=True):
+        assert m.array.dtype == value.dtype and m.array.shape == value.shape
+        np.testing.assert_array_equal(m.array, value)
+
+
+def test_truncated_file_reads_up_to_last_flushed_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "cut.mcap"
+    writer = RecordingWriter(path, chunk_size=64 * 1024)
+    writer.open()
+    writer.add_metadata("bench", {"k": "v"})
+    for frame in range(50):
+        writer.write("t/img", wire.Sample(np.full((40, 40), frame, np.float32), frame, 0, 0, 0), frame)
+    writer.flush()
+    flushed = path.stat().st_size
+    for frame in range(50, 60):
+        writer.write("t/img", wire.Sample(np.full((40, 40), frame, np.float32), frame, 0, 0, 0), frame)
+    writer.close()
+    data = path.read_bytes()
+    for cut in (flushed, flushed + 100, len(data) - 30):
+        (tmp_path / "partial.mcap").write_bytes(data[:cut])
+        rec = open_recording(tmp_path / "partial.mcap")
+        frames = [m.frame for m in rec.messages()]
+        assert frames[:50] == list(range(50)) and rec.truncated
+        assert all(np.all(m.array == m.frame) for m in rec.messages())
+        assert rec.metadata() == {"bench": {"k": "v"}}
+
+
+RECORDER_SCRIPT = """
+import sys, threading
+from rtc.bus import BusConfig
+from rtc.recorder import run_recorder
+run_recorder(BusConfig.model_validate_json(sys.argv[1]), sys.argv[2], None, threading.Event(),
+             root=sys.argv[3], flush_interval_s=0.2, metadata={"bench": {"run": "kill-test"}})
+"""
+
+
+def test_sigkilled_recorder_leaves_a_readable_file(sessions, tmp_path: Path) -> None:
+    a, _, port = sessions
+    root = unique_root()
+    path = tmp_path / "killed.mcap"
+    config = bus.BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-c", RECORDER_SCRIPT, config.model_dump_json(),
+                             str(path), root], cwd=REPO, env=env)
+    alive = threading.Event()
+    watcher = a.liveliness().declare_subscriber(keys.alive("recorder", root), lambda s: alive.set(),
+                                                history=True)
+    pub = bus.Publisher.declare(a, keys.key("wfs", "frame", root=root), congestion=BLOCK)
+    try:
+        assert alive.wait(15.0), "recorder subprocess did not come up"
+        assert pub.wait_matched(5.0)
+        for frame in range(40):
+            pub.put(np.full((36, 36), frame, np.float32), frame, frame, frame)
+
+        def first_batch_on_disk() -> bool:
+            return path.exists() and sum(1 for _ in open_recording(path).messages()) >= 40
+
+        assert wait_until(first_batch_on_disk, 5.0)
+        for frame in range(40, 60):
+            pub.put(np.full((36, 36), frame, np.float32), frame, frame, frame)
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(5.0) == -signal.SIGKILL
+    finally:
+        pub.close()
+        watcher.undeclare()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    rec = open_recording(path)
+    messages = list(rec.messages())
+    frames = [m.frame for m in messages]
+    assert frames[:40] == list(range(40)) and frames == sorted(set(frames))
+    assert all(m.array.shape == (36, 36) and np.all(m.array == m.frame) for m in messages)
+    assert rec.truncated
+    assert rec.metadata() == {"bench": {"run": "kill-test"}}

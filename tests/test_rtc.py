@@ -1,0 +1,98 @@
+"""RTC pipeline: signal, integrator, modes while running, clipping, divergence, bad input."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from rtc.config import LoopConfig, SafetyConfig
+from rtc.pipeline import Pipeline
+
+
+def toy_pipeline(gain=0.5, leak=1.0, n_modes=3, safety=SafetyConfig()):
+    """Identity-like sensor: 3 modes seen by 6 pixels, 4 actuators."""
+    rng = np.random.default_rng(0)
+    valid = np.ones((2, 3), bool)
+    im = rng.normal(size=(6, 3))
+    m2c = rng.normal(size=(4, 3)) * 0.01
+    cfg = LoopConfig(gain=gain, leak=leak, n_modes=n_modes, safety=safety)
+    return Pipeline(valid, np.ones(6), im, m2c, np.full(4, 0.5), cfg), im, m2c
+
+
+def frame_for(signal):
+    """A frame whose normalised signal (unit mean) minus the unit reference equals a zero-mean ``signal``."""
+    return (1.0 + signal).reshape(2, 3).astype(np.float32)
+
+
+def test_integrator_step_response():
+    """A constant modal error e gives x_k = -g e (1 - (leak)^k)/(1 - leak) in open-loop integration."""
+    pipe, im, m2c = toy_pipeline(gain=0.5, leak=0.9)
+    pipe.close()
+    # a frame whose signal is constant: m = CM s
+    s = np.array([0.1, -0.1, 0.05, -0.05, 0.02, -0.02])
+    m = np.linalg.pinv(im) @ s
+    xs = []
+    for _ in range(30):
+        r = pipe.step(frame_for(s))
+        xs.append(np.linalg.lstsq(m2c, r.commands - 0.5, rcond=None)[0])
+    xs = np.array(xs)
+    k = np.arange(1, 31)[:, None]
+    expected = -0.5 * m[None, :] * (1 - 0.9**k) / (1 - 0.9)
+    assert np.allclose(xs, expected, rtol=1e-4, atol=1e-6)
+
+
+def test_open_loop_reports_residual_without_moving_the_dm():
+    pipe, _, _ = toy_pipeline()
+    s = np.array([0.1, -0.1, 0.05, -0.05, 0.02, -0.02])
+    r = pipe.step(frame_for(s))
+    assert not r.closed and np.all(r.commands == 0.5) and r.wfe > 0
+
+
+def test_modes_gain_leak_change_while_running_and_bad_values_are_refused():
+    pipe, _, _ = toy_pipeline(n_modes=3)
+    pipe.close()
+    pipe.configure(n_modes=2, gain=0.3)
+    assert pipe.n_modes == 2 and pipe.step(frame_for(np.zeros(6))).residual.shape == (2,)
+    with pytest.raises(ValueError, match="n_modes"):
+        pipe.configure(n_modes=4)
+    with pytest.raises(ValidationError, match="gain"):
+        pipe.configure(gain=-1)
+    with pytest.raises(ValidationError, match="leak"):
+        pipe.configure(leak=1.5)
+    assert pipe.config.gain == 0.3 and pipe.n_modes == 2  # nothing half-applied
+
+
+def test_non_finite_frame_is_rejected_and_last_command_held():
+    pipe, _, _ = toy_pipeline()
+    pipe.close()
+    r1 = pipe.step(frame_for(np.full(6, 0.01) * np.arange(6)))
+    bad = frame_for(np.zeros(6))
+    bad[0, 0] = np.nan
+    r2 = pipe.step(bad)
+    assert "rejected" in r2.event and np.array_equal(r2.commands, r1.commands)
+
+
+def test_diverging_loop_opens_itself():
+    # a wrong-sign gain makes the integrator run away on a constant error
+    pipe, im, m2c = toy_pipeline(gain=1.9, safety=SafetyConfig(window=5, max_command_rms=0.05))
+    pipe.close(open_loop_level=0.01)
+    s = np.array([0.3, -0.3, 0.2, -0.2, 0.1, -0.1])
+    events = []
+    for _ in range(200):
+        r = pipe.step(frame_for(s))
+        # simulate a sensor whose response got inverted: feed back the error growing with commands
+        s = s * 1.05
+        if r.event:
+            events.append(r.event)
+            break
+    assert events and "loop opened" in events[0]
+    assert not pipe.closed and np.all(pipe.commands == 0.5)
+
+
+def test_loop_config_rejects_bad_values_naming_the_field():
+    with pytest.raises(ValidationError, match="gain"):
+        LoopConfig(gain=-0.1)
+    with pytest.raises(ValidationError, match="n_modes"):
+        LoopConfig(n_modes=0)
+    with pytest.raises(ValidationError, match="rate_hz"):
+        LoopConfig(rate_hz=0)

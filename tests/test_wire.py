@@ -1,0 +1,245 @@
+"""Wire protocol and bus helpers: round trips, rejections, loopback pub/sub."""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+import zenoh
+
+from rtc import bus, keys, wire
+
+DTYPES = ["float32", "float64", "uint16", "uint32", "int32", "uint8", "complex64"]
+
+
+def unique_root() -> str:
+    return f"test{uuid.uuid4().hex[:12]}"
+
+
+def header(**fields: object) -> bytes:
+    """A wire header with some fields overridden (for fault injection)."""
+    _, att = wire.encode(np.zeros((2, 3), np.float32), 5, 1, 2, 3)
+    values = dict(zip(["magic", "version", "dtype", "ndim", "s0", "s1", "s2", "s3",
+                       "frame", "t_exp", "t_read", "t_pub", "t_aux"], struct.unpack(wire.HEADER_FORMAT, att),
+                      strict=True))
+    values.update(fields)
+    return struct.pack(wire.HEADER_FORMAT, *values.values())
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("shape", [(), (7,), (3, 5), (2, 3, 4), (2, 1, 3, 2)])
+def test_round_trip_is_exact(dtype: str, shape: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(0)
+    array = (rng.normal(size=shape) * 100).astype(dtype)
+    if dtype == "complex64":
+        array = (array * (1 + 0.5j)).astype(dtype)
+    payload, att = wire.encode(array, 2**40 + 3, 11, 22, 33, 44)
+    sample = wire.decode(payload, att, expect=(dtype, shape))
+    assert len(att) == wire.HEADER_SIZE == 64
+    assert sample.dtype == np.dtype(dtype) and sample.shape == shape
+    assert np.array_equal(sample.array, array)
+    assert (sample.frame, sample.t_exposure_ns, sample.t_readout_ns, sample.t_publish_ns,
+            sample.t_aux_ns) == (2**40 + 3, 11, 22, 33, 44)
+
+
+def test_encode_normalises_byte_order_and_layout() -> None:
+    array = np.arange(12, dtype=">f4").reshape(3, 4).T
+    payload, att = wire.encode(array, 0, 0, 0)
+    sample = wire.decode(payload, att)
+    assert sample.dtype == np.dtype("<f4") and np.array_equal(sample.array, array)
+
+
+def test_encode_stamps_publish_time_and_refuses_bad_input() -> None:
+    before = time.time_ns()
+    _, att = wire.encode(np.zeros(3, np.float32), 0, 0, 0)
+    assert wire.decode(bytes(12), att).t_publish_ns >= before
+    with pytest.raises(wire.WireError) as err:
+        wire.encode(np.zeros(3, np.int64), 0, 0, 0)
+    assert err.value.reason is wire.Reason.BAD_DTYPE
+    with pytest.raises(wire.WireError):
+        wire.encode(np.zeros((1,) * 5, np.float32), 0, 0, 0)
+
+
+@pytest.mark.parametrize("payload, att, expect, reason", [
+    (bytes(24), header(magic=b"XXXX"), None, wire.Reason.BAD_MAGIC),
+    (bytes(24), header(version=2), None, wire.Reason.BAD_VERSION),
+    (bytes(24), header(dtype=99), None, wire.Reason.BAD_DTYPE),
+    (bytes(20), header(), None, wire.Reason.BAD_SIZE),
+    (bytes(24), header()[:40], None, wire.Reason.BAD_HEADER),
+    (bytes(24), None, None, wire.Reason.BAD_HEADER),
+    (bytes(24), header(ndim=5), None, wire.Reason.BAD_HEADER),
+    (bytes(24), header(), ("float64", (2, 3)), wire.Reason.DTYPE_MISMATCH),
+    (bytes(24), header(), ("float32", (3, 2)), wire.Reason.SHAPE_MISMATCH),
+])
+def test_decode_rejects_with_reason(payload: bytes, att: bytes | None, expect: object,
+                                    reason: wire.Reason) -> None:
+    counter = wire.RejectCounter()
+    with pytest.raises(wire.WireError) as err:
+        wire.decode(payload, att, expect=expect)  # type: ignore[arg-type]
+    assert isinstance(err.value, ValueError) and err.value.reason is reason
+    counter.count(err.value.reason)
+    assert counter.as_dict() == {reason.value: 1} and counter.total == 1
+
+
+def test_has_nonfinite() -> None:
+    assert not wire.has_nonfinite(np.ones(4, np.float32))
+    assert wire.has_nonfinite(np.array([1.0, np.nan]))
+    assert wire.has_nonfinite(np.array([np.inf], np.float32))
+    assert wire.has_nonfinite(np.array([1 + 1j * np.nan], np.complex64))
+    assert not wire.has_nonfinite(np.arange(4, dtype=np.uint16))
+
+
+def test_reject_counter_is_thread_safe() -> None:
+    counter = wire.RejectCounter()
+    threads = [threading.Thread(target=lambda: [counter.count("x") for _ in range(1000)])
+               for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert counter.as_dict() == {"x": 4000}
+
+
+def test_json_helpers() -> None:
+    msg = {"event": "loop_closed", "gain": np.float32(0.5), "modes": np.arange(3)}
+    assert wire.decode_json(wire.encode_json(msg)) == {"event": "loop_closed", "gain": 0.5,
+                                                       "modes": [0, 1, 2]}
+    assert wire.decode_json(b"") is None
+    with pytest.raises(wire.WireError) as err:
+        wire.decode_json(b"{not json")
+    assert err.value.reason is wire.Reason.BAD_JSON
+    with pytest.raises(ValueError):
+        wire.encode_json({"x": float("nan")})
+
+
+def test_keys() -> None:
+    assert keys.WFS_FRAME == "ghost/wfs/frame" and keys.RTC_CONTROL == "ghost/rtc/control/**"
+    assert keys.key("dm", "command", root="t1") == "t1/dm/command"
+    assert keys.alive("dm", root="t1") == "t1/alive/dm"
+    assert keys.node_config("wfs") == "ghost/wfs/config"
+    assert keys.node_state("wfs", root="r") == "r/wfs/state"
+    with pytest.raises(ValueError):
+        keys.key("", root="t1")
+
+
+def test_bus_config_is_loopback_only() -> None:
+    assert bus.BusConfig().listen == ["tcp/127.0.0.1:0"]
+    for endpoint in ["tcp/127.0.0.1:7447", "tcp/localhost:7447", "tcp/[::1]:7447"]:
+        assert bus.is_loopback_endpoint(endpoint)
+    for endpoint in ["tcp/192.168.1.2:7447", "tcp/0.0.0.0:7447", "udp/127.0.0.1:7447",
+                     "tcp/[::]:7447", "tcp/example.org:7447"]:
+        assert not bus.is_loopback_endpoint(endpoint)
+        with pytest.raises(ValueError):
+            bus.BusConfig(connect=[endpoint])
+    conf = bus.BusConfig(connect=["tcp/127.0.0.1:7447"]).to_zenoh()
+    assert '"enabled":false' in conf.get_json("scouting/multicast").replace(" ", "")
+    with pytest.raises(ValueError):
+        bus.BusConfig(mode="client")
+
+
+def test_bus_config_file_is_checked(tmp_path) -> None:
+    good = tmp_path / "good.json5"
+    good.write_text('{mode: "peer", listen: {endpoints: ["tcp/127.0.0.1:0"]},'
+                    ' scouting: {multicast: {enabled: true}}}')
+    conf = bus.BusConfig(config_file=good).to_zenoh()
+    assert "false" in conf.get_json("scouting/multicast/enabled")
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{connect: {endpoints: ["tcp/10.1.2.3:7447"]}}')
+    with pytest.raises(ValueError):
+        bus.BusConfig(config_file=bad).to_zenoh()
+
+
+@pytest.fixture()
+def sessions():
+    port = bus.free_loopback_port()
+    a = bus.open_session(bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"]))
+    b = bus.open_session(bus.BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
+    yield a, b
+    b.close()
+    a.close()
+
+
+def test_pubsub_delivers_and_counts_malformed(sessions) -> None:
+    a, b = sessions
+    topic = keys.key("dm", "command", root=unique_root())
+    applied: list[wire.Sample] = []
+    reasons: list[wire.Reason] = []
+    done = threading.Event()
+
+    def on_command(sample: wire.Sample | None, reason: wire.Reason | None) -> None:
+        if sample is not None:
+            applied.append(sample)
+        else:
+            reasons.append(reason)  # type: ignore[arg-type]
+        if len(applied) + len(reasons) == 6:
+            done.set()
+
+    sub = bus.subscribe(b, topic, on_command, expect=("float32", (492,)), reject_nonfinite=True)
+    pub = bus.Publisher.declare(a, topic, congestion=zenoh.CongestionControl.BLOCK)
+    try:
+        assert pub.wait_matched(5.0)
+        good = np.linspace(0, 1, 492, dtype=np.float32)
+        pub.put(good, 1, 10, 20)
+        payload, att = wire.encode(good, 2, 0, 0)
+        pub.put_encoded(payload[:-4], att)                      # truncated payload
+        pub.put_encoded(payload, b"BAD!" + att[4:])             # wrong magic
+        pub.put(np.zeros(491, np.float32), 3, 0, 0)             # wrong shape
+        pub.put(np.full(492, np.nan, np.float32), 4, 0, 0)      # NaN command
+        pub.put(good * 0.5, 5, 30, 40)
+        assert done.wait(5.0), (applied, reasons)
+    finally:
+        pub.close()
+        sub.close()
+    assert [s.frame for s in applied] == [1, 5]
+    assert np.array_equal(applied[0].array, good) and applied[0].key == topic
+    assert applied[1].t_exposure_ns == 30 and applied[1].t_readout_ns == 40
+    assert sub.rejects.as_dict() == {"bad_size": 1, "bad_magic": 1, "shape_mismatch": 1, "nonfinite": 1}
+    assert sorted(r.value for r in reasons) == sorted(sub.rejects.as_dict())
+
+
+def test_queryables_liveliness_and_json_stream(sessions) -> None:
+    a, b = sessions
+    root = unique_root()
+    gains: dict[str, float] = {}
+
+    def control(query_key: str, request: dict) -> dict:
+        if request["gain"] > 1:
+            raise ValueError("gain above 1")
+        gains[query_key] = request["gain"]
+        return {"ok": True, "gain": request["gain"]}
+
+    queryable = bus.serve_json(a, keys.rtc_control(root=root), control)
+    state = bus.serve_json(a, keys.node_state("rtc", root=root), lambda k, r: {"loop": "open"})
+    token = bus.announce(a, "rtc", root=root)
+    events: list[bus.JsonMessage] = []
+    got = threading.Event()
+    sub = bus.subscribe_json(b, keys.key("rtc", "events", root=root),
+                             lambda m, r: (events.append(m), got.set()))
+    pub = bus.Publisher.declare(a, keys.key("rtc", "events", root=root))
+    try:
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and "rtc" not in bus.alive_nodes(b, root=root):
+            time.sleep(0.05)
+        assert bus.alive_nodes(b, root=root) == ["rtc"]
+        gain_key = keys.rtc_control("gain", root=root)
+        assert bus.query_json(b, gain_key, {"gain": 0.8}) == {"ok": True, "gain": 0.8}
+        assert gains == {gain_key: 0.8}
+        assert bus.query_json(b, keys.node_state("rtc", root=root)) == {"loop": "open"}
+        with pytest.raises(bus.RemoteError, match="gain above 1"):
+            bus.query_json(b, gain_key, {"gain": 2.0})
+        with pytest.raises(TimeoutError, match="nobody/config"):
+            bus.query_json(b, keys.node_config("nobody", root=root), timeout_s=0.3)
+        assert pub.wait_matched(5.0)
+        pub.put_json({"event": "loop_closed", "frame": 7})
+        assert got.wait(5.0)
+        assert events[0].value == {"event": "loop_closed", "frame": 7}
+    finally:
+        pub.close()
+        sub.close()
+        token.undeclare()
+        state.undeclare()
+        queryable.undeclare()
