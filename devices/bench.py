@@ -61,9 +61,11 @@ class OpticalBench:
         """OPD (nm) reaching the WFS at bench time t with the DM at ``commands``."""
         return self.slm.opd_nm(t_s) + self.common_opd_nm - 2.0 * self.dm.surface_nm(commands)
 
-    def wfs_frame(self, t_s: float, commands: np.ndarray, noise: bool = True) -> np.ndarray:
-        """One WFS detector frame (uint16 ADU)."""
-        return self.wfs.expose(self._k * self.wfs_opd_nm(t_s, commands), self.rng if noise else None)
+    def wfs_frame(self, t_s: float, commands: np.ndarray, noise: bool = True,
+                  rng: np.random.Generator | None = None) -> np.ndarray:
+        """One WFS detector frame (uint16 ADU); noise from ``rng`` if given, else the bench's."""
+        gen = (rng if rng is not None else self.rng) if noise else None
+        return self.wfs.expose(self._k * self.wfs_opd_nm(t_s, commands), gen)
 
     def science_phase(self, t_s: float, commands: np.ndarray) -> np.ndarray:
         """Phase (rad) at the science camera."""

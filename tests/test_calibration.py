@@ -75,7 +75,7 @@ def test_two_step_calibration_nulls_the_static_signal(default_config, static_ben
     # the first closed loop on the static bench removed most of the bench aberration's signal
     from tools.build import reference_signal
 
-    measure = bench_measure(static_bench)
+    measure = bench_measure(static_bench, np.random.default_rng(0))
     static_bench.slm.flat = True
     s_bias = measure(static_bench.dm.flat) - reference_signal(default_config, static_bench)
     s_flat = measure(calibration.flat) - reference_signal(default_config, static_bench)

@@ -100,14 +100,20 @@ def reference_signal(cfg: BenchConfig, bench: OpticalBench) -> np.ndarray:
     return normalised(bench.zero_aberration_image()[valid])
 
 
-def bench_measure(bench: OpticalBench, t_s: float = 0.0) -> Callable[[np.ndarray], np.ndarray]:
-    """The calibration's device interface on the in-process bench: commands -> normalised signal."""
+def bench_measure(bench: OpticalBench, rng: np.random.Generator, t_s: float = 0.0
+                  ) -> Callable[[np.ndarray], np.ndarray]:
+    """The calibration's device interface on the in-process bench: commands -> normalised signal.
+
+    Calibration frames draw their noise from ``rng``, not from the bench's
+    generator, so a run is the same whether its calibration came from the
+    cache or was measured.
+    """
     valid = bench.wfs.valid
     bias = bench.wfs.detector.bias_adu
 
     def measure(commands: np.ndarray) -> np.ndarray:
         clipped, _ = bench.dm.clip(commands)
-        frame = bench.wfs_frame(t_s, clipped).astype(np.float64) - bias
+        frame = bench.wfs_frame(t_s, clipped, rng=rng).astype(np.float64) - bias
         return normalised(frame[valid])
 
     return measure
@@ -124,7 +130,7 @@ def calibrate(cfg: BenchConfig, bench: OpticalBench, progress: Progress | None =
         bench.slm.flat = True
         try:
             cal = two_step_calibration(
-                bench_measure(bench), bench.wfs.valid, bench.dm.flat, m2c, reference,
+                bench_measure(bench, np.random.default_rng([cfg.seed, 13])), bench.wfs.valid, bench.dm.flat, m2c, reference,
                 amplitude=c.amplitude, n_modes=min(cfg.loop.n_modes, m2c.shape[1]), two_step=c.two_step,
                 null_gain=c.null_gain, null_iterations=c.null_iterations, rcond=c.rcond, progress=progress)
         finally:
