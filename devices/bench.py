@@ -45,21 +45,28 @@ class OpticalBench:
         Static aberrations on the propagation grid.
     rng : numpy.random.Generator
         Noise source of the WFS camera.
+    exposure_s : float
+        Camera exposure (s): the loop period on the bench.
     """
 
     def __init__(self, slm: SLMPlayer, dm: DeformableMirror, wfs: WavefrontSensorCamera,
                  science: ScienceCamera, wavelength_nm: float, common_opd_nm: np.ndarray,
-                 ncpa_opd_nm: np.ndarray, rng: np.random.Generator) -> None:
+                 ncpa_opd_nm: np.ndarray, rng: np.random.Generator, exposure_s: float = 0.0) -> None:
         self.slm, self.dm, self.wfs, self.science = slm, dm, wfs, science
         self.wavelength_nm = wavelength_nm
         self.common_opd_nm = common_opd_nm
         self.ncpa_opd_nm = ncpa_opd_nm
         self.rng = rng
+        self.exposure_s = exposure_s
         self._k = 2 * np.pi / wavelength_nm
 
     def wfs_opd_nm(self, t_s: float, commands: np.ndarray) -> np.ndarray:
-        """OPD (nm) reaching the WFS at bench time t with the DM at ``commands``."""
-        return self.slm.opd_nm(t_s) + self.common_opd_nm - 2.0 * self.dm.surface_nm(commands)
+        """OPD (nm) reaching the cameras for an exposure starting at bench time t.
+
+        The SLM's displayed phase is averaged over the exposure
+        (``exposure_s``, one loop period by default).
+        """
+        return self.slm.opd_nm(t_s, self.exposure_s) + self.common_opd_nm - 2.0 * self.dm.surface_nm(commands)
 
     def wfs_frame(self, t_s: float, commands: np.ndarray, noise: bool = True,
                   rng: np.random.Generator | None = None) -> np.ndarray:

@@ -1,13 +1,29 @@
 """Spatial light modulator replaying a cube of first-stage residual phase screens.
 
 The cube holds residual OPD (nm) sampled at the first stage's turbulence
-rate (2 kHz sky time). The SLM shows frame ``floor(t * rate_hz)`` at bench
-time t (350 Hz nominal), wrapping around at the end of the cube, whatever
-the loop rate. With ``flat=True`` it shows a flat screen (calibration).
+rate (2 kHz sky time). The SLM is commanded with frame ``j = floor(t *
+rate_hz)`` at bench time t (350 Hz nominal), wrapping around at the end of
+the cube, whatever the loop rate. With ``flat=True`` it shows a flat screen
+(calibration).
+
+Liquid-crystal response. A nematic LCoS does not switch instantly: the
+displayed phase relaxes towards each new frame with a time constant tau,
+
+    d(t) = x_j + (d(t_j) - x_j) exp(-(t - t_j) / tau),   t_j <= t < t_(j+1).
+
+tau = 1.0 ms (10-90 % rise of 2.2 ms) is what lets the Meadowlark LCoS of
+GHOST be driven at up to 400 Hz (paper Sect. 2.3) with each frame settled to
+~90 %. A camera exposure averages d(t) over the exposure, so the SLM
+attenuates the frame-to-frame alternation of the first stage's 1 kHz
+corrections (about 0.4x at 175 Hz for tau = 1 ms at 350 Hz) while leaving the
+slow turbulence untouched. ``response_time_s = 0`` gives an ideal SLM.
 """
 from __future__ import annotations
 
 import numpy as np
+
+#: past frames kept when evaluating the relaxation (exp(-4 T / tau) ~ 1e-5 at 350 Hz, 1 ms)
+MEMORY_FRAMES = 4
 
 
 class SLMPlayer:
@@ -19,15 +35,20 @@ class SLMPlayer:
         Residual OPD screens (nm).
     rate_hz : float
         Replay rate (frames per bench second).
+    response_time_s : float
+        Liquid-crystal time constant tau (s); 0 for an ideal SLM.
     """
 
-    def __init__(self, cube_opd_nm: np.ndarray, rate_hz: float = 350.0) -> None:
+    def __init__(self, cube_opd_nm: np.ndarray, rate_hz: float = 350.0, response_time_s: float = 1.0e-3) -> None:
         if cube_opd_nm.ndim != 3 or len(cube_opd_nm) == 0:
             raise ValueError("cube must be (n_frames, n, n) with at least one frame")
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if response_time_s < 0:
+            raise ValueError(f"response_time_s must be >= 0, got {response_time_s}")
         self.cube = cube_opd_nm
         self.rate_hz = rate_hz
+        self.tau = response_time_s
         self.flat = False
         self._zero = np.zeros(cube_opd_nm.shape[1:], dtype=cube_opd_nm.dtype)
 
@@ -41,11 +62,46 @@ class SLMPlayer:
         return self.n_frames / self.rate_hz
 
     def frame_index(self, t_s: float) -> int:
-        """Index of the screen shown at bench time t (1e-9 s tolerance on edges)."""
+        """Index of the frame commanded at bench time t (1e-6 frame tolerance on edges)."""
         return int(np.floor(t_s * self.rate_hz + 1e-6)) % self.n_frames
 
-    def opd_nm(self, t_s: float) -> np.ndarray:
-        """The OPD (nm) on the SLM at bench time t."""
+    def commanded_nm(self, t_s: float) -> np.ndarray:
+        """The frame the SLM is commanded to show at bench time t."""
         if self.flat:
             return self._zero
         return self.cube[self.frame_index(t_s)]
+
+    def _frame(self, j: int) -> np.ndarray:
+        return self._zero if self.flat else self.cube[j % self.n_frames]
+
+    def opd_nm(self, t_s: float, exposure_s: float = 0.0) -> np.ndarray:
+        """OPD (nm) displayed at bench time t, averaged over ``[t, t + exposure_s]``."""
+        if self.flat:
+            return self._zero
+        if self.tau == 0:
+            return self.commanded_nm(t_s)
+        period = 1.0 / self.rate_hz
+        j = int(np.floor(t_s * self.rate_hz + 1e-6))
+        j_end = int(np.floor((t_s + exposure_s) * self.rate_hz - 1e-6)) if exposure_s > 0 else j
+        j_end = max(j_end, j)
+        # displayed state at the start of frame j - MEMORY_FRAMES .. j_end
+        state = self._frame(j - MEMORY_FRAMES).astype(np.float64)
+        beta = np.exp(-period / self.tau)
+        for i in range(j - MEMORY_FRAMES + 1, j + 1):
+            x_prev = self._frame(i - 1)
+            state = x_prev + (state - x_prev) * beta
+        acc = np.zeros_like(state)
+        t_end = t_s + exposure_s
+        for i in range(j, j_end + 1):
+            x = self._frame(i)
+            t_i = i * period
+            a = max(t_s, t_i) - t_i
+            b = min(t_end, t_i + period) - t_i if exposure_s > 0 else a
+            if exposure_s > 0:
+                # integral of exp(-u/tau) over [a, b], normalised by the exposure
+                w = self.tau * (np.exp(-a / self.tau) - np.exp(-b / self.tau)) / exposure_s
+                acc += x * ((b - a) / exposure_s) + (state - x) * w
+            else:
+                acc = x + (state - x) * np.exp(-a / self.tau)
+            state = x + (state - x) * beta
+        return acc.astype(self.cube.dtype)

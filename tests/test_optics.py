@@ -160,13 +160,34 @@ def test_science_exposure_integrates_over_steps():
 
 def test_slm_replays_at_its_own_rate():
     cube = np.arange(10, dtype=np.float32)[:, None, None] * np.ones((1, 4, 4), np.float32)
-    slm = SLMPlayer(cube, rate_hz=350)
+    slm = SLMPlayer(cube, rate_hz=350, response_time_s=0.0)
     assert slm.opd_nm(0.0)[0, 0] == 0
     assert slm.opd_nm(1 / 350)[0, 0] == 1
     assert slm.opd_nm(1 / 5000)[0, 0] == 0  # a 5 kHz loop sees the same screen 14 times
     assert slm.opd_nm(10 / 350)[0, 0] == 0  # wraps around
     slm.flat = True
     assert slm.opd_nm(3 / 350).max() == 0
+
+
+def test_slm_liquid_crystal_response():
+    """First-order relaxation: a held frame is shown exactly, an alternation is attenuated as predicted."""
+    tau, rate = 1e-3, 350.0
+    steady = SLMPlayer(np.full((8, 2, 2), 3.0, np.float32), rate, tau)
+    assert np.allclose(steady.opd_nm(5 / rate, 1 / rate), 3.0)
+    alt = np.array([(-1) ** k for k in range(40)], np.float32)[:, None, None] * np.ones((1, 2, 2), np.float32)
+    slm = SLMPlayer(alt, rate, tau)
+    period = 1 / rate
+    beta = np.exp(-period / tau)
+    a = tau / period * (1 - beta)  # weight of the starting state in a frame average
+    c = -(1 - beta) / (1 + beta)  # starting state of an alternating steady state
+    expected = (1 - a) + a * c
+    shown = np.array([slm.opd_nm(k * period, period)[0, 0] for k in range(10, 14)])
+    assert np.allclose(np.abs(shown), expected, rtol=1e-4)
+    assert np.all(np.sign(shown) == alt[10:14, 0, 0])
+    # a 5 kHz exposure inside one SLM frame sees part of the transition
+    early = slm.opd_nm(10 * period, 1 / 5000)[0, 0]
+    late = slm.opd_nm(10 * period + 12 / 5000, 1 / 5000)[0, 0]
+    assert abs(late - 1) < abs(early - 1)
 
 
 def test_static_aberration_has_requested_rms():

@@ -78,7 +78,7 @@ def build_bench(cfg: BenchConfig, cube: np.ndarray) -> OpticalBench:
     common = random_static_aberration(n, cfg.static.common_rms_nm, cfg.static.n_zernike, srng)
     ncpa = random_static_aberration(n, cfg.science.ncpa_rms_nm, cfg.science.ncpa_n_zernike, srng)
     return OpticalBench(
-        slm=SLMPlayer(cube, cfg.slm.rate_hz),
+        slm=SLMPlayer(cube, cfg.slm.rate_hz, cfg.slm.response_time_ms * 1e-3),
         dm=make_dm(cfg.dm, n),
         wfs=make_wfs(cfg.wfs, cfg.source, cfg.loop.rate_hz),
         science=make_science(cfg.science, n),
@@ -86,6 +86,7 @@ def build_bench(cfg: BenchConfig, cube: np.ndarray) -> OpticalBench:
         common_opd_nm=common,
         ncpa_opd_nm=ncpa,
         rng=np.random.default_rng([cfg.seed, 11]),
+        exposure_s=1.0 / cfg.loop.rate_hz,
     )
 
 

@@ -134,7 +134,7 @@ def print_result_table(res) -> None:
 @experiment_app.command("median")
 def experiment_median(
     json_out: Optional[Path] = typer.Option(None, "--json", help="write the result keys to this JSON file"),
-    seconds: float = typer.Option(3.0, help="bench seconds of open loop and of closed loop", min=0.05),
+    seconds: float = typer.Option(10.0, help="bench seconds of open loop and of closed loop", min=0.05),
     seed: int = typer.Option(1, help="seed of turbulence and noise", min=0),
     config: Optional[Path] = typer.Option(None, help="TOML bench configuration"),
     wind: Optional[float] = typer.Option(None, help="first-stage wind speed [m/s] (default 10)"),

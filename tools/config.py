@@ -17,6 +17,8 @@ from devices.config import (DetectorConfig, DmConfig, ScienceConfig, Sensor, Sou
 from devices.first_stage import FirstStageConfig
 from rtc.config import LoopConfig
 
+from .runtime_config import RuntimeConfig
+
 
 class CalibrationConfig(BaseModel):
     """How the loop is calibrated (paper Sect. 2.3)."""
@@ -32,9 +34,12 @@ class CalibrationConfig(BaseModel):
 
 
 class SlmConfig(BaseModel):
+    """The Meadowlark LCoS SLM replaying the residual cube (see devices/slm.py)."""
+
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    rate_hz: float = Field(350.0, gt=0, le=1000)
+    rate_hz: float = Field(350.0, gt=0, le=1000, description="frames per bench second")
+    response_time_ms: float = Field(1.0, ge=0, le=20, description="liquid-crystal time constant (0 = ideal)")
 
 
 class BenchConfig(BaseModel):
@@ -51,6 +56,7 @@ class BenchConfig(BaseModel):
     turbulence: FirstStageConfig = FirstStageConfig()
     calibration: CalibrationConfig = CalibrationConfig()
     loop: LoopConfig = LoopConfig()
+    runtime: RuntimeConfig = RuntimeConfig()
     seed: int = Field(1, ge=0, description="seed of the noise and of the turbulence")
 
     def with_changes(self, **sections: dict) -> BenchConfig:
@@ -80,10 +86,21 @@ def describe_validation_error(exc: ValidationError, aliases: dict[str, str] | No
 
 
 def load_config(path: str | Path | None) -> BenchConfig:
-    """Read a TOML bench configuration (missing fields take the defaults)."""
+    """Read a TOML bench configuration (missing fields take the defaults).
+
+    A ``.json`` file is read as a complete configuration (what the supervisor
+    hands to its nodes).
+    """
     if path is None:
         return BenchConfig()
     path = Path(path)
+    if path.suffix == ".json":
+        try:
+            return BenchConfig.model_validate_json(path.read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"configuration file not found: {path}") from exc
+        except ValidationError as exc:
+            raise ConfigError(f"{path}: {describe_validation_error(exc)}") from exc
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError as exc:

@@ -85,7 +85,7 @@ def contrast_table(image_ol: np.ndarray, image_cl: np.ndarray, radius_lod: np.nd
     return out
 
 
-def run_experiment(cfg: BenchConfig, seconds: float = 3.0, settle_s: float = 0.3, floor: bool = False,
+def run_experiment(cfg: BenchConfig, seconds: float = 10.0, settle_s: float = 0.3, floor: bool = False,
                    progress: Progress | None = None, use_cache: bool = True) -> ExperimentResult:
     """Run one open-loop then closed-loop experiment (see module docstring).
 
