@@ -72,9 +72,11 @@ class DeformableMirror:
         x = pupil_coordinates(n_pix)
         # Gaussian with IF(pitch) = coupling: exp(ln(c) (d/pitch)^2)
         self._g = np.exp(np.log(coupling) * ((x[:, None] - a[None, :]) / self.pitch) ** 2)
+        self._g32 = self._g.astype(np.float32)
+        self._g32_t = np.ascontiguousarray(self._g32.T)
         self._g_t = np.ascontiguousarray(self._g.T)
         self.actuator_xy = np.stack(np.meshgrid(a, a), axis=-1)[self.layout]  # (n_act, 2) x,y in D
-        self._grid = np.zeros((self.n_side, self.n_side))
+        self._grid = np.zeros((self.n_side, self.n_side), dtype=np.float32)
 
     @property
     def flat(self) -> np.ndarray:
@@ -93,10 +95,10 @@ class DeformableMirror:
         return grid
 
     def surface_nm(self, commands: np.ndarray) -> np.ndarray:
-        """Surface height (nm) on the (n_pix, n_pix) grid for normalised commands."""
+        """Surface height (nm, float32) on the (n_pix, n_pix) grid for normalised commands."""
         grid = self._grid
-        grid[self.layout] = (np.asarray(commands, dtype=np.float64) - self.bias) * self.stroke_nm
-        return self._g @ grid @ self._g_t
+        grid[self.layout] = (np.asarray(commands, dtype=np.float32) - np.float32(self.bias)) * np.float32(self.stroke_nm)
+        return self._g32 @ grid @ self._g32_t
 
     def influence_matrix(self, mask: np.ndarray | None = None) -> np.ndarray:
         """Influence functions (n_pix*n_pix or masked pixels, n_act), nm per unit command."""

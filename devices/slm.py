@@ -85,8 +85,8 @@ class SLMPlayer:
         j_end = int(np.floor((t_s + exposure_s) * self.rate_hz - 1e-6)) if exposure_s > 0 else j
         j_end = max(j_end, j)
         # displayed state at the start of frame j - MEMORY_FRAMES .. j_end
-        state = self._frame(j - MEMORY_FRAMES).astype(np.float64)
-        beta = np.exp(-period / self.tau)
+        state = self._frame(j - MEMORY_FRAMES).astype(np.float32)
+        beta = np.float32(np.exp(-period / self.tau))
         for i in range(j - MEMORY_FRAMES + 1, j + 1):
             x_prev = self._frame(i - 1)
             state = x_prev + (state - x_prev) * beta
@@ -99,9 +99,9 @@ class SLMPlayer:
             b = min(t_end, t_i + period) - t_i if exposure_s > 0 else a
             if exposure_s > 0:
                 # integral of exp(-u/tau) over [a, b], normalised by the exposure
-                w = self.tau * (np.exp(-a / self.tau) - np.exp(-b / self.tau)) / exposure_s
-                acc += x * ((b - a) / exposure_s) + (state - x) * w
+                w = np.float32(self.tau * (np.exp(-a / self.tau) - np.exp(-b / self.tau)) / exposure_s)
+                acc += x * np.float32((b - a) / exposure_s) + (state - x) * w
             else:
-                acc = x + (state - x) * np.exp(-a / self.tau)
+                acc = x + (state - x) * np.float32(np.exp(-a / self.tau))
             state = x + (state - x) * beta
         return acc.astype(self.cube.dtype)

@@ -1,19 +1,22 @@
 """The RTC pipeline: frame -> signal -> modal residual -> leaky integrator -> DM commands.
 
-One ``step`` (COSMIC's "last pixel to DM voltages"):
+The critical path, ``react`` (COSMIC's "last pixel to DM voltages"):
 
 1. valid-pixel extraction and bias subtraction,
 2. flux normalisation (mean over valid pixels = 1) and reference subtraction,
-3. MVM with the modal command matrix (pseudo-inverse of the modal IM
-   truncated to N modes): modal residual m,
-4. leaky integrator in modal space, ``x <- leak x - g m`` (per-mode gains),
-5. commands = flat + M2C x, clipped to 0..1.
+3. one MVM, ``y = M2C_N diag(g) CM_N s``, with CM_N the pseudo-inverse of
+   the modal IM truncated to N modes (the gains folded in),
+4. leaky integrator on the DM offset from the flat, ``u <- leak u - y``,
+5. commands = flat + u, clipped to 0..1.
 
-The residual telemetry is the paper's: the WFS residual times the command
-matrix, in normalised DM command units. Each mode's value is its modal
-coefficient times the RMS over actuators of its command vector; the total
-is their quadratic sum. The state is held in float32; the matrices are
-rebuilt off the hot path when the number of modes changes.
+Then, off the critical path, ``telemetry``: the paper's residual, the WFS
+residual times the command matrix, in normalised DM command units. The modal
+residual is recovered exactly from y, ``m = pinv(M2C_N) y / g``; each mode's
+value is m_i times the RMS over actuators of its command vector, the total
+their quadratic sum. ``step`` = ``react`` + ``telemetry`` + the safety test.
+Leaking the actuator offsets is the same as leaking every KL mode, so modes
+dropped when N decreases decay away. Matrices are rebuilt off the hot path
+when gain, modes or modal gains change, and swapped in at once.
 """
 from __future__ import annotations
 
@@ -85,8 +88,15 @@ class Pipeline:
         self.rcond = rcond
         self.safety = DivergenceDetector(config.safety)
         self.closed = False
-        self._x = np.zeros(self.n_max_modes, dtype=np.float32)
+        self._u = np.zeros(self.flat.size, dtype=np.float32)
+        self._y = np.zeros(self.flat.size, dtype=np.float32)
         self._commands = self.flat.copy()
+        self._n_clipped = 0
+        self._sig = np.empty(self._index.size, dtype=np.float32)
+        self._n_valid = float(self._index.size)
+        self._n_bias = self._n_valid * float(self.bias)
+        # |u| below this cannot take any actuator out of 0..1: skip the clip test
+        self._margin = float(np.min(np.minimum(self.flat, 1.0 - self.flat)))
         self.config = config
         self._apply_config(config)
 
@@ -105,12 +115,23 @@ class Pipeline:
             raise ValueError(f"n_modes={n} exceeds the {self.n_max_modes} modes of this calibration")
         if config.modal_gains is not None and len(config.modal_gains) < n:
             raise ValueError(f"modal_gains has {len(config.modal_gains)} entries, needs >= n_modes={n}")
-        cm = command_matrix(self.modal_im, n, self.rcond).astype(np.float32)
-        g = np.full(n, config.gain, dtype=np.float32)
+        g = np.full(n, config.gain)
         if config.modal_gains is not None:
-            g *= np.asarray(config.modal_gains[:n], dtype=np.float32)
+            g = g * np.asarray(config.modal_gains[:n], dtype=np.float64)
+        if np.any(g <= 0):
+            raise ValueError("modal_gains must make every controlled mode's gain > 0")
+        cm = command_matrix(self.modal_im, n, self.rcond)
+        m2c_n = self.m2c[:, :n].astype(np.float64)
+        cm_act = (m2c_n * g) @ cm
+        # telemetry: m = pinv(M2C_N) y / g
+        proj = np.linalg.pinv(m2c_n) / g[:, None]
         # swap everything at once: nothing half-applied
-        self._cm, self._g, self._w = cm, g, self._weights_all[:n]
+        self._cm_act = np.ascontiguousarray(cm_act, dtype=np.float32)
+        # folded into the MVM: y = k (CM v - bias CM 1) - CM ref, k = n / sum(v - bias)
+        self._cm_bias = (cm_act.sum(axis=1) * float(self.bias)).astype(np.float32)
+        self._cm_ref = (cm_act @ self.reference.astype(np.float64)).astype(np.float32)
+        self._proj = np.ascontiguousarray(proj, dtype=np.float32)
+        self._w = self._weights_all[:n]
         self._leak = np.float32(config.leak)
         self.config = config
 
@@ -124,8 +145,11 @@ class Pipeline:
 
     def signal(self, frame: np.ndarray) -> np.ndarray:
         """Valid pixels, bias-subtracted, normalised to unit mean, minus the reference."""
-        v = frame.ravel()[self._index].astype(np.float32) - self.bias
-        return v * (np.float32(v.size) / v.sum()) - self.reference
+        v = self._sig
+        np.subtract(frame.ravel().take(self._index), self.bias, out=v, casting="unsafe")
+        v *= np.float32(v.size) / v.sum()
+        v -= self.reference
+        return v
 
     def close(self, open_loop_level: float | None = None) -> None:
         """Close the loop; ``open_loop_level`` arms the divergence test."""
@@ -136,31 +160,56 @@ class Pipeline:
         """Open the loop; with ``reset`` the DM goes back to the flat."""
         self.closed = False
         if reset:
-            self._x[:] = 0
+            self._u[:] = 0
             self._commands = self.flat.copy()
 
+    def react(self, frame: np.ndarray) -> np.ndarray:
+        """Critical path: frame -> new commands (unchanged in open loop). No telemetry.
+
+        Same arithmetic as ``cm_act @ signal(frame)``, with the bias, the
+        normalisation and the reference folded around the MVM so that only
+        the raw valid pixels are touched.
+        """
+        v = self._sig
+        np.copyto(v, frame.ravel().take(self._index), casting="unsafe")
+        y = self._y
+        np.matmul(self._cm_act, v, out=y)
+        k = self._n_valid / (float(v.sum()) - self._n_bias)
+        y -= self._cm_bias
+        y *= k
+        y -= self._cm_ref
+        if self.closed:
+            u = self._u
+            u *= self._leak
+            u -= y
+            commands = self.flat + u
+            if float(np.abs(u).max()) > self._margin and (commands.min() < 0.0 or commands.max() > 1.0):
+                self._n_clipped = int(np.count_nonzero((commands < 0.0) | (commands > 1.0)))
+                np.clip(commands, 0.0, 1.0, out=commands)
+            else:
+                self._n_clipped = 0
+            self._commands = commands
+        return self._commands
+
+    def telemetry(self) -> tuple[np.ndarray, float]:
+        """Per-mode residual (command units) and its quadratic sum for the last ``react``."""
+        residual = (self._proj @ self._y) * self._w
+        return residual, float(np.sqrt(residual @ residual))
+
     def step(self, frame: np.ndarray) -> StepResult:
-        """Process one WFS frame."""
+        """Process one WFS frame: react, telemetry, safety."""
         if frame.dtype.kind == "f" and not np.all(np.isfinite(frame)):
             return StepResult(self._commands, np.full(self.n_modes, np.nan, np.float32), float("nan"),
                               0, self.closed, "non-finite frame rejected; last command held")
-        s = self.signal(frame)
-        m = self._cm @ s
-        residual = m * self._w
-        wfe = float(np.sqrt(residual @ residual))
-        if not self.closed:
-            return StepResult(self._commands, residual, wfe, 0, False, None)
-        n = self.n_modes
-        x = self._x
-        x *= self._leak
-        x[:n] -= self._g * m
-        raw = self.flat + self.m2c @ x
-        commands = np.clip(raw, 0.0, 1.0)
-        n_clipped = int(np.count_nonzero(commands != raw))
+        was_closed = self.closed
+        commands = self.react(frame)
+        residual, wfe = self.telemetry()
+        if not was_closed:
+            return StepResult(commands, residual, wfe, 0, False, None)
         offset = commands - self.flat
-        reason = self.safety.update(wfe, n_clipped / commands.size, float(np.sqrt(offset @ offset / offset.size)))
+        reason = self.safety.update(wfe, self._n_clipped / commands.size,
+                                    float(np.sqrt(offset @ offset / offset.size)))
         if reason is not None:
             self.open(reset=True)
-            return StepResult(self._commands, residual, wfe, n_clipped, False, f"loop opened: {reason}")
-        self._commands = commands
-        return StepResult(commands, residual, wfe, n_clipped, True, None)
+            return StepResult(self._commands, residual, wfe, self._n_clipped, False, f"loop opened: {reason}")
+        return StepResult(commands, residual, wfe, self._n_clipped, True, None)

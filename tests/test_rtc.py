@@ -9,14 +9,14 @@ from rtc.config import LoopConfig, SafetyConfig
 from rtc.pipeline import Pipeline
 
 
-def toy_pipeline(gain=0.5, leak=1.0, n_modes=3, safety=SafetyConfig()):
+def toy_pipeline(gain=0.5, leak=1.0, n_modes=3, safety=SafetyConfig(), bias=0.0):
     """Identity-like sensor: 3 modes seen by 6 pixels, 4 actuators."""
     rng = np.random.default_rng(0)
     valid = np.ones((2, 3), bool)
     im = rng.normal(size=(6, 3))
     m2c = rng.normal(size=(4, 3)) * 0.01
     cfg = LoopConfig(gain=gain, leak=leak, n_modes=n_modes, safety=safety)
-    return Pipeline(valid, np.ones(6), im, m2c, np.full(4, 0.5), cfg), im, m2c
+    return Pipeline(valid, np.ones(6), im, m2c, np.full(4, 0.5), cfg, bias_adu=bias), im, m2c
 
 
 def frame_for(signal):
@@ -96,3 +96,14 @@ def test_loop_config_rejects_bad_values_naming_the_field():
         LoopConfig(n_modes=0)
     with pytest.raises(ValidationError, match="rate_hz"):
         LoopConfig(rate_hz=0)
+
+
+def test_react_equals_the_matrix_product_on_the_signal():
+    """The folded critical path is the same arithmetic as CM_act @ signal."""
+    pipe, im, m2c = toy_pipeline(gain=0.4, bias=37.0)
+    s = np.array([0.1, -0.1, 0.05, -0.05, 0.02, -0.02])
+    frame = frame_for(s) * 1000 + 37
+    pipe.close()
+    u = pipe.react(frame) - 0.5
+    expected = -(m2c * 0.4) @ np.linalg.pinv(im) @ s
+    assert np.allclose(u, expected, rtol=1e-4, atol=1e-7)

@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from devices.config import Sensor
 from devices.first_stage import FirstStage
@@ -55,7 +56,11 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
     phase = k * cube[10]
     commands = cal.flat + rng.normal(0, 0.002, cal.flat.size)
     pwfs_bench = build_bench(cfg.with_changes(wfs={"sensor": Sensor.pwfs}), cube)
-    frame = bench.wfs_frame(0.0, commands)
+    # RTC input: a frame at the calibrated flat with the SLM flat, so that integrating the
+    # same frame over and over converges (leak) instead of running into the stroke limits
+    bench.slm.flat = True
+    frame = bench.wfs_frame(0.0, cal.flat)
+    bench.slm.flat = False
     out: dict = {"machine": machine(), "items": {}}
     items = out["items"]
     log("timing kernels")
@@ -63,12 +68,19 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
     items["pwfs_frame"] = time_us(lambda: pwfs_bench.wfs.expose(phase, rng), max(repeats // 5, 10))
     items["dm_surface"] = time_us(lambda: bench.dm.surface_nm(commands), repeats)
     items["science_image"] = time_us(lambda: bench.science.image(phase), repeats)
-    items["rtc_step"] = time_us(lambda: pipe.step(frame), repeats * 3)
-    items["rtc_step"]["shape"] = f"{int(cal.valid.sum())} px -> {cal.flat.size} commands, {pipe.n_modes} modes"
+    pipe.close()
+    shape = f"{int(cal.valid.sum())} px -> {cal.flat.size} commands, {pipe.n_modes} modes"
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads):
+            # critical path (last pixel -> DM commands), closed loop
+            items[f"rtc_step_{threads}thread"] = {**time_us(lambda: pipe.react(frame), repeats * 3), "shape": shape}
+            # the same plus per-mode telemetry and the safety test
+            items[f"rtc_step_with_telemetry_{threads}thread"] = time_us(lambda: pipe.step(frame), repeats * 3)
+    pipe.open()
     pipe.close()
     loop = LockstepLoop(bench, pipe, cfg.loop.rate_hz)
     items["loop_step"] = time_us(lambda: loop.step(science=False), repeats)
-    out["targets"] = {"rtc_step_median_us": 50, "loop_step_median_us": 1000, "residuals_10s_s": 60,
+    out["targets"] = {"rtc_step_median_us (critical path)": 50, "loop_step_median_us": 1000, "residuals_10s_s": 60,
                       "experiment_peak_rss_mb": 2048}
     log(f"generating {residual_seconds:g} bench-seconds of first-stage residuals (no cache)")
     n_frames = int(round(residual_seconds * cfg.slm.rate_hz))
