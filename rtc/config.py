@@ -37,3 +37,17 @@ class LoopConfig(BaseModel):
     )
     rate_hz: float = Field(350.0, gt=0.0, le=10000.0, description="loop rate")
     safety: SafetyConfig = SafetyConfig()
+
+
+class LatencyBudget(BaseModel):
+    """Latency budget of the RTC, in microseconds (COSMIC: 110 us last pixel -> DM voltages).
+
+    ``compute_us`` bounds RTC receive -> commands ready; ``chain_us``, when
+    set, bounds WFS frame published -> DM applied. A frame over a budget
+    counts as an overrun of that budget.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    compute_us: float = Field(110.0, gt=0.0, description="RTC receive -> commands ready")
+    chain_us: float | None = Field(None, gt=0.0, description="WFS frame published -> DM applied")
