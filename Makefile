@@ -17,8 +17,10 @@ install: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/ghost experiment median --seconds 1.5
+	$(BIN)/ghost up --duration 10 --loop closed --record demo.mcap
 
 test: $(STAMP)
+	sh deploy/install-test-deps.sh
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

@@ -73,6 +73,9 @@ class BusConfig(BaseModel):
     config_file : Path, optional
         A zenoh json5 file loaded first; fields set explicitly here override
         it, multicast scouting is forced off and its endpoints are checked.
+    lowlatency : bool
+        Zenoh's low-latency unicast transport (no batching task, QoS off, so
+        priorities are ignored). Every session of one bench must agree.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -81,6 +84,7 @@ class BusConfig(BaseModel):
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     connect: list[str] = Field(default_factory=list)
     config_file: Path | None = None
+    lowlatency: bool = False
 
     @field_validator("listen", "connect")
     @classmethod
@@ -109,6 +113,9 @@ class BusConfig(BaseModel):
         if "connect" in explicit:
             conf.insert_json5("connect/endpoints", json.dumps(self.connect))
         conf.insert_json5("scouting/multicast/enabled", "false")
+        if self.lowlatency:
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
         for section in ("listen", "connect"):
             _require_loopback(json.loads(conf.get_json(f"{section}/endpoints")), f"zenoh {section}")
         return conf
@@ -185,7 +192,7 @@ class Publisher:
                 if status.matching:
                     self._matched.set()
             self._listener = self._pub.declare_matching_listener(on_status)
-        if self._pub.matching_status:
+        if self._pub.matching_status.matching:
             return True
         return self._matched.wait(timeout_s)
 

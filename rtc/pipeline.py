@@ -203,6 +203,15 @@ class Pipeline:
                               0, self.closed, "non-finite frame rejected; last command held")
         was_closed = self.closed
         commands = self.react(frame)
+        return self.review(commands, was_closed)
+
+    def review(self, commands: np.ndarray, was_closed: bool) -> StepResult:
+        """After ``react`` (off the critical path): telemetry and the safety test.
+
+        ``commands`` are what ``react`` returned, ``was_closed`` the loop state
+        before it. On a safety trip the loop opens and the result carries the
+        flat (the RTC node, which has already sent ``commands``, sends it too).
+        """
         residual, wfe = self.telemetry()
         if not was_closed:
             return StepResult(commands, residual, wfe, 0, False, None)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import enum
 import json
+import math
 import struct
 import threading
 import time
@@ -233,7 +234,7 @@ def decode(
         raise WireError(Reason.BAD_HEADER, f"ndim {ndim} > {MAX_NDIM}")
     dt = CODE_DTYPES[code]
     shape = tuple(int(n) for n in dims[:ndim])
-    expected_size = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    expected_size = math.prod(shape) * dt.itemsize
     if len(payload) != expected_size:
         raise WireError(
             Reason.BAD_SIZE, f"payload {len(payload)} B, shape {shape} x {dt} needs {expected_size} B"

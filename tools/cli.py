@@ -16,6 +16,7 @@ from rich.table import Table
 from calibration.reference import ReferenceKind
 from devices.config import Sensor
 
+from .campaigns import ALL, CAMPAIGNS, DEFAULT_SECONDS as DEFAULT_CAMPAIGN_SECONDS
 from .config import BenchConfig, ConfigError, describe_validation_error, load_config
 
 app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
@@ -134,6 +135,8 @@ def print_result_table(res) -> None:
 @experiment_app.command("median")
 def experiment_median(
     json_out: Optional[Path] = typer.Option(None, "--json", help="write the result keys to this JSON file"),
+    report: Optional[Path] = typer.Option(None, "--report", help="write the figures and summary.md of the run "
+                                          "(with the no-turbulence floor) into this directory"),
     seconds: float = typer.Option(10.0, help="bench seconds of open loop and of closed loop", min=0.05),
     seed: int = typer.Option(1, help="seed of turbulence and noise", min=0),
     config: Optional[Path] = typer.Option(None, help="TOML bench configuration"),
@@ -159,13 +162,83 @@ def experiment_median(
     cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed)
     with progress_bar() as bar:
         try:
-            res = run_experiment(cfg, seconds=seconds, progress=StageProgress(bar), use_cache=not no_cache)
+            res = run_experiment(cfg, seconds=seconds, floor=report is not None, progress=StageProgress(bar),
+                                 use_cache=not no_cache)
         except ValueError as exc:
             fail(str(exc))
     print_result_table(res)
     if json_out is not None:
         json_out.write_text(json.dumps(res.summary(), indent=2) + "\n")
         console.print(f"wrote {json_out}")
+    if report is not None:
+        from .report import ReportData, write_report
+
+        paths = write_report(ReportData.from_experiment(res), report)
+        console.print(f"wrote {len(paths)} files into {report}")
+
+
+def print_rows_table(rows: list, title: str) -> None:
+    from .rows import describe_row
+
+    t = Table(title=title, caption="contrast: mean over a 1 λ/D annulus (std in the JSON/CSV); gain = OL / CL")
+    for col in ("campaign", "setting", "WFE OL [V]", "WFE CL [V]", "red.", "C5 OL", "C5 CL", "gain 5", "C10 OL",
+                "C10 CL", "gain 10", "broken"):
+        t.add_column(col, justify="left" if col in ("campaign", "setting") else "right",
+                     no_wrap=col != "setting", overflow="fold")
+    for r in rows:
+        c5, c10 = r["contrast"]["5"], r["contrast"]["10"]
+        t.add_row(r["campaign"], describe_row(r), f"{r['wfe_ol']:.2e}", f"{r['wfe_cl']:.2e}",
+                  f"{r['wfe_reduction']:.1f}", f"{c5['ol']:.1e}", f"{c5['cl']:.1e}", f"{c5['gain']:.2f}",
+                  f"{c10['ol']:.1e}", f"{c10['cl']:.1e}", f"{c10['gain']:.2f}", "yes" if r["loop_broken"] else "")
+    out = Console()
+    Console(width=max(out.width, 160)).print(t)  # a table wider than a narrow terminal beats folded numbers
+
+
+def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[Path], out: Optional[Path],
+                         seconds: float, settle: float, threads: int, verbose: bool) -> None:
+    """Arguments -> one ``run_campaign`` call -> table and files."""
+    from .campaigns import run_campaign
+    from .rows import write_csv, write_json
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
+    limit_threads(threads)
+    with progress_bar() as bar:
+        try:
+            rows = run_campaign(name, seconds=seconds, progress=StageProgress(bar), out_dir=out, settle_s=settle)
+        except ValueError as exc:
+            fail(str(exc))
+    print_rows_table(rows, f"campaign {name}: {seconds:g} bench s per phase (times the campaign's fraction)")
+    for path, write in ((json_out, write_json), (csv_out, write_csv)):
+        if path is not None:
+            write(rows, path)
+            console.print(f"wrote {path}")
+    if out is not None:
+        console.print(f"wrote the figures into {out}")
+
+
+def campaign_command(name: str, summary: str):
+    """The typer command of one campaign (every campaign takes the same options)."""
+
+    def command(
+        json_out: Optional[Path] = typer.Option(None, "--json", help="write the rows to this JSON file"),
+        csv_out: Optional[Path] = typer.Option(None, "--csv", help="write the rows to this CSV file"),
+        out: Optional[Path] = typer.Option(None, "--out", help="write the campaign figures into this directory"),
+        seconds: float = typer.Option(DEFAULT_CAMPAIGN_SECONDS, help="bench seconds of open loop and of closed "
+                                      "loop per configuration", min=0.01),
+        settle: float = typer.Option(0.3, help="bench seconds after closing the loop that are not analysed", min=0),
+        threads: int = typer.Option(1, help="BLAS threads", min=1),
+        verbose: bool = typer.Option(False, "-v", help="log progress details (and the gain scans)"),
+    ) -> None:
+        run_campaign_command(name, json_out, csv_out, out, seconds, settle, threads, verbose)
+
+    command.__doc__ = summary
+    return command
+
+
+for _campaign in CAMPAIGNS.values():
+    experiment_app.command(_campaign.name)(campaign_command(
+        _campaign.name, f"Campaign: {_campaign.title} ({len(_campaign.settings)} configurations)."))
+experiment_app.command(ALL)(campaign_command(ALL, "Every campaign of the paper, one after the other."))
 
 
 @bench_app.command("core")
@@ -186,6 +259,19 @@ def bench_core(
     print(text)
     if json_out is not None:
         json_out.write_text(text + "\n")
+
+
+def _register_bench_commands() -> None:
+    """The distributed bench (up, node, loop, calibrate, dm, router, info, bench latency) and the
+    live tools (replay, monitor, status, report) live in their own modules."""
+    from .cli_bench import register as register_bench
+    from .cli_monitor import register as register_monitor
+
+    register_bench(app)
+    register_monitor(app)
+
+
+_register_bench_commands()
 
 
 def main() -> None:  # pragma: no cover

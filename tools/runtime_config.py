@@ -27,11 +27,21 @@ class Clock(str, Enum):
 
 
 class CameraMode(str, Enum):
-    """How the WFS node makes frames (see ``devices.linear_camera``)."""
+    """How the WFS node makes frames (see ``devices.linear_camera`` and ``devices.nodes.wfs_node``).
 
-    auto = "auto"  # physical up to ``physical_max_hz``, linear above
-    physical = "physical"  # full optical model on every frame
-    linear = "linear"  # physical on SLM changes, linearised in the DM in between
+    ``physical`` runs the full optical model on the exposure path: ~0.7-1.5 ms
+    per frame here, which adds to the loop delay (at 350 Hz the command then
+    often misses the next exposure, and at gain 0.8 a two- or three-frame
+    delay is at or past the stability limit). ``linear`` keeps the physical
+    model off the exposure path: a worker thread makes a physical image of
+    every new SLM screen, and each exposure adds the calibrated linear
+    response to the DM's change since that image (~0.1 ms). ``auto``:
+    physical in lockstep (exactly the in-process loop), linear in real time.
+    """
+
+    auto = "auto"
+    physical = "physical"
+    linear = "linear"
 
 
 class SafeState(str, Enum):
@@ -42,15 +52,22 @@ class SafeState(str, Enum):
 
 
 class BusSection(_Frozen):
-    """Where the nodes meet. Loopback only: the bus layer refuses any other address."""
+    """Where the nodes meet. Loopback only: the bus layer refuses any other address.
+
+    ``lowlatency`` (zenoh's low-latency unicast transport) cuts ~30-50 us per
+    hop here, but with zenoh 1.10 a peer joining through the hub then often
+    fails to link to some of the other peers (gossip auto-connect), so
+    queries and streams between them are lost: off by default.
+    """
 
     port: int = Field(7447, ge=1024, le=65535, description="TCP port on 127.0.0.1 of the bench hub")
     zenoh_config: Path | None = Field(None, description="zenoh json5 file (multi-host setups)")
+    lowlatency: bool = Field(False, description="zenoh low-latency transport (QoS off); same on every node")
 
 
 class RtcNodeConfig(_Frozen):
     telemetry_hz: float = Field(10.0, ge=0.5, le=100.0, description="telemetry and latency batches")
-    residual_max_hz: float = Field(1000.0, gt=0.0, description="decimate ghost/rtc/residual above this")
+    residual_max_hz: float = Field(1000.0, gt=0.0, description="residual, telemetry and safety test rate cap")
     settle_s: float = Field(0.3, ge=0.0, description="closed-loop frames not counted in the CL residual")
     history_frames: int = Field(1 << 17, ge=1024, description="frames kept for latency statistics")
     budget: LatencyBudget = LatencyBudget()
@@ -62,13 +79,12 @@ class DmNodeConfig(_Frozen):
 
 
 class WfsNodeConfig(_Frozen):
-    camera: CameraMode = CameraMode.auto
-    physical_max_hz: float = Field(400.0, gt=0.0, description="auto: physical frames up to this rate")
+    camera: CameraMode = Field(CameraMode.auto, description="auto: physical in lockstep, linear in real time")
 
 
 class SciNodeConfig(_Frozen):
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="science frames published per second")
-    integrate_hz: float = Field(50.0, gt=0.0, le=1000.0, description="wavefronts integrated per second")
+    integrate_hz: float = Field(20.0, gt=0.0, le=1000.0, description="wavefronts integrated per second")
 
 
 class SupervisorConfig(_Frozen):
@@ -95,8 +111,8 @@ def cube_frames(runtime: RuntimeConfig, slm_rate_hz: float) -> int:
     return max(2, int(math.ceil(runtime.cube_seconds * slm_rate_hz)))
 
 
-def use_linear_camera(wfs: WfsNodeConfig, rate_hz: float) -> bool:
-    """Whether the WFS node runs the linearised camera at this loop rate."""
-    if wfs.camera is CameraMode.auto:
-        return rate_hz > wfs.physical_max_hz
-    return wfs.camera is CameraMode.linear
+def use_linear_camera(runtime: RuntimeConfig) -> bool:
+    """Whether the WFS node runs the linearised camera (see :class:`CameraMode`)."""
+    if runtime.wfs.camera is CameraMode.auto:
+        return runtime.clock is Clock.realtime
+    return runtime.wfs.camera is CameraMode.linear

@@ -1,0 +1,136 @@
+"""Latency accounting of the loop: per-frame stamps, per-stage percentiles, budget overruns.
+
+Pure module (no clock, no bus): the RTC node hands in the stamps it has,
+in ns since the Unix epoch on one host clock, and asks for statistics.
+
+Stamps of one WFS frame (``STAMPS``)::
+
+    exposure     WFS exposure start             (WFS node, frame header)
+    readout      WFS readout end                (WFS node, frame header)
+    wfs_publish  WFS frame published            (WFS node, frame header)
+    receive      frame received by the RTC      (RTC node)
+    compute      commands ready                 (RTC node, "last pixel -> DM voltages")
+    command      commands published             (RTC node)
+    applied      commands applied by the DM     (DM node, reported on ghost/dm/state)
+
+Stages (``STAGES``) are differences of two stamps, in microseconds. A frame
+whose commands are not published (open loop) has no ``command`` and
+``applied`` stamps; its stages that need them are left out of the statistics.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+
+from .config import LatencyBudget
+
+STAMPS = ("exposure", "readout", "wfs_publish", "receive", "compute", "command", "applied")
+_COL = {name: i for i, name in enumerate(STAMPS)}
+STAGES: dict[str, tuple[str, str]] = {
+    "camera": ("exposure", "readout"),
+    "wfs_publish": ("readout", "wfs_publish"),
+    "transport": ("wfs_publish", "receive"),
+    "compute": ("receive", "compute"),
+    "publish": ("compute", "command"),
+    "dm": ("command", "applied"),
+    "frame_to_dm": ("wfs_publish", "applied"),
+    "readout_to_dm": ("readout", "applied"),
+}
+PERCENTILES = (50.0, 99.0, 99.9)
+_MAX_PENDING = 4096
+
+
+def stage_us(stamps: np.ndarray, stage: str) -> np.ndarray:
+    """Durations (us) of ``stage`` for the rows of ``stamps`` (n, 7) where both stamps are set."""
+    a, b = (_COL[s] for s in STAGES[stage])
+    ok = (stamps[:, a] > 0) & (stamps[:, b] > 0)
+    return (stamps[ok, b] - stamps[ok, a]) / 1e3
+
+
+def summarise_us(values_us: np.ndarray) -> dict[str, float | int]:
+    """n, mean, p50, p99, p99.9 and max of durations in us (NaN-free JSON: None when empty)."""
+    if values_us.size == 0:
+        return {"n": 0, "mean_us": None, "p50_us": None, "p99_us": None, "p999_us": None, "max_us": None}
+    p50, p99, p999 = np.percentile(values_us, PERCENTILES)
+    return {"n": int(values_us.size), "mean_us": float(values_us.mean()), "p50_us": float(p50),
+            "p99_us": float(p99), "p999_us": float(p999), "max_us": float(values_us.max())}
+
+
+class LatencyLog:
+    """Ring buffer of per-frame stamps with budget overrun counters.
+
+    Parameters
+    ----------
+    budget : LatencyBudget
+        Compute and chain budgets (us).
+    capacity : int
+        Frames kept (the statistics cover at most the last ``capacity`` frames).
+    """
+
+    def __init__(self, budget: LatencyBudget = LatencyBudget(), capacity: int = 1 << 17) -> None:
+        self.budget = budget
+        self.capacity = capacity
+        self._frames = np.full(capacity, -1, dtype=np.int64)
+        self._t = np.zeros((capacity, len(STAMPS)), dtype=np.int64)
+        self._pending: OrderedDict[int, int] = OrderedDict()
+        self.n_recorded = 0
+        self.overruns = {"compute": 0, "chain": 0}
+        self.worst_us = {"compute": 0.0, "chain": 0.0}
+
+    def reset(self) -> None:
+        """Forget every frame and zero the counters."""
+        self._frames[:] = -1
+        self._t[:] = 0
+        self._pending.clear()
+        self.n_recorded = 0
+        self.overruns = {"compute": 0, "chain": 0}
+        self.worst_us = {"compute": 0.0, "chain": 0.0}
+
+    def record(self, frame: int, exposure: int, readout: int, wfs_publish: int, receive: int,
+               compute: int, command: int = 0) -> bool:
+        """Stamps of one processed frame (``command`` = 0 if none was published); True on overrun."""
+        row = self.n_recorded % self.capacity
+        old = int(self._frames[row])
+        if old >= 0 and self._pending.get(old) == row:
+            del self._pending[old]
+        self._frames[row] = frame
+        self._t[row] = (exposure, readout, wfs_publish, receive, compute, command, 0)
+        self.n_recorded += 1
+        if command:
+            self._pending[frame] = row
+            if len(self._pending) > _MAX_PENDING:
+                self._pending.popitem(last=False)
+        compute_us = (compute - receive) / 1e3
+        self.worst_us["compute"] = max(self.worst_us["compute"], compute_us)
+        if compute_us > self.budget.compute_us:
+            self.overruns["compute"] += 1
+            return True
+        return False
+
+    def applied(self, frame: int, t_applied: int) -> bool | None:
+        """The DM applied the commands of ``frame``; None if unknown, else True on a chain overrun."""
+        row = self._pending.pop(frame, None)
+        if row is None:
+            return None
+        self._t[row, _COL["applied"]] = t_applied
+        chain_us = (t_applied - self._t[row, _COL["wfs_publish"]]) / 1e3
+        self.worst_us["chain"] = max(self.worst_us["chain"], chain_us)
+        if self.budget.chain_us is not None and chain_us > self.budget.chain_us:
+            self.overruns["chain"] += 1
+            return True
+        return False
+
+    def rows(self, last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(frames, stamps) of the last ``last`` recorded frames (all kept if None), oldest first."""
+        n = min(self.n_recorded, self.capacity)
+        if last is not None:
+            n = min(n, last)
+        end = self.n_recorded % self.capacity
+        idx = (np.arange(end - n, end) + self.capacity) % self.capacity
+        return self._frames[idx].copy(), self._t[idx].copy()
+
+    def stats(self, last: int | None = None) -> dict[str, dict[str, float | int]]:
+        """Per-stage summaries over the last ``last`` frames (see :func:`summarise_us`)."""
+        _, stamps = self.rows(last)
+        return {stage: summarise_us(stage_us(stamps, stage)) for stage in STAGES}

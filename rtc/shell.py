@@ -1,0 +1,326 @@
+"""What every node shell shares: its context, its session helpers and a wall-clock pacer.
+
+Frame counters (wire header ``frame``) live in three disjoint ranges so that
+any stamp can be traced to its origin: WFS exposures and the loop commands
+computed from them count from 0; calibration pokes count from
+:data:`CALIBRATION_FRAME0`; DM states not caused by a command (start,
+``dm flat``, watchdog) count from :data:`DM_LOCAL_FRAME0`.
+
+A node is a small class with ``describe()`` (its configuration, served on
+``<root>/<node>/config``), ``state()`` (live counters, served on
+``<root>/<node>/state``), ``run(stop)`` and ``close()``. :func:`run_node`
+opens the session, builds the node, declares the queryables and the
+liveliness token ``<root>/alive/<node>`` once the node is ready, runs it
+until ``stop`` is set and undeclares everything.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import zenoh
+
+from rtc import bus, keys, wire
+from tools.config import BenchConfig
+from tools.runtime_config import Clock
+
+log = logging.getLogger(__name__)
+
+CALIBRATION_FRAME0 = 1 << 48
+DM_LOCAL_FRAME0 = 1 << 49
+
+
+def is_loop_frame(frame: int) -> bool:
+    """True for a WFS exposure (or the command computed from it)."""
+    return 0 <= frame < CALIBRATION_FRAME0
+
+
+@dataclass(frozen=True)
+class NodeContext:
+    """Everything a node is started with (validated at the edge, passed in explicitly).
+
+    Attributes
+    ----------
+    config : BenchConfig
+        The whole bench configuration.
+    bus : BusConfig
+        How to join the bus (loopback only).
+    root : str
+        Key-expression root of this bench.
+    calibration : Path, optional
+        Calibration FITS file (RTC, DM flat, linear camera).
+    epoch_ns : int
+        Wall-clock origin of the frame counters, ns since the Unix epoch (the
+        supervisor passes its start; 0, the Unix epoch itself, keeps nodes
+        started separately, e.g. by systemd, on one count across restarts).
+    run_s, close_at_s : float, optional
+        Lockstep clock only: bench seconds to run, and when to close the loop.
+    record : Path, optional
+        Recorder only: the recording file.
+    """
+
+    config: BenchConfig
+    bus: bus.BusConfig = field(default_factory=bus.BusConfig)
+    root: str = keys.ROOT
+    calibration: Path | None = None
+    epoch_ns: int = 0
+    run_s: float | None = None
+    close_at_s: float | None = None
+    record: Path | None = None
+
+    @property
+    def topics(self) -> keys.Topics:
+        return keys.Topics(self.root)
+
+    @property
+    def lockstep(self) -> bool:
+        return self.config.runtime.clock is Clock.lockstep
+
+
+class Node(Protocol):
+    name: str
+
+    def describe(self) -> dict[str, Any]: ...
+
+    def state(self) -> dict[str, Any]: ...
+
+    def run(self, stop: threading.Event) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class Shell:
+    """A node's bus handles; everything declared through it is undeclared by :meth:`close`."""
+
+    def __init__(self, ctx: NodeContext, session: zenoh.Session) -> None:
+        self.ctx = ctx
+        self.session = session
+        self.topics = ctx.topics
+        self._handles: list[Any] = []
+
+    def publisher(self, key: str, lossless: bool = False) -> bus.Publisher:
+        """Loop data drops when congested in real time; lockstep and ``lossless`` streams block."""
+        block = lossless or self.ctx.lockstep
+        pub = bus.Publisher.declare(self.session, key, congestion=zenoh.CongestionControl.BLOCK if block
+                                    else zenoh.CongestionControl.DROP)
+        self._handles.append(pub)
+        return pub
+
+    def subscribe(self, key: str, callback: bus.SampleCallback, **kwargs: Any) -> bus.Subscription:
+        sub = bus.subscribe(self.session, key, callback, **kwargs)
+        self._handles.append(sub)
+        return sub
+
+    def subscribe_json(self, key: str, callback: Callable[[bus.JsonMessage | None, Any], None]
+                       ) -> bus.Subscription:
+        sub = bus.subscribe_json(self.session, key, callback)
+        self._handles.append(sub)
+        return sub
+
+    def queue(self, key: str, handle: Callable[[wire.Sample, int], None], **kwargs: Any) -> SampleQueue:
+        q = SampleQueue(self.session, key, handle, **kwargs)
+        self._handles.append(q)
+        return q
+
+    def latest(self, key: str, expect: tuple[Any, tuple[int, ...]] | None = None) -> LatestSample:
+        sub = LatestSample(self.session, key, expect)
+        self._handles.append(sub)
+        return sub
+
+    def serve(self, key: str, handler: Callable[[str, Any], Any]) -> None:
+        self._handles.append(bus.serve_json(self.session, key, handler))
+
+    def close(self) -> None:
+        for handle in reversed(self._handles):
+            try:
+                handle.close() if hasattr(handle, "close") else handle.undeclare()
+            except Exception:  # noqa: BLE001 - closing must go on
+                log.debug("undeclare failed", exc_info=True)
+        self._handles.clear()
+
+
+class LatestSample:
+    """The newest sample of a stream, pulled when the node needs it.
+
+    A one-slot zenoh ring channel keeps only the newest message, so a node
+    that samples a fast stream slowly (the science camera reading the 350 Hz
+    SLM) does no Python work per message. ``latest()`` decodes what arrived
+    since the last call and returns the newest good sample (or the previous
+    one if none); rejects are counted.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, expect: tuple[Any, tuple[int, ...]] | None = None) -> None:
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._expect = expect
+        self.rejects = wire.RejectCounter()
+        self.sample: wire.Sample | None = None
+        self.received = 0
+
+    def latest(self) -> wire.Sample | None:
+        zs = self._sub.try_recv()
+        if zs is not None and zs.kind == zenoh.SampleKind.PUT:
+            att = zs.attachment
+            try:
+                sample = wire.decode(zs.payload.to_bytes(), None if att is None else att.to_bytes(), self._expect,
+                                     str(zs.key_expr))
+                if wire.has_nonfinite(sample.array):
+                    raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
+                self.sample = sample
+                self.received += 1
+            except wire.WireError as exc:
+                self.rejects.count(exc.reason)
+        return self.sample
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+Check = Callable[[wire.Sample], "wire.Reason | None"]
+
+
+class SampleQueue:
+    """The loop's inputs: every sample of a key through a bounded FIFO, the newest one processed.
+
+    A thread of the node blocks on the FIFO, drains whatever else has queued
+    meanwhile, decodes and checks every message (rejects are counted, never
+    passed on) and hands only the newest good one to ``handle(sample,
+    t_receive_ns)``; older good ones are counted as ``superseded``. A node
+    that falls behind thus acts on the newest frame or command instead of
+    working through a backlog, and the zenoh threads never run node code.
+
+    Parameters
+    ----------
+    expect, reject_nonfinite
+        As for :func:`rtc.bus.subscribe`.
+    check : callable(sample) -> Reason or None, optional
+        Further checks (e.g. a set of accepted shapes).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, handle: Callable[[wire.Sample, int], None], *,
+                 expect: tuple[Any, tuple[int, ...]] | None = None, reject_nonfinite: bool = False,
+                 check: Check | None = None, capacity: int = 256) -> None:
+        self.session, self.key, self._handle = session, key, handle
+        self._expect, self._nonfinite, self._check = expect, reject_nonfinite, check
+        self.rejects = wire.RejectCounter()
+        self.superseded = 0
+        self._stop = threading.Event()
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+        self._thread = threading.Thread(target=self._run, name=f"queue {key}", daemon=True)
+        self._thread.start()
+
+    def _decode(self, zs: zenoh.Sample) -> wire.Sample | None:
+        att = zs.attachment
+        try:
+            sample = wire.decode(zs.payload.to_bytes(), None if att is None else att.to_bytes(), self._expect,
+                                 str(zs.key_expr))
+            if self._nonfinite and wire.has_nonfinite(sample.array):
+                raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
+            reason = self._check(sample) if self._check is not None else None
+            if reason is not None:
+                raise wire.WireError(reason)
+            return sample
+        except wire.WireError as exc:
+            self.rejects.count(exc.reason)
+            return None
+
+    def _run(self) -> None:
+        while True:
+            zs = self._sub.recv()
+            t_zs = time.time_ns()
+            if self._stop.is_set():
+                return
+            newest, t_receive = None, 0
+            while zs is not None:
+                if zs.kind == zenoh.SampleKind.PUT and not (zs.attachment is None and len(zs.payload) == 0):
+                    sample = self._decode(zs)
+                    if sample is not None:
+                        self.superseded += newest is not None
+                        newest, t_receive = sample, t_zs
+                zs = self._sub.try_recv()
+                t_zs = time.time_ns()
+            if newest is not None:
+                try:
+                    self._handle(newest, t_receive)
+                except Exception:  # noqa: BLE001 - a bug in one frame must not stop the loop
+                    self.rejects.count(wire.Reason.CALLBACK_ERROR)
+                    log.exception("handling a sample of %s failed", self.key)
+
+    def close(self) -> None:
+        """Stop the thread (woken by an empty, session-local message) and undeclare."""
+        self._stop.set()
+        self.session.put(self.key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._thread.join(2.0)
+        if not self._thread.is_alive():
+            self._sub.undeclare()
+
+
+def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event) -> None:
+    """Open the session, build the node, announce it, run it until ``stop``, close everything."""
+    session = bus.open_session(ctx.bus)
+    shell = Shell(ctx, session)
+    node: Node | None = None
+    token = None
+    try:
+        node = factory(ctx, shell)
+        shell.serve(ctx.topics.config(node.name), lambda _k, _r: node.describe())
+        shell.serve(ctx.topics.state(node.name), lambda _k, _r: node.state())
+        token = bus.announce(session, node.name, ctx.root)
+        log.info("node %s up", node.name)
+        node.run(stop)
+    finally:
+        if token is not None:
+            token.undeclare()
+        if node is not None:
+            node.close()
+        shell.close()
+        session.close()
+
+
+class Pacer:
+    """Deadlines ``epoch_ns + k / rate_hz`` on the wall clock; late frames are skipped and counted.
+
+    ``wait`` returns the index k of the next deadline, sleeping until it; if
+    the caller is more than one period late, the missed deadlines are
+    skipped (a real camera drops frames it cannot read out).
+    """
+
+    def __init__(self, rate_hz: float, epoch_ns: int = 0) -> None:
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.epoch_ns = epoch_ns
+        self.last = -1
+        self.skipped = 0
+
+    def deadline_ns(self, k: int) -> int:
+        return self.epoch_ns + k * self.period_ns
+
+    def wait(self, stop: threading.Event) -> int | None:
+        """Index of the next deadline once reached, or None when ``stop`` is set."""
+        now = time.time_ns()
+        passed = (now - self.epoch_ns) // self.period_ns
+        k = max(self.last + 1, passed) if self.last >= 0 else max(passed + 1, 0)
+        if self.last >= 0:
+            self.skipped += k - self.last - 1
+        self.last = k
+        while not stop.is_set():
+            remaining = self.deadline_ns(k) - time.time_ns()
+            if remaining <= 0:
+                return k
+            time.sleep(min(remaining / 1e9, 0.05))
+        return None
+
+
+def rate_since(count: int, t0_ns: int) -> float:
+    """Mean rate (Hz) of ``count`` events since ``t0_ns``."""
+    dt = (time.time_ns() - t0_ns) / 1e9
+    return count / dt if dt > 0 else 0.0
+
+
+def finite_or_none(x: float) -> float | None:
+    """JSON-safe float (NaN and infinities become null)."""
+    return float(x) if math.isfinite(x) else None

@@ -1,0 +1,218 @@
+"""The bench's edges: configuration and calibration errors, the router, deploy files, pure helpers."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from rtc import bus, wire
+from rtc.config import LatencyBudget
+from rtc.latency import STAGES, LatencyLog, stage_us
+from tools.cli_bench import register
+from tools.config import BenchConfig, load_config
+from tools.recording_report import _missing, _split_residual
+from tools.toml_out import dumps
+
+REPO = Path(__file__).resolve().parents[1]
+DEPLOY = REPO / "deploy"
+
+
+@pytest.fixture(scope="module")
+def cli() -> typer.Typer:
+    app = typer.Typer()
+    register(app)
+    return app
+
+
+def run_cli(app: typer.Typer, *args: str):
+    return CliRunner().invoke(app, list(args))
+
+
+@pytest.mark.parametrize("toml, field", [
+    ('[runtime]\nclock = "sometimes"\n', "runtime.clock"),
+    ("[loop]\ngain = 5.0\n", "loop.gain"),
+    ("[runtime.dm]\nwatchdog_ms = -1\n", "runtime.dm.watchdog_ms"),
+    ("[runtime]\nspeed = 3\n", "runtime.speed"),
+])
+def test_invalid_configuration_is_refused_naming_the_field(cli, tmp_path: Path, toml: str, field: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(toml)
+    result = run_cli(cli, "up", "--config", str(path), "--duration", "1")
+    assert result.exit_code == 2 and field in result.output, result.output
+    assert "Traceback" not in result.output
+
+
+def test_out_of_range_options_are_refused_naming_the_option(cli) -> None:
+    result = run_cli(cli, "up", "--rate", "0", "--duration", "1")
+    assert result.exit_code == 2 and "--rate" in result.output, result.output
+
+
+def node_cmd(name: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", "tools.cli_bench", "node", name, "--port", str(bus.free_loopback_port()),
+            "--root", "tnocal", *args]
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "calibration file not found"),
+    (b"SIMPLE  = this is not a FITS file" + bytes(100), "calibration"),
+])
+def test_missing_or_corrupt_calibration_is_a_one_line_error(tmp_path: Path, content: bytes | None,
+                                                             message: str) -> None:
+    path = tmp_path / "cal.fits"
+    if content is not None:
+        path.write_bytes(content)
+    proc = subprocess.run(node_cmd("rtc", "--calibration", str(path)), cwd=REPO, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_up_refuses_a_missing_calibration_before_starting_anything(cli, tmp_path: Path) -> None:
+    result = run_cli(cli, "up", "--calibration", str(tmp_path / "none.fits"), "--duration", "1",
+                     "--port", str(bus.free_loopback_port()), "--run-dir", str(tmp_path / "run"))
+    assert result.exit_code == 1 and "calibration file not found" in result.output, result.output
+
+
+def test_control_verbs_say_when_no_bench_answers(cli) -> None:
+    result = run_cli(cli, "loop", "status", "--port", str(bus.free_loopback_port()), "--root", "tnobody")
+    assert result.exit_code == 2 and "is the bench up" in result.output, result.output
+
+
+def test_router_routes_between_clients(tmp_path: Path) -> None:
+    port = bus.free_loopback_port()
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli_bench", "router", "--port", str(port)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    sessions = []
+    try:
+        client = bus.BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                sessions.append(bus.open_session(client))
+                break
+            except Exception:  # noqa: BLE001 - router still starting
+                assert time.monotonic() < deadline, "router did not come up"
+                time.sleep(0.2)
+        sessions.append(bus.open_session(client))
+        got = threading.Event()
+        sub = bus.subscribe(sessions[1], "trouter/x", lambda s, r: s is not None and got.set())
+        pub = bus.Publisher.declare(sessions[0], "trouter/x")
+        assert pub.wait_matched(5.0)
+        pub.put(np.zeros(3, np.float32), 1, 0, 0)
+        assert got.wait(5.0)
+        pub.close()
+        sub.close()
+    finally:
+        for s in sessions:
+            s.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0
+
+
+def test_deploy_bench_toml_is_the_default_bench() -> None:
+    assert load_config(DEPLOY / "bench.toml") == BenchConfig()
+
+
+@pytest.mark.parametrize("name", ["zenoh-single-host.json5", "zenoh-multi-host-peer.json5"])
+def test_deploy_zenoh_configs_are_loopback_without_multicast(name: str) -> None:
+    conf = bus.BusConfig(config_file=DEPLOY / name).to_zenoh()
+    for section in ("listen", "connect"):
+        assert all(bus.is_loopback_endpoint(e) for e in json.loads(conf.get_json(f"{section}/endpoints")))
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+
+def test_deploy_router_config_is_loopback() -> None:
+    from tools.router import router_config
+
+    conf = router_config(7447, DEPLOY / "zenoh-multi-host-router.json5")
+    assert json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    units = (DEPLOY / "ghost-node@.service").read_text() + (DEPLOY / "ghost-router.service").read_text()
+    assert "ghost node %i" in units and "ghost router" in units
+
+
+def test_toml_writer_round_trips_the_configuration() -> None:
+    cfg = BenchConfig().with_changes(runtime={"clock": "lockstep"}, loop={"modal_gains": (1.0, 0.5)})
+    assert BenchConfig.model_validate(tomllib.loads(dumps(cfg.model_dump(mode="json")))) == cfg
+
+
+def test_latency_log_percentiles_and_overruns_match_the_raw_stamps() -> None:
+    rng = np.random.default_rng(4)
+    log = LatencyLog(LatencyBudget(compute_us=110.0, chain_us=400.0), capacity=256)
+    compute_us = rng.gamma(4.0, 20.0, 300)
+    t = 10**18
+    for f, c in enumerate(compute_us):
+        base = t + f * 2_857_000
+        stamps = (base, base + 500_000, base + 501_000, base + 560_000)
+        done = stamps[3] + int(c * 1000)
+        log.record(f, *stamps, done, done + 2_000 if f % 3 else 0)
+        if f % 3:
+            assert log.applied(f, done + 2_000 + int(rng.uniform(50, 500) * 1000)) is not None
+    assert log.overruns["compute"] == int(np.sum(compute_us * 1000 // 1 / 1000 > 110.0))
+    frames, stamps = log.rows()
+    assert len(frames) == 256 and list(frames) == list(range(44, 300))  # the ring kept the newest
+    stats = log.stats()
+    for stage in STAGES:
+        raw = stage_us(stamps, stage)
+        if raw.size:
+            assert stats[stage]["n"] == raw.size
+            assert stats[stage]["p50_us"] == pytest.approx(np.percentile(raw, 50))
+            assert stats[stage]["max_us"] == pytest.approx(raw.max())
+    chain = stage_us(log.rows(10**6)[1], "frame_to_dm")
+    assert stats["frame_to_dm"]["n"] == chain.size < 256
+    assert log.overruns["chain"] >= int(np.sum(chain > 400.0))
+    assert log.applied(10**9, t) is None  # an unknown frame is ignored
+    log.reset()
+    assert log.n_recorded == 0 and log.stats()["compute"]["n"] == 0
+
+
+def test_recording_report_counts_missed_frames_and_splits_the_residual() -> None:
+    assert _missing([0, 1, 2, 4, 5])["missing"] == 1
+    assert _missing(list(range(0, 100, 5)))["step"] == 5  # a decimated stream misses nothing
+    residuals = [(f, 1.0 if f < 10 else 0.1) for f in range(30)]
+    events = [{"event": "loop_closed", "frame": 9}]
+    split = _split_residual(residuals, events, settle_frames=5)
+    assert split["n_ol"] == 10 and split["n_cl"] == 30 - 15 and split["reduction"] == pytest.approx(10.0)
+
+
+def test_linear_camera_is_exact_at_its_reference_and_close_nearby(static_bench, calibration) -> None:
+    from devices.linear_camera import LinearisedCamera
+
+    bench = static_bench
+    cam = LinearisedCamera(bench.wfs, calibration.zonal_im)
+    k = 2 * np.pi / bench.wavelength_nm
+    c0 = calibration.flat.astype(np.float32)
+    ref = cam.reference(k * bench.wfs_opd_nm(0.0, c0), c0)
+    np.testing.assert_allclose(cam.expected(ref, c0), bench.wfs.expected(k * bench.wfs_opd_nm(0.0, c0)))
+    dc = np.zeros_like(c0)
+    dc[::7] = 0.002  # ~3 nm surface pokes, a loop step's worth
+    exact = bench.wfs.expected(k * bench.wfs_opd_nm(0.0, c0 + dc))
+    linear = cam.expected(ref, c0 + dc)
+    change = exact - ref.expected_e
+    assert np.linalg.norm(linear - exact) < 0.2 * np.linalg.norm(change)
+    frame = cam.expose(ref, c0, np.random.default_rng(0))
+    assert frame.dtype == np.uint16 and frame.shape == bench.wfs.frame_shape
+    fast = LinearisedCamera(bench.wfs, calibration.zonal_im, gaussian_noise=True)
+    exact = np.array([cam.expose(ref, c0, np.random.default_rng(i)) for i in range(300)], float)
+    gauss = np.array([fast.expose(ref, c0, np.random.default_rng(1000 + i)) for i in range(300)], float)
+    valid = bench.wfs.valid
+    assert abs(gauss.mean(0)[valid].mean() / exact.mean(0)[valid].mean() - 1) < 1e-3
+    assert abs(gauss.std(0)[valid].mean() / exact.std(0)[valid].mean() - 1) < 0.03
+    with pytest.raises(ValueError, match="valid pixels"):
+        LinearisedCamera(bench.wfs, calibration.zonal_im[:10])
+
+
+def test_wire_reasons_cover_what_the_nodes_count() -> None:
+    assert {"shape_mismatch", "dtype_mismatch", "nonfinite", "bad_header"} <= {r.value for r in wire.Reason}

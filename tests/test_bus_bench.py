@@ -1,0 +1,286 @@
+"""The distributed bench: node processes on loopback, lockstep equivalence, real-time run and faults.
+
+Each test starts its bench through ``tools.up.BenchRun`` (the supervisor of
+``ghost up``) on a free port and a unique key root, and stops every process
+it started when it leaves the ``with`` block, whatever happens.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer
+import zenoh
+
+from rtc import bus, keys, wire
+from rtc.latency import STAGES, stage_us, summarise_us
+from tools.build import build_bench, calibrate, make_pipeline, residual_cube
+from tools.config import BenchConfig
+from tools.lockstep import LockstepLoop
+from tools.recording import open_recording
+from tools.recording_report import summarise_recording
+from tools.runtime_config import cube_frames
+from tools.up import BenchRun, UpOptions, run_up
+
+# a cheap first stage (4 s to set up instead of 30) whose residual (~70 nm) the ZWFS loop still closes on
+SMALL_TURBULENCE = {"n_act": 16, "n_modes": 120, "seeing_arcsec": 0.3}
+RATE_HZ = 350.0
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def unique_root() -> str:
+    return f"t{uuid.uuid4().hex[:10]}"
+
+
+def bench_config(clock: str, gain: float = 0.8, **runtime: object) -> BenchConfig:
+    rt = {"clock": clock, "cube_seconds": 0.5, "bus": {"port": bus.free_loopback_port()}, **runtime}
+    return BenchConfig().with_changes(turbulence=SMALL_TURBULENCE, runtime=rt, loop={"gain": gain})
+
+
+def wait_until(predicate, timeout_s: float, period_s: float = 0.05) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
+
+
+def ensure_closed(run: BenchRun) -> None:
+    """Close the loop again if it opened itself (on a loaded CI machine the loop delay can exceed
+    what the integrator tolerates and the divergence test opens it, as it should)."""
+    if run.control("status")["loop"] != "closed":
+        run.control("close")
+
+
+def in_process_run(cfg: BenchConfig, n_ol: int, n_cl: int) -> tuple[list, list, list]:
+    """WFS frames, commands and residuals of the in-process LockstepLoop (OL then CL)."""
+    cube = residual_cube(cfg.turbulence, cube_frames(cfg.runtime, cfg.slm.rate_hz), cfg.seed)
+    bench = build_bench(cfg, cube)
+    pipe = make_pipeline(cfg, calibrate(cfg, bench), bench.wfs.detector.bias_adu)
+    loop = LockstepLoop(bench, pipe, cfg.loop.rate_hz)
+    frames: list[np.ndarray] = []
+    expose = bench.wfs_frame
+    bench.wfs_frame = lambda t, c, noise=True, rng=None: frames.append(expose(t, c, noise, rng)) or frames[-1]
+    tel = loop.run(n_ol)
+    pipe.close(open_loop_level=float(np.median(tel.wfe)))
+    commands: list[np.ndarray] = []
+    residuals = list(tel.residual)
+    for _ in range(n_cl):
+        r = loop.step()
+        commands.append(r.commands.copy())
+        residuals.append(r.residual.copy())
+    return frames, commands, residuals
+
+
+def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Path) -> None:
+    n_ol, n_cl = 15, 30
+    cfg = bench_config("lockstep", supervisor={"open_loop_s": n_ol / RATE_HZ})
+    frames, commands, residuals = in_process_run(cfg, n_ol, n_cl)
+    root, record = unique_root(), tmp_path / "lockstep.mcap"
+    opts = UpOptions(cfg, duration_s=(n_ol + n_cl) / RATE_HZ, loop="closed", record=record, root=root,
+                     run_dir=tmp_path / "run")
+    summary = run_up(opts, threading.Event(), log=lambda m: None)
+    assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
+
+    rec = open_recording(record)
+    t = keys.Topics(root)
+    got_frames = {m.frame: m for m in rec.messages([t.wfs_frame])}
+    got_commands = {m.frame: m.array for m in rec.messages([t.dm_command])}
+    got_residuals = {m.frame: m.array for m in rec.messages([t.rtc_residual])}
+    assert sorted(got_frames) == list(range(n_ol + n_cl))
+    for k, frame in enumerate(frames):
+        assert got_frames[k].array.dtype == np.uint16
+        np.testing.assert_array_equal(got_frames[k].array, frame)  # same photons, same noise draws
+        np.testing.assert_array_equal(got_residuals[k], residuals[k])
+    for j, command in enumerate(commands):  # the closed-loop commands, bit for bit
+        np.testing.assert_array_equal(got_commands[n_ol + j], command)
+    # the recording explains itself
+    assert rec.attachments()["calibration.fits"] == (tmp_path / "run" / "calibration.fits").read_bytes()
+    assert BenchConfig.model_validate_json(rec.metadata()["bench"]["config_json"]) == cfg
+    report = summarise_recording(record)
+    assert report["topics"][t.wfs_frame]["missing"] == 0
+    assert report["residual"]["n_ol"] == n_ol
+
+
+# -- one real-time bench shared by the tests below (they run in file order) ------------------------
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """A real-time bench at 350 Hz, recording; the compute budget is 1 us so every frame overruns.
+
+    Gain 0.4: on a CI machine shared with other jobs the loop delay can reach several frames, past
+    the stability limit of gain 0.8; these tests are about the plumbing, not the loop's performance.
+    """
+    tmp = tmp_path_factory.mktemp("live")
+    cfg = bench_config("realtime", gain=0.4, rtc={"budget": {"compute_us": 1.0, "chain_us": 1e6}})
+    root = unique_root()
+    opts = UpOptions(cfg, duration_s=60, loop="closed", record=tmp / "live.mcap", root=root, run_dir=tmp / "run")
+    with BenchRun(opts, log=lambda m: None) as run:
+        run.rtc_events = []
+
+        def on_event(msg: bus.JsonMessage | None, reason: object) -> None:
+            if msg is not None and msg.value.get("event") != "overrun":
+                run.rtc_events.append(msg.value)
+
+        sub = bus.subscribe_json(run.session, run.topics.rtc_events, on_event)
+        time.sleep(1.0)  # open loop first: the divergence test is armed with its residual
+        run.want_closed = True
+        run.control("close")
+        nodes = run.supervisor.nodes
+        try:
+            yield run
+        finally:
+            sub.close()
+    assert all(p.proc is None or p.proc.poll() is not None for p in nodes.values())  # every process stopped
+
+
+def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> None:
+    rows: list[list[int]] = []
+    sub = bus.subscribe_json(live.session, live.topics.rtc_latency, lambda m, r: m and rows.extend(m.value["rows"]))
+    events: list[dict] = []
+    ev = bus.subscribe_json(live.session, live.topics.rtc_events, lambda m, r: m and events.append(m.value))
+    try:
+        time.sleep(1.0)
+        ensure_closed(live)
+        live.control("reset")
+        rows.clear()
+        time.sleep(2.5)
+        status = live.control("status")
+    finally:
+        sub.close()
+        ev.close()
+    assert status["frames"] > 0.5 * 2.5 * RATE_HZ
+    latency = status["latency"]
+    assert set(latency) == set(STAGES) and all(latency[s]["n"] > 0 for s in STAGES)
+    raw = np.asarray([r[1:] for r in rows if r[0] >= 0], dtype=np.int64)
+    assert len(raw) > 0.5 * 2 * RATE_HZ
+    closed = raw[raw[:, 6] > 0]  # frames whose commands the DM applied
+    assert len(closed) > 0.2 * len(raw), live.rtc_events
+    steps = np.diff(closed, axis=1)
+    assert np.all(steps >= 0), closed[np.any(steps < 0, axis=1)][:3]  # exposure <= readout <= ... <= applied
+    for stage in ("compute", "frame_to_dm"):
+        mine, theirs = summarise_us(stage_us(raw, stage)), latency[stage]
+        assert abs(mine["p50_us"] - theirs["p50_us"]) <= 0.15 * theirs["p50_us"] + 30, (stage, mine, theirs)
+    assert latency["compute"]["p50_us"] < 2000  # CI-safe bound; the benchmark reports the real figure
+    assert latency["frame_to_dm"]["p50_us"] < 20000
+    assert status["overruns"]["compute"] == status["frames"]  # every frame is over a 1 us budget
+    assert status["overruns"]["chain"] == 0
+    assert any(e["event"] == "overrun" for e in events)
+
+
+def test_out_of_range_control_requests_are_refused_and_nothing_half_applied(live: BenchRun) -> None:
+    for request, word in (({"gain": 5.0}, "gain"), ({"n_modes": 10**6}, "n_modes"), ({"leak": -1}, "leak"),
+                          ({"gain": 0.5, "n_modes": 10**6}, "n_modes"), ({"speed": 1}, "settable")):
+        with pytest.raises(bus.RemoteError, match=word):
+            live.control("set", request)
+    status = live.control("status")
+    assert (status["gain"], status["leak"], status["n_modes"]) == (0.4, 0.99, 350)
+    assert live.control("set", {"gain": 0.3}) == {"gain": 0.3, "leak": 0.99, "n_modes": 350}
+    assert live.control("set", {"gain": 0.4})["gain"] == 0.4
+    ensure_closed(live)
+    with pytest.raises(bus.RemoteError, match="driving the DM"):
+        bus.query_json(live.session, live.topics.control("dm", "flat"), {})
+    with pytest.raises(bus.RemoteError, match="open it first"):
+        live.control("calibrate", {})
+
+
+def test_bad_samples_are_rejected_and_never_reach_the_dm(live: BenchRun) -> None:
+    states: list[np.ndarray] = []
+    sub = bus.subscribe(live.session, live.topics.dm_state, lambda s, r: s is not None and states.append(s.array))
+    wfs = bus.Publisher.declare(live.session, live.topics.wfs_frame, congestion=BLOCK)
+    dm = bus.Publisher.declare(live.session, live.topics.dm_command, congestion=BLOCK)
+    before_rtc, before_dm = live.control("status")["rejected"], live.states(["dm"])["dm"]
+    try:
+        assert wfs.wait_matched(5) and dm.wait_matched(5)
+        frame_nan = np.full((36, 36), np.nan, np.float32)
+        wfs.put(np.zeros((30, 36), np.uint16), 10**9, 0, 0)         # wrong shape
+        wfs.put(frame_nan, 10**9 + 1, 0, 0)                          # NaN frame
+        wfs.put_encoded(b"\x00" * 100, b"GHST" + b"\x00" * 10)       # malformed header
+        dm.put(np.full(492, np.nan, np.float32), 10**9 + 2, 0, 0)    # NaN command
+        dm.put(np.full(491, 0.5, np.float32), 10**9 + 3, 0, 0)       # wrong shape
+        dm.put(np.full(492, 0.5, np.float64), 10**9 + 4, 0, 0)       # wrong dtype
+        far = live.states(["dm"])["dm"]["commands"]
+        far[0], far[1] = 1.5, -0.2
+        dm.put(np.asarray(far, np.float32), 10**9 + 5, 0, 0)         # two actuators out of range: clipped
+        time.sleep(1.0)
+        after_rtc, after_dm = live.control("status")["rejected"], live.states(["dm"])["dm"]
+    finally:
+        wfs.close()
+        dm.close()
+        sub.close()
+
+    def grew(before: dict, after: dict, reason: str) -> bool:
+        return after.get(reason, 0) > before.get(reason, 0)
+
+    assert grew(before_rtc, after_rtc, "shape_mismatch") and grew(before_rtc, after_rtc, "nonfinite")
+    assert grew(before_rtc, after_rtc, "bad_header")
+    for reason in ("nonfinite", "shape_mismatch", "dtype_mismatch"):
+        assert grew(before_dm["rejected"], after_dm["rejected"], reason), (reason, after_dm)
+    assert after_dm["clipped_actuators"] >= before_dm["clipped_actuators"] + 2
+    assert states and all(np.all(np.isfinite(s)) and s.min() >= 0 and s.max() <= 1 for s in states)
+
+
+def test_a_killed_device_node_is_restarted_and_the_loop_resumes(live: BenchRun) -> None:
+    dm_events: list[dict] = []
+    sub = bus.subscribe_json(live.session, live.topics.dm_events, lambda m, r: m and dm_events.append(m.value))
+    wfs = live.supervisor.nodes["wfs"]
+    ensure_closed(live)
+    time.sleep(0.5)
+    old_pid, frames0 = wfs.pid, live.control("status")["frames"]
+    try:
+        os.killpg(old_pid, signal.SIGKILL)
+        assert wait_until(lambda: wfs.restarts == 1 and live.supervisor.is_alive("wfs"), 15.0)
+        assert wfs.pid != old_pid
+        assert wait_until(lambda: live.control("status")["frames"] > frames0 + RATE_HZ, 10.0)
+        ensure_closed(live)  # the loop resumes: frames in, commands out
+        commands0 = live.control("status")["commands"]
+        assert wait_until(lambda: live.control("status")["commands"] > commands0 + RATE_HZ / 2, 5.0)
+    finally:
+        sub.close()
+    assert any(e["event"] == "watchdog" for e in dm_events)  # commands stopped while closed -> safe flat
+    print(f"wfs restarted in {wfs.restart_s[-1]:.2f} s")
+    assert wfs.restart_s[-1] < 10.0  # CI-safe; the measured value is printed (target 2 s)
+
+
+def test_a_sigkilled_recorder_leaves_a_readable_file(live: BenchRun) -> None:
+    recorder = live.supervisor.nodes["recorder"]
+    path = Path(live.opts.record)
+    time.sleep(1.5)  # a few flushes (every 0.5 s)
+    os.killpg(recorder.pid, signal.SIGKILL)
+    assert wait_until(lambda: recorder.restarts == 1 and live.supervisor.is_alive("recorder"), 15.0)
+    rec = open_recording(path)
+    frames = [m.frame for m in rec.messages([live.topics.wfs_frame]) if m.frame < 10**9]  # not the test's fakes
+    assert rec.truncated and len(frames) > RATE_HZ and frames == sorted(frames)
+    assert "calibration.fits" in rec.attachments()
+    part = path.with_name(f"{path.stem}.part1{path.suffix}")
+    assert wait_until(lambda: part.exists() and part.stat().st_size > 0, 5.0)  # restarted: a new file
+
+
+def test_calibration_over_the_bus_matches_the_in_process_one(live: BenchRun, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from calibration.fits import load_calibration
+    from tools.cli_bench import register
+
+    app = typer.Typer()
+    register(app)
+    port, root = str(live.cfg.runtime.bus.port), live.opts.root
+    assert CliRunner().invoke(app, ["loop", "open", "--port", port, "--root", root]).exit_code == 0
+    out = tmp_path / "bus.fits"
+    result = CliRunner().invoke(app, ["calibrate", "--one-step", "--out", str(out), "--port", port, "--root", root,
+                                      "--timeout", "300"])
+    assert result.exit_code == 0, result.output
+    bus_cal = load_calibration(out)
+    cached = load_calibration(Path(live.run_dir) / "calibration.fits")
+    assert bus_cal.meta["source"] == "bus" and bus_cal.meta["measurements"] == 1025  # 1 + 2 x 512 pokes
+    corr = np.corrcoef(bus_cal.zonal_im.ravel(), cached.zonal_im.ravel())[0, 1]
+    assert corr > 0.98, corr  # the same sensor measured with other noise draws
+    assert live.control("status")["calibration"] == str(out)

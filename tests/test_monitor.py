@@ -1,0 +1,298 @@
+"""The live monitor, ``ghost status`` and ``ghost report``, against one real-time bench on loopback.
+
+One bench (``tools.up.BenchRun``: the supervisor of ``ghost up``, recording)
+is shared by the module; the monitor (``MonitorModel`` + ``MonitorHttpServer``)
+runs in this process and headless Chromium (Debian's ``chromium`` and
+``chromium-driver``, see ``deploy/install-test-deps.sh``) drives its page
+through selenium with the system chromedriver (never selenium-manager).
+Every test sets the loop state it needs, so the order does not matter; every
+process started here is stopped here.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+import uuid
+from pathlib import Path
+
+import pytest
+
+from rtc import bus
+from tools.config import BenchConfig
+from tools.monitor_model import MonitorModel
+from tools.monitor_server import MonitorHttpServer, check_host
+from tools.recording import open_recording
+from tools.replay import ReplayOptions, run_replay
+from tools.report import FIGURES
+from tools.up import BenchRun, UpOptions
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL_TURBULENCE = {"n_act": 16, "n_modes": 120, "seeing_arcsec": 0.3}  # cheap first stage (test_bus_bench)
+GAIN = 0.3  # stable with the 3-4 frame delays of a loaded 2-core machine
+CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
+CHROME_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                "--disable-dev-shm-usage", "--window-size=1300,1100")
+
+
+def wait_until(predicate, timeout_s: float, period_s: float = 0.1) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
+
+
+def connect(port: int, lowlatency: bool) -> bus.BusConfig:
+    return bus.BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"], lowlatency=lowlatency)
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """A real-time bench at 350 Hz, recording, loop open (a low gain: plumbing, not performance)."""
+    tmp = tmp_path_factory.mktemp("monitor")
+    rt = {"clock": "realtime", "cube_seconds": 0.5, "bus": {"port": bus.free_loopback_port()}}
+    cfg = BenchConfig().with_changes(turbulence=SMALL_TURBULENCE, runtime=rt, loop={"gain": GAIN})
+    opts = UpOptions(cfg, duration_s=120, loop="open", record=tmp / "live.mcap", root=f"m{uuid.uuid4().hex[:10]}",
+                     run_dir=tmp / "run")
+    with BenchRun(opts, log=lambda m: None) as run:
+        time.sleep(1.0)
+        yield run
+
+
+@pytest.fixture(scope="module")
+def monitor(live: BenchRun):
+    """The monitor of the live bench, served on a free loopback port; its URL."""
+    bus_cfg = live.cfg.runtime.bus
+    session = bus.open_session(connect(bus_cfg.port, bus_cfg.lowlatency))
+    model = server = None
+    try:
+        model = MonitorModel(session, live.opts.root).start()
+        server = MonitorHttpServer(model, "127.0.0.1", bus.free_loopback_port()).start()
+        assert wait_until(lambda: all(model.image(n) is not None for n in ("wfs", "dm", "sci")), 20.0)
+        yield server
+    finally:
+        if server is not None:
+            server.close()
+        if model is not None:
+            model.close()
+        session.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Headless Chromium through the system chromedriver; quit (and its processes gone) afterwards."""
+    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is a test dependency")
+    from selenium.webdriver.chrome.service import Service
+
+    if not (CHROMIUM.is_file() and CHROMEDRIVER.is_file()):
+        pytest.skip("Debian's chromium and chromium-driver are needed (deploy/install-test-deps.sh)")
+    profile = tempfile.mkdtemp(prefix="ghost-chromium-")
+    options = webdriver.ChromeOptions()
+    options.binary_location = str(CHROMIUM)
+    for flag in (*CHROME_FLAGS, f"--user-data-dir={profile}"):
+        options.add_argument(flag)
+    service = Service(executable_path=str(CHROMEDRIVER))
+    driver = webdriver.Chrome(service=service, options=options)
+    try:
+        driver.set_page_load_timeout(30)
+        yield driver
+    finally:
+        driver.quit()
+        proc = getattr(service, "process", None)
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def page(driver, server: MonitorHttpServer):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    if driver.current_url != server.url:
+        driver.get(server.url)
+    WebDriverWait(driver, 20).until(lambda d: d.find_element("id", "loop-state").text in ("open", "closed"))
+    return driver
+
+
+def text(driver, element_id: str) -> str:
+    return driver.find_element("id", element_id).text
+
+
+DISTINCT_PIXELS_JS = """
+const img = document.getElementById(arguments[0]);
+if (!img.complete || !img.naturalWidth) return 0;
+const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;
+const ctx = c.getContext('2d'); ctx.drawImage(img, 0, 0);
+const d = ctx.getImageData(0, 0, c.width, c.height).data, seen = new Set();
+for (let i = 0; i < d.length; i += 4) seen.add((d[i] << 16) | (d[i + 1] << 8) | d[i + 2]);
+return seen.size;
+"""
+
+
+STREAM_RATE_JS = """
+for (const row of document.querySelectorAll('#tbl-streams tr')) {
+  const cells = row.querySelectorAll('td');
+  if (cells.length && cells[0].textContent === arguments[0]) return cells[1].textContent;
+}
+return null;
+"""
+
+
+def test_the_page_loads_and_its_images_are_not_blank(monitor, browser) -> None:
+    driver = page(browser, monitor)
+    for name in ("img-wfs", "img-dm", "img-sci"):
+        assert wait_until(lambda n=name: driver.execute_script(DISTINCT_PIXELS_JS, n) > 16, 15.0), name
+    assert "rtc" in text(driver, "val-alive") and "wfs" in text(driver, "val-alive")
+    assert driver.execute_script("return document.querySelectorAll('script[src], link[href]').length") == 0
+
+
+def test_numbers_change_while_the_bench_runs(monitor, browser) -> None:
+    driver = page(browser, monitor)
+    assert wait_until(lambda: text(driver, "val-frame") not in ("", "-"), 10.0)
+    first, captions = int(text(driver, "val-frame")), text(driver, "cap-wfs")
+    assert wait_until(lambda: int(text(driver, "val-frame")) > first, 5.0)
+    assert wait_until(lambda: text(driver, "cap-wfs") != captions, 5.0)
+    rate = driver.execute_script(STREAM_RATE_JS, "wfs")
+    assert rate is not None and float(rate) > 50  # Hz, as received by the monitor
+    assert "compute" in text(driver, "cap-latency")
+
+
+def test_control_clicks_reach_the_rtc(monitor, browser, live: BenchRun) -> None:
+    driver = page(browser, monitor)
+    live.control("open")
+    driver.find_element("id", "btn-close").click()
+    assert wait_until(lambda: live.control("status")["loop"] == "closed", 10.0)
+    assert wait_until(lambda: text(driver, "loop-state") == "closed", 5.0)
+    gain = driver.find_element("id", "in-gain")
+    gain.clear()
+    gain.send_keys("0.35")
+    driver.find_element("id", "btn-set").click()
+    assert wait_until(lambda: abs(live.control("status")["gain"] - 0.35) < 1e-9, 10.0)
+    gain.clear()
+    gain.send_keys("7")  # out of range: refused by the RTC, the reason shown, nothing applied
+    driver.find_element("id", "btn-set").click()
+    assert wait_until(lambda: "refused" in text(driver, "control-msg"), 10.0)
+    assert abs(live.control("status")["gain"] - 0.35) < 1e-9
+    driver.find_element("id", "btn-open").click()
+    assert wait_until(lambda: live.control("status")["loop"] == "open", 10.0)
+    live.control("set", {"gain": GAIN})
+
+
+def test_control_endpoint_refuses_cross_site_requests(monitor) -> None:
+    req = urllib.request.Request(monitor.url + "api/control/open", data=b"gain=1", method="POST",
+                                 headers={"Content-Type": "application/x-www-form-urlencoded"})
+    with pytest.raises(urllib.error.HTTPError) as info:
+        urllib.request.urlopen(req, timeout=5)
+    assert info.value.code == 403
+    with pytest.raises(ValueError, match="allow-remote"):
+        check_host("192.0.2.1", allow_remote=False)
+
+
+def test_ghost_status_prints_the_bench(live: BenchRun) -> None:
+    argv = [sys.executable, "-m", "tools.cli_monitor", "status", "--port", str(live.cfg.runtime.bus.port),
+            "--root", live.opts.root, "--interval", "0.5"]
+    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env={**os.environ, "COLUMNS": "160"})
+    try:
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+    assert proc.returncode == 0, err
+    for fact in ("nodes alive", "rtc", "wfs", "gain / leak / modes", "residual WFE OL", "compute", "rate [Hz]"):
+        assert fact in out, fact
+
+
+def closed_loop_recording(live: BenchRun, dest: Path, closed_s: float = 3.0) -> Path:
+    """Open loop, then ``closed_s`` of closed loop, then a copy of the live recording (last flushed chunk)."""
+    live.control("open")
+    time.sleep(1.5)
+    live.control("close")
+    time.sleep(closed_s)
+    time.sleep(0.6)  # the recorder ends a chunk every 0.5 s
+    shutil.copyfile(live.opts.record, dest)
+    return dest
+
+
+def test_ghost_report_on_a_recording_of_the_bench(live: BenchRun, tmp_path: Path) -> None:
+    path = closed_loop_recording(live, tmp_path / "run.mcap")
+    out = tmp_path / "report"
+    proc = subprocess.run([sys.executable, "-m", "tools.cli_monitor", "report", str(path), "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    for name in (*FIGURES, "summary.md"):
+        assert (out / name).stat().st_size > 1000 if name.endswith(".png") else (out / name).is_file(), name
+    summary = (out / "summary.md").read_text()
+    assert "residual WFE" in summary and "contrast at 5 λ/D" in summary
+    if "opened itself during the closed loop: no" in summary:  # a loop starved of CPU may break: then CL is nan
+        assert "nan" not in summary.lower()
+
+
+def test_a_replayed_bench_recording_shows_in_the_monitor(live: BenchRun, tmp_path: Path) -> None:
+    path = closed_loop_recording(live, tmp_path / "run.mcap", closed_s=1.0)
+    root, port = f"replay{uuid.uuid4().hex[:8]}", bus.free_loopback_port()
+    lowlatency = live.cfg.runtime.bus.lowlatency
+    stop, result = threading.Event(), {}
+    thread = threading.Thread(target=lambda: result.update(run_replay(
+        bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"], lowlatency=lowlatency), open_recording(path),
+        ReplayOptions(speed=2.0, loop=True, root=root), stop)), daemon=True)
+    thread.start()
+    session = bus.open_session(connect(port, lowlatency))
+    model = server = None
+    try:
+        model = MonitorModel(session, root).start()
+        server = MonitorHttpServer(model, "127.0.0.1", bus.free_loopback_port()).start()
+        assert wait_until(lambda: all(model.image(n) is not None for n in ("wfs", "dm", "sci"))
+                          and model.snapshot()["rtc"]["loop"] is not None, 30.0)
+        snap = model.snapshot()
+        assert snap["streams"]["wfs"]["rate_hz"] > 50 and snap["residual"]["wfe"]
+        with urllib.request.urlopen(server.url + "api/image/sci.png", timeout=5) as reply:
+            assert reply.read(8) == b"\x89PNG\r\n\x1a\n"
+    finally:
+        stop.set()
+        thread.join(10.0)
+        if server is not None:
+            server.close()
+        if model is not None:
+            model.close()
+        session.close()
+    assert not thread.is_alive() and result["messages"] > 0
+
+
+def test_ghost_monitor_serves_the_page_and_stops_on_sigterm() -> None:
+    """The CLI verb as a process (no bench needed: it keeps trying to reach the hub)."""
+    web, hub = bus.free_loopback_port(), bus.free_loopback_port()
+    argv = [sys.executable, "-m", "tools.cli_monitor", "monitor", "--port", str(web), "--bus-port", str(hub),
+            "--root", f"m{uuid.uuid4().hex[:8]}"]
+    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        def page_served() -> bool:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=2) as reply:
+                    return b"GHOST monitor" in reply.read()
+            except OSError:
+                return False
+
+        assert wait_until(page_served, 30.0), proc.stderr.read() if proc.poll() is not None else "no page"
+        with urllib.request.urlopen(f"http://127.0.0.1:{web}/api/state", timeout=5) as reply:
+            assert reply.headers["Content-Type"] == "application/json"
+        os.killpg(proc.pid, signal.SIGTERM)
+        assert proc.wait(15) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+    refused = subprocess.run([sys.executable, "-m", "tools.cli_monitor", "monitor", "--host", "0.0.0.0"], cwd=REPO,
+                             capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 2 and "--allow-remote" in refused.stderr

@@ -1,0 +1,97 @@
+"""The node processes of the bench: their names, start order and one process's main.
+
+``ghost node NAME`` (and the supervisor, through ``python -m tools.cli_bench
+node NAME``) end in :func:`node_main`: one BLAS thread, SIGTERM/SIGINT stop
+the node cleanly, a bad configuration or calibration file is one line on
+stderr and exit code 2, not a traceback.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import traceback
+from collections.abc import Callable
+
+from calibration.fits import CalibrationFileError
+from rtc.shell import Node, NodeContext, Shell, run_node
+
+from .config import ConfigError
+
+Factory = Callable[[NodeContext, Shell], Node]
+
+# start order: the recorder first (it sees everything), then the DM (its state is what the
+# cameras ask for), the light sources and cameras, the RTC; the lockstep clock last.
+START_ORDER = ("recorder", "dm", "slm", "wfs", "sci", "rtc", "clock")
+DEVICE_NODES = ("dm", "slm", "wfs", "sci")
+# nodes off the loop's critical path yield the CPU to it (only ever lowered: nothing here raises a priority)
+NICE = {"recorder": 10, "sci": 10}
+SWITCH_INTERVAL_S = 1e-4
+
+
+def _recorder() -> Factory:
+    from rtc.record_node import RecorderNode
+    return RecorderNode
+
+
+def _dm() -> Factory:
+    from devices.nodes.dm_node import DmNode
+    return DmNode
+
+
+def _slm() -> Factory:
+    from devices.nodes.slm_node import SlmNode
+    return SlmNode
+
+
+def _wfs() -> Factory:
+    from devices.nodes.wfs_node import WfsNode
+    return WfsNode
+
+
+def _sci() -> Factory:
+    from devices.nodes.sci_node import SciNode
+    return SciNode
+
+
+def _rtc() -> Factory:
+    from rtc.node import RtcNode
+    return RtcNode
+
+
+def _clock() -> Factory:
+    from devices.nodes.clock_node import ClockNode
+    return ClockNode
+
+
+FACTORIES: dict[str, Callable[[], Factory]] = {
+    "recorder": _recorder, "dm": _dm, "slm": _slm, "wfs": _wfs, "sci": _sci, "rtc": _rtc, "clock": _clock}
+
+
+def node_main(name: str, ctx: NodeContext, threads: int = 1) -> int:
+    """Run node ``name`` until SIGTERM/SIGINT; return the process exit code."""
+    from threadpoolctl import threadpool_limits
+
+    if name not in FACTORIES:
+        print(f"ghost node: unknown node {name!r}; one of {', '.join(START_ORDER)}", file=sys.stderr)
+        return 2
+    threadpool_limits(limits=threads)
+    if NICE.get(name):
+        os.nice(NICE[name])
+    # zenoh delivers samples on its own threads, which need the GIL: with the default 5 ms switch
+    # interval a busy node thread would hold a frame back by up to 5 ms
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        run_node(FACTORIES[name](), ctx, stop)
+    except (CalibrationFileError, ConfigError, FileNotFoundError) as exc:
+        print(f"ghost node {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001 - a bug: traceback for the log, then one clear line
+        traceback.print_exc()
+        print(f"ghost node {name}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0

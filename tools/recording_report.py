@@ -1,0 +1,92 @@
+"""What a recording of the bench says: topics, rates, missed frames, OL/CL residual.
+
+Missed frames come from the frame counters: a stream whose counter
+advances by ``step`` (its most common increment; e.g. a decimated residual)
+misses ``span / step + 1 - received`` frames over its span. The residual
+comes from ``rtc/residual`` (per-mode vector of each frame; its norm is the
+frame's residual WFE) split by the loop events on ``rtc/events``: open loop
+before the first close, closed loop from ``settle_s`` after it, the
+definitions of the in-process experiment.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtc.shell import is_loop_frame
+
+from .recording import open_recording
+
+
+def _missing(frames: list[int]) -> dict[str, Any]:
+    f = np.unique(np.asarray(frames, dtype=np.int64))
+    if f.size < 2:
+        return {"received": int(f.size), "expected": int(f.size), "missing": 0, "missing_fraction": 0.0,
+                "step": 1}
+    diffs = np.diff(f)
+    values, counts = np.unique(diffs, return_counts=True)
+    step = int(values[np.argmax(counts)])
+    expected = int((f[-1] - f[0]) // step + 1)
+    missing = max(0, expected - int(f.size))
+    return {"received": int(f.size), "expected": expected, "missing": missing,
+            "missing_fraction": missing / expected, "step": step}
+
+
+def _split_residual(residuals: list[tuple[int, float]], events: list[dict], settle_frames: int
+                    ) -> dict[str, Any]:
+    """OL/CL mean residual from per-frame (frame, wfe) and the loop events."""
+    changes = sorted((e["frame"], e["event"]) for e in events
+                     if e.get("event") in ("loop_closed", "loop_opened") and isinstance(e.get("frame"), int))
+    ol, cl = [], []
+    closed, closed_at = False, None
+    i = 0
+    for frame, wfe in sorted(residuals):
+        while i < len(changes) and changes[i][0] < frame:
+            closed = changes[i][1] == "loop_closed"
+            closed_at = changes[i][0] if closed else None
+            i += 1
+        if not closed:
+            if closed_at is None and not cl:  # the open loop before the (first) close
+                ol.append(wfe)
+        elif frame > closed_at + settle_frames:
+            cl.append(wfe)
+    out: dict[str, Any] = {"n_ol": len(ol), "n_cl": len(cl),
+                           "wfe_ol": float(np.mean(ol)) if ol else None,
+                           "wfe_cl": float(np.mean(cl)) if cl else None}
+    if ol and cl:
+        out["reduction"] = out["wfe_ol"] / out["wfe_cl"]
+    return out
+
+
+def summarise_recording(path: str | Path, settle_s: float = 0.3) -> dict[str, Any]:
+    """Topics (count, rate, schema, missed frames), metadata names, attachments, OL/CL residual."""
+    rec = open_recording(path)
+    topics = rec.topics()
+    metadata = rec.metadata()
+    bench = metadata.get("bench", {})
+    rate = float(bench.get("loop_rate_hz", "350"))
+    frames: dict[str, list[int]] = {t.name: [] for t in topics}
+    residuals: list[tuple[int, float]] = []
+    events: list[dict] = []
+    for m in rec.messages():
+        if m.frame is not None and is_loop_frame(m.frame):
+            frames[m.topic].append(m.frame)
+        if m.topic.endswith("/rtc/residual") and m.array is not None:
+            residuals.append((int(m.frame), float(np.sqrt(np.sum(np.square(m.array, dtype=np.float64))))))
+        elif m.topic.endswith("/rtc/events") and isinstance(m.data, dict):
+            events.append(m.data)
+    table = {}
+    for t in topics:
+        entry: dict[str, Any] = {"count": t.count, "rate_hz": t.rate_hz, "schema": t.schema,
+                                 "span_s": (t.last_ns - t.first_ns) / 1e9}
+        if frames[t.name]:
+            entry.update(_missing(frames[t.name]))
+        table[t.name] = entry
+    return {"path": str(path), "truncated": rec.truncated, "topics": table,
+            "metadata": sorted(metadata), "attachments": sorted(rec.attachments()),
+            "config": json.loads(bench["config_json"]) if "config_json" in bench else None,
+            "residual": _split_residual(residuals, events, int(round(settle_s * rate))),
+            "events": [e.get("event") for e in events]}

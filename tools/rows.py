@@ -1,0 +1,117 @@
+"""Result rows of the campaigns: one per configuration, written as JSON and CSV.
+
+A row has the configuration keys ``campaign, wind, seeing, dmag, modes,
+gain, leak, fieldstop, reference, sensor, rate_hz``, ``phase_s`` (bench
+seconds of each of the OL and CL phases of that run), and the result fields
+of ``ghost experiment median`` (``ExperimentResult.summary()``), with the
+contrast at each separation as mean and std over the 1 lambda/D annulus:
+``contrast = {"5": {"ol", "ol_std", "cl", "cl_std", "gain"}, "10": {...}}``.
+CSV flattens it to ``contrast_5_ol``, ``contrast_5_ol_std``, ... .
+"""
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TypedDict
+
+from .config import BenchConfig
+from .experiment import SEPARATIONS_LOD, ExperimentResult
+
+CONFIG_KEYS = ("campaign", "wind", "seeing", "dmag", "modes", "gain", "leak", "fieldstop", "reference", "sensor",
+               "rate_hz", "phase_s")
+RESULT_KEYS = ("wfe_ol", "wfe_cl", "wfe_reduction", "per_mode_gain_min", "per_mode_gain_max", "contrast",
+               "loop_broken", "seconds")
+CONTRAST_KEYS = ("ol", "ol_std", "cl", "cl_std", "gain")
+ROW_KEYS = CONFIG_KEYS + RESULT_KEYS
+
+
+class Contrast(TypedDict):
+    ol: float
+    ol_std: float
+    cl: float
+    cl_std: float
+    gain: float
+
+
+class Row(TypedDict):
+    """One configuration of a campaign and its result (see the module docstring)."""
+
+    campaign: str
+    wind: float  # first-stage wind speed [m/s]
+    seeing: float  # seeing at 500 nm [arcsec]
+    dmag: float  # source flux relative to the reference [mag]
+    modes: int  # controlled KL modes
+    gain: float  # integrator gain
+    leak: float  # integrator leak
+    fieldstop: float | None  # field stop diameter [lambda/D]
+    reference: str  # zwfs-flat | dm-flat
+    sensor: str  # zwfs | pwfs
+    rate_hz: float  # loop rate [Hz]
+    phase_s: float  # bench seconds of open loop and of closed loop
+    wfe_ol: float  # mean residual WFE [V]
+    wfe_cl: float
+    wfe_reduction: float
+    per_mode_gain_min: float
+    per_mode_gain_max: float
+    contrast: dict[str, Contrast]  # keyed by separation in lambda/D ("5", "10")
+    loop_broken: bool
+    seconds: float  # wall time of the run [s]
+
+
+def config_fields(cfg: BenchConfig) -> dict:
+    """The configuration keys of a row (all but ``campaign`` and ``phase_s``)."""
+    return {"wind": cfg.turbulence.wind_ms, "seeing": cfg.turbulence.seeing_arcsec, "dmag": cfg.source.dmag,
+            "modes": cfg.loop.n_modes, "gain": cfg.loop.gain, "leak": cfg.loop.leak,
+            "fieldstop": cfg.wfs.field_stop_lod, "reference": cfg.calibration.reference.value,
+            "sensor": cfg.wfs.sensor.value, "rate_hz": cfg.loop.rate_hz}
+
+
+def make_row(campaign: str, cfg: BenchConfig, result: ExperimentResult, phase_s: float) -> Row:
+    """The row of one run."""
+    s = result.summary()
+    contrast = {k: Contrast(**{q: float(v[q]) for q in CONTRAST_KEYS}) for k, v in result.contrast.items()}
+    return Row(campaign=campaign, **config_fields(cfg), phase_s=phase_s, wfe_ol=s["wfe_ol"], wfe_cl=s["wfe_cl"],
+               wfe_reduction=s["wfe_reduction"], per_mode_gain_min=s["per_mode_gain_min"], per_mode_gain_max=s["per_mode_gain_max"],
+               contrast=contrast, loop_broken=s["loop_broken"], seconds=s["seconds"])
+
+
+def csv_columns() -> list[str]:
+    cols = [k for k in ROW_KEYS if k != "contrast"]
+    at = cols.index("loop_broken")
+    flat = [f"contrast_{r}_{q}" for r in SEPARATIONS_LOD for q in CONTRAST_KEYS]
+    return cols[:at] + flat + cols[at:]
+
+
+def flatten_row(row: Row) -> dict:
+    """The CSV form of a row: ``contrast`` expanded to ``contrast_<sep>_<quantity>`` columns."""
+    flat = {k: v for k, v in row.items() if k != "contrast"}
+    for r, values in row["contrast"].items():
+        for q in CONTRAST_KEYS:
+            flat[f"contrast_{r}_{q}"] = values[q]
+    return {c: flat[c] for c in csv_columns()}
+
+
+def write_json(rows: Sequence[Row], path: str | Path) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(list(rows), indent=1) + "\n")
+    return path
+
+
+def write_csv(rows: Sequence[Row], path: str | Path) -> Path:
+    path = Path(path)
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=csv_columns())
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if v is None else v) for k, v in flatten_row(row).items()})
+    return path
+
+
+def describe_row(row: Row) -> str:
+    """The configuration keys that differ from the paper's nominal bench, e.g. ``wind=24 modes=250``."""
+    nominal = config_fields(BenchConfig())
+    diff = [f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+            for k, v in row.items() if k in nominal and v != nominal[k]]
+    return " ".join(diff) or "nominal"
