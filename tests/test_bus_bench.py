@@ -27,6 +27,7 @@ from tools.recording import open_recording
 from tools.recording_report import summarise_recording
 from tools.runtime_config import cube_frames
 from tools.up import BenchRun, UpOptions, run_up
+from waiting import wait_until
 
 # a cheap first stage (4 s to set up instead of 30) whose residual (~70 nm) the ZWFS loop still closes on
 SMALL_TURBULENCE = {"n_act": 16, "n_modes": 120, "seeing_arcsec": 0.3}
@@ -42,14 +43,6 @@ def bench_config(clock: str, gain: float = 0.8, **runtime: object) -> BenchConfi
     rt = {"clock": clock, "cube_seconds": 0.5, "bus": {"port": bus.free_loopback_port()}, **runtime}
     return BenchConfig().with_changes(turbulence=SMALL_TURBULENCE, runtime=rt, loop={"gain": gain})
 
-
-def wait_until(predicate, timeout_s: float, period_s: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period_s)
-    return bool(predicate())
 
 
 def ensure_closed(run: BenchRun) -> None:

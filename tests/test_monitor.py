@@ -33,6 +33,7 @@ from tools.recording import open_recording
 from tools.replay import ReplayOptions, run_replay
 from tools.report import FIGURES
 from tools.up import BenchRun, UpOptions
+from waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL_TURBULENCE = {"n_act": 16, "n_modes": 120, "seeing_arcsec": 0.3}  # cheap first stage (test_bus_bench)
@@ -42,14 +43,6 @@ CHROME_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
                 "--disable-dev-shm-usage", "--window-size=1300,1100")
 
-
-def wait_until(predicate, timeout_s: float, period_s: float = 0.1) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period_s)
-    return bool(predicate())
 
 
 def connect(port: int, lowlatency: bool) -> bus.BusConfig:
