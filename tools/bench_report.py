@@ -5,31 +5,12 @@ import threading
 from typing import Any
 
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from rtc import bus, keys
 from rtc.latency import STAGES
 
 SUMMARY_STAGES = ("camera", "transport", "compute", "publish", "dm", "frame_to_dm", "readout_to_dm")
-
-
-def progress_bar(console: Console) -> Progress:
-    return Progress(TextColumn("{task.description:<22}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeElapsedColumn(), console=console, transient=True)
-
-
-class StageProgress:
-    """progress(name, k, n) callbacks -> one rich bar per stage."""
-
-    def __init__(self, bar: Progress) -> None:
-        self.bar = bar
-        self.tasks: dict[str, Any] = {}
-
-    def __call__(self, name: str, k: int, n: int) -> None:
-        if name not in self.tasks:
-            self.tasks[name] = self.bar.add_task(name, total=n)
-        self.bar.update(self.tasks[name], completed=k, total=n)
 
 
 def _us(x: float | None) -> str:

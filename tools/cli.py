@@ -10,7 +10,6 @@ from typing import Optional
 import typer
 from pydantic import ValidationError
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from calibration.reference import ReferenceKind
@@ -18,6 +17,7 @@ from devices.config import Sensor
 
 from .campaigns import ALL, CAMPAIGNS, DEFAULT_SECONDS as DEFAULT_CAMPAIGN_SECONDS
 from .config import BenchConfig, ConfigError, describe_validation_error, load_config
+from .progress import StageProgress, progress_bar
 
 app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
                   no_args_is_help=True, add_completion=False)
@@ -97,24 +97,6 @@ def bench_config(config: Optional[Path], wind: Optional[float], seeing: Optional
     return cfg
 
 
-def progress_bar() -> Progress:
-    return Progress(TextColumn("{task.description:<22}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeElapsedColumn(), console=console, transient=False)
-
-
-class StageProgress:
-    """Adapter from the library's progress(name, k, n) callbacks to one rich bar per stage."""
-
-    def __init__(self, bar: Progress) -> None:
-        self.bar = bar
-        self.tasks: dict[str, int] = {}
-
-    def __call__(self, name: str, k: int, n: int) -> None:
-        if name not in self.tasks:
-            self.tasks[name] = self.bar.add_task(name, total=n)
-        self.bar.update(self.tasks[name], completed=k, total=n)
-
-
 def print_result_table(res) -> None:
     s = res.summary()
     t = Table(title="open loop -> closed loop")
@@ -160,7 +142,7 @@ def experiment_median(
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
     limit_threads(threads)
     cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed)
-    with progress_bar() as bar:
+    with progress_bar(console) as bar:
         try:
             res = run_experiment(cfg, seconds=seconds, floor=report is not None, progress=StageProgress(bar),
                                  use_cache=not no_cache)
@@ -202,7 +184,7 @@ def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
     limit_threads(threads)
-    with progress_bar() as bar:
+    with progress_bar(console) as bar:
         try:
             rows = run_campaign(name, seconds=seconds, progress=StageProgress(bar), out_dir=out, settle_s=settle)
         except ValueError as exc:

@@ -17,7 +17,8 @@ from typing import Optional
 
 import typer
 
-from .bench_report import StageProgress, print_info, print_latency_bench, print_summary
+from .bench_report import print_info, print_latency_bench, print_summary
+from .progress import StageProgress, progress_bar
 from .cli_common import (CONFIG, PORT, ROOT, ZENOH, LoopMode, bench_config, bus_config, console, fail,
                          stop_on_signals)
 from .cli_control import calibrate, dm_app, loop_app, router
@@ -39,7 +40,6 @@ def up(config: Optional[Path] = CONFIG,
     from calibration.fits import CalibrationFileError
 
     from .up import BenchError, UpOptions, run_up
-    from .bench_report import progress_bar
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
     cfg = bench_config(config, rate, clock, port)
@@ -47,7 +47,7 @@ def up(config: Optional[Path] = CONFIG,
     opts = UpOptions(cfg, duration_s=duration, loop=loop.value, record=record, root=root, run_dir=run_dir,
                      calibration=calibration)
     try:
-        with progress_bar(console) as bar:
+        with progress_bar(console, transient=True) as bar:
             summary = run_up(opts, stop, log=lambda m: console.log(m) if verbose else None,
                              progress=StageProgress(bar))
     except (BenchError, CalibrationFileError, RuntimeError) as exc:
@@ -105,11 +105,10 @@ def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="
                   config: Optional[Path] = CONFIG, port: Optional[int] = PORT) -> None:
     """The bench in real time at 350 Hz, 1 kHz and 5 kHz: latency per stage, rate, drops, memory."""
     from .bench_latency import run_latency_bench
-    from .bench_report import progress_bar
 
     cfg = bench_config(config, port=port)
     stop = stop_on_signals()
-    with progress_bar(console) as bar:
+    with progress_bar(console, transient=True) as bar:
         out = run_latency_bench(cfg, tuple(rates), duration, warmup, stop, log=console.log,
                                 progress=StageProgress(bar))
     print_latency_bench(out)
