@@ -61,7 +61,7 @@ def check_rows(rows, camp: Campaign) -> None:
     for row in rows:
         assert tuple(row) == ROW_KEYS
         assert row["campaign"] == camp.name
-        assert set(row["contrast"]) == {"5", "10"}
+        assert set(row["contrast"]) == {"3", "5", "10"}
         for c in row["contrast"].values():
             assert tuple(c) == CONTRAST_KEYS and c["ol_std"] >= 0 and c["cl_std"] >= 0
         assert row["phase_s"] == pytest.approx(TINY * camp.phase_fraction)

@@ -41,7 +41,7 @@ def test_summary_has_exactly_the_documented_keys(short_run):
     s = short_run.summary()
     assert set(s) == {"wfe_ol", "wfe_cl", "wfe_reduction", "per_mode_gain_min", "per_mode_gain_max", "contrast",
                       "loop_broken", "seconds"}
-    assert set(s["contrast"]) == {"5", "10"}
+    assert set(s["contrast"]) == {"3", "5", "10"}
     for v in s["contrast"].values():
         assert set(v) == {"ol", "cl", "gain"}
     json.dumps(s)

@@ -163,14 +163,14 @@ def print_rows_table(rows: list, title: str) -> None:
     from .rows import describe_row
 
     t = Table(title=title, caption="contrast: mean over a 1 λ/D annulus (std in the JSON/CSV); gain = OL / CL")
-    for col in ("campaign", "setting", "WFE OL [V]", "WFE CL [V]", "red.", "C5 OL", "C5 CL", "gain 5", "C10 OL",
-                "C10 CL", "gain 10", "broken"):
+    for col in ("campaign", "setting", "WFE OL [V]", "WFE CL [V]", "red.", "gain 3", "C5 OL", "C5 CL", "gain 5",
+                "C10 OL", "C10 CL", "gain 10", "broken"):
         t.add_column(col, justify="left" if col in ("campaign", "setting") else "right",
                      no_wrap=col != "setting", overflow="fold")
     for r in rows:
-        c5, c10 = r["contrast"]["5"], r["contrast"]["10"]
+        c3, c5, c10 = r["contrast"]["3"], r["contrast"]["5"], r["contrast"]["10"]
         t.add_row(r["campaign"], describe_row(r), f"{r['wfe_ol']:.2e}", f"{r['wfe_cl']:.2e}",
-                  f"{r['wfe_reduction']:.1f}", f"{c5['ol']:.1e}", f"{c5['cl']:.1e}", f"{c5['gain']:.2f}",
+                  f"{r['wfe_reduction']:.1f}", f"{c3['gain']:.2f}", f"{c5['ol']:.1e}", f"{c5['cl']:.1e}", f"{c5['gain']:.2f}",
                   f"{c10['ol']:.1e}", f"{c10['cl']:.1e}", f"{c10['gain']:.2f}", "yes" if r["loop_broken"] else "")
     out = Console()
     Console(width=max(out.width, 160)).print(t)  # a table wider than a narrow terminal beats folded numbers

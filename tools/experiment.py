@@ -22,7 +22,9 @@ from .config import BenchConfig
 from .lockstep import LockstepLoop, Telemetry
 
 Progress = Callable[[str, int, int], None]
-SEPARATIONS_LOD = (5, 10)
+# 3 lambda/D: where the paper quotes its seeing gains (2 at 0.5", 3.3 at 1.0"); 5 and 10 lambda/D: the
+# campaign tables (both inside the 12 lambda/D control radius of the 24-actuator DM)
+SEPARATIONS_LOD = (3, 5, 10)
 
 
 @dataclass
@@ -36,7 +38,7 @@ class ExperimentResult:
     wfe_cl_std: float
     sigma_ol: np.ndarray  # per-mode temporal std, OL
     sigma_cl: np.ndarray
-    contrast: dict  # {"5": {"ol", "cl", "gain", "ol_std", "cl_std"}, ...}
+    contrast: dict  # {"3": {"ol", "cl", "gain", "ol_std", "cl_std"}, "5": ..., "10": ...}
     loop_broken: bool
     events: list
     seconds: float

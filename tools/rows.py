@@ -5,8 +5,8 @@ gain, leak, fieldstop, reference, sensor, rate_hz``, ``phase_s`` (bench
 seconds of each of the OL and CL phases of that run), and the result fields
 of ``ghost experiment median`` (``ExperimentResult.summary()``), with the
 contrast at each separation as mean and std over the 1 lambda/D annulus:
-``contrast = {"5": {"ol", "ol_std", "cl", "cl_std", "gain"}, "10": {...}}``.
-CSV flattens it to ``contrast_5_ol``, ``contrast_5_ol_std``, ... .
+``contrast = {"3": {"ol", "ol_std", "cl", "cl_std", "gain"}, "5": {...}, "10": {...}}``.
+CSV flattens it to ``contrast_3_ol``, ``contrast_3_ol_std``, ... .
 """
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ class Row(TypedDict):
     wfe_reduction: float
     per_mode_gain_min: float
     per_mode_gain_max: float
-    contrast: dict[str, Contrast]  # keyed by separation in lambda/D ("5", "10")
+    contrast: dict[str, Contrast]  # keyed by separation in lambda/D ("3", "5", "10")
     loop_broken: bool
     seconds: float  # wall time of the run [s]
 
