@@ -33,3 +33,17 @@ def test_a_thread_goes_real_time_and_back_or_says_it_may_not():
 
 def test_priority_zero_leaves_the_thread_alone():
     assert in_thread(lambda: (sched.set_realtime(0), sched.policy())) == (False, sched.policy())
+
+
+def test_the_jitter_probe_counts_every_wakeup_and_its_lateness():
+    from tools.bench_jitter import measure_wakeups
+
+    before = sched.policy()
+    out = measure_wakeups(0.3, period_s=2e-3, rt_priority=7, loop_rate_hz=1000.0)
+    assert out["wakeups"] == 150
+    assert out["policy"] in ("fifo:7", f"other:nice {os.getpriority(os.PRIO_PROCESS, 0)}")
+    assert 0 <= out["p50_us"] <= out["p99_us"] <= out["p999_us"] <= out["max_us"]
+    assert 0 <= out["late_over_loop_period"] <= out["late_over_1ms"] <= out["wakeups"]  # 1 kHz period = 1 ms
+    assert sched.policy() == before  # the probe ran in its own thread: ours is untouched
+    with pytest.raises(ValueError):
+        measure_wakeups(0.0)

@@ -7,7 +7,11 @@ log, run ``duration_s``, read the RTC status. Reported per rate: p50, p99,
 p99.9 and max of every latency stage (``rtc.latency.STAGES``), the achieved
 loop rate, the frames handled and dropped against the nominal rate, budget
 overruns, the WFS camera mode, and each node's resident memory (VmRSS) at
-the start and the end of the measured window. Prints JSON.
+the start and the end of the measured window. Before the first rate, with
+no node running, a ``jitter_probe_s`` probe of the machine's own wake-up
+lateness (:mod:`tools.bench_jitter`) goes into ``machine_jitter``: the floor
+under every figure, which on a virtual machine changes from host to host.
+Prints JSON.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from typing import Any
 
 from rtc import bus
 
+from .bench_jitter import measure_wakeups
 from .config import BenchConfig
 from .up import BenchRun, Progress, UpOptions, rss_mb
 
@@ -92,11 +97,16 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
 
 def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.0, 5000.0),
                       duration_s: float = 10.0, warmup_s: float = 2.0, stop: threading.Event | None = None,
-                      root: str = "ghostlat", log: Log = print, progress: Progress | None = None) -> dict[str, Any]:
-    """All rates, one after the other (see module docstring)."""
+                      root: str = "ghostlat", log: Log = print, progress: Progress | None = None,
+                      jitter_probe_s: float = 3.0) -> dict[str, Any]:
+    """All rates, one after the other (see module docstring); ``jitter_probe_s`` 0 skips the probe."""
     stop = stop or threading.Event()
     out: dict[str, Any] = {"clock": "realtime (wall clock)", "duration_s": duration_s, "warmup_s": warmup_s,
                            "cpus": os.cpu_count(), "budget_us": cfg.runtime.rtc.budget.model_dump(), "rates": {}}
+    if jitter_probe_s > 0:
+        log(f"machine wake-up jitter, {jitter_probe_s:g} s with no node running")
+        out["machine_jitter"] = measure_wakeups(jitter_probe_s, rt_priority=cfg.runtime.sched.rt_priority,
+                                                loop_rate_hz=cfg.loop.rate_hz)
     for rate in rates:
         if stop.is_set():
             break

@@ -59,13 +59,15 @@ def print_info(report: dict[str, Any]) -> None:
     out = Console()
     t = Table(title=f"{report['path']}" + ("  (truncated: read up to the last complete chunk)"
                                           if report["truncated"] else ""))
-    for col in ("topic", "schema", "messages", "rate [Hz]", "missed", "missed [%]"):
-        t.add_column(col, justify="left" if col in ("topic", "schema") else "right")
+    for col in ("topic", "schema", "messages", "rate [Hz]", "loop frames [Hz]", "missed", "missed [%]"):
+        t.add_column(col, justify="left" if col in ("topic", "schema") else "right", no_wrap=True)
     for name, s in report["topics"].items():
         missed = s.get("missing")
-        t.add_row(name, s["schema"], str(s["count"]), f"{s['rate_hz']:.1f}", "-" if missed is None else str(missed),
+        frame_rate = s.get("frame_rate_hz")
+        t.add_row(name, s["schema"], str(s["count"]), f"{s['rate_hz']:.1f}",
+                  "-" if frame_rate is None else f"{frame_rate:.1f}", "-" if missed is None else str(missed),
                   "-" if missed is None else f"{100 * s['missing_fraction']:.3f}")
-    out.print(t)
+    Console(width=max(out.width, 120)).print(t)  # whole topic names beat a fitted table
     r = report["residual"]
     if r.get("wfe_ol") is not None or r.get("wfe_cl") is not None:
         fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731
@@ -78,6 +80,11 @@ def print_info(report: dict[str, Any]) -> None:
 
 def print_latency_bench(result: dict[str, Any]) -> None:
     out = Console(stderr=True)
+    j = result.get("machine_jitter")
+    if j:
+        out.print(f"machine alone ({j['policy']}, {j['seconds']:g} s): wake-up late p50 {j['p50_us']:.0f} us, "
+                  f"p99.9 {j['p999_us']:.0f} us, max {j['max_us']:.0f} us, "
+                  f"{j['late_over_loop_period_per_s']:.1f}/s later than a {j['loop_rate_hz']:g} Hz period")
     for rate, r in result["rates"].items():
         out.print(latency_table(r["latency"], f"{rate} Hz: {r['achieved_rate_hz']:.0f} Hz achieved, "
                                               f"{100 * r['handled_fraction']:.2f} % handled, camera {r['camera']}"))

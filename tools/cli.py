@@ -243,6 +243,28 @@ def bench_core(
         json_out.write_text(text + "\n")
 
 
+@bench_app.command("jitter")
+def bench_jitter(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+    seconds: float = typer.Option(10.0, "--seconds", min=0.1, help="length of the probe"),
+    period_us: float = typer.Option(1000.0, "--period-us", min=50.0, help="time between wake-up deadlines"),
+    priority: int = typer.Option(10, "--priority", min=0, max=99, help="SCHED_FIFO priority (0: normal)"),
+    rate: float = typer.Option(350.0, "--rate", min=1.0, help="loop rate whose period counts as a lost frame"),
+) -> None:
+    """How late this machine wakes a real-time thread (cyclictest-like): the floor under the latency figures."""
+    from .bench_jitter import measure_wakeups
+
+    console.print(f"probing wake-ups every {period_us:g} us for {seconds:g} s")
+    out = measure_wakeups(seconds, period_us / 1e6, priority, rate)
+    console.print(f"{out['policy']}: late p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "
+                  f"p99.9 {out['p999_us']:.0f} us, max {out['max_us']:.0f} us; "
+                  f"{out['late_over_loop_period']} wake-ups later than a {rate:g} Hz period")
+    text = json.dumps(out, indent=2)
+    print(text)
+    if json_out is not None:
+        json_out.write_text(text + "\n")
+
+
 def _register_bench_commands() -> None:
     """The distributed bench (up, node, loop, calibrate, dm, router, info, bench latency) and the
     live tools (replay, monitor, status, report) live in their own modules."""

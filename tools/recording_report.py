@@ -2,7 +2,10 @@
 
 Missed frames come from the frame counters: a stream whose counter
 advances by ``step`` (its most common increment; e.g. a decimated residual)
-misses ``span / step + 1 - received`` frames over its span. The residual
+misses ``span / step + 1 - received`` frames over its span. ``rate_hz`` is
+the mean over the whole topic, ``frame_rate_hz`` the rate of the loop frames
+over their own span: the two differ for the DM state, which also reports
+the start, control and stop states around the closed loop. The residual
 comes from ``rtc/residual`` (per-mode vector of each frame; its norm is the
 frame's residual WFE) split by the loop events on ``rtc/events``: open loop
 before the first close, closed loop from ``settle_s`` after it, the
@@ -21,18 +24,21 @@ from rtc.shell import is_loop_frame
 from .recording import open_recording
 
 
-def _missing(frames: list[int]) -> dict[str, Any]:
+def _missing(frames: list[int], log_ns: list[int]) -> dict[str, Any]:
+    t = np.asarray(log_ns, dtype=np.int64)
+    span_s = (int(t.max()) - int(t.min())) / 1e9 if t.size else 0.0
+    rate = {"frame_rate_hz": (t.size - 1) / span_s if span_s > 0 else 0.0}
     f = np.unique(np.asarray(frames, dtype=np.int64))
     if f.size < 2:
         return {"received": int(f.size), "expected": int(f.size), "missing": 0, "missing_fraction": 0.0,
-                "step": 1}
+                "step": 1, **rate}
     diffs = np.diff(f)
     values, counts = np.unique(diffs, return_counts=True)
     step = int(values[np.argmax(counts)])
     expected = int((f[-1] - f[0]) // step + 1)
     missing = max(0, expected - int(f.size))
     return {"received": int(f.size), "expected": expected, "missing": missing,
-            "missing_fraction": missing / expected, "step": step}
+            "missing_fraction": missing / expected, "step": step, **rate}
 
 
 def _split_residual(residuals: list[tuple[int, float]], events: list[dict], settle_frames: int
@@ -69,11 +75,13 @@ def summarise_recording(path: str | Path, settle_s: float = 0.3) -> dict[str, An
     bench = metadata.get("bench", {})
     rate = float(bench.get("loop_rate_hz", "350"))
     frames: dict[str, list[int]] = {t.name: [] for t in topics}
+    frame_times: dict[str, list[int]] = {t.name: [] for t in topics}
     residuals: list[tuple[int, float]] = []
     events: list[dict] = []
     for m in rec.messages():
         if m.frame is not None and is_loop_frame(m.frame):
             frames[m.topic].append(m.frame)
+            frame_times[m.topic].append(m.log_time_ns)
         if m.topic.endswith("/rtc/residual") and m.array is not None:
             residuals.append((int(m.frame), float(np.sqrt(np.sum(np.square(m.array, dtype=np.float64))))))
         elif m.topic.endswith("/rtc/events") and isinstance(m.data, dict):
@@ -83,7 +91,7 @@ def summarise_recording(path: str | Path, settle_s: float = 0.3) -> dict[str, An
         entry: dict[str, Any] = {"count": t.count, "rate_hz": t.rate_hz, "schema": t.schema,
                                  "span_s": (t.last_ns - t.first_ns) / 1e9}
         if frames[t.name]:
-            entry.update(_missing(frames[t.name]))
+            entry.update(_missing(frames[t.name], frame_times[t.name]))
         table[t.name] = entry
     return {"path": str(path), "truncated": rec.truncated, "topics": table,
             "metadata": sorted(metadata), "attachments": sorted(rec.attachments()),

@@ -1,0 +1,78 @@
+"""Benchmark: how late this machine wakes a real-time thread (a ``cyclictest`` in Python).
+
+A thread at the loop threads' scheduling (``SCHED_FIFO`` where permitted,
+see :mod:`rtc.sched`) sleeps to absolute deadlines one ``period`` apart and
+records how late each wake-up is. Nothing else of the bench runs, so what it
+measures is the floor the machine itself puts under every latency figure:
+the kernel's timer slack, other processes and, on a virtual machine, the
+hypervisor taking the virtual CPU away. A wake-up later than one loop period
+(2.86 ms at 350 Hz) would cost a 350 Hz loop a frame even if the bench took
+no time at all; ``ghost bench latency`` runs a short probe first for that
+reason.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from rtc import sched
+
+
+def measure_wakeups(seconds: float = 10.0, period_s: float = 1e-3, rt_priority: int = 10,
+                    loop_rate_hz: float = 350.0) -> dict[str, Any]:
+    """Wake-up lateness of a thread sleeping to deadlines ``period_s`` apart for ``seconds``.
+
+    Parameters
+    ----------
+    seconds : float
+        Length of the probe.
+    period_s : float
+        Time between deadlines (1 ms, as ``cyclictest``'s default).
+    rt_priority : int
+        ``SCHED_FIFO`` priority of the probe thread (0: normal priority); falls
+        back to the normal priority if the system refuses.
+    loop_rate_hz : float
+        Rate for ``late_over_loop_period``: wake-ups later than one period of
+        a loop at that rate.
+
+    Returns
+    -------
+    dict
+        ``policy``, ``wakeups``, lateness percentiles ``p50_us``, ``p99_us``,
+        ``p999_us``, ``max_us``, counts ``late_over_1ms`` and
+        ``late_over_loop_period`` and their rate per second.
+    """
+    if seconds <= 0 or period_s <= 0:
+        raise ValueError("seconds and period_s must be > 0")
+    result: dict[str, Any] = {}
+
+    def probe() -> None:
+        sched.set_realtime(rt_priority)
+        result["policy"] = sched.policy()
+        n = max(1, int(seconds / period_s))
+        late = np.empty(n, dtype=np.int64)
+        deadline = time.monotonic_ns()
+        step = int(period_s * 1e9)
+        for i in range(n):
+            deadline += step
+            delay = deadline - time.monotonic_ns()
+            if delay > 0:
+                time.sleep(delay / 1e9)
+            late[i] = time.monotonic_ns() - deadline
+        result["late_ns"] = late
+
+    thread = threading.Thread(target=probe, name="jitter probe", daemon=True)
+    thread.start()
+    thread.join()
+    late_us = np.maximum(result.pop("late_ns"), 0) / 1e3
+    loop_period_us = 1e6 / loop_rate_hz
+    p50, p99, p999 = np.percentile(late_us, [50, 99, 99.9])
+    over_1ms = int(np.count_nonzero(late_us > 1000.0))
+    over_period = int(np.count_nonzero(late_us > loop_period_us))
+    return {"policy": result["policy"], "seconds": seconds, "period_us": period_s * 1e6,
+            "wakeups": int(late_us.size), "p50_us": float(p50), "p99_us": float(p99), "p999_us": float(p999),
+            "max_us": float(late_us.max()), "late_over_1ms": over_1ms, "loop_rate_hz": loop_rate_hz,
+            "late_over_loop_period": over_period, "late_over_loop_period_per_s": over_period / seconds}
