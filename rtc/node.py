@@ -71,6 +71,7 @@ class RtcNode:
         self.counts = {"frames": 0, "commands": 0, "stale": 0, "missed": 0, "divergences": 0}
         self._lock = threading.RLock()
         self._last_frame = -1
+        self.last_divergence: dict[str, Any] | None = None  # frame and reason of the last self-opening
         self._measure: BusMeasure | None = None
         self._calibrating = False
         self._last_rows = 0
@@ -146,6 +147,7 @@ class RtcNode:
             self._residual.put(result.residual, f, sample.t_exposure_ns, sample.t_readout_ns, t_done)
             if result.event:
                 self.counts["divergences"] += 1
+                self.last_divergence = {"frame": f, "reason": result.event}
                 self.stats.opened()
                 self._event("loop_opened", frame=f, reason=result.event, divergence=True)
 
@@ -223,7 +225,8 @@ class RtcNode:
                       "wfe_ol": self.stats.ol.mean, "wfe_cl": self.stats.cl.mean,
                       "n_ol": self.stats.ol.n, "n_cl": self.stats.cl.n,
                       "overruns": dict(self.latency.overruns), "budget_us": self.settings.budget.model_dump(),
-                      "calibration": self.calibration_source, "frame_sched": self._frames.policy}
+                      "calibration": self.calibration_source, "frame_sched": self._frames.policy,
+                      "bus_sched": self.shell.bus_sched, "last_divergence": self.last_divergence}
         status["latency"] = summarise_stamps(stamps)
         return status
 

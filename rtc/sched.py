@@ -66,3 +66,47 @@ def policy() -> str:
     if pol == getattr(os, "SCHED_FIFO", -1):
         return f"fifo:{os.sched_getparam(0).sched_priority}"
     return f"other:nice {os.getpriority(os.PRIO_PROCESS, 0)}"
+
+
+# names zenoh 1.x gives its runtime threads (ZRuntime app, acc, tx, rx, net), "<name>-<n>"
+ZENOH_THREAD_PREFIXES = ("app-", "acc-", "tx-", "rx-", "net-")
+
+
+def threads_named(prefixes: tuple[str, ...]) -> list[tuple[int, str]]:
+    """(thread id, name) of this process's threads whose name starts with one of ``prefixes`` (Linux)."""
+    found = []
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:
+        return found
+    for task in tasks:
+        try:
+            with open(f"/proc/self/task/{task}/comm") as fh:
+                name = fh.read().strip()
+        except OSError:  # the thread ended meanwhile
+            continue
+        if name.startswith(prefixes):
+            found.append((int(task), name))
+    return sorted(found)
+
+
+def set_threads_realtime(priority: int, prefixes: tuple[str, ...] = ZENOH_THREAD_PREFIXES) -> list[str]:
+    """``SCHED_FIFO`` at ``priority`` for this process's threads named ``prefixes*``; the names set.
+
+    For threads a library started (zenoh's workers), which the calling
+    thread's setting does not reach. 0 leaves them alone; a refusal is
+    logged once and leaves them at their priority.
+    """
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return []
+    done = []
+    for tid, name in threads_named(prefixes):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            done.append(name)
+        except ProcessLookupError:
+            continue
+        except OSError as exc:
+            _warn_once(f"SCHED_FIFO priority {priority}", exc)
+            break
+    return done

@@ -103,6 +103,7 @@ class Shell:
         self.ctx = ctx
         self.session = session
         self.topics = ctx.topics
+        self.bus_sched = "other"  # what zenoh's threads run at (set by run_node)
         self._handles: list[Any] = []
 
     def publisher(self, key: str, lossless: bool = False) -> bus.Publisher:
@@ -269,14 +270,21 @@ class SampleQueue:
             self._sub.undeclare()
 
 
-def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event) -> None:
-    """Open the session, build the node, announce it, run it until ``stop``, close everything."""
+def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
+             bus_priority: int = 0) -> None:
+    """Open the session, build the node, announce it, run it until ``stop``, close everything.
+
+    ``bus_priority`` > 0 puts zenoh's worker threads (started with the session) at ``SCHED_FIFO``
+    of that priority where permitted; ``Shell.bus_sched`` says what they run at.
+    """
     session = bus.open_session(ctx.bus)
+    raised = sched.set_threads_realtime(bus_priority)
     # what the imports built lives as long as the process: out of the collector's sight, so that a
     # full collection (milliseconds over the libraries' objects) never stalls a frame
     gc.collect()
     gc.freeze()
     shell = Shell(ctx, session)
+    shell.bus_sched = f"fifo:{bus_priority} ({', '.join(raised)})" if raised else "other"
     node: Node | None = None
     token = None
     try:

@@ -179,8 +179,14 @@ def test_latency_log_percentiles_and_overruns_match_the_raw_stamps() -> None:
 
 
 def test_recording_report_counts_missed_frames_and_splits_the_residual() -> None:
-    assert _missing([0, 1, 2, 4, 5])["missing"] == 1
-    assert _missing(list(range(0, 100, 5)))["step"] == 5  # a decimated stream misses nothing
+    frames = [f for f in range(101) if f not in (10, 11, 50)]  # 3 missed of 101, arriving at 350 Hz
+    got = _missing(frames, [int(f * 1e9 / 350) for f in frames])
+    assert (got["expected"], got["received"], got["missing"], got["step"]) == (101, 98, 3, 1)
+    assert got["missing_fraction"] == pytest.approx(3 / 101)
+    assert got["frame_rate_hz"] == pytest.approx(97 / (100 / 350))  # 98 arrivals over 100 periods
+    decimated = _missing(list(range(0, 100, 5)), [f * 1_000_000 for f in range(0, 100, 5)])
+    assert (decimated["step"], decimated["missing"]) == (5, 0)  # a decimated stream misses nothing
+    assert decimated["frame_rate_hz"] == pytest.approx(200.0)
     residuals = [(f, 1.0 if f < 10 else 0.1) for f in range(30)]
     events = [{"event": "loop_closed", "frame": 9}]
     split = _split_residual(residuals, events, settle_frames=5)

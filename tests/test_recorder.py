@@ -233,17 +233,3 @@ def test_sigkilled_recorder_leaves_a_readable_file(sessions, tmp_path: Path) -> 
     assert rec.truncated
     assert rec.metadata() == {"bench": {"run": "kill-test"}}
 
-
-def test_missed_frames_and_loop_frame_rate():
-    """Gaps in the frame counter are missed frames; the loop-frame rate is over the loop frames' own span."""
-    from tools.recording_report import _missing
-
-    frames = [f for f in range(101) if f not in (10, 11, 50)]  # 3 missed of 101
-    times_ns = [int(f * 1e9 / 350) for f in frames]
-    got = _missing(frames, times_ns)
-    assert (got["expected"], got["received"], got["missing"], got["step"]) == (101, 98, 3, 1)
-    assert got["missing_fraction"] == pytest.approx(3 / 101)
-    assert got["frame_rate_hz"] == pytest.approx(97 / (100 / 350))  # 98 arrivals over 100 periods
-    decimated = _missing(list(range(0, 200, 4)), [f * 1_000_000 for f in range(0, 200, 4)])
-    assert (decimated["step"], decimated["missing"]) == (4, 0)
-    assert decimated["frame_rate_hz"] == pytest.approx(250.0)

@@ -47,3 +47,34 @@ def test_the_jitter_probe_counts_every_wakeup_and_its_lateness():
     assert sched.policy() == before  # the probe ran in its own thread: ours is untouched
     with pytest.raises(ValueError):
         measure_wakeups(0.0)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="Linux thread names")
+def test_threads_a_library_started_are_found_by_name_and_made_real_time():
+    ready, done = threading.Event(), threading.Event()
+    tids: list[int] = []
+
+    def library_thread() -> None:  # stands for a zenoh worker: an OS thread name, not a Python one
+        tids.append(threading.get_native_id())
+        with open(f"/proc/self/task/{tids[0]}/comm", "w") as fh:
+            fh.write("ghosttest-0")
+        ready.set()
+        done.wait(5)
+
+    t = threading.Thread(target=library_thread, daemon=True)
+    t.start()
+    try:
+        assert ready.wait(5)
+        assert sched.threads_named(("ghosttest-",)) == [(tids[0], "ghosttest-0")]
+        raised = sched.set_threads_realtime(6, ("ghosttest-",))
+        if raised:
+            assert raised == ["ghosttest-0"]
+            assert os.sched_getscheduler(tids[0]) == os.SCHED_FIFO
+            assert os.sched_getparam(tids[0]).sched_priority == 6
+        else:  # not permitted here: left alone
+            assert os.sched_getscheduler(tids[0]) == os.SCHED_OTHER
+        assert sched.policy() != "fifo:6"  # the calling thread is untouched
+        assert sched.set_threads_realtime(0, ("ghosttest-",)) == []
+    finally:
+        done.set()
+        t.join(5)

@@ -91,6 +91,11 @@ def print_latency_bench(result: dict[str, Any]) -> None:
         rss = ", ".join(f"{n} {v['start']:.0f}->{v['end']:.0f}" for n, v in r["rss_mb"].items()
                         if v["start"] is not None and v["end"] is not None)
         out.print(f"RSS [MB]: {rss}")
+        if r.get("loop") != "closed":
+            why = (r.get("last_divergence") or {}).get("reason", "unknown")
+            when = "during the warm-up" if r.get("opened_in_warmup") else "during the measured window"
+            out.print(f"[yellow]the loop opened itself {when} ({why}): the RTC then sends no commands, so "
+                      f"these figures are not those of a closed loop[/yellow]")
 
 
 class CalibrationWaiter:

@@ -99,14 +99,19 @@ class SchedConfig(_Frozen):
     The loop's critical path is the WFS exposure, the RTC's frame thread and
     the DM's command thread: they run ``SCHED_FIFO`` at ``rt_priority`` (as
     real RTCs pin their loop threads), so a busy core hands them the CPU at
-    once instead of after the scheduler's time slice. The rest of those
-    processes (their zenoh threads included) run at ``critical_nice``; the
+    once instead of after the scheduler's time slice. Zenoh's worker threads
+    in those processes, which carry every frame and command between them,
+    run ``SCHED_FIFO`` at ``bus_priority``, below the loop threads so that a
+    frame in hand is finished first. The rest of those processes run at
+    ``critical_nice``; the
     recorder and the science camera, off the critical path, at
     ``background_nice``. Raising a priority needs root or CAP_SYS_NICE; a
     node that may not keeps its normal priority and says so in its log.
     """
 
     rt_priority: int = Field(10, ge=0, le=99, description="SCHED_FIFO priority of the loop threads; 0 = off")
+    bus_priority: int = Field(9, ge=0, le=99, description="SCHED_FIFO priority of zenoh's threads in the rtc, "
+                                                          "dm and wfs processes; 0 = off")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
     background_nice: int = Field(10, ge=0, le=19, description="nice of the recorder and sci processes")
 

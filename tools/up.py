@@ -226,7 +226,8 @@ def run_up(opts: UpOptions, stop: threading.Event, log: Log = print, progress: P
                "streams": stream_rates(before, after, dt), "latency": status.get("latency"),
                "residual": {"wfe_ol": status.get("wfe_ol"), "wfe_cl": status.get("wfe_cl")},
                "rtc": {k: status.get(k) for k in ("frames", "commands", "missed", "stale", "rejected",
-                                                     "overruns", "divergences", "loop", "frame_sched")},
+                                                     "overruns", "divergences", "loop", "frame_sched",
+                                                     "bus_sched")},
                "restarts": {e["node"]: e["restarts"] for e in run.events if e["event"] == "restarted"},
                "exit_codes": run.exit_codes, "interrupted": stop.is_set(),
                "recording": str(Path(opts.record).resolve()) if opts.record else None}

@@ -174,7 +174,7 @@ class DmNode:
             commands = self.commands.tolist()
         return {**self.counts, "rejected": self._commands.rejects.as_dict(),
                 "superseded": self._commands.superseded, "frame": self.frame,
-                "command_sched": self._commands.policy,
+                "command_sched": self._commands.policy, "bus_sched": self.shell.bus_sched,
                 "loop_closed": self.loop_closed, "rate_hz": rate_since(self.counts["applied"], self.t0_ns),
                 "commands": commands}
 

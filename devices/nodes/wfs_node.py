@@ -187,7 +187,8 @@ class WfsNode:
     def state(self) -> dict[str, Any]:
         return {"published": self.published, "rate_hz": rate_since(self.published, self.t0_ns),
                 "skipped": self._pacer.skipped, "references": self.references,
-                "slm_frame": self._slm[0], "dm_frame": self._dm[0], "exposure_sched": self.policy}
+                "slm_frame": self._slm[0], "dm_frame": self._dm[0], "exposure_sched": self.policy,
+                "bus_sched": self.shell.bus_sched}
 
     def close(self) -> None:
         pass
