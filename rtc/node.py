@@ -226,7 +226,8 @@ class RtcNode:
                       "n_ol": self.stats.ol.n, "n_cl": self.stats.cl.n,
                       "overruns": dict(self.latency.overruns), "budget_us": self.settings.budget.model_dump(),
                       "calibration": self.calibration_source, "frame_sched": self._frames.policy,
-                      "bus_sched": self.shell.bus_sched, "last_divergence": self.last_divergence}
+                      "bus_sched": self.shell.bus_sched,
+                      "cpu_latency": self.shell.cpu_latency, "last_divergence": self.last_divergence}
         status["latency"] = summarise_stamps(stamps)
         return status
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 
 log = logging.getLogger(__name__)
 _warned: set[str] = set()
@@ -110,3 +111,55 @@ def set_threads_realtime(priority: int, prefixes: tuple[str, ...] = ZENOH_THREAD
             _warn_once(f"SCHED_FIFO priority {priority}", exc)
             break
     return done
+
+
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+
+
+class CpuLatencyRequest:
+    """Hold a PM QoS CPU wake-up latency limit (``/dev/cpu_dma_latency``) while open (Linux).
+
+    An idle CPU normally sleeps in the deepest state its wake-up latency
+    allows; on a virtual machine that is a halt, which hands the physical core
+    back to the host, and the next wake-up then waits for the hypervisor and
+    finds the caches cold. A limit of 0 µs keeps idle CPUs polling instead,
+    as ``cyclictest`` and real-time tuning profiles do: every wake-up of a loop
+    thread is then immediate, at the cost of idle CPUs running hot. The
+    limit holds for the whole machine while any process keeps its request
+    open; it ends with :meth:`close` or the process. Needs root (the device
+    is root-only); refused, it logs once and does nothing.
+    """
+
+    def __init__(self, max_us: int, path: str = CPU_DMA_LATENCY) -> None:
+        self.max_us = max_us
+        self._fd: int | None = None
+        try:
+            fd = os.open(path, os.O_WRONLY)
+        except OSError as exc:
+            _warn_once(f"a CPU wake-up latency limit of {max_us} us ({path})", exc)
+            return
+        try:
+            os.write(fd, max_us.to_bytes(4, sys.byteorder, signed=True))
+        except OSError as exc:
+            os.close(fd)
+            _warn_once(f"a CPU wake-up latency limit of {max_us} us ({path})", exc)
+            return
+        self._fd = fd
+
+    @property
+    def active(self) -> bool:
+        return self._fd is not None
+
+    def describe(self) -> str:
+        return f"{self.max_us} us" if self.active else "system default"
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> CpuLatencyRequest:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -104,6 +104,7 @@ class Shell:
         self.session = session
         self.topics = ctx.topics
         self.bus_sched = "other"  # what zenoh's threads run at (set by run_node)
+        self.cpu_latency = "system default"  # the CPU wake-up latency limit held (set by run_node)
         self._handles: list[Any] = []
 
     def publisher(self, key: str, lossless: bool = False) -> bus.Publisher:
@@ -271,12 +272,25 @@ class SampleQueue:
 
 
 def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
-             bus_priority: int = 0) -> None:
+             bus_priority: int = 0, cpu_latency_us: int = -1) -> None:
     """Open the session, build the node, announce it, run it until ``stop``, close everything.
 
     ``bus_priority`` > 0 puts zenoh's worker threads (started with the session) at ``SCHED_FIFO``
-    of that priority where permitted; ``Shell.bus_sched`` says what they run at.
+    of that priority where permitted; ``Shell.bus_sched`` says what they run at. ``cpu_latency_us``
+    >= 0 holds that CPU wake-up latency limit while the node runs (:class:`rtc.sched.CpuLatencyRequest`;
+    ``Shell.cpu_latency`` says whether it holds).
     """
+    latency_request = sched.CpuLatencyRequest(cpu_latency_us) if cpu_latency_us >= 0 else None
+    try:
+        _run_node(factory, ctx, stop, bus_priority,
+                  latency_request.describe() if latency_request is not None else "system default")
+    finally:
+        if latency_request is not None:
+            latency_request.close()
+
+
+def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
+              bus_priority: int, cpu_latency: str) -> None:
     session = bus.open_session(ctx.bus)
     raised = sched.set_threads_realtime(bus_priority)
     # what the imports built lives as long as the process: out of the collector's sight, so that a
@@ -285,6 +299,7 @@ def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, st
     gc.freeze()
     shell = Shell(ctx, session)
     shell.bus_sched = f"fifo:{bus_priority} ({', '.join(raised)})" if raised else "other"
+    shell.cpu_latency = cpu_latency
     node: Node | None = None
     token = None
     try:

@@ -90,6 +90,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "loop": status["loop"], "divergences": status["divergences"], "opened_in_warmup": opened_in_warmup,
         "rtc_frame_thread": status.get("frame_sched"),
         "rtc_bus_threads": status.get("bus_sched"),
+        "cpu_latency_limit": status.get("cpu_latency"),
         "last_divergence": status.get("last_divergence"),
         "wfe_cl": status["wfe_cl"], "latency": status["latency"],
         "rss_mb": {n: {"start": rss_start[n], "end": rss_end[n]} for n in pids},

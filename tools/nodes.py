@@ -96,8 +96,9 @@ def node_main(name: str, ctx: NodeContext, threads: int = 1) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        run_node(FACTORIES[name](), ctx, stop,
-                 bus_priority=sched.bus_priority if name in CRITICAL_NODES else 0)
+        critical = name in CRITICAL_NODES
+        run_node(FACTORIES[name](), ctx, stop, bus_priority=sched.bus_priority if critical else 0,
+                 cpu_latency_us=sched.cpu_latency_us if critical else -1)
     except (CalibrationFileError, ConfigError, FileNotFoundError) as exc:
         print(f"ghost node {name}: error: {exc}", file=sys.stderr)
         return 2

@@ -103,15 +103,24 @@ class SchedConfig(_Frozen):
     in those processes, which carry every frame and command between them,
     run ``SCHED_FIFO`` at ``bus_priority``, below the loop threads so that a
     frame in hand is finished first. The rest of those processes run at
-    ``critical_nice``; the
-    recorder and the science camera, off the critical path, at
-    ``background_nice``. Raising a priority needs root or CAP_SYS_NICE; a
-    node that may not keeps its normal priority and says so in its log.
+    ``critical_nice``; the recorder and the science camera, off the critical
+    path, at ``background_nice``. Raising a priority needs root or
+    CAP_SYS_NICE; a node that may not keeps its normal priority and says so
+    in its log.
+
+    While the rtc, dm and wfs nodes run they hold the machine's CPU wake-up
+    latency limit at ``cpu_latency_us`` (``/dev/cpu_dma_latency``, root
+    only): at 0 an idle CPU polls instead of halting, so a loop thread wakes
+    at once (on a virtual machine a halt hands the core back to the host), as
+    ``cyclictest`` and real-time tuning profiles do, at the cost of idle CPUs
+    running hot while the bench is up.
     """
 
     rt_priority: int = Field(10, ge=0, le=99, description="SCHED_FIFO priority of the loop threads; 0 = off")
     bus_priority: int = Field(9, ge=0, le=99, description="SCHED_FIFO priority of zenoh's threads in the rtc, "
                                                           "dm and wfs processes; 0 = off")
+    cpu_latency_us: int = Field(0, ge=-1, description="CPU wake-up latency limit held by the rtc, dm and wfs "
+                                                      "nodes; -1 = system default")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
     background_nice: int = Field(10, ge=0, le=19, description="nice of the recorder and sci processes")
 
