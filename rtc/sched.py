@@ -17,10 +17,10 @@ log = logging.getLogger(__name__)
 _warned: set[str] = set()
 
 
-def _warn_once(what: str, exc: OSError) -> None:
+def _warn_once(what: str, exc: OSError, consequence: str = "running at the normal priority") -> None:
     if what not in _warned:
         _warned.add(what)
-        log.warning("%s not permitted here (%s): running at the normal priority", what, exc.strerror or exc)
+        log.warning("%s not permitted here (%s): %s", what, exc.strerror or exc, consequence)
 
 
 def set_nice(nice: int) -> bool:
@@ -136,13 +136,15 @@ class CpuLatencyRequest:
         try:
             fd = os.open(path, os.O_WRONLY)
         except OSError as exc:
-            _warn_once(f"a CPU wake-up latency limit of {max_us} us ({path})", exc)
+            _warn_once(f"a CPU wake-up latency limit of {max_us} us ({path})", exc,
+                       "idle CPUs keep the system's sleep states")
             return
         try:
             os.write(fd, max_us.to_bytes(4, sys.byteorder, signed=True))
         except OSError as exc:
             os.close(fd)
-            _warn_once(f"a CPU wake-up latency limit of {max_us} us ({path})", exc)
+            _warn_once(f"a CPU wake-up latency limit of {max_us} us ({path})", exc,
+                       "idle CPUs keep the system's sleep states")
             return
         self._fd = fd
 

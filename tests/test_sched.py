@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import threading
 
 import pytest
@@ -78,3 +79,16 @@ def test_threads_a_library_started_are_found_by_name_and_made_real_time():
     finally:
         done.set()
         t.join(5)
+
+
+def test_a_cpu_latency_request_holds_until_closed_or_says_it_may_not(tmp_path, caplog):
+    device = tmp_path / "cpu_dma_latency"  # stands for /dev/cpu_dma_latency: what is written, and when
+    device.write_bytes(b"")
+    with sched.CpuLatencyRequest(0, str(device)) as request:
+        assert request.active and request.describe() == "0 us"
+        assert device.read_bytes() == (0).to_bytes(4, sys.byteorder)  # a 32-bit int, as the kernel reads it
+    assert not request.active and request.describe() == "system default"
+    request.close()  # twice is fine
+    missing = sched.CpuLatencyRequest(0, str(tmp_path / "absent"))
+    assert not missing.active and missing.describe() == "system default"
+    assert any("wake-up latency" in r.message for r in caplog.records)
