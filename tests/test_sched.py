@@ -46,6 +46,7 @@ def test_the_jitter_probe_counts_every_wakeup_and_its_lateness():
     assert 0 <= out["p50_us"] <= out["p99_us"] <= out["p999_us"] <= out["max_us"]
     assert 0 <= out["late_over_loop_period"] <= out["late_over_1ms"] <= out["wakeups"]  # 1 kHz period = 1 ms
     assert sched.policy() == before  # the probe ran in its own thread: ours is untouched
+    assert out["cpu_latency"] == "system default"
     with pytest.raises(ValueError):
         measure_wakeups(0.0)
 

@@ -8,7 +8,7 @@ the kernel's timer slack, other processes and, on a virtual machine, the
 hypervisor taking the virtual CPU away. A wake-up later than one loop period
 (2.86 ms at 350 Hz) would cost a 350 Hz loop a frame even if the bench took
 no time at all; ``ghost bench latency`` runs a short probe first for that
-reason.
+reason, holding the CPU wake-up latency limit the loop nodes will hold.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from rtc import sched
 
 
 def measure_wakeups(seconds: float = 10.0, period_s: float = 1e-3, rt_priority: int = 10,
-                    loop_rate_hz: float = 350.0) -> dict[str, Any]:
+                    loop_rate_hz: float = 350.0, cpu_latency_us: int = -1) -> dict[str, Any]:
     """Wake-up lateness of a thread sleeping to deadlines ``period_s`` apart for ``seconds``.
 
     Parameters
@@ -37,11 +37,14 @@ def measure_wakeups(seconds: float = 10.0, period_s: float = 1e-3, rt_priority: 
     loop_rate_hz : float
         Rate for ``late_over_loop_period``: wake-ups later than one period of
         a loop at that rate.
+    cpu_latency_us : int
+        CPU wake-up latency limit held during the probe, as the loop nodes
+        hold it (:class:`rtc.sched.CpuLatencyRequest`); -1 leaves the system's.
 
     Returns
     -------
     dict
-        ``policy``, ``wakeups``, lateness percentiles ``p50_us``, ``p99_us``,
+        ``policy``, ``cpu_latency`` (the limit held), ``wakeups``, lateness percentiles ``p50_us``, ``p99_us``,
         ``p999_us``, ``max_us``, counts ``late_over_1ms`` and
         ``late_over_loop_period`` and their rate per second.
     """
@@ -64,15 +67,22 @@ def measure_wakeups(seconds: float = 10.0, period_s: float = 1e-3, rt_priority: 
             late[i] = time.monotonic_ns() - deadline
         result["late_ns"] = late
 
-    thread = threading.Thread(target=probe, name="jitter probe", daemon=True)
-    thread.start()
-    thread.join()
+    request = sched.CpuLatencyRequest(cpu_latency_us) if cpu_latency_us >= 0 else None
+    held = request.describe() if request is not None else "system default"
+    try:
+        thread = threading.Thread(target=probe, name="jitter probe", daemon=True)
+        thread.start()
+        thread.join()
+    finally:
+        if request is not None:
+            request.close()
     late_us = np.maximum(result.pop("late_ns"), 0) / 1e3
     loop_period_us = 1e6 / loop_rate_hz
     p50, p99, p999 = np.percentile(late_us, [50, 99, 99.9])
     over_1ms = int(np.count_nonzero(late_us > 1000.0))
     over_period = int(np.count_nonzero(late_us > loop_period_us))
-    return {"policy": result["policy"], "seconds": seconds, "period_us": period_s * 1e6,
+    return {"policy": result["policy"], "cpu_latency": held,
+            "seconds": seconds, "period_us": period_s * 1e6,
             "wakeups": int(late_us.size), "p50_us": float(p50), "p99_us": float(p99), "p999_us": float(p999),
             "max_us": float(late_us.max()), "late_over_1ms": over_1ms, "loop_rate_hz": loop_rate_hz,
             "late_over_loop_period": over_period, "late_over_loop_period_per_s": over_period / seconds}

@@ -109,7 +109,8 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
     if jitter_probe_s > 0:
         log(f"machine wake-up jitter, {jitter_probe_s:g} s with no node running")
         out["machine_jitter"] = measure_wakeups(jitter_probe_s, rt_priority=cfg.runtime.sched.rt_priority,
-                                                loop_rate_hz=cfg.loop.rate_hz)
+                                                loop_rate_hz=cfg.loop.rate_hz,
+                                                cpu_latency_us=cfg.runtime.sched.cpu_latency_us)
     for rate in rates:
         if stop.is_set():
             break

@@ -82,7 +82,8 @@ def print_latency_bench(result: dict[str, Any]) -> None:
     out = Console(stderr=True)
     j = result.get("machine_jitter")
     if j:
-        out.print(f"machine alone ({j['policy']}, {j['seconds']:g} s): wake-up late p50 {j['p50_us']:.0f} us, "
+        out.print(f"machine alone ({j['policy']}, CPU latency limit {j.get('cpu_latency')}, {j['seconds']:g} s): "
+                  f"wake-up late p50 {j['p50_us']:.0f} us, "
                   f"p99.9 {j['p999_us']:.0f} us, max {j['max_us']:.0f} us, "
                   f"{j['late_over_loop_period_per_s']:.1f}/s later than a {j['loop_rate_hz']:g} Hz period")
     for rate, r in result["rates"].items():

@@ -250,13 +250,16 @@ def bench_jitter(
     period_us: float = typer.Option(1000.0, "--period-us", min=50.0, help="time between wake-up deadlines"),
     priority: int = typer.Option(10, "--priority", min=0, max=99, help="SCHED_FIFO priority (0: normal)"),
     rate: float = typer.Option(350.0, "--rate", min=1.0, help="loop rate whose period counts as a lost frame"),
+    cpu_latency_us: int = typer.Option(-1, "--cpu-latency-us", min=-1,
+                                       help="hold this CPU wake-up latency limit, as the loop nodes do (0); "
+                                            "-1: the system's"),
 ) -> None:
     """How late this machine wakes a real-time thread (cyclictest-like): the floor under the latency figures."""
     from .bench_jitter import measure_wakeups
 
     console.print(f"probing wake-ups every {period_us:g} us for {seconds:g} s")
-    out = measure_wakeups(seconds, period_us / 1e6, priority, rate)
-    console.print(f"{out['policy']}: late p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "
+    out = measure_wakeups(seconds, period_us / 1e6, priority, rate, cpu_latency_us)
+    console.print(f"{out['policy']}, CPU latency limit {out['cpu_latency']}: late p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "
                   f"p99.9 {out['p999_us']:.0f} us, max {out['max_us']:.0f} us; "
                   f"{out['late_over_loop_period']} wake-ups later than a {rate:g} Hz period")
     text = json.dumps(out, indent=2)
