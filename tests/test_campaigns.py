@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 from tools.campaigns import ALL, CAMPAIGNS, Campaign, campaign_names, count_runs, expand, run_campaign
 from tools.cli import app
 from tools.config import BenchConfig
-from tools.rows import CONTRAST_KEYS, ROW_KEYS, csv_columns, describe_row, flatten_row, write_csv, write_json
+from tools.rows import (CONTRAST_KEYS, ROW_KEYS, csv_columns, describe_row, flatten_row, seed_summary, write_csv,
+                        write_json)
 
 # The lengths of tests/test_experiment.py, so that every test shares the nominal turbulence cube (its
 # generation, not the loop, is what costs: ~8 s per cube).
@@ -142,3 +143,32 @@ def test_cli_all_runs_every_campaign(tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     rows = json.loads((tmp_path / "all.json").read_text())
     assert [r["campaign"] for r in rows] == list(CAMPAIGNS)
+
+
+def test_several_seeds_give_one_row_each_and_a_summary_over_them(tmp_path):
+    camp = Campaign("two", "nominal and 24 m/s", (CAMPAIGNS["wind"].settings[1], CAMPAIGNS["wind"].settings[2]))
+    rows = run_campaign(camp, seconds=TINY, settle_s=SETTLE, seeds=[1, 2], out_dir=tmp_path)
+    assert [(r["seed"], r["wind"]) for r in rows] == [(1, 10.0), (1, 24.0), (2, 10.0), (2, 24.0)]
+    default = run_campaign(camp, seconds=TINY, settle_s=SETTLE)[0]  # seed 1 is the default run
+    assert {k: v for k, v in rows[0].items() if k != "seconds"} == {k: v for k, v in default.items() if k != "seconds"}
+    assert rows[0]["wfe_ol"] != rows[2]["wfe_ol"]  # another seed, other turbulence
+    assert describe_row(rows[2]) == "seed=2" and describe_row(rows[3]) == "wind=24 seed=2"
+    for seed in (1, 2):
+        assert (tmp_path / f"seed_{seed}" / "campaign_two.png").read_bytes()[:8] == PNG_MAGIC
+    summary = seed_summary(rows)
+    assert [(e["setting"], e["seeds"]) for e in summary] == [("nominal", [1, 2]), ("wind=24", [1, 2])]
+    g = summary[1]["gain"]["5"]
+    values = [rows[1]["contrast"]["5"]["gain"], rows[3]["contrast"]["5"]["gain"]]
+    assert g["values"] == values and g["mean"] == pytest.approx(sum(values) / 2)
+    assert g["std"] == pytest.approx(abs(values[0] - values[1]) / 2)
+    assert summary[0]["broken"] == sum(r["loop_broken"] for r in rows[::2])
+    with pytest.raises(ValueError, match="distinct"):
+        run_campaign(camp, seconds=TINY, seeds=[1, 1])
+
+
+def test_the_seeds_option_parses_ranges_and_refuses_nonsense():
+    from tools.cli import parse_seeds
+
+    assert parse_seeds("1-3,7") == [1, 2, 3, 7] and parse_seeds(None) is None
+    result = CliRunner().invoke(app, ["experiment", "wind", "--seeds", "one"])
+    assert result.exit_code != 0 and "1,2,3 or 1-3" in result.output

@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -159,7 +159,7 @@ def _scan_gain(runner: _Runner, cfg: BenchConfig, gains: tuple[float, ...], phas
 
 def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progress: Progress | None = None,
                  out_dir: str | Path | None = None, settle_s: float = 0.3,
-                 base: BenchConfig | None = None) -> list[Row]:
+                 base: BenchConfig | None = None, seeds: Sequence[int] | None = None) -> list[Row]:
     """Run a campaign (or ``all``): one row per configuration, and its figures in ``out_dir``.
 
     Parameters
@@ -177,14 +177,32 @@ def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progres
         Bench seconds after closing that are not analysed.
     base : BenchConfig, optional
         The nominal configuration the overrides apply to (default ``BenchConfig()``).
+    seeds : sequence of int, optional
+        Run everything once per seed (turbulence and noise), the rows of each
+        seed in turn; default: the base's seed. With several seeds the figures
+        go to ``out_dir/seed_<n>/``; see :func:`tools.rows.seed_summary`.
     """
     if seconds <= 0:
         raise ValueError(f"seconds must be > 0 (got {seconds})")
     campaigns = expand(name)
     base = BenchConfig() if base is None else base
-    runner = _Runner(settle_s, count_runs(campaigns), progress)
+    seeds = [base.seed] if not seeds else list(seeds)
+    if len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"seeds must be distinct and >= 0 (got {seeds})")
+    runner = _Runner(settle_s, count_runs(campaigns) * len(seeds), progress)
     if progress is not None:
         progress("configurations", 0, runner.total)
+    rows: list[Row] = []
+    for seed in seeds:
+        seed_out = out_dir
+        if out_dir is not None and len(seeds) > 1:
+            seed_out = Path(out_dir) / f"seed_{seed}"
+        rows += _run_campaigns(campaigns, runner, seconds, seed_out, base.with_changes(seed=seed))
+    return rows
+
+
+def _run_campaigns(campaigns: list[Campaign], runner: _Runner, seconds: float, out_dir: str | Path | None,
+                   base: BenchConfig) -> list[Row]:
     rows: list[Row] = []
     for camp in campaigns:
         phase_s = seconds * camp.phase_fraction
@@ -200,7 +218,8 @@ def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progres
                 label = f"{label}, gain {gain:g}"
             res = runner.run(cfg, phase_s)
             if res.loop_broken:
-                log.warning("%s, %s: %s", camp.name, label, "; ".join(f"{e} at {t:.2f} s" for t, e in res.events))
+                log.warning("%s, %s (seed %d): %s", camp.name, label, base.seed,
+                            "; ".join(f"{e} at {t:.2f} s" for t, e in res.events))
             rows.append(make_row(camp.name, cfg, res, phase_s))
             shown.append((label, res))
         if out_dir is not None:

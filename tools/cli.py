@@ -176,20 +176,56 @@ def print_rows_table(rows: list, title: str) -> None:
     Console(width=max(out.width, 160)).print(t)  # a table wider than a narrow terminal beats folded numbers
 
 
+def parse_seeds(text: str | None) -> list[int] | None:
+    """``"1,2,3"`` or ``"1-3"`` (or a mix) -> [1, 2, 3]; None -> None."""
+    if text is None:
+        return None
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            seeds += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    except ValueError:
+        raise typer.BadParameter(f"{text!r}: give seeds as 1,2,3 or 1-3", param_hint="--seeds") from None
+    if not seeds:
+        raise typer.BadParameter("no seed given", param_hint="--seeds")
+    return seeds
+
+
+def print_seed_summary(summary: list[dict]) -> None:
+    t = Table(title="over the seeds: mean ± std (gain = OL / CL contrast)")
+    for col in ("campaign", "setting", "seeds", "opened", "reduction", "gain 3", "gain 5", "gain 10"):
+        t.add_column(col, justify="left" if col in ("campaign", "setting") else "right")
+    fmt = lambda s: f"{s['mean']:.2f} ± {s['std']:.2f}"  # noqa: E731
+    for e in summary:
+        t.add_row(e["campaign"], e["setting"], ",".join(map(str, e["seeds"])), str(e["broken"]),
+                  fmt(e["wfe_reduction"]), fmt(e["gain"]["3"]), fmt(e["gain"]["5"]), fmt(e["gain"]["10"]))
+    out = Console()
+    Console(width=max(out.width, 120)).print(t)
+
+
 def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[Path], out: Optional[Path],
-                         seconds: float, settle: float, threads: int, verbose: bool) -> None:
+                         seconds: float, settle: float, threads: int, verbose: bool,
+                         seeds: list[int] | None = None, summary_out: Optional[Path] = None) -> None:
     """Arguments -> one ``run_campaign`` call -> table and files."""
     from .campaigns import run_campaign
-    from .rows import write_csv, write_json
+    from .rows import seed_summary, write_csv, write_json
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
     limit_threads(threads)
     with progress_bar(console) as bar:
         try:
-            rows = run_campaign(name, seconds=seconds, progress=StageProgress(bar), out_dir=out, settle_s=settle)
+            rows = run_campaign(name, seconds=seconds, progress=StageProgress(bar), out_dir=out, settle_s=settle,
+                                seeds=seeds)
         except ValueError as exc:
             fail(str(exc))
     print_rows_table(rows, f"campaign {name}: {seconds:g} bench s per phase (times the campaign's fraction)")
+    summary = seed_summary(rows)
+    if seeds is not None and len(seeds) > 1:
+        print_seed_summary(summary)
+    if summary_out is not None:
+        summary_out.write_text(json.dumps(summary, indent=1) + "\n")
+        console.print(f"wrote {summary_out}")
     for path, write in ((json_out, write_json), (csv_out, write_csv)):
         if path is not None:
             write(rows, path)
@@ -210,8 +246,13 @@ def campaign_command(name: str, summary: str):
         settle: float = typer.Option(0.3, help="bench seconds after closing the loop that are not analysed", min=0),
         threads: int = typer.Option(1, help="BLAS threads", min=1),
         verbose: bool = typer.Option(False, "-v", help="log progress details (and the gain scans)"),
+        seeds: Optional[str] = typer.Option(None, "--seeds", help="run once per seed of the turbulence and "
+                                            "noise, e.g. 1-3 or 1,4 (default: the bench's seed, 1)"),
+        summary_out: Optional[Path] = typer.Option(None, "--summary", help="write the mean ± std over the seeds "
+                                                   "of each configuration to this JSON file"),
     ) -> None:
-        run_campaign_command(name, json_out, csv_out, out, seconds, settle, threads, verbose)
+        run_campaign_command(name, json_out, csv_out, out, seconds, settle, threads, verbose,
+                             parse_seeds(seeds), summary_out)
 
     command.__doc__ = summary
     return command

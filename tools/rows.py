@@ -1,7 +1,8 @@
 """Result rows of the campaigns: one per configuration, written as JSON and CSV.
 
 A row has the configuration keys ``campaign, wind, seeing, dmag, modes,
-gain, leak, fieldstop, reference, sensor, rate_hz``, ``phase_s`` (bench
+gain, leak, fieldstop, reference, sensor, rate_hz``, ``seed`` (of the
+turbulence and the noise), ``phase_s`` (bench
 seconds of each of the OL and CL phases of that run), and the result fields
 of ``ghost experiment median`` (``ExperimentResult.summary()``), with the
 contrast at each separation as mean and std over the 1 lambda/D annulus:
@@ -20,7 +21,7 @@ from .config import BenchConfig
 from .experiment import SEPARATIONS_LOD, ExperimentResult
 
 CONFIG_KEYS = ("campaign", "wind", "seeing", "dmag", "modes", "gain", "leak", "fieldstop", "reference", "sensor",
-               "rate_hz", "phase_s")
+               "rate_hz", "seed", "phase_s")
 RESULT_KEYS = ("wfe_ol", "wfe_cl", "wfe_reduction", "per_mode_gain_min", "per_mode_gain_max", "contrast",
                "loop_broken", "seconds")
 CONTRAST_KEYS = ("ol", "ol_std", "cl", "cl_std", "gain")
@@ -49,6 +50,7 @@ class Row(TypedDict):
     reference: str  # zwfs-flat | dm-flat
     sensor: str  # zwfs | pwfs
     rate_hz: float  # loop rate [Hz]
+    seed: int  # of the turbulence and the noise
     phase_s: float  # bench seconds of open loop and of closed loop
     wfe_ol: float  # mean residual WFE [V]
     wfe_cl: float
@@ -65,7 +67,7 @@ def config_fields(cfg: BenchConfig) -> dict:
     return {"wind": cfg.turbulence.wind_ms, "seeing": cfg.turbulence.seeing_arcsec, "dmag": cfg.source.dmag,
             "modes": cfg.loop.n_modes, "gain": cfg.loop.gain, "leak": cfg.loop.leak,
             "fieldstop": cfg.wfs.field_stop_lod, "reference": cfg.calibration.reference.value,
-            "sensor": cfg.wfs.sensor.value, "rate_hz": cfg.loop.rate_hz}
+            "sensor": cfg.wfs.sensor.value, "rate_hz": cfg.loop.rate_hz, "seed": cfg.seed}
 
 
 def make_row(campaign: str, cfg: BenchConfig, result: ExperimentResult, phase_s: float) -> Row:
@@ -115,3 +117,38 @@ def describe_row(row: Row) -> str:
     diff = [f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
             for k, v in row.items() if k in nominal and v != nominal[k]]
     return " ".join(diff) or "nominal"
+
+
+def seed_summary(rows: Sequence[Row]) -> list[dict]:
+    """Rows of several seeds grouped by configuration: mean and std over the seeds of each figure.
+
+    Rows are grouped by campaign and by their place among that campaign's
+    rows of their seed (``run_campaign`` writes every seed's rows in the same
+    order), so a configuration whose gain a scan chose per seed stays one
+    group. One entry per group, in order: ``campaign``, ``setting`` (the
+    ``describe_row`` words all its rows share, the seed left out), ``seeds``,
+    ``broken`` (how many loops opened), ``wfe_reduction`` and the contrast
+    gain at each separation as ``{"mean", "std", "values"}``.
+    """
+    groups: dict[tuple[str, int], list[Row]] = {}
+    place: dict[tuple[str, int], int] = {}
+    for row in rows:
+        k = place.get((row["campaign"], row["seed"]), 0)
+        place[(row["campaign"], row["seed"])] = k + 1
+        groups.setdefault((row["campaign"], k), []).append(row)
+
+    def stats(values: list[float]) -> dict:
+        mean = sum(values) / len(values)
+        std = (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5
+        return {"mean": mean, "std": std, "values": values}
+
+    out = []
+    for (campaign, _), group in groups.items():
+        words = [describe_row(r).split() for r in group]
+        shared = [w for w in words[0] if not w.startswith("seed=") and all(w in ws for ws in words[1:])]
+        entry = {"campaign": campaign, "setting": " ".join(shared) or "nominal", "seeds": [r["seed"] for r in group],
+                 "broken": sum(bool(r["loop_broken"]) for r in group),
+                 "wfe_reduction": stats([r["wfe_reduction"] for r in group]),
+                 "gain": {sep: stats([r["contrast"][sep]["gain"] for r in group]) for sep in group[0]["contrast"]}}
+        out.append(entry)
+    return out
