@@ -133,16 +133,13 @@ class CpuLatencyRequest:
     def __init__(self, max_us: int, path: str = CPU_DMA_LATENCY) -> None:
         self.max_us = max_us
         self._fd: int | None = None
+        fd = None
         try:
             fd = os.open(path, os.O_WRONLY)
+            os.write(fd, max_us.to_bytes(4, sys.byteorder, signed=True))  # the kernel reads a native s32
         except OSError as exc:
-            _warn_once(f"a CPU wake-up latency limit of {max_us} us ({path})", exc,
-                       "idle CPUs keep the system's sleep states")
-            return
-        try:
-            os.write(fd, max_us.to_bytes(4, sys.byteorder, signed=True))
-        except OSError as exc:
-            os.close(fd)
+            if fd is not None:
+                os.close(fd)
             _warn_once(f"a CPU wake-up latency limit of {max_us} us ({path})", exc,
                        "idle CPUs keep the system's sleep states")
             return

@@ -44,9 +44,10 @@ def measure_wakeups(seconds: float = 10.0, period_s: float = 1e-3, rt_priority: 
     Returns
     -------
     dict
-        ``policy``, ``cpu_latency`` (the limit held), ``wakeups``, lateness percentiles ``p50_us``, ``p99_us``,
-        ``p999_us``, ``max_us``, counts ``late_over_1ms`` and
-        ``late_over_loop_period`` and their rate per second.
+        ``policy``, ``cpu_latency`` (the limit held), ``wakeups``, lateness
+        percentiles ``p50_us``, ``p99_us``, ``p999_us``, ``max_us``, counts
+        ``late_over_1ms`` and ``late_over_loop_period`` and the latter's rate
+        per second.
     """
     if seconds <= 0 or period_s <= 0:
         raise ValueError("seconds and period_s must be > 0")

@@ -170,8 +170,9 @@ def print_rows_table(rows: list, title: str) -> None:
     for r in rows:
         c3, c5, c10 = r["contrast"]["3"], r["contrast"]["5"], r["contrast"]["10"]
         t.add_row(r["campaign"], describe_row(r), f"{r['wfe_ol']:.2e}", f"{r['wfe_cl']:.2e}",
-                  f"{r['wfe_reduction']:.1f}", f"{c3['gain']:.2f}", f"{c5['ol']:.1e}", f"{c5['cl']:.1e}", f"{c5['gain']:.2f}",
-                  f"{c10['ol']:.1e}", f"{c10['cl']:.1e}", f"{c10['gain']:.2f}", "yes" if r["loop_broken"] else "")
+                  f"{r['wfe_reduction']:.1f}", f"{c3['gain']:.2f}", f"{c5['ol']:.1e}", f"{c5['cl']:.1e}",
+                  f"{c5['gain']:.2f}", f"{c10['ol']:.1e}", f"{c10['cl']:.1e}", f"{c10['gain']:.2f}",
+                  "yes" if r["loop_broken"] else "")
     out = Console()
     Console(width=max(out.width, 160)).print(t)  # a table wider than a narrow terminal beats folded numbers
 
@@ -300,8 +301,8 @@ def bench_jitter(
 
     console.print(f"probing wake-ups every {period_us:g} us for {seconds:g} s")
     out = measure_wakeups(seconds, period_us / 1e6, priority, rate, cpu_latency_us)
-    console.print(f"{out['policy']}, CPU latency limit {out['cpu_latency']}: late p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "
-                  f"p99.9 {out['p999_us']:.0f} us, max {out['max_us']:.0f} us; "
+    console.print(f"{out['policy']}, CPU latency limit {out['cpu_latency']}: late p50 {out['p50_us']:.0f} us, "
+                  f"p99 {out['p99_us']:.0f} us, p99.9 {out['p999_us']:.0f} us, max {out['max_us']:.0f} us; "
                   f"{out['late_over_loop_period']} wake-ups later than a {rate:g} Hz period")
     text = json.dumps(out, indent=2)
     print(text)
