@@ -202,7 +202,8 @@ def test_ghost_status_prints_the_bench(live: BenchRun) -> None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
     assert proc.returncode == 0, err
-    for fact in ("nodes alive", "rtc", "wfs", "gain / leak / modes", "residual WFE OL", "compute", "rate [Hz]"):
+    for fact in ("nodes alive", "rtc", "wfs", "gain / leak / modes", "residual WFE OL", "compute", "rate [Hz]",
+                 "frame thread / zenoh threads", "CPU wake-up latency limit"):
         assert fact in out, fact
 
 

@@ -101,8 +101,12 @@ def status_tables(status: dict[str, Any]) -> list[Table]:
             ("loop rate [Hz] (mean)", rtc.get("rate_hz")), ("missed / stale frames",
                                                             f"{rtc.get('missed')} / {rtc.get('stale')}"),
             ("rejected", rtc.get("rejected")), ("budget overruns", rtc.get("overruns")),
-            ("divergences", rtc.get("divergences")), ("residual WFE OL [V]", ol), ("residual WFE CL [V]", cl),
-            ("reduction OL/CL", ol / cl if ol and cl else None), ("calibration", rtc.get("calibration"))]
+            ("divergences", rtc.get("divergences")),
+            ("last divergence", (rtc.get("last_divergence") or {}).get("reason")),
+            ("residual WFE OL [V]", ol), ("residual WFE CL [V]", cl),
+            ("reduction OL/CL", ol / cl if ol and cl else None), ("calibration", rtc.get("calibration")),
+            ("frame thread / zenoh threads", f"{rtc.get('frame_sched')} / {rtc.get('bus_sched')}"),
+            ("CPU wake-up latency limit", rtc.get("cpu_latency"))]
     for name, value in rows:
         loop.add_row(name, _fmt(value))
     return [nodes, rates, loop, latency_table(rtc.get("latency"), "latency (RTC, us)")]
