@@ -127,12 +127,15 @@ class CpuLatencyRequest:
     thread is then immediate, at the cost of idle CPUs running hot. The
     limit holds for the whole machine while any process keeps its request
     open; it ends with :meth:`close` or the process. Needs root (the device
-    is root-only); refused, it logs once and does nothing.
+    is root-only); refused, it logs once and does nothing. A negative
+    ``max_us`` asks for nothing: the system's limit stays.
     """
 
     def __init__(self, max_us: int, path: str = CPU_DMA_LATENCY) -> None:
         self.max_us = max_us
         self._fd: int | None = None
+        if max_us < 0:
+            return
         fd = None
         try:
             fd = os.open(path, os.O_WRONLY)

@@ -280,13 +280,8 @@ def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, st
     >= 0 holds that CPU wake-up latency limit while the node runs (:class:`rtc.sched.CpuLatencyRequest`;
     ``Shell.cpu_latency`` says whether it holds).
     """
-    latency_request = sched.CpuLatencyRequest(cpu_latency_us) if cpu_latency_us >= 0 else None
-    try:
-        _run_node(factory, ctx, stop, bus_priority,
-                  latency_request.describe() if latency_request is not None else "system default")
-    finally:
-        if latency_request is not None:
-            latency_request.close()
+    with sched.CpuLatencyRequest(cpu_latency_us) as latency:
+        _run_node(factory, ctx, stop, bus_priority, latency.describe())
 
 
 def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,

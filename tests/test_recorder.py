@@ -232,4 +232,3 @@ def test_sigkilled_recorder_leaves_a_readable_file(sessions, tmp_path: Path) -> 
     assert all(m.array.shape == (36, 36) and np.all(m.array == m.frame) for m in messages)
     assert rec.truncated
     assert rec.metadata() == {"bench": {"run": "kill-test"}}
-

@@ -90,6 +90,10 @@ def test_a_cpu_latency_request_holds_until_closed_or_says_it_may_not(tmp_path, c
         assert device.read_bytes() == (0).to_bytes(4, sys.byteorder)  # a 32-bit int, as the kernel reads it
     assert not request.active and request.describe() == "system default"
     request.close()  # twice is fine
+    untouched = tmp_path / "untouched"
+    untouched.write_bytes(b"")
+    with sched.CpuLatencyRequest(-1, str(untouched)) as request:  # negative: ask for nothing
+        assert not request.active and untouched.read_bytes() == b""
     missing = sched.CpuLatencyRequest(0, str(tmp_path / "absent"))
     assert not missing.active and missing.describe() == "system default"
     assert any("wake-up latency" in r.message for r in caplog.records)

@@ -68,15 +68,11 @@ def measure_wakeups(seconds: float = 10.0, period_s: float = 1e-3, rt_priority: 
             late[i] = time.monotonic_ns() - deadline
         result["late_ns"] = late
 
-    request = sched.CpuLatencyRequest(cpu_latency_us) if cpu_latency_us >= 0 else None
-    held = request.describe() if request is not None else "system default"
-    try:
+    with sched.CpuLatencyRequest(cpu_latency_us) as request:
+        held = request.describe()
         thread = threading.Thread(target=probe, name="jitter probe", daemon=True)
         thread.start()
         thread.join()
-    finally:
-        if request is not None:
-            request.close()
     late_us = np.maximum(result.pop("late_ns"), 0) / 1e3
     loop_period_us = 1e6 / loop_rate_hz
     p50, p99, p999 = np.percentile(late_us, [50, 99, 99.9])

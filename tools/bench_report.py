@@ -10,6 +10,8 @@ from rich.table import Table
 from rtc import bus, keys
 from rtc.latency import STAGES
 
+from .progress import print_wide
+
 SUMMARY_STAGES = ("camera", "transport", "compute", "publish", "dm", "frame_to_dm", "readout_to_dm")
 
 
@@ -67,7 +69,7 @@ def print_info(report: dict[str, Any]) -> None:
         t.add_row(name, s["schema"], str(s["count"]), f"{s['rate_hz']:.1f}",
                   "-" if frame_rate is None else f"{frame_rate:.1f}", "-" if missed is None else str(missed),
                   "-" if missed is None else f"{100 * s['missing_fraction']:.3f}")
-    Console(width=max(out.width, 120)).print(t)  # whole topic names beat a fitted table
+    print_wide(t)
     r = report["residual"]
     if r.get("wfe_ol") is not None or r.get("wfe_cl") is not None:
         fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731

@@ -17,7 +17,7 @@ from devices.config import Sensor
 
 from .campaigns import ALL, CAMPAIGNS, DEFAULT_SECONDS as DEFAULT_CAMPAIGN_SECONDS
 from .config import BenchConfig, ConfigError, describe_validation_error, load_config
-from .progress import StageProgress, progress_bar
+from .progress import StageProgress, print_wide, progress_bar
 
 app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
                   no_args_is_help=True, add_completion=False)
@@ -173,8 +173,7 @@ def print_rows_table(rows: list, title: str) -> None:
                   f"{r['wfe_reduction']:.1f}", f"{c3['gain']:.2f}", f"{c5['ol']:.1e}", f"{c5['cl']:.1e}",
                   f"{c5['gain']:.2f}", f"{c10['ol']:.1e}", f"{c10['cl']:.1e}", f"{c10['gain']:.2f}",
                   "yes" if r["loop_broken"] else "")
-    out = Console()
-    Console(width=max(out.width, 160)).print(t)  # a table wider than a narrow terminal beats folded numbers
+    print_wide(t, 160)
 
 
 def parse_seeds(text: str | None) -> list[int] | None:
@@ -201,8 +200,7 @@ def print_seed_summary(summary: list[dict]) -> None:
     for e in summary:
         t.add_row(e["campaign"], e["setting"], ",".join(map(str, e["seeds"])), str(e["broken"]),
                   fmt(e["wfe_reduction"]), fmt(e["gain"]["3"]), fmt(e["gain"]["5"]), fmt(e["gain"]["10"]))
-    out = Console()
-    Console(width=max(out.width, 120)).print(t)
+    print_wide(t)
 
 
 def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[Path], out: Optional[Path],

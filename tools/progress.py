@@ -1,8 +1,16 @@
-"""Rich progress bars for the library's ``progress(name, k, n)`` callbacks (the CLI owns the terminal)."""
+"""Rich progress bars for the library's ``progress(name, k, n)`` callbacks, and wide tables (the CLI owns
+the terminal)."""
 from __future__ import annotations
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+
+def print_wide(table: Table, min_width: int = 120) -> None:
+    """Print ``table`` on stdout at least ``min_width`` wide: a table wider than a narrow terminal (or a pipe)
+    beats folded numbers and cut names."""
+    Console(width=max(Console().width, min_width)).print(table)
 
 
 def progress_bar(console: Console, transient: bool = False) -> Progress:

@@ -17,6 +17,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TypedDict
 
+import numpy as np
+
 from .config import BenchConfig
 from .experiment import SEPARATIONS_LOD, ExperimentResult
 
@@ -138,9 +140,7 @@ def seed_summary(rows: Sequence[Row]) -> list[dict]:
         groups.setdefault((row["campaign"], k), []).append(row)
 
     def stats(values: list[float]) -> dict:
-        mean = sum(values) / len(values)
-        std = (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5
-        return {"mean": mean, "std": std, "values": values}
+        return {"mean": float(np.mean(values)), "std": float(np.std(values)), "values": values}
 
     out = []
     for (campaign, _), group in groups.items():
