@@ -32,6 +32,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from rtc import keys, wire
+from rtc.local_link import LinkSender
 
 log = logging.getLogger(__name__)
 
@@ -164,11 +165,15 @@ def free_loopback_port() -> int:
 class Publisher:
     """Publisher of wire-encoded arrays and JSON messages on one key.
 
-    Create it with :meth:`declare`; the constructor only wraps.
+    Create it with :meth:`declare`; the constructor only wraps. With a
+    ``link`` (:class:`rtc.local_link.LinkSender`) :meth:`put` sends each
+    sample as a datagram to the key's consumer on this host first, then
+    publishes it on Zenoh as always.
     """
 
-    def __init__(self, publisher: zenoh.Publisher) -> None:
+    def __init__(self, publisher: zenoh.Publisher, link: LinkSender | None = None) -> None:
         self._pub = publisher
+        self.link = link
         self._matched = threading.Event()
         self._listener: Any = None
 
@@ -181,12 +186,13 @@ class Publisher:
         priority: zenoh.Priority = zenoh.Priority.REAL_TIME,
         congestion: zenoh.CongestionControl = zenoh.CongestionControl.DROP,
         express: bool = True,
+        link: LinkSender | None = None,
     ) -> Publisher:
         """Declare a publisher with low-latency defaults (see module docstring)."""
         pub = session.declare_publisher(
             key, priority=priority, congestion_control=congestion, express=express
         )
-        return cls(pub)
+        return cls(pub, link)
 
     @property
     def key(self) -> str:
@@ -199,6 +205,8 @@ class Publisher:
         t_publish_ns = time.time_ns()
         payload, attachment = wire.encode(array, frame, t_exposure_ns, t_readout_ns,
                                           t_publish_ns, t_aux_ns)
+        if self.link is not None:
+            self.link.send(attachment, payload)
         self._pub.put(payload, attachment=attachment)
         return t_publish_ns
 
@@ -226,6 +234,8 @@ class Publisher:
         if self._listener is not None:
             self._listener.undeclare()
         self._pub.undeclare()
+        if self.link is not None:
+            self.link.close()
 
 
 class Subscription:

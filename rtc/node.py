@@ -79,14 +79,14 @@ class RtcNode:
         self._reported_ns = 0
         self.t0_ns = time.time_ns()
         t = shell.topics
-        self._command = shell.publisher(t.dm_command)
+        self._command = shell.publisher(t.dm_command, link=True)
         self._residual = shell.publisher(t.rtc_residual)
         self._telemetry = shell.publisher(t.rtc_telemetry, lossless=True)
         self._latency_pub = shell.publisher(t.rtc_latency, lossless=True)
         self._events = shell.publisher(t.rtc_events, lossless=True)
         self._warm_up()
         self._frames = shell.queue(t.wfs_frame, self._on_frame, reject_nonfinite=True, check=self._check_frame,
-                                   realtime=cfg.runtime.sched.rt_priority)
+                                   realtime=cfg.runtime.sched.rt_priority, link=True)
         shell.subscribe(t.dm_state, self._on_dm_state)
         handlers = {"open": self._open, "close": self._close, "set": self._set, "status": self._status,
                     "reset": self._reset, "calibrate": self._calibrate}
@@ -221,6 +221,7 @@ class RtcNode:
             status = {"loop": self.loop_state, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
                       "frame": self._last_frame, **self.counts, "superseded": self._frames.superseded,
                       "rejected": self._frames.rejects.as_dict(),
+                      "frames_via": {"link": self._frames.via_link, "zenoh": self._frames.via_bus},
                       "rate_hz": rate_since(self.counts["frames"], self.t0_ns),
                       "wfe_ol": self.stats.ol.mean, "wfe_cl": self.stats.cl.mean,
                       "n_ol": self.stats.ol.n, "n_cl": self.stats.cl.n,

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 
 import zenoh
 
-from rtc import bus, keys, sched, wire
+from rtc import bus, keys, local_link, sched, wire
 from tools.config import BenchConfig
 from tools.runtime_config import Clock
 
@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 
 CALIBRATION_FRAME0 = 1 << 48
 DM_LOCAL_FRAME0 = 1 << 49
+BUS_DRAIN_S = 0.02  # a linked queue whose link is silent this long takes Zenoh's own samples
 
 
 def is_loop_frame(frame: int) -> bool:
@@ -107,11 +108,23 @@ class Shell:
         self.cpu_latency = "system default"  # the CPU wake-up latency limit held (set by run_node)
         self._handles: list[Any] = []
 
-    def publisher(self, key: str, lossless: bool = False) -> bus.Publisher:
-        """Loop data drops when congested in real time; lockstep and ``lossless`` streams block."""
+    @property
+    def links(self) -> bool:
+        """Whether the loop's hops also go by the local link (real time, ``runtime.bus.local_link``)."""
+        return self.ctx.config.runtime.bus.local_link and not self.ctx.lockstep
+
+    def _link_address(self, key: str) -> bytes:
+        return local_link.link_address(self.ctx.config.runtime.bus.port, key)
+
+    def publisher(self, key: str, lossless: bool = False, link: bool = False) -> bus.Publisher:
+        """Loop data drops when congested in real time; lockstep and ``lossless`` streams block.
+
+        ``link``: the samples also go by the key's local link (see :attr:`links`).
+        """
         block = lossless or self.ctx.lockstep
+        sender = local_link.LinkSender(self._link_address(key)) if link and self.links else None
         pub = bus.Publisher.declare(self.session, key, congestion=zenoh.CongestionControl.BLOCK if block
-                                    else zenoh.CongestionControl.DROP)
+                                    else zenoh.CongestionControl.DROP, link=sender)
         self._handles.append(pub)
         return pub
 
@@ -126,8 +139,11 @@ class Shell:
         self._handles.append(sub)
         return sub
 
-    def queue(self, key: str, handle: Callable[[wire.Sample, int], None], **kwargs: Any) -> SampleQueue:
-        q = SampleQueue(self.session, key, handle, **kwargs)
+    def queue(self, key: str, handle: Callable[[wire.Sample, int], None], link: bool = False,
+              **kwargs: Any) -> SampleQueue:
+        """A :class:`SampleQueue`; ``link``: it also consumes the key's local link (see :attr:`links`)."""
+        address = self._link_address(key) if link and self.links else None
+        q = SampleQueue(self.session, key, handle, link=address, **kwargs)
         self._handles.append(q)
         return q
 
@@ -197,6 +213,21 @@ class SampleQueue:
     that falls behind thus acts on the newest frame or command instead of
     working through a backlog, and the zenoh threads never run node code.
 
+    With a ``link`` address (:mod:`rtc.local_link`) a thread blocks on the
+    link instead: it handles the newest good datagram at once, then drains
+    the Zenoh subscription (a ring of ``capacity`` samples) off the critical
+    path, where the copies of samples the link already brought are dropped
+    after reading their header (and so are samples published before the
+    newest one it brought: their datagrams were dropped, a full receive
+    queue), and any other sample (a publisher with no
+    link here: on another host, or injected by a test) is checked and
+    handled as above. While the link brings samples, nothing waits on Zenoh,
+    so its copies cost no wake-up. When the link has been silent for
+    :data:`BUS_DRAIN_S` and Zenoh brought a sample of its own, a second
+    thread takes Zenoh's samples as they come, until the link speaks again.
+    ``handle`` is never called from both threads at once; ``via_link`` and
+    ``via_bus`` count the samples handled from each.
+
     Parameters
     ----------
     expect, reject_nonfinite
@@ -204,29 +235,61 @@ class SampleQueue:
     check : callable(sample) -> Reason or None, optional
         Further checks (e.g. a set of accepted shapes).
     realtime : int
-        ``SCHED_FIFO`` priority of the queue thread (0: normal priority); see
+        ``SCHED_FIFO`` priority of the queue threads (0: normal priority); see
         :mod:`rtc.sched`. The loop's queues (RTC frames, DM commands) use it.
+    link : bytes, optional
+        Local-link address to consume as well; if another process holds it,
+        the queue logs a warning and takes the key from Zenoh only.
     """
 
     def __init__(self, session: zenoh.Session, key: str, handle: Callable[[wire.Sample, int], None], *,
                  expect: tuple[Any, tuple[int, ...]] | None = None, reject_nonfinite: bool = False,
-                 check: Check | None = None, capacity: int = 256, realtime: int = 0) -> None:
+                 check: Check | None = None, capacity: int = 256, realtime: int = 0,
+                 link: bytes | None = None) -> None:
         self.session, self.key, self._handle = session, key, handle
         self._realtime = realtime
         self.policy = "other"
         self._expect, self._nonfinite, self._check = expect, reject_nonfinite, check
         self.rejects = wire.RejectCounter()
         self.superseded = 0
+        self.via_bus = 0
+        self.via_link = 0
         self._stop = threading.Event()
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
-        self._thread = threading.Thread(target=self._run, name=f"queue {key}", daemon=True)
-        self._thread.start()
+        self._lock = threading.Lock()  # claims, counters and handle: one thread at a time
+        self._claims = local_link.Claims()
+        self._link_t_publish = 0  # publish stamp of the newest sample the link brought
+        self._link: local_link.LinkReceiver | None = None
+        if link is not None:
+            try:
+                self._link = local_link.LinkReceiver(link, timeout_s=BUS_DRAIN_S)
+            except local_link.LinkBusy as exc:
+                log.warning("%s: %s comes by Zenoh only", exc, key)
+        # without a link Zenoh's thread always takes samples as they come; with one, only while it is silent
+        self._by_bus = threading.Event()
+        if self._link is None:
+            self._by_bus.set()
+        channel = zenoh.handlers.FifoChannel if self._link is None else zenoh.handlers.RingChannel
+        self._sub = session.declare_subscriber(key, channel(capacity))
+        self._threads = [threading.Thread(target=self._run, name=f"queue {key}", daemon=True)]
+        if self._link is not None:
+            self._threads.append(threading.Thread(target=self._run_link, args=(self._link,),
+                                                 name=f"link {key}", daemon=True))
+        for thread in self._threads:
+            thread.start()
 
-    def _decode(self, zs: zenoh.Sample) -> wire.Sample | None:
-        att = zs.attachment
+    @property
+    def linked(self) -> bool:
+        """Whether this queue consumes its local link."""
+        return self._link is not None
+
+    @property
+    def by_bus(self) -> bool:
+        """Whether a thread takes Zenoh's samples as they come (no link, or a silent one)."""
+        return self._by_bus.is_set()
+
+    def _decode(self, payload: bytes | memoryview, attachment: bytes | None, key: str) -> wire.Sample | None:
         try:
-            sample = wire.decode(zs.payload.to_bytes(), None if att is None else att.to_bytes(), self._expect,
-                                 str(zs.key_expr))
+            sample = wire.decode(payload, attachment, self._expect, key)
             if self._nonfinite and wire.has_nonfinite(sample.array):
                 raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
             reason = self._check(sample) if self._check is not None else None
@@ -237,38 +300,105 @@ class SampleQueue:
             self.rejects.count(exc.reason)
             return None
 
-    def _run(self) -> None:
+    def _deliver(self, sample: wire.Sample, t_receive: int, older: int) -> None:
+        self.superseded += older
+        try:
+            self._handle(sample, t_receive)
+        except Exception:  # noqa: BLE001 - a bug in one frame must not stop the loop
+            self.rejects.count(wire.Reason.CALLBACK_ERROR)
+            log.exception("handling a sample of %s failed", self.key)
+
+    def _start_thread(self) -> None:
         if self._realtime:
             sched.set_realtime(self._realtime)
         self.policy = sched.policy()
+
+    def _from_bus(self, zs: zenoh.Sample) -> wire.Sample | None:
+        """A Zenoh sample decoded and checked, unless the link brought it, or a newer one, first.
+
+        Every sample the link did not bring is checked (rejects counted), even one found stale.
+        """
+        if zs.kind != zenoh.SampleKind.PUT or bus.is_wake(zs):
+            return None
+        att = zs.attachment
+        att = None if att is None else att.to_bytes()
+        if not self._claims.claim(att):
+            return None  # the link brought this one
+        sample = self._decode(zs.payload.to_bytes(), att, str(zs.key_expr))
+        if sample is not None and sample.t_publish_ns < self._link_t_publish:
+            self.superseded += 1  # its datagram was dropped (a full receive queue) and a newer one came
+            return None
+        return sample
+
+    def _take_bus(self, zs: zenoh.Sample | None, t_zs: int) -> bool:
+        """Handle the newest good one of the Zenoh samples from ``zs`` on (under the lock); True if any."""
+        newest, t_receive, good = None, 0, 0
+        while zs is not None:
+            sample = self._from_bus(zs)
+            if sample is not None:
+                good += 1
+                newest, t_receive = sample, t_zs
+            zs = self._sub.try_recv()
+            t_zs = time.time_ns()
+        if newest is not None:
+            self.via_bus += 1
+            self._deliver(newest, t_receive, good - 1)
+        return newest is not None
+
+    def _run(self) -> None:
+        self._start_thread()
         while True:
+            self._by_bus.wait()
+            if self._stop.is_set():
+                return
             zs = self._sub.recv()
             t_zs = time.time_ns()
             if self._stop.is_set():
                 return
-            newest, t_receive = None, 0
-            while zs is not None:
-                if zs.kind == zenoh.SampleKind.PUT and not bus.is_wake(zs):
-                    sample = self._decode(zs)
-                    if sample is not None:
-                        self.superseded += newest is not None
-                        newest, t_receive = sample, t_zs
-                zs = self._sub.try_recv()
-                t_zs = time.time_ns()
-            if newest is not None:
-                try:
-                    self._handle(newest, t_receive)
-                except Exception:  # noqa: BLE001 - a bug in one frame must not stop the loop
-                    self.rejects.count(wire.Reason.CALLBACK_ERROR)
-                    log.exception("handling a sample of %s failed", self.key)
+            with self._lock:
+                self._take_bus(zs, t_zs)
+
+    def _run_link(self, link: local_link.LinkReceiver) -> None:
+        self._start_thread()
+        while True:
+            datagram = link.recv()  # None when the link was silent for BUS_DRAIN_S
+            t_dg = time.time_ns()
+            if self._stop.is_set():
+                return
+            with self._lock:
+                newest, t_receive, good = None, 0, 0
+                while datagram is not None:
+                    if datagram:  # empty: a wake-up
+                        payload, att = local_link.split(datagram)
+                        if self._claims.claim(att):
+                            sample = self._decode(payload, att, self.key)
+                            if sample is not None:
+                                good += 1
+                                newest, t_receive = sample, t_dg
+                    datagram = link.try_recv()
+                    t_dg = time.time_ns()
+                if newest is not None:
+                    self._by_bus.clear()
+                    self._link_t_publish = newest.t_publish_ns
+                    self.via_link += 1
+                    self._deliver(newest, t_receive, good - 1)
+                # off the critical path: Zenoh's copies (dropped unread) and samples only Zenoh brought
+                if self._take_bus(self._sub.try_recv(), time.time_ns()) and newest is None:
+                    self._by_bus.set()
 
     def close(self) -> None:
-        """Stop the thread (woken by an empty, session-local message) and undeclare."""
+        """Stop the threads (woken by an empty, session-local message or datagram) and undeclare."""
         self._stop.set()
+        self._by_bus.set()
         bus.wake_receiver(self.session, self.key)
-        self._thread.join(2.0)
-        if not self._thread.is_alive():
+        if self._link is not None:
+            self._link.wake()
+        for thread in self._threads:
+            thread.join(2.0)
+        if not any(thread.is_alive() for thread in self._threads):
             self._sub.undeclare()
+            if self._link is not None:
+                self._link.close()
 
 
 def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,

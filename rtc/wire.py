@@ -48,6 +48,8 @@ MAX_NDIM = 4
 HEADER_FORMAT = "<4sHBB4IQqqqq"
 HEADER_SIZE = struct.calcsize(HEADER_FORMAT)
 _HEADER = struct.Struct(HEADER_FORMAT)
+_IDENTITY = struct.Struct("<Q16xq")  # frame (offset 24) and t_pub (offset 48) of the header
+_IDENTITY_OFFSET = 24
 
 DTYPE_CODES: dict[np.dtype, int] = {
     np.dtype("<f4"): 1,
@@ -247,6 +249,16 @@ def decode(
             raise WireError(Reason.SHAPE_MISMATCH, f"got {shape}, expected {want_shape}")
     array = np.frombuffer(payload, dtype=dt).reshape(shape)
     return Sample(array, frame, t_exp, t_read, t_pub, t_aux, key)
+
+
+def identity(attachment: bytes | None) -> tuple[int, int] | None:
+    """``(frame, t_publish_ns)`` of a header, without decoding the sample; None if it has the wrong size.
+
+    Two copies of one sample (e.g. its Zenoh and local-link copies) have the same identity.
+    """
+    if attachment is None or len(attachment) != HEADER_SIZE:
+        return None
+    return _IDENTITY.unpack_from(attachment, _IDENTITY_OFFSET)
 
 
 def has_nonfinite(array: np.ndarray) -> bool:

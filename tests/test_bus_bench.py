@@ -180,6 +180,10 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
     expected = "fifo:10" if realtime_permitted() else "other"
     dm = bus.query_json(live.session, live.topics.state("dm"))
     assert status["frame_sched"].startswith(expected) and dm["command_sched"].startswith(expected)
+    # on one host the loop's two hops go by the local link: the Zenoh copies are dropped unread
+    via, dm_via = status["frames_via"], dm["commands_via"]
+    assert via["link"] > 0.9 * (via["link"] + via["zenoh"]), via
+    assert dm_via["link"] > 0.9 * (dm_via["link"] + dm_via["zenoh"]), dm_via
 
 
 def test_loop_reset_from_the_cli_starts_a_new_measurement_window(live: BenchRun) -> None:

@@ -54,6 +54,11 @@ class SafeState(str, Enum):
 class BusSection(_Frozen):
     """Where the nodes meet. Loopback only: the bus layer refuses any other address.
 
+    ``local_link`` sends the two hops of the loop's critical path (WFS frame
+    -> RTC, command -> DM) also as Unix datagrams between the nodes of one
+    host, which a consumer takes if they come first (``rtc.local_link``);
+    nodes on other hosts get them by Zenoh as before.
+
     ``lowlatency`` (zenoh's low-latency unicast transport) cuts ~30-50 us per
     hop here, but with zenoh 1.10 a peer joining through the hub then often
     fails to link to some of the other peers (gossip auto-connect), so
@@ -63,6 +68,8 @@ class BusSection(_Frozen):
     port: int = Field(7447, ge=1024, le=65535, description="TCP port on 127.0.0.1 of the bench hub")
     zenoh_config: Path | None = Field(None, description="zenoh json5 file (multi-host setups)")
     lowlatency: bool = Field(False, description="zenoh low-latency transport (QoS off); same on every node")
+    local_link: bool = Field(True, description="real time: WFS frames and DM commands also go as Unix "
+                                               "datagrams between nodes on one host (rtc.local_link)")
 
 
 class RtcNodeConfig(_Frozen):

@@ -58,6 +58,10 @@ def collect_status(session: zenoh.Session, root: str = keys.ROOT, interval_s: fl
             "interval_s": dt, "rtc": rtc}
 
 
+def _via(via: dict | None) -> str | None:
+    return None if not via else f"{via.get('link', 0)} / {via.get('zenoh', 0)}"
+
+
 def _fmt(x: Any) -> str:
     if x is None:
         return "-"
@@ -106,7 +110,8 @@ def status_tables(status: dict[str, Any]) -> list[Table]:
             ("residual WFE OL [V]", ol), ("residual WFE CL [V]", cl),
             ("reduction OL/CL", ol / cl if ol and cl else None), ("calibration", rtc.get("calibration")),
             ("frame thread / zenoh threads", f"{rtc.get('frame_sched')} / {rtc.get('bus_sched')}"),
-            ("CPU wake-up latency limit", rtc.get("cpu_latency"))]
+            ("CPU wake-up latency limit", rtc.get("cpu_latency")),
+            ("frames by local link / by Zenoh", _via(rtc.get("frames_via")))]
     for name, value in rows:
         loop.add_row(name, _fmt(value))
     return [nodes, rates, loop, latency_table(rtc.get("latency"), "latency (RTC, us)")]

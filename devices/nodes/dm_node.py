@@ -65,7 +65,8 @@ class DmNode:
         self._state = shell.publisher(t.dm_state)
         self._events = shell.publisher(t.dm_events, lossless=True)
         self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
-                                     reject_nonfinite=True, realtime=cfg.runtime.sched.rt_priority)
+                                     reject_nonfinite=True, realtime=cfg.runtime.sched.rt_priority,
+                                     link=True)
         shell.subscribe_json(t.rtc_events, self._on_rtc_event)
         shell.serve(t.control("dm", "flat"), self._control("flat", lambda: self.flat))
         shell.serve(t.control("dm", "zero"), self._control("zero", lambda: self.zero))
@@ -174,6 +175,7 @@ class DmNode:
             commands = self.commands.tolist()
         return {**self.counts, "rejected": self._commands.rejects.as_dict(),
                 "superseded": self._commands.superseded, "frame": self.frame,
+                "commands_via": {"link": self._commands.via_link, "zenoh": self._commands.via_bus},
                 "command_sched": self._commands.policy, "bus_sched": self.shell.bus_sched,
                 "loop_closed": self.loop_closed, "rate_hz": rate_since(self.counts["applied"], self.t0_ns),
                 "commands": commands}

@@ -76,7 +76,7 @@ class WfsNode:
         # worker to have the physical image of the new screen ready
         self._pacer = Pacer(self.rate_hz, ctx.epoch_ns + int(5e8 / self.rate_hz))
         t = shell.topics
-        self._pub = shell.publisher(t.wfs_frame)
+        self._pub = shell.publisher(t.wfs_frame, link=True)
         shell.subscribe(t.slm_phase, self._on_slm, expect=("<f4", (n, n)), reject_nonfinite=True)
         side = self.bench.dm.n_side
         shell.subscribe(t.dm_state, self._on_dm, expect=("<f4", (side, side)), reject_nonfinite=True)
