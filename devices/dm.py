@@ -84,7 +84,13 @@ class DeformableMirror:
         return np.full(self.n_act, self.bias)
 
     def clip(self, commands: np.ndarray) -> tuple[np.ndarray, int]:
-        """Clip commands to 0..1; returns (clipped, number of clipped actuators)."""
+        """Clip commands to 0..1; returns (clipped, number of clipped actuators).
+
+        Commands already in range are returned as they are (two reductions instead of a clip and a
+        comparison: the DM driver's path, a few µs less with cold caches).
+        """
+        if commands.min() >= 0.0 and commands.max() <= 1.0:
+            return commands, 0
         clipped = np.clip(commands, 0.0, 1.0)
         return clipped, int(np.count_nonzero(clipped != commands))
 

@@ -120,6 +120,11 @@ def test_dm_clips_commands_to_stroke():
     c[:3] = [1.5, -0.2, np.float64(0.7)]
     clipped, n = dm.clip(c)
     assert n == 2 and clipped.min() >= 0 and clipped.max() <= 1
+    same, n = dm.clip(dm.flat)
+    assert n == 0 and np.array_equal(same, dm.flat)
+    nan = dm.flat.copy()
+    nan[5] = np.nan
+    assert np.isnan(dm.clip(nan)[0][5])  # clipping does not hide a NaN (the driver rejects it before)
 
 
 def test_pwfs_has_four_symmetric_pupils_and_responds_linearly_to_small_tilt():

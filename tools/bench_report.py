@@ -94,6 +94,10 @@ def print_latency_bench(result: dict[str, Any]) -> None:
         rss = ", ".join(f"{n} {v['start']:.0f}->{v['end']:.0f}" for n, v in r["rss_mb"].items()
                         if v["start"] is not None and v["end"] is not None)
         out.print(f"RSS [MB]: {rss}")
+        frames, commands = r.get("rtc_frames_via"), r.get("dm_commands_via")
+        if frames and commands:
+            out.print(f"by local link / by Zenoh since the nodes started: frames {frames['link']} / {frames['zenoh']}, "
+                      f"commands {commands['link']} / {commands['zenoh']}")
         if r.get("loop") != "closed":
             why = (r.get("last_divergence") or {}).get("reason", "unknown")
             when = "during the warm-up" if r.get("opened_in_warmup") else "during the measured window"
