@@ -39,7 +39,7 @@ from calibration.fits import load_calibration, save_calibration
 from tools.build import build_bench, calibrate, make_pipeline
 from tools.config import describe_validation_error
 
-from . import bus, wire
+from . import bus, sched, wire
 from .bus_calibration import BusMeasure, calibrate_bench
 from .latency import STAMPS, LatencyLog, summarise_stamps
 from .shell import NodeContext, Shell, is_loop_frame, rate_since
@@ -228,7 +228,8 @@ class RtcNode:
                       "overruns": dict(self.latency.overruns), "budget_us": self.settings.budget.model_dump(),
                       "calibration": self.calibration_source, "frame_sched": self._frames.policy,
                       "bus_sched": self.shell.bus_sched,
-                      "cpu_latency": self.shell.cpu_latency, "last_divergence": self.last_divergence}
+                      "cpu_latency": self.shell.cpu_latency, "cpus": sched.cpus(),
+                      "last_divergence": self.last_divergence}
         status["latency"] = summarise_stamps(stamps)
         return status
 

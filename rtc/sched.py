@@ -73,6 +73,52 @@ def policy() -> str:
 ZENOH_THREAD_PREFIXES = ("app-", "acc-", "tx-", "rx-", "net-")
 
 
+def cpu_plan(node: str, isolate_rtc: bool, rtc_cpu: int = -1) -> set[int] | None:
+    """The CPUs node ``node`` runs on when the RTC has a CPU of its own; None to leave it alone.
+
+    The RTC gets ``rtc_cpu`` (-1: the highest CPU this process may use), every other node the
+    rest. None where isolation is off, impossible (fewer than 2 CPUs) or ``rtc_cpu`` is not usable.
+    """
+    if not isolate_rtc or not hasattr(os, "sched_getaffinity"):
+        return None
+    available = os.sched_getaffinity(0)
+    chosen = rtc_cpu if rtc_cpu >= 0 else max(available)
+    if len(available) < 2 or chosen not in available:
+        if "rtc_cpu" not in _warned:
+            _warned.add("rtc_cpu")
+            log.warning("no CPU of its own for the RTC (CPU %d of %s): every node shares every CPU",
+                        chosen, sorted(available))
+        return None
+    return {chosen} if node == "rtc" else available - {chosen}
+
+
+def pin_process(cpus: set[int]) -> bool:
+    """Every thread of this process, and those it starts later, on ``cpus`` only; False if refused."""
+    try:
+        tasks = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tasks = [0]
+    try:
+        for task in tasks:
+            try:
+                os.sched_setaffinity(task, cpus)
+            except ProcessLookupError:  # the thread ended meanwhile
+                continue
+    except OSError as exc:
+        _warn_once(f"CPU affinity {sorted(cpus)}", exc, "running on every CPU")
+        return False
+    return True
+
+
+def cpus() -> str:
+    """The calling thread's CPUs, e.g. ``"1"`` or ``"0-3"``."""
+    if not hasattr(os, "sched_getaffinity"):
+        return "all"
+    cs = sorted(os.sched_getaffinity(0))
+    return str(cs[0]) if len(cs) == 1 else (f"{cs[0]}-{cs[-1]}" if cs == list(range(cs[0], cs[-1] + 1))
+                                           else ",".join(map(str, cs)))
+
+
 def threads_named(prefixes: tuple[str, ...]) -> list[tuple[int, str]]:
     """(thread id, name) of this process's threads whose name starts with one of ``prefixes`` (Linux)."""
     found = []

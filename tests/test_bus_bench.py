@@ -180,6 +180,10 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
     expected = "fifo:10" if realtime_permitted() else "other"
     dm = bus.query_json(live.session, live.topics.state("dm"))
     assert status["frame_sched"].startswith(expected) and dm["command_sched"].startswith(expected)
+    # the RTC has a CPU of its own where the machine has two or more (runtime.sched.isolate_rtc)
+    available = sorted(os.sched_getaffinity(0))
+    if len(available) >= 2:
+        assert status["cpus"] == str(available[-1]) and status["cpus"] not in dm["cpus"].split(","), dm["cpus"]
     # on one host the loop's two hops go by the local link: the Zenoh copies are dropped unread
     via, dm_via = status["frames_via"], dm["commands_via"]
     assert via["link"] > 0.9 * (via["link"] + via["zenoh"]), via

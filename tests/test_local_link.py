@@ -9,7 +9,7 @@ import pytest
 import zenoh
 
 from rtc import bus, keys, local_link, wire
-from rtc.shell import SampleQueue
+from rtc.inputs import SampleQueue
 from waiting import wait_until
 
 

@@ -97,3 +97,30 @@ def test_a_cpu_latency_request_holds_until_closed_or_says_it_may_not(tmp_path, c
     missing = sched.CpuLatencyRequest(0, str(tmp_path / "absent"))
     assert not missing.active and missing.describe() == "system default"
     assert any("wake-up latency" in r.message for r in caplog.records)
+
+
+def test_the_rtc_gets_a_cpu_of_its_own_and_the_other_nodes_the_rest():
+    available = os.sched_getaffinity(0)
+    if len(available) < 2:
+        assert sched.cpu_plan("rtc", True) is None
+        return
+    top = max(available)
+    assert sched.cpu_plan("rtc", True) == {top}
+    assert sched.cpu_plan("wfs", True) == available - {top}
+    low = min(available)
+    assert sched.cpu_plan("rtc", True, low) == {low} and low not in sched.cpu_plan("dm", True, low)
+    assert sched.cpu_plan("rtc", False) is None
+    assert sched.cpu_plan("rtc", True, 4096) is None  # not a CPU of this machine: left alone
+
+
+def test_pinning_moves_every_thread_of_the_process(tmp_path):
+    import subprocess
+
+    cpu = min(os.sched_getaffinity(0))
+    code = ("import threading, time, os; from rtc import sched\n"
+            "t = threading.Thread(target=time.sleep, args=(1,)); t.start()\n"
+            f"assert sched.pin_process({{{cpu}}})\n"
+            "late = []; u = threading.Thread(target=lambda: late.append(sched.cpus())); u.start(); u.join()\n"
+            "print(sched.cpus(), os.sched_getaffinity(t.native_id), late[0])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split() == [str(cpu), f"{{{cpu}}}", str(cpu)]

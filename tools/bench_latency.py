@@ -91,6 +91,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "rtc_frame_thread": status.get("frame_sched"),
         "rtc_bus_threads": status.get("bus_sched"),
         "cpu_latency_limit": status.get("cpu_latency"),
+        "rtc_cpus": status.get("cpus"),
         "rtc_frames_via": status.get("frames_via"),
         "dm_commands_via": after.get("dm", {}).get("commands_via"),
         "last_divergence": status.get("last_divergence"),

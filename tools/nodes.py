@@ -16,10 +16,11 @@ from collections.abc import Callable
 
 from calibration.fits import CalibrationFileError
 from rtc.bus import NODE_RUNTIME
-from rtc.sched import set_nice
+from rtc.sched import cpu_plan, pin_process, set_nice
 from rtc.shell import Node, NodeContext, Shell, run_node
 
 from .config import ConfigError
+from .runtime_config import isolates_rtc
 
 Factory = Callable[[NodeContext, Shell], Node]
 
@@ -85,6 +86,9 @@ def node_main(name: str, ctx: NodeContext, threads: int = 1) -> int:
     threadpool_limits(limits=threads)
     os.environ.setdefault("ZENOH_RUNTIME", NODE_RUNTIME)  # read when the session opens; the user's wins
     sched = ctx.config.runtime.sched
+    cpus = cpu_plan(name, isolates_rtc(sched, ctx.config.loop.rate_hz), sched.rtc_cpu)
+    if cpus is not None:
+        pin_process(cpus)  # before the session opens: zenoh's threads inherit it
     if name in CRITICAL_NODES:
         set_nice(sched.critical_nice)  # before the session opens: zenoh's threads inherit it
     elif name in BACKGROUND_NODES:

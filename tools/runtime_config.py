@@ -100,6 +100,30 @@ class SupervisorConfig(_Frozen):
     max_restarts: int = Field(10, ge=0, description="restarts per node before giving up")
 
 
+class Isolation(str, Enum):
+    """Whether the RTC gets a CPU of its own (``SchedConfig.isolate_rtc``).
+
+    ``auto`` isolates it at loop rates up to :data:`AUTO_ISOLATION_MAX_HZ`: on
+    2 CPUs the other nodes then share one, which holds a 350 Hz or 1 kHz loop
+    (measured: frame -> DM 10-25 % faster, every frame handled at 1 kHz) but
+    not a 5 kHz one, whose real-time camera thread alone then fills that CPU
+    and starves the other nodes on it.
+    """
+
+    auto = "auto"
+    on = "on"
+    off = "off"
+
+
+AUTO_ISOLATION_MAX_HZ = 1000.0
+
+
+def isolates_rtc(sched: SchedConfig, rate_hz: float) -> bool:
+    """Whether the RTC runs on a CPU of its own at this loop rate."""
+    return sched.isolate_rtc is Isolation.on or (sched.isolate_rtc is Isolation.auto
+                                                 and rate_hz <= AUTO_ISOLATION_MAX_HZ)
+
+
 class SchedConfig(_Frozen):
     """How the node processes share the cores (Linux; applied where the user may, else logged and skipped).
 
@@ -115,6 +139,11 @@ class SchedConfig(_Frozen):
     CAP_SYS_NICE; a node that may not keeps its normal priority and says so
     in its log.
 
+    With ``isolate_rtc`` the RTC process runs alone on one CPU (``rtc_cpu``)
+    and every other node on the others, so that between two frames nothing
+    else evicts the command matrix from that CPU's caches (a real RTC has
+    cores of its own); see :class:`Isolation`.
+
     While the rtc, dm and wfs nodes run they hold the machine's CPU wake-up
     latency limit at ``cpu_latency_us`` (``/dev/cpu_dma_latency``, root
     only): at 0 an idle CPU polls instead of halting, so a loop thread wakes
@@ -128,6 +157,10 @@ class SchedConfig(_Frozen):
                                                           "dm and wfs processes; 0 = off")
     cpu_latency_us: int = Field(0, ge=-1, description="CPU wake-up latency limit held by the rtc, dm and wfs "
                                                       "nodes; -1 = system default")
+    isolate_rtc: Isolation = Field(Isolation.auto, description="the RTC process alone on rtc_cpu, every other "
+                                                               "node on the other CPUs (auto: at loop rates up "
+                                                               "to 1 kHz)")
+    rtc_cpu: int = Field(-1, ge=-1, description="CPU of the RTC when isolated; -1 = the highest one")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
     background_nice: int = Field(10, ge=0, le=19, description="nice of the recorder and sci processes")
 

@@ -110,7 +110,7 @@ def status_tables(status: dict[str, Any]) -> list[Table]:
             ("residual WFE OL [V]", ol), ("residual WFE CL [V]", cl),
             ("reduction OL/CL", ol / cl if ol and cl else None), ("calibration", rtc.get("calibration")),
             ("frame thread / zenoh threads", f"{rtc.get('frame_sched')} / {rtc.get('bus_sched')}"),
-            ("CPU wake-up latency limit", rtc.get("cpu_latency")),
+            ("CPU wake-up latency limit", rtc.get("cpu_latency")), ("RTC's CPUs", rtc.get("cpus")),
             ("frames by local link / by Zenoh", _via(rtc.get("frames_via")))]
     for name, value in rows:
         loop.add_row(name, _fmt(value))

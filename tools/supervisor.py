@@ -25,6 +25,7 @@ from rtc import keys
 
 log = logging.getLogger(__name__)
 POLL_S = 0.02
+KILL_WAIT_S = 5.0  # after SIGKILL, how long to wait for a node to exit before stopping the others
 
 
 class NodeStartError(RuntimeError):
@@ -189,6 +190,12 @@ class Supervisor:
         first = [self.nodes[n] for n in order if n in self.nodes]
         for node in first + [n for n in reversed(list(self.nodes.values())) if n not in first]:
             self._terminate(node)
+        for node in self.nodes.values():  # one killed while the CPUs were starved exits once they are not
+            if node.proc is not None and node.proc.poll() is None:
+                try:
+                    node.proc.wait(KILL_WAIT_S)
+                except subprocess.TimeoutExpired:
+                    log.error("node %s (pid %d) still has not exited after SIGKILL", node.name, node.proc.pid)
         self._watcher.undeclare()
         return {n.name: (None if n.proc is None else n.proc.returncode) for n in self.nodes.values()}
 
@@ -208,4 +215,8 @@ class Supervisor:
                 os.killpg(proc.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-            proc.wait(5.0)
+            try:
+                proc.wait(KILL_WAIT_S)
+            except subprocess.TimeoutExpired:  # starved of CPU (e.g. by real-time threads): stop the others first
+                log.warning("node %s has not exited %g s after SIGKILL; stopping the others first",
+                            node.name, KILL_WAIT_S)

@@ -33,7 +33,7 @@ import numpy as np
 
 from calibration.fits import load_calibration
 from devices.config import make_dm
-from rtc import bus, wire
+from rtc import bus, sched, wire
 from tools.build import build_bench, calibrate
 from tools.runtime_config import SafeState
 
@@ -176,7 +176,7 @@ class DmNode:
         return {**self.counts, "rejected": self._commands.rejects.as_dict(),
                 "superseded": self._commands.superseded, "frame": self.frame,
                 "commands_via": {"link": self._commands.via_link, "zenoh": self._commands.via_bus},
-                "command_sched": self._commands.policy, "bus_sched": self.shell.bus_sched,
+                "command_sched": self._commands.policy, "bus_sched": self.shell.bus_sched, "cpus": sched.cpus(),
                 "loop_closed": self.loop_closed, "rate_hz": rate_since(self.counts["applied"], self.t0_ns),
                 "commands": commands}
 
