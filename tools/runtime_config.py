@@ -103,11 +103,12 @@ class SupervisorConfig(_Frozen):
 class Isolation(str, Enum):
     """Whether the RTC gets a CPU of its own (``SchedConfig.isolate_rtc``).
 
-    ``auto`` isolates it at loop rates up to :data:`AUTO_ISOLATION_MAX_HZ`: on
-    2 CPUs the other nodes then share one, which holds a 350 Hz or 1 kHz loop
-    (measured: frame -> DM 10-25 % faster, every frame handled at 1 kHz) but
-    not a 5 kHz one, whose real-time camera thread alone then fills that CPU
-    and starves the other nodes on it.
+    ``auto`` isolates it at loop rates up to :data:`AUTO_ISOLATION_MAX_HZ`. On
+    2 CPUs the other nodes then share one. At 350 Hz that makes frame -> DM
+    ~10 % faster; at 1 kHz every frame was handled, but the loop opened
+    itself in 2 of 3 runs (0 of 4 without), the cameras seeing the DM later;
+    at 5 kHz the real-time camera thread alone fills that CPU and starves
+    the other nodes on it (measured on the 2-CPU development VM).
     """
 
     auto = "auto"
@@ -115,7 +116,7 @@ class Isolation(str, Enum):
     off = "off"
 
 
-AUTO_ISOLATION_MAX_HZ = 1000.0
+AUTO_ISOLATION_MAX_HZ = 500.0
 
 
 def isolates_rtc(sched: SchedConfig, rate_hz: float) -> bool:
@@ -159,7 +160,7 @@ class SchedConfig(_Frozen):
                                                       "nodes; -1 = system default")
     isolate_rtc: Isolation = Field(Isolation.auto, description="the RTC process alone on rtc_cpu, every other "
                                                                "node on the other CPUs (auto: at loop rates up "
-                                                               "to 1 kHz)")
+                                                               "to 500 Hz)")
     rtc_cpu: int = Field(-1, ge=-1, description="CPU of the RTC when isolated; -1 = the highest one")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
     background_nice: int = Field(10, ge=0, le=19, description="nice of the recorder and sci processes")
