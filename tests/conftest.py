@@ -1,4 +1,4 @@
-"""Shared fixtures: a private cache directory, one BLAS thread, a small default bench."""
+"""Shared fixtures: a private cache directory, one BLAS thread, a small default bench, two bus sessions."""
 from __future__ import annotations
 
 import os
@@ -20,6 +20,19 @@ def _isolated_cache(tmp_path_factory):
         os.environ.pop("GHOST_CACHE_DIR", None)
     else:
         os.environ["GHOST_CACHE_DIR"] = old
+
+
+@pytest.fixture()
+def sessions():
+    """Two Zenoh sessions on loopback, the second connected to the first."""
+    from rtc import bus
+
+    port = bus.free_loopback_port()
+    a = bus.open_session(bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"]))
+    b = bus.open_session(bus.BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
+    yield a, b
+    b.close()
+    a.close()
 
 
 @pytest.fixture(scope="session")

@@ -64,16 +64,6 @@ def test_claims_take_each_sample_once() -> None:
     assert claims.claim(c) and claims.claim(a)  # only the latest two are remembered
 
 
-@pytest.fixture()
-def sessions():
-    port = bus.free_loopback_port()
-    a = bus.open_session(bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"]))
-    b = bus.open_session(bus.BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
-    yield a, b
-    b.close()
-    a.close()
-
-
 def test_a_linked_queue_handles_each_sample_once_and_checks_every_path(sessions) -> None:
     a, b = sessions
     key = keys.key("dm", "command", root=f"t{uuid.uuid4().hex[:10]}")

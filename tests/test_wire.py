@@ -153,16 +153,6 @@ def test_bus_config_file_is_checked(tmp_path) -> None:
         bus.BusConfig(config_file=bad).to_zenoh()
 
 
-@pytest.fixture()
-def sessions():
-    port = bus.free_loopback_port()
-    a = bus.open_session(bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"]))
-    b = bus.open_session(bus.BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
-    yield a, b
-    b.close()
-    a.close()
-
-
 def test_pubsub_delivers_and_counts_malformed(sessions) -> None:
     a, b = sessions
     topic = keys.key("dm", "command", root=unique_root())
