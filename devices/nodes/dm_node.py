@@ -62,7 +62,7 @@ class DmNode:
         self._last_command_ns = 0
         self._lock = threading.Lock()
         t = shell.topics
-        self._state = shell.publisher(t.dm_state)
+        self._state = shell.publisher(t.dm_state, link=True)  # the WFS camera takes the link
         self._events = shell.publisher(t.dm_events, lossless=True)
         self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
                                      reject_nonfinite=True, realtime=cfg.runtime.sched.rt_priority,

@@ -2,7 +2,9 @@
 
 On each exposure the node combines the latest SLM screen (``<root>/slm/phase``)
 with the static common aberration and the DM surface of the latest applied
-state (``<root>/dm/state``), as ``OpticalBench.wfs_opd_nm`` does, and calls
+state (``<root>/dm/state``; in real time by the local link too, on a thread
+at the loop's priority: light meets the mirror at once, and through Zenoh
+the state arrived ~3 frames late at 1 kHz), as ``OpticalBench.wfs_opd_nm`` does, and calls
 the WFS camera core object (ZWFS or PWFS, ``devices.config.make_wfs``) with
 the noise generator ``default_rng([seed, 11])`` of ``tools.build.build_bench``.
 
@@ -79,7 +81,12 @@ class WfsNode:
         self._pub = shell.publisher(t.wfs_frame, link=True)
         shell.subscribe(t.slm_phase, self._on_slm, expect=("<f4", (n, n)), reject_nonfinite=True)
         side = self.bench.dm.n_side
-        shell.subscribe(t.dm_state, self._on_dm, expect=("<f4", (side, side)), reject_nonfinite=True)
+        dm_expect = ("<f4", (side, side))
+        if shell.links:  # the DM's state by the local link, on a loop thread: part of the loop delay
+            shell.queue(t.dm_state, lambda s, _t: self._on_dm(s, None), expect=dm_expect, reject_nonfinite=True,
+                        realtime=cfg.runtime.sched.rt_priority, link=True)
+        else:  # lockstep waits for the very state a tick names: every one, in order
+            shell.subscribe(t.dm_state, self._on_dm, expect=dm_expect, reject_nonfinite=True)
         if ctx.lockstep:
             shell.subscribe_json(t.clock_tick, lambda m, r: m is not None and self._ticks.put(m.value))
 
