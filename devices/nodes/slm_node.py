@@ -20,6 +20,7 @@ from typing import Any
 from tools.build import build_bench, residual_cube
 from tools.runtime_config import cube_frames
 
+from rtc import sched
 from rtc.shell import NodeContext, Pacer, Shell, rate_since
 
 
@@ -29,6 +30,7 @@ class SlmNode:
     def __init__(self, ctx: NodeContext, shell: Shell) -> None:
         cfg = ctx.config
         self.ctx = ctx
+        self.policy = sched.policy()
         self.n_frames = cube_frames(cfg.runtime, cfg.slm.rate_hz)
         bench = build_bench(cfg, residual_cube(cfg.turbulence, self.n_frames, cfg.seed))
         self.player = bench.slm
@@ -68,8 +70,12 @@ class SlmNode:
         if self.ctx.lockstep:
             stop.wait()
             return
+        # the display clock, like the camera's exposure clock: a late wake-up is a dropped screen
+        sched.set_realtime(self.ctx.config.runtime.sched.rt_priority)
+        self.policy = sched.policy()
         while (k := self._pacer.wait(stop)) is not None:
             self.show(k, k / self.player.rate_hz, 1.0 / self.player.rate_hz)
+        sched.set_normal()  # closing the session must not hold a CPU the camera's clock shares
 
     def describe(self) -> dict[str, Any]:
         return {"rate_hz": self.player.rate_hz, "n_frames": self.n_frames,
@@ -78,7 +84,7 @@ class SlmNode:
 
     def state(self) -> dict[str, Any]:
         return {"published": self.published, "rate_hz": rate_since(self.published, self.t0_ns),
-                "skipped": self._pacer.skipped, "flat": self.player.flat}
+                "skipped": self._pacer.skipped, "flat": self.player.flat, "display_sched": self.policy}
 
     def close(self) -> None:
         pass
