@@ -74,11 +74,11 @@ class SampleQueue:
     link instead: it handles the newest good datagram at once, then drains
     the Zenoh subscription (a ring of ``capacity`` samples) off the critical
     path, where the copies of samples the link already brought are dropped
-    after reading their header (and so are samples published before the
-    newest one it brought: their datagrams were dropped, a full receive
-    queue), and any other sample (a publisher with no
+    after reading their header, and any other sample (a publisher with no
     link here: on another host, or injected by a test) is checked and
-    handled as above. While the link brings samples, nothing waits on Zenoh,
+    handled as above; one published before the newest the link brought
+    (its datagram was dropped, a full receive queue) is checked, then
+    counted as superseded. While the link brings samples, nothing waits on Zenoh,
     so its copies cost no wake-up. When the link has been silent for
     :data:`BUS_DRAIN_S` and Zenoh brought a sample of its own, a second
     thread takes Zenoh's samples as they come, until the link speaks again.
@@ -93,7 +93,7 @@ class SampleQueue:
         Further checks (e.g. a set of accepted shapes).
     realtime : int
         ``SCHED_FIFO`` priority of the queue threads (0: normal priority); see
-        :mod:`rtc.sched`. The loop's queues (RTC frames, DM commands) use it.
+        :mod:`rtc.sched`. The loop's queues (RTC frames, DM commands, the WFS's DM states) use it.
     link : bytes, optional
         Local-link address to consume as well; if another process holds it,
         the queue logs a warning and takes the key from Zenoh only.

@@ -3,9 +3,9 @@
 Zenoh carries every stream, but a hop through it between two Python
 processes costs ~100-170 us here (the sender's and receiver's zenoh threads,
 TCP on loopback, a channel, the GIL), where a Unix datagram between two
-``SCHED_FIFO`` threads takes ~15-20 us. So the two hops of the loop's
-critical path, WFS frame -> RTC and RTC command -> DM, also go as one
-datagram each (the 64-byte wire header, then the payload: the exact bytes
+``SCHED_FIFO`` threads takes ~15-20 us. So the hops of the loop's
+critical path, WFS frame -> RTC, RTC command -> DM and DM state -> WFS
+camera, also go as one datagram each (the 64-byte wire header, then the payload: the exact bytes
 Zenoh carries) to a socket the consumer binds on Linux's abstract namespace,
 named after the bench's hub port and the key (:func:`link_address`). The
 sender sends it first and then publishes on Zenoh as always, so recorders,

@@ -115,8 +115,9 @@ def cpus() -> str:
     if not hasattr(os, "sched_getaffinity"):
         return "all"
     cs = sorted(os.sched_getaffinity(0))
-    return str(cs[0]) if len(cs) == 1 else (f"{cs[0]}-{cs[-1]}" if cs == list(range(cs[0], cs[-1] + 1))
-                                           else ",".join(map(str, cs)))
+    if len(cs) > 2 and cs == list(range(cs[0], cs[-1] + 1)):
+        return f"{cs[0]}-{cs[-1]}"
+    return ",".join(map(str, cs))
 
 
 def threads_named(prefixes: tuple[str, ...]) -> list[tuple[int, str]]:

@@ -4,8 +4,8 @@ On each exposure the node combines the latest SLM screen (``<root>/slm/phase``)
 with the static common aberration and the DM surface of the latest applied
 state (``<root>/dm/state``; in real time by the local link too, on a thread
 at the loop's priority: light meets the mirror at once, and through Zenoh
-the state arrived ~3 frames late at 1 kHz), as ``OpticalBench.wfs_opd_nm`` does, and calls
-the WFS camera core object (ZWFS or PWFS, ``devices.config.make_wfs``) with
+the state arrived ~3 frames late at 1 kHz), as ``OpticalBench.wfs_opd_nm``
+does, and calls the WFS camera core object (ZWFS or PWFS, ``devices.config.make_wfs``) with
 the noise generator ``default_rng([seed, 11])`` of ``tools.build.build_bench``.
 
 Frames go out on ``<root>/wfs/frame`` (uint16) with frame = exposure index,
