@@ -8,9 +8,11 @@ from the key's local link (:mod:`rtc.local_link`).
 from __future__ import annotations
 
 import logging
+import select
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -19,6 +21,7 @@ from rtc import bus, local_link, sched, wire
 
 log = logging.getLogger(__name__)
 BUS_DRAIN_S = 0.02  # a linked queue whose link is silent this long takes Zenoh's own samples
+REHEARSE_EVERY = 4  # busy-waiting (Poll): decode the last datagram again every n-th idle call
 
 
 class LatestSample:
@@ -60,6 +63,25 @@ class LatestSample:
 Check = Callable[[wire.Sample], "wire.Reason | None"]
 
 
+@dataclass(frozen=True)
+class Poll:
+    """Busy-wait on a link for samples due every ``period_ns`` (a real RTC's polling core).
+
+    After a sample, the link thread blocks until ``lead_ns`` before the next
+    one is due, then polls the socket until a datagram comes or ``2 *
+    lead_ns`` have passed, then blocks again. Between polls it calls ``idle``
+    (a few microseconds of work that keeps the handler's data in the CPU's
+    caches) and, every :data:`REHEARSE_EVERY` calls, decodes the last
+    datagram again (:meth:`SampleQueue._rehearse`). Only sensible on a CPU of
+    its own: for that window nothing else of the thread's priority or lower
+    runs there.
+    """
+
+    period_ns: int
+    lead_ns: int
+    idle: Callable[[], None]
+
+
 class SampleQueue:
     """The loop's inputs: every sample of a key through a bounded FIFO, the newest one processed.
 
@@ -97,13 +119,20 @@ class SampleQueue:
     link : bytes, optional
         Local-link address to consume as well; if another process holds it,
         the queue logs a warning and takes the key from Zenoh only.
+    poll : Poll, optional
+        Busy-wait for the link's next sample (:class:`Poll`); ``polled``
+        counts the samples caught so.
     """
 
     def __init__(self, session: zenoh.Session, key: str, handle: Callable[[wire.Sample, int], None], *,
                  expect: tuple[Any, tuple[int, ...]] | None = None, reject_nonfinite: bool = False,
                  check: Check | None = None, capacity: int = 256, realtime: int = 0,
-                 link: bytes | None = None) -> None:
+                 link: bytes | None = None, poll: Poll | None = None) -> None:
         self.session, self.key, self._handle = session, key, handle
+        self._poll = poll
+        self._due_ns = 0  # when the link's next sample is due (polling), 0: not known
+        self._last_datagram: bytes | None = None
+        self.polled = 0
         self._realtime = realtime
         self.policy = "other"
         self._expect, self._nonfinite, self._check = expect, reject_nonfinite, check
@@ -215,10 +244,45 @@ class SampleQueue:
             with self._lock:
                 self._take_bus(zs, t_zs)
 
+    def _next_datagram(self, link: local_link.LinkReceiver) -> bytes | None:
+        """The link's next datagram: blocking, or by :class:`Poll` around the time it is due."""
+        poll, due = self._poll, self._due_ns
+        if poll is None or due == 0:
+            return link.recv()  # None when the link was silent for BUS_DRAIN_S
+        self._due_ns = 0
+        wait_ns = due - poll.lead_ns - time.time_ns()
+        if wait_ns > 0 and select.select((link,), (), (), wait_ns / 1e9)[0]:
+            return link.try_recv()
+        give_up = due + poll.lead_ns
+        idle = poll.idle
+        n = 0
+        while (datagram := link.try_recv()) is None:
+            if time.time_ns() > give_up:
+                return link.recv()
+            idle()
+            n += 1
+            if n % REHEARSE_EVERY == 0:
+                self._rehearse()
+        self.polled += 1
+        return datagram
+
+    def _rehearse(self) -> None:
+        """Split, identify and decode the last good datagram again, discarding the result.
+
+        Code not run for a frame period runs several times slower here (its
+        instructions and data leave the caches): decoding a frame took ~60 us
+        after a 2.9 ms wait, ~20 us with this rehearsal while busy-waiting.
+        The datagram decoded before, so it decodes again: no reject is counted.
+        """
+        if self._last_datagram is not None:
+            payload, att = local_link.split(self._last_datagram)
+            wire.identity(att)
+            self._decode(payload, att, self.key)
+
     def _run_link(self, link: local_link.LinkReceiver) -> None:
         self._start_thread()
         while True:
-            datagram = link.recv()  # None when the link was silent for BUS_DRAIN_S
+            datagram = self._next_datagram(link)
             t_dg = time.time_ns()
             if self._stop.is_set():
                 return
@@ -230,12 +294,15 @@ class SampleQueue:
                         if self._claims.claim(att):
                             sample = self._decode(payload, att, self.key)
                             if sample is not None:
+                                self._last_datagram = datagram
                                 good += 1
                                 newest, t_receive = sample, t_dg
                     datagram = link.try_recv()
                     t_dg = time.time_ns()
                 if newest is not None:
                     self._by_bus.clear()
+                    if self._poll is not None:
+                        self._due_ns = t_receive + self._poll.period_ns
                     self._link_t_publish = newest.t_publish_ns
                     self.via_link += 1
                     self._deliver(newest, t_receive, good - 1)

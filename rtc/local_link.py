@@ -108,6 +108,10 @@ class LinkReceiver:
         except BlockingIOError:
             return None
 
+    def fileno(self) -> int:
+        """The socket's descriptor (for ``select``)."""
+        return self._sock.fileno()
+
     def wake(self) -> None:
         """Wake a thread blocked in :meth:`recv` with an empty datagram."""
         with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:

@@ -38,9 +38,11 @@ from pydantic import ValidationError
 from calibration.fits import load_calibration, save_calibration
 from tools.build import build_bench, calibrate, make_pipeline
 from tools.config import describe_validation_error
+from tools.runtime_config import isolates_rtc
 
 from . import bus, sched, wire
 from .bus_calibration import BusMeasure, calibrate_bench
+from .inputs import Poll
 from .latency import STAMPS, LatencyLog, summarise_stamps
 from .shell import NodeContext, Shell, is_loop_frame, rate_since
 from .telemetry import LoopStats
@@ -49,6 +51,7 @@ log = logging.getLogger(__name__)
 SETTABLE = ("gain", "leak", "n_modes", "modal_gains")
 FRAME_DTYPES = (np.dtype("<u2"), np.dtype("<f4"))
 EVENT_PERIOD_NS = 1_000_000_000  # overrun and reject events: at most one of each per second
+POLL_MAX_LEAD = 0.4  # busy-waiting starts at most this fraction of a frame period before a frame is due
 
 
 class RtcNode:
@@ -86,7 +89,7 @@ class RtcNode:
         self._events = shell.publisher(t.rtc_events, lossless=True)
         self._warm_up()
         self._frames = shell.queue(t.wfs_frame, self._on_frame, reject_nonfinite=True, check=self._check_frame,
-                                   realtime=cfg.runtime.sched.rt_priority, link=True)
+                                   realtime=cfg.runtime.sched.rt_priority, link=True, poll=self._poll())
         shell.subscribe(t.dm_state, self._on_dm_state)
         handlers = {"open": self._open, "close": self._close, "set": self._set, "status": self._status,
                     "reset": self._reset, "calibrate": self._calibrate}
@@ -102,6 +105,16 @@ class RtcNode:
         frame = np.full(self.frame_shape, self.bias_adu + 1000.0, dtype=np.uint16)
         for _ in range(n):
             self.pipeline.review(self.pipeline.react(frame), False)
+
+    def _poll(self) -> Poll | None:
+        """Busy-wait for frames (``runtime.sched.rtc_poll_us``) only in real time, on a CPU of its own."""
+        sched_cfg = self.cfg.runtime.sched
+        own_cpu = isolates_rtc(sched_cfg, self.cfg.loop.rate_hz) and len(sched.affinity()) == 1
+        if self.ctx.lockstep or not self.shell.links or sched_cfg.rtc_poll_us == 0 or not own_cpu:
+            return None
+        period_ns = int(1e9 / self.cfg.loop.rate_hz)
+        lead_ns = min(sched_cfg.rtc_poll_us * 1000, int(POLL_MAX_LEAD * period_ns))
+        return Poll(period_ns, lead_ns, lambda: self.pipeline.prime())
 
     # -- frame path --------------------------------------------------------------------------------
     def _check_frame(self, sample: wire.Sample) -> wire.Reason | None:
@@ -222,6 +235,7 @@ class RtcNode:
                       "frame": self._last_frame, **self.counts, "superseded": self._frames.superseded,
                       "rejected": self._frames.rejects.as_dict(),
                       "frames_via": {"link": self._frames.via_link, "zenoh": self._frames.via_bus},
+                      "frames_polled": self._frames.polled,
                       "rate_hz": rate_since(self.counts["frames"], self.t0_ns),
                       "wfe_ol": self.stats.ol.mean, "wfe_cl": self.stats.cl.mean,
                       "n_ol": self.stats.ol.n, "n_cl": self.stats.cl.n,

@@ -27,6 +27,8 @@ import numpy as np
 from .config import LoopConfig
 from .safety import DivergenceDetector
 
+PRIME_ROWS = 41  # command-matrix rows per ``prime`` call: ~170 kB, a few microseconds
+
 
 def command_matrix(modal_im: np.ndarray, n_modes: int, rcond: float = 1e-4) -> np.ndarray:
     """Pseudo-inverse of the modal IM truncated to its first ``n_modes`` columns."""
@@ -93,6 +95,9 @@ class Pipeline:
         self._commands = self.flat.copy()
         self._n_clipped = 0
         self._sig = np.empty(self._index.size, dtype=np.float32)
+        self._sig[:] = 0
+        self._primed = np.empty(self.flat.size, dtype=np.float32)
+        self._prime_row = 0
         self._n_valid = float(self._index.size)
         self._n_bias = self._n_valid * float(self.bias)
         # |u| below this cannot take any actuator out of 0..1: skip the clip test
@@ -190,6 +195,20 @@ class Pipeline:
                 self._n_clipped = 0
             self._commands = commands
         return self._commands
+
+    def prime(self) -> None:
+        """Read the next block of the command matrix (no state changes).
+
+        Called over and over while the RTC busy-waits for a frame, it keeps
+        the matrix in the CPU's caches, where ``react`` finds it: here the
+        MVM takes ~50 us hot against ~90-130 us once the matrix has been
+        evicted between two frames.
+        """
+        cm = self._cm_act
+        i = self._prime_row if self._prime_row < cm.shape[0] else 0
+        j = i + PRIME_ROWS
+        np.matmul(cm[i:j], self._sig, out=self._primed[i:j])
+        self._prime_row = j
 
     def telemetry(self) -> tuple[np.ndarray, float]:
         """Per-mode residual (command units) and its quadratic sum for the last ``react``."""

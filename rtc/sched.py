@@ -110,11 +110,16 @@ def pin_process(cpus: set[int]) -> bool:
     return True
 
 
+def affinity() -> set[int]:
+    """The CPUs the calling thread may run on (empty where the system does not say)."""
+    return set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set()
+
+
 def cpus() -> str:
     """The calling thread's CPUs, e.g. ``"1"`` or ``"0-3"``."""
     if not hasattr(os, "sched_getaffinity"):
         return "all"
-    cs = sorted(os.sched_getaffinity(0))
+    cs = sorted(affinity())
     if len(cs) > 2 and cs == list(range(cs[0], cs[-1] + 1)):
         return f"{cs[0]}-{cs[-1]}"
     return ",".join(map(str, cs))

@@ -184,6 +184,8 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
     available = sorted(os.sched_getaffinity(0))
     if len(available) >= 2:
         assert status["cpus"] == str(available[-1]) and status["cpus"] not in dm["cpus"].split(","), dm["cpus"]
+        # there it busy-waits for each frame (runtime.sched.rtc_poll_us): most are caught polling
+        assert status["frames_polled"] > 0.5 * status["frames_via"]["link"], status["frames_polled"]
     # on one host the loop's two hops go by the local link: the Zenoh copies are dropped unread
     via, dm_via = status["frames_via"], dm["commands_via"]
     assert via["link"] > 0.9 * (via["link"] + via["zenoh"]), via

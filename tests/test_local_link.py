@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import threading
+import time
 import uuid
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 import zenoh
 
 from rtc import bus, keys, local_link, wire
-from rtc.inputs import SampleQueue
+from rtc.inputs import Poll, SampleQueue
 from waiting import wait_until
 
 
@@ -148,3 +149,33 @@ def test_a_linked_queue_whose_link_is_silent_takes_zenoh_as_it_comes(sessions) -
         linked.close()
         queue.close()
     assert got == [1, 2, 3, 4, 5, 6] and queue.via_link == 1 and queue.via_bus == 5
+
+
+def test_a_polling_queue_catches_samples_due_and_still_takes_late_ones(sessions) -> None:
+    """Busy-waiting (Poll): samples on time are caught polling, a late one by the blocking receive."""
+    _, session = sessions
+    key = keys.key("wfs", "frame", root=f"t{uuid.uuid4().hex[:10]}")
+    addr = local_link.link_address(1, key)
+    period_ns, lead_ns = 50_000_000, 15_000_000
+    idle_calls = []
+    got: list[int] = []
+    queue = SampleQueue(session, key, lambda s, t: got.append(s.frame), expect=("<u2", (4, 4)), link=addr,
+                        poll=Poll(period_ns, lead_ns, lambda: idle_calls.append(1)))
+    sender = local_link.LinkSender(addr)
+    frame = np.zeros((4, 4), np.uint16)
+    try:
+        t0 = time.monotonic()
+        for f in range(6):
+            late = 0.05 if f == 4 else 0.0  # past due + lead: the poll gives up, the receive blocks
+            target = t0 + f * period_ns / 1e9 + late
+            time.sleep(max(0.0, target - time.monotonic()))
+            payload, att = wire.encode(frame, f, 0, 0)
+            assert sender.send(att, payload)
+            assert wait_until(lambda: len(got) == f + 1, 2.0, 0.001)
+    finally:
+        sender.close()
+        queue.close()
+    assert got == list(range(6))
+    # 1-3 come on time; 0 has no due time, 4 is late and 5 is sent at once after it (already queued)
+    assert 2 <= queue.polled <= 3, queue.polled
+    assert idle_calls and queue.rejects.total == 0  # the rehearsed decodes count no reject

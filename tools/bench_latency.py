@@ -93,6 +93,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "cpu_latency_limit": status.get("cpu_latency"),
         "rtc_cpus": status.get("cpus"),
         "rtc_frames_via": status.get("frames_via"),
+        "rtc_frames_polled": status.get("frames_polled"),
         "dm_commands_via": after.get("dm", {}).get("commands_via"),
         "last_divergence": status.get("last_divergence"),
         "wfe_cl": status["wfe_cl"], "latency": status["latency"],

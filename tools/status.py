@@ -111,7 +111,8 @@ def status_tables(status: dict[str, Any]) -> list[Table]:
             ("reduction OL/CL", ol / cl if ol and cl else None), ("calibration", rtc.get("calibration")),
             ("frame thread / zenoh threads", f"{rtc.get('frame_sched')} / {rtc.get('bus_sched')}"),
             ("CPU wake-up latency limit", rtc.get("cpu_latency")), ("RTC's CPUs", rtc.get("cpus")),
-            ("frames by local link / by Zenoh", _via(rtc.get("frames_via")))]
+            ("frames by local link / by Zenoh", _via(rtc.get("frames_via"))),
+            ("frames caught busy-waiting", rtc.get("frames_polled"))]
     for name, value in rows:
         loop.add_row(name, _fmt(value))
     return [nodes, rates, loop, latency_table(rtc.get("latency"), "latency (RTC, us)")]
