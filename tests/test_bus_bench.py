@@ -122,8 +122,7 @@ def live(tmp_path_factory):
     the stability limit of gain 0.8; these tests are about the plumbing, not the loop's performance.
     """
     tmp = tmp_path_factory.mktemp("live")
-    cfg = bench_config("realtime", gain=0.4, rtc={"budget": {"compute_us": 1.0, "chain_us": 1e6}},
-                       sched={"rtc_poll_us": 400})  # off by default; on here, so that it is tested live
+    cfg = bench_config("realtime", gain=0.4, rtc={"budget": {"compute_us": 1.0, "chain_us": 1e6}})
     root = unique_root()
     opts = UpOptions(cfg, duration_s=60, loop="closed", record=tmp / "live.mcap", root=root, run_dir=tmp / "run")
     with BenchRun(opts, log=lambda m: None) as run:
@@ -185,7 +184,7 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
     available = sorted(os.sched_getaffinity(0))
     if len(available) >= 2:
         assert status["cpus"] == str(available[-1]) and status["cpus"] not in dm["cpus"].split(","), dm["cpus"]
-        # there it busy-waits for each frame (runtime.sched.rtc_poll_us, on here): most are caught so
+        # there it busy-waits for each frame (runtime.sched.rtc_poll_us): most are caught polling
         assert status["frames_polled"] > 0.5 * status["frames_via"]["link"], status["frames_polled"]
     # on one host the loop's two hops go by the local link: the Zenoh copies are dropped unread
     via, dm_via = status["frames_via"], dm["commands_via"]

@@ -90,6 +90,11 @@ def test_has_nonfinite() -> None:
     assert wire.has_nonfinite(np.array([1.0, np.nan]))
     assert wire.has_nonfinite(np.array([np.inf], np.float32))
     assert wire.has_nonfinite(np.array([1 + 1j * np.nan], np.complex64))
+    big = np.full(4, 3e38, np.float32)  # finite, but its float32 sum overflows: checked one by one
+    with np.errstate(over="ignore"):
+        assert not wire.has_nonfinite(big) and np.isinf(np.add.reduce(big))
+    assert wire.has_nonfinite(np.array([1.0, -np.inf, np.inf]))  # the sum is NaN
+    assert not wire.has_nonfinite(np.zeros(0, np.float32)) and not wire.has_nonfinite(np.zeros(3, np.uint16))
     assert not wire.has_nonfinite(np.arange(4, dtype=np.uint16))
 
 

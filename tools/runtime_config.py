@@ -144,15 +144,13 @@ class SchedConfig(_Frozen):
     With ``isolate_rtc`` the RTC process runs alone on one CPU (``rtc_cpu``)
     and every other node on the others, so that between two frames nothing
     else evicts the command matrix from that CPU's caches (a real RTC has
-    cores of its own); see :class:`Isolation`. There its frame thread can
-    busy-wait for each frame from ``rtc_poll_us`` before it is due
+    cores of its own); see :class:`Isolation`. There its frame thread
+    busy-waits for each frame from ``rtc_poll_us`` before it is due
     (:class:`rtc.inputs.Poll`), reading the command matrix and rehearsing the
     frame's decoding meanwhile, as polling RTC cores do: on this kind of
     virtual machine, code and data left alone for one frame period come back
     several times slower (the CPU's caches are shared with the host's other
-    work). Off by default: it speeds the loop's latency but, measured on the
-    2-CPU development VM, made the other CPU's nodes drop more frames in
-    recordings (README, "Busy-waiting for frames").
+    work).
 
     While the rtc, dm and wfs nodes run they hold the machine's CPU wake-up
     latency limit at ``cpu_latency_us`` (``/dev/cpu_dma_latency``, root
@@ -171,9 +169,8 @@ class SchedConfig(_Frozen):
                                                                "node on the other CPUs (auto: at loop rates up "
                                                                "to 1 kHz)")
     rtc_cpu: int = Field(-1, ge=-1, description="CPU of the RTC when isolated; -1 = the highest one")
-    rtc_poll_us: int = Field(0, ge=0, le=100_000,
-                             description="RTC isolated: busy-wait for each WFS frame from this long (e.g. 400) "
-                                         "before "
+    rtc_poll_us: int = Field(400, ge=0, le=100_000,
+                             description="RTC isolated: busy-wait for each WFS frame from this long before "
                                          "it is due (at most 40 % of a period), keeping the command "
                                          "matrix in cache; 0 = block")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
