@@ -94,8 +94,7 @@ class Pipeline:
         self._y = np.zeros(self.flat.size, dtype=np.float32)
         self._commands = self.flat.copy()
         self._n_clipped = 0
-        self._sig = np.empty(self._index.size, dtype=np.float32)
-        self._sig[:] = 0
+        self._sig = np.zeros(self._index.size, dtype=np.float32)
         self._primed = np.empty(self.flat.size, dtype=np.float32)
         self._prime_row = 0
         self._n_valid = float(self._index.size)

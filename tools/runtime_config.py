@@ -106,10 +106,11 @@ class Isolation(str, Enum):
     ``auto`` isolates it at loop rates up to :data:`AUTO_ISOLATION_MAX_HZ`. On
     2 CPUs the other nodes then share one. Measured on the 2-CPU development
     VM: at 350 Hz and at 1 kHz the compute stage and frame -> DM get faster
-    and every frame is handled (1 kHz: the loop closed in 7 of 7 runs); at 5 kHz the real-time camera thread alone fills
-    the other CPU and starves the nodes on it. (At 1 kHz the loop used to open
-    itself when isolated, while the camera took the DM's state from Zenoh,
-    ~3 frames late; the local link fixed that.)
+    and every frame is handled (1 kHz: the loop closed in 7 of 7 runs); at
+    5 kHz the real-time camera thread alone fills the other CPU and starves
+    the nodes on it. (At 1 kHz the loop used to open itself when isolated,
+    while the camera took the DM's state from Zenoh, ~3 frames late; the
+    local link fixed that.)
     """
 
     auto = "auto"
