@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 
 import pytest
 
@@ -47,8 +48,19 @@ def test_the_jitter_probe_counts_every_wakeup_and_its_lateness():
     assert 0 <= out["late_over_loop_period"] <= out["late_over_1ms"] <= out["wakeups"]  # 1 kHz period = 1 ms
     assert sched.policy() == before  # the probe ran in its own thread: ours is untouched
     assert out["cpu_latency"] == "system default"
+    assert len(out["late_events"]) == min(out["late_over_loop_period"], 200)
+    assert all(e["late_us"] > 1000.0 and abs(e["t_ns"] - time.time_ns()) < 60e9 for e in out["late_events"])
     with pytest.raises(ValueError):
         measure_wakeups(0.0)
+
+
+def test_the_jitter_probe_runs_on_the_cpu_asked_for_and_refuses_one_it_may_not_use():
+    from tools.bench_jitter import measure_wakeups
+
+    cpu = max(os.sched_getaffinity(0))
+    assert measure_wakeups(0.05, period_s=5e-3, rt_priority=0, cpu=cpu)["cpus"] == str(cpu)
+    with pytest.raises(ValueError, match="not one this process may use"):
+        measure_wakeups(0.05, cpu=4096)
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="Linux thread names")

@@ -293,15 +293,24 @@ def bench_jitter(
     cpu_latency_us: int = typer.Option(-1, "--cpu-latency-us", min=-1,
                                        help="hold this CPU wake-up latency limit, as the loop nodes do (0); "
                                             "-1: the system's"),
+    cpu: Optional[int] = typer.Option(None, "--cpu", min=0, help="probe on this CPU only (the RTC's, say)"),
 ) -> None:
-    """How late this machine wakes a real-time thread (cyclictest-like): the floor under the latency figures."""
+    """How late this machine wakes a real-time thread (cyclictest-like): the floor under the latency figures.
+
+    Wake-ups later than one loop period are listed with their wall-clock time (``late_events``), to set
+    beside the gaps of a recording made at the same time.
+    """
     from .bench_jitter import measure_wakeups
 
     console.print(f"probing wake-ups every {period_us:g} us for {seconds:g} s")
-    out = measure_wakeups(seconds, period_us / 1e6, priority, rate, cpu_latency_us)
+    try:
+        out = measure_wakeups(seconds, period_us / 1e6, priority, rate, cpu_latency_us, cpu)
+    except (RuntimeError, ValueError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
     console.print(f"{out['policy']}, CPU latency limit {out['cpu_latency']}: late p50 {out['p50_us']:.0f} us, "
                   f"p99 {out['p99_us']:.0f} us, p99.9 {out['p999_us']:.0f} us, max {out['max_us']:.0f} us; "
-                  f"{out['late_over_loop_period']} wake-ups later than a {rate:g} Hz period")
+                  f"{out['late_over_loop_period']} wake-ups later than a {rate:g} Hz period (CPUs {out['cpus']})")
     text = json.dumps(out, indent=2)
     print(text)
     if json_out is not None:
