@@ -21,7 +21,7 @@ from rtc import bus, local_link, sched, wire
 
 log = logging.getLogger(__name__)
 BUS_DRAIN_S = 0.02  # a linked queue whose link is silent this long takes Zenoh's own samples
-REHEARSE_EVERY = 4  # busy-waiting (Poll): decode the last datagram again every n-th idle call
+REHEARSE_EVERY = 4  # busy-waiting (Poll): by default, decode the last datagram again every n-th idle call
 
 
 class LatestSample:
@@ -71,15 +71,20 @@ class Poll:
     one is due, then polls the socket until a datagram comes or ``2 *
     lead_ns`` have passed, then blocks again. Between polls it calls ``idle``
     (a few microseconds of work that keeps the handler's data in the CPU's
-    caches) and, every :data:`REHEARSE_EVERY` calls, decodes the last
-    datagram again (:meth:`SampleQueue._rehearse`). Only sensible on a CPU of
-    its own: for that window nothing else of the thread's priority or lower
-    runs there.
+    caches) and, every ``rehearse_every`` calls, decodes the last datagram
+    again (:meth:`SampleQueue._rehearse`). For that window nothing else of
+    the thread's priority or lower runs on its CPU: the RTC polls on a CPU of
+    its own, the DM for a shorter window on a shared one.
     """
 
     period_ns: int
     lead_ns: int
     idle: Callable[[], None]
+    rehearse_every: int = REHEARSE_EVERY
+
+    def __post_init__(self) -> None:
+        if self.rehearse_every < 1:
+            raise ValueError(f"rehearse_every must be >= 1, got {self.rehearse_every}")
 
 
 class SampleQueue:
@@ -254,14 +259,14 @@ class SampleQueue:
         if wait_ns > 0 and select.select((link,), (), (), wait_ns / 1e9)[0]:
             return link.try_recv()
         give_up = due + poll.lead_ns
-        idle = poll.idle
+        idle, every = poll.idle, poll.rehearse_every
         n = 0
         while (datagram := link.try_recv()) is None:
             if time.time_ns() > give_up:
                 return link.recv()
             idle()
             n += 1
-            if n % REHEARSE_EVERY == 0:
+            if n % every == 0:
                 self._rehearse()
         self.polled += 1
         return datagram

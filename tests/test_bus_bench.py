@@ -190,6 +190,8 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
     via, dm_via = status["frames_via"], dm["commands_via"]
     assert via["link"] > 0.9 * (via["link"] + via["zenoh"]), via
     assert dm_via["link"] > 0.9 * (dm_via["link"] + dm_via["zenoh"]), dm_via
+    # the DM busy-waits for each command (runtime.sched.dm_poll_us): most are caught polling
+    assert dm["commands_polled"] > 0.5 * dm_via["link"], (dm["commands_polled"], dm_via)
 
 
 def test_loop_reset_from_the_cli_starts_a_new_measurement_window(live: BenchRun) -> None:

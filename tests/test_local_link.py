@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from rtc import bus, keys, local_link, wire
-from rtc.inputs import Poll, SampleQueue
+from rtc.inputs import REHEARSE_EVERY, Poll, SampleQueue
 from waiting import wait_until
 
 
@@ -151,16 +151,22 @@ def test_a_linked_queue_whose_link_is_silent_takes_zenoh_as_it_comes(sessions) -
     assert got == [1, 2, 3, 4, 5, 6] and queue.via_link == 1 and queue.via_bus == 5
 
 
-def test_a_polling_queue_catches_samples_due_and_still_takes_late_ones(sessions) -> None:
-    """Busy-waiting (Poll): samples on time are caught polling, a late one by the blocking receive."""
+@pytest.mark.parametrize("every", [REHEARSE_EVERY, 1])
+def test_a_polling_queue_catches_samples_due_and_still_takes_late_ones(sessions, every: int) -> None:
+    """Busy-waiting (Poll): samples on time are caught polling, a late one by the blocking receive.
+
+    Every ``every``-th idle call decodes the last datagram again (the DM rehearses at every call).
+    """
     _, session = sessions
     key = keys.key("wfs", "frame", root=f"t{uuid.uuid4().hex[:10]}")
     addr = local_link.link_address(1, key)
     period_ns, lead_ns = 50_000_000, 15_000_000
     idle_calls = []
+    decodes: list[int] = []  # the check runs on every decode, rehearsals included
     got: list[int] = []
     queue = SampleQueue(session, key, lambda s, t: got.append(s.frame), expect=("<u2", (4, 4)), link=addr,
-                        poll=Poll(period_ns, lead_ns, lambda: idle_calls.append(1)))
+                        check=lambda s: decodes.append(s.frame) and None,
+                        poll=Poll(period_ns, lead_ns, lambda: idle_calls.append(1), rehearse_every=every))
     sender = local_link.LinkSender(addr)
     frame = np.zeros((4, 4), np.uint16)
     try:
@@ -179,3 +185,25 @@ def test_a_polling_queue_catches_samples_due_and_still_takes_late_ones(sessions)
     # 1-3 come on time; 0 has no due time, 4 is late and 5 is sent at once after it (already queued)
     assert 2 <= queue.polled <= 3, queue.polled
     assert idle_calls and queue.rejects.total == 0  # the rehearsed decodes count no reject
+    rehearsals = len(decodes) - len(got)
+    if every == 1:
+        assert rehearsals == len(idle_calls)
+    else:
+        assert 0 < rehearsals <= len(idle_calls) // every
+
+
+def test_a_poll_needs_a_rehearsal_interval() -> None:
+    with pytest.raises(ValueError, match="rehearse_every"):
+        Poll(1_000_000, 100_000, lambda: None, rehearse_every=0)
+
+
+def test_the_dm_busy_waits_only_where_its_window_can_catch_a_command() -> None:
+    """dm_poll_us, capped at 15 % of a period (a shared CPU), and off below 200 us."""
+    from devices.nodes.dm_node import poll_lead_ns
+
+    assert poll_lead_ns(400, int(1e9 / 350)) == 400_000
+    assert poll_lead_ns(400, int(1e9 / 500)) == 300_000  # 15 % of the period
+    assert poll_lead_ns(400, int(1e9 / 700)) > 0 and poll_lead_ns(400, int(1e9 / 800)) == 0
+    assert poll_lead_ns(400, 1_000_000) == 0  # 1 kHz: 150 us gained nothing
+    assert poll_lead_ns(2000, 1_000_000) == 0
+    assert poll_lead_ns(0, int(1e9 / 350)) == 0

@@ -95,6 +95,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "rtc_frames_via": status.get("frames_via"),
         "rtc_frames_polled": status.get("frames_polled"),
         "dm_commands_via": after.get("dm", {}).get("commands_via"),
+        "dm_commands_polled": after.get("dm", {}).get("commands_polled"),
         "last_divergence": status.get("last_divergence"),
         "wfe_cl": status["wfe_cl"], "latency": status["latency"],
         "rss_mb": {n: {"start": rss_start[n], "end": rss_end[n]} for n in pids},

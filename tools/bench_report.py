@@ -98,7 +98,8 @@ def print_latency_bench(result: dict[str, Any]) -> None:
         if frames and commands:
             out.print(f"by local link / by Zenoh since the nodes started: frames {frames['link']} / "
                       f"{frames['zenoh']}, commands {commands['link']} / {commands['zenoh']}; "
-                      f"frames caught busy-waiting {r.get('rtc_frames_polled') or 0}")
+                      f"caught busy-waiting: frames {r.get('rtc_frames_polled') or 0}, "
+                      f"commands {r.get('dm_commands_polled') or 0}")
         if r.get("loop") != "closed":
             why = (r.get("last_divergence") or {}).get("reason", "unknown")
             when = "during the warm-up" if r.get("opened_in_warmup") else "during the measured window"

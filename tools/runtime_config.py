@@ -151,7 +151,9 @@ class SchedConfig(_Frozen):
     frame's decoding meanwhile, as polling RTC cores do: on this kind of
     virtual machine, code and data left alone for one frame period come back
     several times slower (the CPU's caches are shared with the host's other
-    work).
+    work). The DM's command thread does the same from ``dm_poll_us`` before
+    each command is due, for at most 15 % of a period since its CPU is shared
+    (:data:`devices.nodes.dm_node.POLL_MAX_LEAD`).
 
     While the rtc, dm and wfs nodes run they hold the machine's CPU wake-up
     latency limit at ``cpu_latency_us`` (``/dev/cpu_dma_latency``, root
@@ -174,6 +176,10 @@ class SchedConfig(_Frozen):
                              description="RTC isolated: busy-wait for each WFS frame from this long before "
                                          "it is due (at most 40 % of a period), keeping the command "
                                          "matrix in cache; 0 = block")
+    dm_poll_us: int = Field(400, ge=0, le=100_000,
+                            description="busy-wait for each DM command from this long before it is due (at "
+                                        "most 15 % of a period, none if that is under 200 us, i.e. above "
+                                        "750 Hz: the DM shares its CPU); 0 = block")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
     background_nice: int = Field(10, ge=0, le=19, description="nice of the recorder and sci processes")
 

@@ -18,7 +18,7 @@ from rtc import bus, keys
 from .bench_report import latency_table
 from .up import stream_rates
 
-NODE_COUNTERS = ("published", "applied", "received", "frames", "commands", "written", "tick")
+NODE_COUNTERS = ("published", "applied", "received", "commands_polled", "frames", "commands", "written", "tick")
 DROP_FIELDS = ("missed", "stale", "skipped", "clipped_commands", "watchdog", "divergences")
 
 

@@ -10,6 +10,11 @@
   stamp, t_readout = its receive stamp, t_aux = the applied stamp, from
   which the RTC closes its latency chain. States the RTC did not command
   (start, control, watchdog) carry DM-local frame counters (``rtc.shell``).
+* Busy-waiting (real time, ``runtime.sched.dm_poll_us``): the command
+  thread polls the link from shortly before each command is due, decoding
+  the last command again meanwhile, so that the decoding and checks of the
+  real one find their code and data in the CPU's caches (its CPU is shared
+  with the other devices; see :data:`POLL_MAX_LEAD`).
 * Watchdog (real time): while the loop is closed (``loop_closed`` on the RTC
   events), no command for ``runtime.dm.watchdog_ms`` puts the DM in its safe
   state (calibrated flat, or hold) and says so on ``<root>/dm/events``.
@@ -34,12 +39,25 @@ import numpy as np
 from calibration.fits import load_calibration
 from devices.config import make_dm
 from rtc import bus, sched, wire
+from rtc.inputs import Poll
 from tools.build import build_bench, calibrate
 from tools.runtime_config import SafeState
 
 from rtc.shell import DM_LOCAL_FRAME0, NodeContext, Shell, rate_since
 
 log = logging.getLogger(__name__)
+POLL_MAX_LEAD = 0.15  # busy-wait from at most this fraction of a period before a command is due
+POLL_MIN_LEAD_US = 200  # shorter windows gained nothing at 1 kHz here: a timed wake-up comes ~120 us late
+
+
+def poll_lead_ns(poll_us: int, period_ns: int) -> int:
+    """How long before a command is due the DM busy-waits: ``poll_us``, capped, or 0 (it blocks).
+
+    At most :data:`POLL_MAX_LEAD` of a period (the DM's CPU is shared), and
+    none below :data:`POLL_MIN_LEAD_US`: with 400 us, up to 750 Hz.
+    """
+    lead_ns = min(poll_us * 1000, int(POLL_MAX_LEAD * period_ns))
+    return lead_ns if lead_ns >= POLL_MIN_LEAD_US * 1000 else 0
 
 
 class DmNode:
@@ -66,13 +84,26 @@ class DmNode:
         self._events = shell.publisher(t.dm_events, lossless=True)
         self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
                                      reject_nonfinite=True, realtime=cfg.runtime.sched.rt_priority,
-                                     link=True)
+                                     link=True, poll=self._poll())
         shell.subscribe_json(t.rtc_events, self._on_rtc_event)
         shell.serve(t.control("dm", "flat"), self._control("flat", lambda: self.flat))
         shell.serve(t.control("dm", "zero"), self._control("zero", lambda: self.zero))
         shell.serve(t.control("dm", "set_flat"), self._set_flat)
         self._loop_state_from_rtc()
         self.apply_local(self.commands)
+
+    def _poll(self) -> Poll | None:
+        """Busy-wait for commands (``runtime.sched.dm_poll_us``) in real time, on a local link.
+
+        Each idle turn decodes the last command again and clips the current one: at 350 Hz this
+        took a command's receive -> applied from ~95 to ~30 us (median; its CPU is shared).
+        """
+        cfg = self.ctx.config
+        period_ns = int(1e9 / cfg.loop.rate_hz)
+        lead_ns = poll_lead_ns(cfg.runtime.sched.dm_poll_us, period_ns)
+        if self.ctx.lockstep or not self.shell.links or lead_ns == 0:
+            return None
+        return Poll(period_ns, lead_ns, lambda: self.dm.clip(self.commands), rehearse_every=1)
 
     @staticmethod
     def _calibrated_flat(ctx: NodeContext) -> np.ndarray:
@@ -175,6 +206,7 @@ class DmNode:
             commands = self.commands.tolist()
         return {**self.counts, "rejected": self._commands.rejects.as_dict(),
                 "superseded": self._commands.superseded, "frame": self.frame,
+                "commands_polled": self._commands.polled,
                 "commands_via": {"link": self._commands.via_link, "zenoh": self._commands.via_bus},
                 "command_sched": self._commands.policy, "bus_sched": self.shell.bus_sched, "cpus": sched.cpus(),
                 "loop_closed": self.loop_closed, "rate_hz": rate_since(self.counts["applied"], self.t0_ns),
