@@ -198,12 +198,11 @@ def test_a_poll_needs_a_rehearsal_interval() -> None:
 
 
 def test_the_dm_busy_waits_only_where_its_window_can_catch_a_command() -> None:
-    """dm_poll_us, capped at 15 % of a period (a shared CPU), and off below 200 us."""
+    """dm_poll_us, capped at 30 % of a period (a shared CPU), and off below 200 us."""
     from devices.nodes.dm_node import poll_lead_ns
 
     assert poll_lead_ns(400, int(1e9 / 350)) == 400_000
-    assert poll_lead_ns(400, int(1e9 / 500)) == 300_000  # 15 % of the period
-    assert poll_lead_ns(400, int(1e9 / 700)) > 0 and poll_lead_ns(400, int(1e9 / 800)) == 0
-    assert poll_lead_ns(400, 1_000_000) == 0  # 1 kHz: 150 us gained nothing
-    assert poll_lead_ns(2000, 1_000_000) == 0
+    assert poll_lead_ns(400, 1_000_000) == 300_000  # 1 kHz: 30 % of the period
+    assert poll_lead_ns(400, int(1e9 / 1400)) > 0 and poll_lead_ns(400, int(1e9 / 1600)) == 0
+    assert poll_lead_ns(2000, 200_000) == 0  # 5 kHz: 60 us would catch nothing
     assert poll_lead_ns(0, int(1e9 / 350)) == 0

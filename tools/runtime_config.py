@@ -152,7 +152,7 @@ class SchedConfig(_Frozen):
     virtual machine, code and data left alone for one frame period come back
     several times slower (the CPU's caches are shared with the host's other
     work). The DM's command thread does the same from ``dm_poll_us`` before
-    each command is due, for at most 15 % of a period since its CPU is shared
+    each command is due, for at most 30 % of a period since its CPU is shared
     (:data:`devices.nodes.dm_node.POLL_MAX_LEAD`).
 
     While the rtc, dm and wfs nodes run they hold the machine's CPU wake-up
@@ -178,8 +178,8 @@ class SchedConfig(_Frozen):
                                          "matrix in cache; 0 = block")
     dm_poll_us: int = Field(400, ge=0, le=100_000,
                             description="busy-wait for each DM command from this long before it is due (at "
-                                        "most 15 % of a period, none if that is under 200 us, i.e. above "
-                                        "750 Hz: the DM shares its CPU); 0 = block")
+                                        "most 30 % of a period, none if that is under 200 us, i.e. above "
+                                        "1.5 kHz: the DM shares its CPU); 0 = block")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
     background_nice: int = Field(10, ge=0, le=19, description="nice of the recorder and sci processes")
 

@@ -46,15 +46,15 @@ from tools.runtime_config import SafeState
 from rtc.shell import DM_LOCAL_FRAME0, NodeContext, Shell, rate_since
 
 log = logging.getLogger(__name__)
-POLL_MAX_LEAD = 0.15  # busy-wait from at most this fraction of a period before a command is due
-POLL_MIN_LEAD_US = 200  # shorter windows gained nothing at 1 kHz here: a timed wake-up comes ~120 us late
+POLL_MAX_LEAD = 0.30  # busy-wait from at most this fraction of a period before a command is due
+POLL_MIN_LEAD_US = 200  # a 150 us window gained nothing at 1 kHz here: a timed wake-up comes ~120 us late
 
 
 def poll_lead_ns(poll_us: int, period_ns: int) -> int:
     """How long before a command is due the DM busy-waits: ``poll_us``, capped, or 0 (it blocks).
 
     At most :data:`POLL_MAX_LEAD` of a period (the DM's CPU is shared), and
-    none below :data:`POLL_MIN_LEAD_US`: with 400 us, up to 750 Hz.
+    none below :data:`POLL_MIN_LEAD_US`: with 400 us, up to 1.5 kHz.
     """
     lead_ns = min(poll_us * 1000, int(POLL_MAX_LEAD * period_ns))
     return lead_ns if lead_ns >= POLL_MIN_LEAD_US * 1000 else 0
