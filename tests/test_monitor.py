@@ -11,6 +11,7 @@ process started here is stopped here.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -205,6 +206,7 @@ def test_ghost_status_prints_the_bench(live: BenchRun) -> None:
     for fact in ("nodes alive", "rtc", "wfs", "gain / leak / modes", "residual WFE OL", "compute", "rate [Hz]",
                  "frame thread / zenoh threads", "CPU wake-up latency limit"):
         assert fact in out, fact
+    assert re.search(r"frames \d+, commands \d+", out), out  # the RTC's counts; the DM's command list is not shown
 
 
 def closed_loop_recording(live: BenchRun, dest: Path, closed_s: float = 3.0) -> Path:

@@ -27,7 +27,9 @@ def _states(session: zenoh.Session, topics: keys.Topics, names: list[str], timeo
     for name in names:
         try:
             state = bus.query_json(session, topics.state(name), timeout_s=timeout_s)
-            out[name] = {k: v for k, v in state.items() if k != "commands"} if isinstance(state, dict) else state
+            # the DM's applied commands (a list) are too long for a table; the RTC's command count stays
+            out[name] = ({k: v for k, v in state.items() if not (k == "commands" and isinstance(v, list))}
+                         if isinstance(state, dict) else state)
         except (TimeoutError, bus.RemoteError) as exc:
             out[name] = {"error": str(exc)}
     return out
