@@ -87,6 +87,13 @@ class Poll:
             raise ValueError(f"rehearse_every must be >= 1, got {self.rehearse_every}")
 
 
+def poll_lead_ns(poll_us: int, period_ns: int, max_fraction: float, min_lead_us: int = 0) -> int:
+    """A :class:`Poll`'s ``lead_ns``: ``poll_us``, at most ``max_fraction`` of a period; 0 (block) if
+    that is 0 or under ``min_lead_us``."""
+    lead_ns = min(poll_us * 1000, int(max_fraction * period_ns))
+    return lead_ns if lead_ns > 0 and lead_ns >= min_lead_us * 1000 else 0
+
+
 class SampleQueue:
     """The loop's inputs: every sample of a key through a bounded FIFO, the newest one processed.
 

@@ -42,7 +42,7 @@ from tools.runtime_config import isolates_rtc
 
 from . import bus, sched, wire
 from .bus_calibration import BusMeasure, calibrate_bench
-from .inputs import Poll
+from .inputs import Poll, poll_lead_ns
 from .latency import STAMPS, LatencyLog, summarise_stamps
 from .shell import NodeContext, Shell, is_loop_frame, rate_since
 from .telemetry import LoopStats
@@ -110,10 +110,10 @@ class RtcNode:
         """Busy-wait for frames (``runtime.sched.rtc_poll_us``) only in real time, on a CPU of its own."""
         sched_cfg = self.cfg.runtime.sched
         own_cpu = isolates_rtc(sched_cfg, self.cfg.loop.rate_hz) and len(sched.affinity()) == 1
-        if self.ctx.lockstep or not self.shell.links or sched_cfg.rtc_poll_us == 0 or not own_cpu:
-            return None
         period_ns = int(1e9 / self.cfg.loop.rate_hz)
-        lead_ns = min(sched_cfg.rtc_poll_us * 1000, int(POLL_MAX_LEAD * period_ns))
+        lead_ns = poll_lead_ns(sched_cfg.rtc_poll_us, period_ns, POLL_MAX_LEAD)
+        if self.ctx.lockstep or not self.shell.links or lead_ns == 0 or not own_cpu:
+            return None
         return Poll(period_ns, lead_ns, lambda: self.pipeline.prime())
 
     # -- frame path --------------------------------------------------------------------------------

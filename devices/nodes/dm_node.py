@@ -38,7 +38,7 @@ import numpy as np
 
 from calibration.fits import load_calibration
 from devices.config import make_dm
-from rtc import bus, sched, wire
+from rtc import bus, inputs, sched, wire
 from rtc.inputs import Poll
 from tools.build import build_bench, calibrate
 from tools.runtime_config import SafeState
@@ -56,8 +56,7 @@ def poll_lead_ns(poll_us: int, period_ns: int) -> int:
     At most :data:`POLL_MAX_LEAD` of a period (the DM's CPU is shared), and
     none below :data:`POLL_MIN_LEAD_US`: with 400 us, up to 1.5 kHz.
     """
-    lead_ns = min(poll_us * 1000, int(POLL_MAX_LEAD * period_ns))
-    return lead_ns if lead_ns >= POLL_MIN_LEAD_US * 1000 else 0
+    return inputs.poll_lead_ns(poll_us, period_ns, POLL_MAX_LEAD, POLL_MIN_LEAD_US)
 
 
 class DmNode:
