@@ -22,6 +22,8 @@ from rtc import bus, keys, sched, wire
 from rtc.latency import STAGES, stage_us, summarise_us
 from tools.build import build_bench, calibrate, make_pipeline, residual_cube
 from tools.config import BenchConfig
+from tools.experiment import run_experiment
+from tools.experiment_bench import readout_ticks, run_experiment_on_bench
 from tools.lockstep import LockstepLoop
 from tools.recording import open_recording
 from tools.recording_report import summarise_recording
@@ -109,6 +111,36 @@ def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Pa
     report = summarise_recording(record)
     assert report["topics"][t.wfs_frame]["missing"] == 0
     assert report["residual"]["n_ol"] == n_ol
+
+
+def test_an_experiment_over_the_distributed_bench_gives_the_in_process_numbers() -> None:
+    """``ghost experiment median --distributed``: every node a process, lockstep clock, the numbers
+    computed from the recording; the in-process experiment's, up to the float32 of the wire."""
+    cfg = bench_config("lockstep")
+    seconds = 0.2  # 70 frames of OL and of CL, 105 of settling: science read-outs of 35 frames
+    here = run_experiment(cfg, seconds=seconds)
+    there = run_experiment_on_bench(cfg, seconds=seconds, root=unique_root())
+    a, b = here.summary(), there.summary()
+    for key in ("wfe_ol", "wfe_cl", "wfe_reduction", "per_mode_gain_min", "per_mode_gain_max"):
+        assert b[key] == pytest.approx(a[key], rel=1e-6), key
+    assert b["loop_broken"] == a["loop_broken"] is False
+    for r in a["contrast"]:
+        for q in ("ol", "cl", "gain"):
+            assert b["contrast"][r][q] == pytest.approx(a["contrast"][r][q], rel=1e-6), (r, q)
+    for name in ("image_ol", "image_cl"):  # the science camera integrated the same ticks
+        x, y = getattr(here, name), getattr(there, name)
+        assert np.max(np.abs(x - y)) <= 1e-6 * np.max(x), name
+    assert a["wfe_reduction"] > 2  # a real closed loop, not two empty runs
+    np.testing.assert_allclose(there.telemetry["cl"]["residual"], here.telemetry["cl"]["residual"],
+                               rtol=0, atol=1e-7)
+
+
+def test_science_read_outs_are_aligned_with_the_experiment_windows() -> None:
+    assert readout_ticks(70, 105, 350.0, 10.0) == 35
+    assert readout_ticks(3500, 105, 350.0, 10.0) == 35
+    assert readout_ticks(140, 105, 350.0, 20.0) == 7  # 17.5 wanted: the largest common divisor below
+    with pytest.raises(ValueError, match="share no divisor"):
+        readout_ticks(71, 105, 350.0, 10.0)
 
 
 # -- one real-time bench shared by the tests below (they run in file order) ------------------------

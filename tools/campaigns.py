@@ -127,17 +127,22 @@ def count_runs(campaigns: list[Campaign]) -> int:
 class _Runner:
     """Runs configurations once each (results are deterministic) and counts progress."""
 
-    def __init__(self, settle_s: float, total: int, progress: Progress | None) -> None:
+    def __init__(self, settle_s: float, total: int, progress: Progress | None, distributed: bool = False) -> None:
         self.settle_s = settle_s
         self.total = total
         self.progress = progress
+        self.distributed = distributed
         self.done = 0
         self.memo: dict[tuple[str, float], ExperimentResult] = {}
 
     def run(self, cfg: BenchConfig, phase_s: float) -> ExperimentResult:
         key = (cfg.model_dump_json(), phase_s)
         if key not in self.memo:
-            res = run_experiment(cfg, seconds=phase_s, settle_s=self.settle_s, progress=self.progress)
+            if self.distributed:
+                from .experiment_bench import run_experiment_on_bench
+                res = run_experiment_on_bench(cfg, seconds=phase_s, settle_s=self.settle_s, progress=self.progress)
+            else:
+                res = run_experiment(cfg, seconds=phase_s, settle_s=self.settle_s, progress=self.progress)
             self.memo[key] = dataclasses.replace(res, telemetry={})  # keep the numbers and images only
         self.done += 1
         if self.progress is not None:
@@ -159,7 +164,8 @@ def _scan_gain(runner: _Runner, cfg: BenchConfig, gains: tuple[float, ...], phas
 
 def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progress: Progress | None = None,
                  out_dir: str | Path | None = None, settle_s: float = 0.3,
-                 base: BenchConfig | None = None, seeds: Sequence[int] | None = None) -> list[Row]:
+                 base: BenchConfig | None = None, seeds: Sequence[int] | None = None,
+                 distributed: bool = False) -> list[Row]:
     """Run a campaign (or ``all``): one row per configuration, and its figures in ``out_dir``.
 
     Parameters
@@ -181,6 +187,9 @@ def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progres
         Run everything once per seed (turbulence and noise), the rows of each
         seed in turn; default: the base's seed. With several seeds the figures
         go to ``out_dir/seed_<n>/``; see :func:`tools.rows.seed_summary`.
+    distributed : bool
+        Run each configuration over the distributed lockstep bench
+        (``tools.experiment_bench``) instead of in one process: the same numbers, slower.
     """
     if seconds <= 0:
         raise ValueError(f"seconds must be > 0 (got {seconds})")
@@ -189,7 +198,7 @@ def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progres
     seeds = [base.seed] if not seeds else list(seeds)
     if len(set(seeds)) != len(seeds) or min(seeds) < 0:
         raise ValueError(f"seeds must be distinct and >= 0 (got {seeds})")
-    runner = _Runner(settle_s, count_runs(campaigns) * len(seeds), progress)
+    runner = _Runner(settle_s, count_runs(campaigns) * len(seeds), progress, distributed)
     if progress is not None:
         progress("configurations", 0, runner.total)
     rows: list[Row] = []

@@ -17,6 +17,7 @@ from devices.config import Sensor
 
 from .campaigns import ALL, CAMPAIGNS, DEFAULT_SECONDS as DEFAULT_CAMPAIGN_SECONDS
 from .config import BenchConfig, ConfigError, describe_validation_error, load_config
+from .cli_common import stop_on_signals
 from .progress import StageProgress, print_wide, progress_bar
 
 app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
@@ -134,6 +135,9 @@ def experiment_median(
     rate: Optional[float] = typer.Option(None, help="loop rate [Hz] (default 350)"),
     threads: int = typer.Option(1, help="BLAS threads", min=1),
     no_cache: bool = typer.Option(False, "--no-cache", help="regenerate cubes and calibrations"),
+    distributed: bool = typer.Option(False, "--distributed", help="run it over the distributed bench (a process "
+                                     "per node, lockstep clock, recorded): the same numbers, ~10x slower"),
+    record: Optional[Path] = typer.Option(None, "--record", help="with --distributed: keep the recording here"),
     verbose: bool = typer.Option(False, "-v", help="log progress details"),
 ) -> None:
     """The paper's nominal case (10 m/s, 0.7", 350 modes, gain 0.8, leak 0.99, 35 λ/D, ZWFS flat): OL then CL."""
@@ -141,17 +145,29 @@ def experiment_median(
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
     limit_threads(threads)
+    if record is not None and not distributed:
+        fail("--record needs --distributed (the in-process experiment has no bus to record)")
     cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed)
     with progress_bar(console) as bar:
         try:
-            res = run_experiment(cfg, seconds=seconds, floor=report is not None, progress=StageProgress(bar),
-                                 use_cache=not no_cache)
+            if distributed:
+                from .experiment_bench import run_experiment_on_bench
+
+                res = run_experiment_on_bench(cfg, seconds=seconds, record=record, progress=StageProgress(bar),
+                                              stop=stop_on_signals())
+            else:
+                res = run_experiment(cfg, seconds=seconds, floor=report is not None, progress=StageProgress(bar),
+                                     use_cache=not no_cache)
         except ValueError as exc:
             fail(str(exc))
+        except RuntimeError as exc:
+            fail(str(exc), code=1)
     print_result_table(res)
     if json_out is not None:
         json_out.write_text(json.dumps(res.summary(), indent=2) + "\n")
         console.print(f"wrote {json_out}")
+    if record is not None:
+        console.print(f"recording: {record}")
     if report is not None:
         from .report import ReportData, write_report
 
@@ -205,7 +221,8 @@ def print_seed_summary(summary: list[dict]) -> None:
 
 def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[Path], out: Optional[Path],
                          seconds: float, settle: float, threads: int, verbose: bool,
-                         seeds: list[int] | None = None, summary_out: Optional[Path] = None) -> None:
+                         seeds: list[int] | None = None, summary_out: Optional[Path] = None,
+                         distributed: bool = False) -> None:
     """Arguments -> one ``run_campaign`` call -> table and files."""
     from .campaigns import run_campaign
     from .rows import seed_summary, write_csv, write_json
@@ -215,9 +232,11 @@ def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[
     with progress_bar(console) as bar:
         try:
             rows = run_campaign(name, seconds=seconds, progress=StageProgress(bar), out_dir=out, settle_s=settle,
-                                seeds=seeds)
+                                seeds=seeds, distributed=distributed)
         except ValueError as exc:
             fail(str(exc))
+        except RuntimeError as exc:
+            fail(str(exc), code=1)
     print_rows_table(rows, f"campaign {name}: {seconds:g} bench s per phase (times the campaign's fraction)")
     summary = seed_summary(rows)
     if seeds is not None and len(seeds) > 1:
@@ -249,9 +268,11 @@ def campaign_command(name: str, summary: str):
                                             "noise, e.g. 1-3 or 1,4 (default: the bench's seed, 1)"),
         summary_out: Optional[Path] = typer.Option(None, "--summary", help="write the mean ± std over the seeds "
                                                    "of each configuration to this JSON file"),
+        distributed: bool = typer.Option(False, "--distributed", help="run every configuration over the "
+                                         "distributed bench (lockstep clock): the same numbers, ~10x slower"),
     ) -> None:
         run_campaign_command(name, json_out, csv_out, out, seconds, settle, threads, verbose,
-                             parse_seeds(seeds), summary_out)
+                             parse_seeds(seeds), summary_out, distributed)
 
     command.__doc__ = summary
     return command

@@ -87,6 +87,12 @@ def contrast_table(image_ol: np.ndarray, image_cl: np.ndarray, radius_lod: np.nd
     return out
 
 
+def experiment_frames(cfg: BenchConfig, n_ol: int, n_settle: int) -> int:
+    """SLM frames of the residual cube of an experiment of ``n_ol`` OL/CL and ``n_settle`` settling frames."""
+    total_s = (2 * n_ol + n_settle) / cfg.loop.rate_hz
+    return int(np.ceil(total_s * cfg.slm.rate_hz)) + 2
+
+
 def run_experiment(cfg: BenchConfig, seconds: float = 10.0, settle_s: float = 0.3, floor: bool = False,
                    progress: Progress | None = None, use_cache: bool = True) -> ExperimentResult:
     """Run one open-loop then closed-loop experiment (see module docstring).
@@ -110,9 +116,7 @@ def run_experiment(cfg: BenchConfig, seconds: float = 10.0, settle_s: float = 0.
     rate = cfg.loop.rate_hz
     n_ol = int(round(seconds * rate))
     n_settle = int(round(settle_s * rate))
-    total_s = (2 * n_ol + n_settle) / rate
-    n_frames = int(np.ceil(total_s * cfg.slm.rate_hz)) + 2
-    cube = residual_cube(cfg.turbulence, n_frames, cfg.seed, use_cache, progress)
+    cube = residual_cube(cfg.turbulence, experiment_frames(cfg, n_ol, n_settle), cfg.seed, use_cache, progress)
     bench = build_bench(cfg, cube)
     cal = calibrate(cfg, bench, progress, use_cache)
     pipe = make_pipeline(cfg, cal, bench.wfs.detector.bias_adu)

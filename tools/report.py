@@ -5,15 +5,8 @@ of data can feed ``write_report``:
 
 - ``ReportData.from_experiment(result)``: an in-process lockstep run
   (``tools.experiment.run_experiment``).
-- a recording of the distributed bench (to come, ``from_recording``): the
-  per-frame ``ghost/rtc/telemetry`` messages give ``t_s`` (frame counter /
-  loop rate, bench time), ``residual`` (the per-mode residual vector, WFS
-  residual x command matrix, normalised DM command units) and ``closed``
-  (the loop state of that frame); the ``ghost/sci/frame`` images averaged
-  over the open-loop frames and over the analysed closed-loop frames give
-  ``image_ol`` and ``image_cl`` (and, over frames taken with the SLM flat,
-  ``image_floor``); ``radius_lod`` comes from the science camera geometry in
-  the recording's configuration.
+- ``ReportData.from_recording(path)``: a recording of the distributed bench
+  (``tools.report_recording``, which says what comes from which topic).
 
 Analysis windows (the same as ``run_experiment``): open loop = frames before
 the first closed frame; closed loop = closed frames from ``settle_s`` after

@@ -91,7 +91,8 @@ class WfsNodeConfig(_Frozen):
 
 class SciNodeConfig(_Frozen):
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="science frames published per second")
-    integrate_hz: float = Field(20.0, gt=0.0, le=1000.0, description="wavefronts integrated per second")
+    integrate_hz: float = Field(20.0, gt=0.0, le=1000.0,
+                                description="wavefronts integrated per second (real time; lockstep: every tick)")
 
 
 class SupervisorConfig(_Frozen):

@@ -33,6 +33,7 @@ from .router import router_config
 from .runtime_config import Clock, cube_frames
 from .supervisor import Supervisor
 
+LAST_TICK_WAIT_S = 10.0
 Log = Callable[[str], None]
 Progress = Callable[[str, int, int], None]
 
@@ -50,6 +51,7 @@ class UpOptions:
     root: str = keys.ROOT
     run_dir: Path | None = None
     calibration: Path | None = None
+    open_loop_s: float | None = None  # before closing; default runtime.supervisor.open_loop_s, at most 1/3 of the run
 
 
 def prepare(cfg: BenchConfig, run_dir: Path, calibration: Path | None, progress: Progress | None = None) -> Path:
@@ -115,7 +117,36 @@ class BenchRun:
 
     @property
     def open_loop_s(self) -> float:
+        if self.opts.open_loop_s is not None:
+            return self.opts.open_loop_s
         return min(self.cfg.runtime.supervisor.open_loop_s, self.opts.duration_s / 3)
+
+    @property
+    def n_ticks(self) -> int:
+        """Ticks of a lockstep run (the clock's ``--run-s``)."""
+        return int(round(self.opts.duration_s * self.cfg.loop.rate_hz))
+
+    def run_lockstep(self, stop: threading.Event) -> None:
+        """Wait for the clock's last tick (progress from its state), then for the science camera's."""
+        n = self.n_ticks
+        while not self.supervisor.wait_finished("clock", stop, timeout_s=0.5):
+            if stop.is_set():
+                return
+            if self.progress is not None:
+                tick = self.states(["clock"], timeout_s=0.5)["clock"].get("tick")
+                if isinstance(tick, int):
+                    self.progress("lockstep ticks", tick + 1, n)
+        if self.progress is not None:
+            self.progress("lockstep ticks", n, n)
+        if "sci" not in self.supervisor.nodes:
+            return
+        deadline = time.monotonic() + LAST_TICK_WAIT_S  # it is not in the tick barrier: let it catch up
+        while not stop.is_set() and time.monotonic() < deadline:
+            tick = self.states(["sci"])["sci"].get("tick")
+            if isinstance(tick, int) and tick >= n - 1:
+                return
+            stop.wait(0.05)
+        self.log(f"the science camera did not integrate the last tick {n - 1} within {LAST_TICK_WAIT_S} s")
 
     def node_names(self) -> list[str]:
         return [n for n in START_ORDER if (n != "recorder" or self.opts.record) and (n != "clock" or self.lockstep)]
@@ -154,11 +185,11 @@ class BenchRun:
     def control(self, verb: str, request: dict | None = None, timeout_s: float = 5.0) -> Any:
         return bus.query_json(self.session, self.topics.control("rtc", verb), request or {}, timeout_s=timeout_s)
 
-    def states(self, names: list[str] | None = None) -> dict[str, Any]:
+    def states(self, names: list[str] | None = None, timeout_s: float = 2.0) -> dict[str, Any]:
         out = {}
         for name in names or self.node_names():
             try:
-                out[name] = bus.query_json(self.session, self.topics.state(name), timeout_s=2.0)
+                out[name] = bus.query_json(self.session, self.topics.state(name), timeout_s=timeout_s)
             except (TimeoutError, bus.RemoteError) as exc:
                 out[name] = {"error": str(exc)}
         return out
@@ -211,7 +242,7 @@ def run_up(opts: UpOptions, stop: threading.Event, log: Log = print, progress: P
         before, t0 = run.states(), time.monotonic()
         if run.lockstep:
             run.want_closed = opts.loop == "closed"
-            run.supervisor.wait_finished("clock", stop, timeout_s=None)
+            run.run_lockstep(stop)
         else:
             if opts.loop == "closed" and not stop.wait(run.open_loop_s):
                 run.want_closed = True

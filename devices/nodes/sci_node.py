@@ -7,19 +7,35 @@ integrates ``runtime.sci.integrate_hz`` wavefronts per second into the
 ``ScienceCamera`` core object and publishes the mean image (contrast,
 float32 (129, 129)) on ``<root>/sci/frame`` at ``runtime.sci.rate_hz``;
 frame = read-out counter, t_exposure = start of the exposure, t_readout =
-read-out. In lockstep it integrates every ``loop.rate_hz / integrate_hz``
-ticks the latest wavefront it holds; it is not part of the tick barrier.
+read-out.
+
+In lockstep it integrates the wavefront of every tick, as
+``tools.experiment`` does at every step: on tick k the SLM screen of tick k
+and the DM state of the tick's ``dm_frame`` (command k - 1; the DM's state at
+start on tick 0), whatever order they arrive in. A read-out covers
+``round(loop.rate_hz / sci.rate_hz)`` ticks (exposure j: ticks jR to
+(j + 1)R - 1) and is stamped with the SLM stamps of its first and last
+screen (t_exposure, t_readout), so a recording's open- and closed-loop
+windows select exactly the read-outs of their ticks. The node is not part
+of the tick barrier (the clock does not wait for it); ``state()["tick"]``
+says how far it is.
 """
 from __future__ import annotations
 
+import logging
+import queue
 import threading
 import time
 from typing import Any
 
 import numpy as np
 
-from rtc.shell import NodeContext, Pacer, Shell, rate_since
+from rtc import bus, wire
+from rtc.shell import NodeContext, Pacer, Shell, is_loop_frame, rate_since
 from tools.build import build_bench
+
+log = logging.getLogger(__name__)
+WAIT_S = 10.0  # lockstep: longest wait for the screen and the DM state of a tick
 
 
 class SciNode:
@@ -27,13 +43,12 @@ class SciNode:
 
     def __init__(self, ctx: NodeContext, shell: Shell) -> None:
         cfg = ctx.config
-        self.ctx = ctx
+        self.ctx, self.shell = ctx, shell
         n = cfg.wfs.n_pix_prop
         self.bench = build_bench(cfg, np.zeros((1, n, n), np.float32))
         self.k_rad_per_nm = 2 * np.pi / cfg.source.wavelength_nm
         self.settings = cfg.runtime.sci
         self.per_readout = max(1, int(round(self.settings.integrate_hz / self.settings.rate_hz)))
-        self.ticks_per_integration = max(1, int(round(cfg.loop.rate_hz / self.settings.integrate_hz)))
         self._zero_opd = np.zeros((n, n), np.float32)
         self._flat = self.bench.dm.flat.astype(np.float32)
         self.published = 0
@@ -44,10 +59,22 @@ class SciNode:
         t = shell.topics
         self._pub = shell.publisher(t.sci_frame)
         side = self.bench.dm.n_side
-        self._slm = shell.latest(t.slm_phase, expect=("<f4", (n, n)))
-        self._dm = shell.latest(t.dm_state, expect=("<f4", (side, side)))
         if ctx.lockstep:
-            shell.subscribe_json(t.clock_tick, self._on_tick)
+            self.per_readout = max(1, int(round(cfg.loop.rate_hz / self.settings.rate_hz)))
+            self.tick = -1  # the last tick integrated
+            self._cond = threading.Condition()
+            self._screens: dict[int, tuple[int, np.ndarray]] = {}  # tick -> (SLM stamp, OPD)
+            self._states: dict[int, np.ndarray] = {}  # command frame -> DM commands
+            self._dm_start = self._start_state()
+            self._ticks: queue.SimpleQueue[dict] = queue.SimpleQueue()
+            self._exposure_ns = 0
+            shell.subscribe(t.slm_phase, self._on_screen, expect=("<f4", (n, n)))
+            shell.subscribe(t.dm_state, self._on_state, expect=("<f4", (side, side)))
+            shell.subscribe_json(t.clock_tick, lambda m, r: m is not None and isinstance(m.value, dict)
+                                 and self._ticks.put(m.value))
+        else:
+            self._slm = shell.latest(t.slm_phase, expect=("<f4", (n, n)))
+            self._dm = shell.latest(t.dm_state, expect=("<f4", (side, side)))
 
     def _wavefront(self) -> tuple[np.ndarray, np.ndarray]:
         """The newest SLM OPD and DM commands (zero OPD and the mid-stroke flat before the first)."""
@@ -71,13 +98,73 @@ class SciNode:
                 self._pub.put(image, self.published, self._t_start_ns, time.time_ns())
                 self.published += 1
 
-    def _on_tick(self, msg: Any, reason: Any) -> None:
-        if msg is not None and isinstance(msg.value, dict) and msg.value["tick"] % self.ticks_per_integration == 0:
-            self.integrate()
+    # -- lockstep ----------------------------------------------------------------------------------
+    def _start_state(self) -> np.ndarray:
+        """The DM's commands before the first loop command (asked; the flat if the DM does not answer)."""
+        try:
+            state = bus.query_json(self.shell.session, self.shell.topics.state("dm"), timeout_s=2.0)
+            return np.asarray(state["commands"], dtype=np.float32)
+        except (TimeoutError, bus.RemoteError, KeyError, TypeError):
+            log.warning("no DM state available; tick 0 assumes the mid-stroke flat")
+            return self._flat
+
+    def _on_screen(self, sample: wire.Sample | None, reason: Any) -> None:
+        if sample is not None:
+            with self._cond:
+                self._screens[sample.frame] = (sample.t_exposure_ns, sample.array)
+                self._cond.notify_all()
+
+    def _on_state(self, sample: wire.Sample | None, reason: Any) -> None:
+        if sample is None:
+            return
+        commands = sample.array[self.bench.dm.layout].astype(np.float32)
+        with self._cond:
+            if is_loop_frame(sample.frame):
+                self._states[sample.frame] = commands
+            elif not self._states:  # a DM-local state before the loop's first command
+                self._dm_start = commands
+            self._cond.notify_all()
+
+    def integrate_tick(self, k: int, dm_frame: int | None) -> bool:
+        """Integrate the wavefront of tick k (screen k, DM state ``dm_frame``); read out every ``per_readout``."""
+        def ready() -> bool:
+            return k in self._screens and (dm_frame is None or dm_frame in self._states)
+        with self._cond:
+            if not self._cond.wait_for(ready, WAIT_S):
+                return False
+            t_screen, opd_slm = self._screens.pop(k)
+            commands = self._dm_start if dm_frame is None else self._states[dm_frame]
+            for old in [f for f in self._states if dm_frame is not None and f < dm_frame]:
+                del self._states[old]
+        b = self.bench
+        if b.science.n_integrated == 0:
+            self._exposure_ns = t_screen
+        opd = opd_slm + b.common_opd_nm - 2.0 * b.dm.surface_nm(commands)
+        b.science.integrate(self.k_rad_per_nm * (opd + b.ncpa_opd_nm))
+        self.integrated += 1
+        self.tick = k
+        if b.science.n_integrated >= self.per_readout:
+            self._pub.put(b.science.read_out().astype(np.float32), self.published, self._exposure_ns, t_screen)
+            self.published += 1
+        return True
+
+    def _run_lockstep(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                tick = self._ticks.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            k = int(tick["tick"])
+            if k <= self.tick:
+                continue  # a re-sent tick already integrated
+            if k != self.tick + 1:
+                log.warning("tick %d follows tick %d: the exposures no longer cover whole ticks", k, self.tick)
+            if not self.integrate_tick(k, tick.get("dm_frame")):
+                log.error("tick %d: SLM screen or DM state %s did not arrive", k, tick.get("dm_frame"))
 
     def run(self, stop: threading.Event) -> None:
         if self.ctx.lockstep:
-            stop.wait()
+            self._run_lockstep(stop)
             return
         pacer = Pacer(self.settings.integrate_hz, self.ctx.epoch_ns)
         while pacer.wait(stop) is not None:
@@ -90,8 +177,11 @@ class SciNode:
                 "fpm_diameter_lod": o.fpm_diameter_lod, "lyot_stop_fraction": o.lyot_stop_fraction}
 
     def state(self) -> dict[str, Any]:
-        return {"published": self.published, "integrated": self.integrated,
-                "rate_hz": rate_since(self.published, self.t0_ns)}
+        out = {"published": self.published, "integrated": self.integrated,
+               "rate_hz": rate_since(self.published, self.t0_ns)}
+        if self.ctx.lockstep:
+            out["tick"] = self.tick
+        return out
 
     def close(self) -> None:
         pass
