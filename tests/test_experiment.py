@@ -68,6 +68,9 @@ def test_pwfs_loop_runs():
         (["--sensor", "shack-hartmann"], "--sensor"),
         (["--seeing", "0"], "--seeing"),
         (["--sensor", "pwfs", "--reference", "zwfs-flat"], "--reference"),
+        (["--record", "run.mcap"], "--record needs --distributed"),
+        # 18 open-loop frames and 105 settling ones: no whole science read-outs (refused before any node starts)
+        (["--distributed"], "(18 frames)"),
     ],
 )
 def test_bad_arguments_are_rejected_naming_the_argument(args, needle):

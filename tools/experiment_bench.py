@@ -48,10 +48,14 @@ def readout_ticks(n_ol: int, n_settle: int, loop_hz: float, sci_hz: float) -> in
     common = math.gcd(n_ol, n_settle)
     wanted = max(1, int(round(loop_hz / sci_hz)))
     best = max(d for d in range(1, min(common, wanted) + 1) if common % d == 0)
-    if loop_hz / best > MAX_SCI_RATE_HZ:
+    need = math.ceil(loop_hz / MAX_SCI_RATE_HZ - 1e-9)
+    if best < need:
+        fits = [d for d in range(need, max(n_settle, wanted, need) + 1) if n_settle % d == 0] or [wanted]
+        step = max([d for d in fits if d <= wanted] or fits[:1])
+        hint = max(step, round(n_ol / step) * step) / loop_hz
         raise ValueError(f"the open loop ({n_ol} frames) and the settling ({n_settle} frames) share no divisor "
-                         f"of at least {math.ceil(loop_hz / MAX_SCI_RATE_HZ)} frames for the science read-outs "
-                         f"(at most {MAX_SCI_RATE_HZ:g} per second); choose --seconds so that they do")
+                         f"of at least {need} frames for the science read-outs (at most {MAX_SCI_RATE_HZ:g} per "
+                         f"second); choose --seconds so that they do, e.g. {hint:g}")
     return best
 
 
