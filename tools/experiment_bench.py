@@ -6,8 +6,9 @@ with ``ghost up --clock lockstep``, records every stream and computes the
 same numbers from the recording (``tools.report_recording``). The lockstep
 bench reproduces the in-process loop frame for frame (WFS frames, commands,
 residuals) and its science camera integrates the wavefront of every tick,
-so the two give the same numbers, up to the float32 the science images
-travel in (relative differences ~1e-7):
+so the two give the same numbers, up to the float32 that residuals and
+science images travel in (measured, 10 s phases: WFE and contrasts within
+1e-9 relative, per-mode gains within 3e-7):
 
 * the clock closes the loop before tick ``n_ol`` (the in-process close);
 * the run lasts ``2 n_ol + n_settle`` ticks;
@@ -15,8 +16,8 @@ travel in (relative differences ~1e-7):
   ``n_settle``, so the open-loop image is the mean of ticks ``0..n_ol-1`` and
   the closed-loop one of the last ``n_ol`` ticks, as in one process.
 
-It is slower (~100-150 ticks per second of wall time here, against ~1000 in
-one process): it is the check that the campaigns' numbers do not depend on
+It is slower (~120 ticks per second of wall time on the 2-core VM, against
+~650 steps in one process): it is the check that the campaigns' numbers do not depend on
 running in one process, and a way to run a configuration with every node
 as on the real bench.
 """
