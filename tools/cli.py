@@ -136,7 +136,7 @@ def experiment_median(
     threads: int = typer.Option(1, help="BLAS threads", min=1),
     no_cache: bool = typer.Option(False, "--no-cache", help="regenerate cubes and calibrations"),
     distributed: bool = typer.Option(False, "--distributed", help="run it over the distributed bench (a process "
-                                     "per node, lockstep clock, recorded): the same numbers, ~10x slower"),
+                                     "per node, lockstep clock, recorded): the same numbers, 3-5x slower"),
     record: Optional[Path] = typer.Option(None, "--record", help="with --distributed: keep the recording here"),
     verbose: bool = typer.Option(False, "-v", help="log progress details"),
 ) -> None:
@@ -147,6 +147,8 @@ def experiment_median(
     limit_threads(threads)
     if record is not None and not distributed:
         fail("--record needs --distributed (the in-process experiment has no bus to record)")
+    if no_cache and distributed:
+        fail("--no-cache applies to the in-process run; the distributed bench uses the cache as ghost up does")
     cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed)
     with progress_bar(console) as bar:
         try:
@@ -269,7 +271,7 @@ def campaign_command(name: str, summary: str):
         summary_out: Optional[Path] = typer.Option(None, "--summary", help="write the mean ± std over the seeds "
                                                    "of each configuration to this JSON file"),
         distributed: bool = typer.Option(False, "--distributed", help="run every configuration over the "
-                                         "distributed bench (lockstep clock): the same numbers, ~10x slower"),
+                                         "distributed bench (lockstep clock): the same numbers, 3-5x slower"),
     ) -> None:
         run_campaign_command(name, json_out, csv_out, out, seconds, settle, threads, verbose,
                              parse_seeds(seeds), summary_out, distributed)
