@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from rtc import bus, wire
+from devices.nodes import dm_state_now
+from rtc import wire
 from rtc.shell import NodeContext, Pacer, Shell, is_loop_frame, rate_since
 from tools.build import build_bench
 
@@ -43,7 +44,7 @@ class SciNode:
 
     def __init__(self, ctx: NodeContext, shell: Shell) -> None:
         cfg = ctx.config
-        self.ctx, self.shell = ctx, shell
+        self.ctx = ctx
         n = cfg.wfs.n_pix_prop
         self.bench = build_bench(cfg, np.zeros((1, n, n), np.float32))
         self.k_rad_per_nm = 2 * np.pi / cfg.source.wavelength_nm
@@ -65,7 +66,7 @@ class SciNode:
             self._cond = threading.Condition()
             self._screens: dict[int, tuple[int, np.ndarray]] = {}  # tick -> (SLM stamp, OPD)
             self._states: dict[int, np.ndarray] = {}  # command frame -> DM commands
-            self._dm_start = self._start_state()
+            self._dm_start = dm_state_now(shell, self._flat, timeout_s=2.0)[1]  # what tick 0 sees
             self._ticks: queue.SimpleQueue[dict] = queue.SimpleQueue()
             self._exposure_ns = 0
             shell.subscribe(t.slm_phase, self._on_screen, expect=("<f4", (n, n)))
@@ -99,15 +100,6 @@ class SciNode:
                 self.published += 1
 
     # -- lockstep ----------------------------------------------------------------------------------
-    def _start_state(self) -> np.ndarray:
-        """The DM's commands before the first loop command (asked; the flat if the DM does not answer)."""
-        try:
-            state = bus.query_json(self.shell.session, self.shell.topics.state("dm"), timeout_s=2.0)
-            return np.asarray(state["commands"], dtype=np.float32)
-        except (TimeoutError, bus.RemoteError, KeyError, TypeError):
-            log.warning("no DM state available; tick 0 assumes the mid-stroke flat")
-            return self._flat
-
     def _on_screen(self, sample: wire.Sample | None, reason: Any) -> None:
         if sample is not None:
             with self._cond:

@@ -37,7 +37,8 @@ import numpy as np
 
 from calibration.fits import load_calibration
 from devices.linear_camera import LinearisedCamera, LinearReference
-from rtc import bus, sched, wire
+from devices.nodes import dm_state_now
+from rtc import sched, wire
 from tools.build import build_bench, calibrate
 from tools.runtime_config import use_linear_camera
 
@@ -64,7 +65,7 @@ class WfsNode:
             self.linear = LinearisedCamera(self.bench.wfs, cal.zonal_im, gaussian_noise=not ctx.lockstep)
         self._cond = threading.Condition()
         self._slm: tuple[int, np.ndarray] = (-1, np.zeros((n, n), np.float32))
-        self._dm: tuple[int, np.ndarray] = self._initial_dm_state()
+        self._dm: tuple[int, np.ndarray] = dm_state_now(shell, self.bench.dm.flat)
         self._surface: tuple[np.ndarray, np.ndarray] | None = None
         self._ref: LinearReference | None = None
         self._ref_lock = threading.Lock()
@@ -89,15 +90,6 @@ class WfsNode:
             shell.subscribe(t.dm_state, self._on_dm, expect=dm_expect, reject_nonfinite=True)
         if ctx.lockstep:
             shell.subscribe_json(t.clock_tick, lambda m, r: m is not None and self._ticks.put(m.value))
-
-    def _initial_dm_state(self) -> tuple[int, np.ndarray]:
-        """The DM's current command (asked, so that a restarted camera sees the mirror at once)."""
-        try:
-            state = bus.query_json(self.shell.session, self.shell.topics.state("dm"), timeout_s=1.0)
-            return int(state["frame"]), np.asarray(state["commands"], dtype=np.float32)
-        except (TimeoutError, bus.RemoteError, KeyError, TypeError):
-            log.warning("no DM state available; assuming the mid-stroke flat until one arrives")
-            return -1, self.bench.dm.flat.astype(np.float32)
 
     def _on_slm(self, sample: wire.Sample | None, reason: Any) -> None:
         if sample is None:
