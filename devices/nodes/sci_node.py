@@ -84,20 +84,26 @@ class SciNode:
         commands = self._flat if dm is None else dm.array[self.bench.dm.layout].astype(np.float32)
         return opd, commands
 
+    def _add(self, opd_slm: np.ndarray, commands: np.ndarray) -> np.ndarray | None:
+        """Add one wavefront (the arithmetic of ``OpticalBench.science_phase``); the image once complete."""
+        b = self.bench
+        opd = opd_slm + b.common_opd_nm - 2.0 * b.dm.surface_nm(commands)
+        b.science.integrate(self.k_rad_per_nm * (opd + b.ncpa_opd_nm))
+        self.integrated += 1
+        return b.science.read_out().astype(np.float32) if b.science.n_integrated >= self.per_readout else None
+
+    def _publish(self, image: np.ndarray, t_exposure_ns: int, t_readout_ns: int) -> None:
+        self._pub.put(image, self.published, t_exposure_ns, t_readout_ns)
+        self.published += 1
+
     def integrate(self) -> None:
         """Add the current wavefront to the exposure; read out and publish when it is complete."""
         with self._lock:
             if self.bench.science.n_integrated == 0:
                 self._t_start_ns = time.time_ns()
-            b = self.bench
-            opd_slm, commands = self._wavefront()
-            opd = opd_slm + b.common_opd_nm - 2.0 * b.dm.surface_nm(commands)
-            b.science.integrate(self.k_rad_per_nm * (opd + b.ncpa_opd_nm))
-            self.integrated += 1
-            if b.science.n_integrated >= self.per_readout:
-                image = b.science.read_out().astype(np.float32)
-                self._pub.put(image, self.published, self._t_start_ns, time.time_ns())
-                self.published += 1
+            image = self._add(*self._wavefront())
+            if image is not None:
+                self._publish(image, self._t_start_ns, time.time_ns())
 
     # -- lockstep ----------------------------------------------------------------------------------
     def _on_screen(self, sample: wire.Sample | None, reason: Any) -> None:
@@ -125,19 +131,18 @@ class SciNode:
             if not self._cond.wait_for(ready, WAIT_S):
                 return False
             t_screen, opd_slm = self._screens.pop(k)
-            commands = self._dm_start if dm_frame is None else self._states[dm_frame]
-            for old in [f for f in self._states if dm_frame is not None and f < dm_frame]:
-                del self._states[old]
-        b = self.bench
-        if b.science.n_integrated == 0:
+            if dm_frame is None:
+                commands = self._dm_start
+            else:
+                commands = self._states[dm_frame]
+                for old in [f for f in self._states if f < dm_frame]:
+                    del self._states[old]
+        if self.bench.science.n_integrated == 0:
             self._exposure_ns = t_screen
-        opd = opd_slm + b.common_opd_nm - 2.0 * b.dm.surface_nm(commands)
-        b.science.integrate(self.k_rad_per_nm * (opd + b.ncpa_opd_nm))
-        self.integrated += 1
+        image = self._add(opd_slm, commands)
         self.tick = k
-        if b.science.n_integrated >= self.per_readout:
-            self._pub.put(b.science.read_out().astype(np.float32), self.published, self._exposure_ns, t_screen)
-            self.published += 1
+        if image is not None:
+            self._publish(image, self._exposure_ns, t_screen)
         return True
 
     def _run_lockstep(self, stop: threading.Event) -> None:
