@@ -37,11 +37,8 @@ from rtc import keys
 from .config import BenchConfig
 from .experiment import ExperimentResult, Progress, contrast_table, experiment_frames
 from .report_recording import from_recording
-from .runtime_config import Clock
+from .runtime_config import MAX_SCI_RATE_HZ, Clock
 from .up import UpOptions, run_up
-
-MAX_SCI_RATE_HZ = 100.0  # runtime.sci.rate_hz's bound
-
 
 def readout_ticks(n_ol: int, n_settle: int, loop_hz: float, sci_hz: float) -> int:
     """Ticks per science read-out: the largest divisor of ``n_ol`` and ``n_settle`` not above the
@@ -60,7 +57,7 @@ def readout_ticks(n_ol: int, n_settle: int, loop_hz: float, sci_hz: float) -> in
     return best
 
 
-def bench_config(cfg: BenchConfig, n_ol: int, n_settle: int) -> BenchConfig:
+def lockstep_config(cfg: BenchConfig, n_ol: int, n_settle: int) -> BenchConfig:
     """``cfg`` on the lockstep clock, with aligned science read-outs and the in-process experiment's cube."""
     rate = cfg.loop.rate_hz
     r = readout_ticks(n_ol, n_settle, rate, cfg.runtime.sci.rate_hz)
@@ -86,7 +83,7 @@ def run_experiment_on_bench(cfg: BenchConfig, seconds: float = 10.0, settle_s: f
     t0 = time.perf_counter()
     rate = cfg.loop.rate_hz
     n_ol, n_settle = int(round(seconds * rate)), int(round(settle_s * rate))
-    bench_cfg = bench_config(cfg, n_ol, n_settle)
+    bench_cfg = lockstep_config(cfg, n_ol, n_settle)
     stop = stop or threading.Event()
     with tempfile.TemporaryDirectory(prefix="ghost-experiment-") as tmp:
         path = Path(record) if record is not None else Path(tmp) / "experiment.mcap"

@@ -89,8 +89,11 @@ class WfsNodeConfig(_Frozen):
     camera: CameraMode = Field(CameraMode.auto, description="auto: physical in lockstep, linear in real time")
 
 
+MAX_SCI_RATE_HZ = 100.0  # science read-outs per second, at most
+
+
 class SciNodeConfig(_Frozen):
-    rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="science frames published per second")
+    rate_hz: float = Field(10.0, gt=0.0, le=MAX_SCI_RATE_HZ, description="science frames published per second")
     integrate_hz: float = Field(20.0, gt=0.0, le=1000.0,
                                 description="wavefronts integrated per second (real time; lockstep: every tick)")
 
