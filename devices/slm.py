@@ -3,8 +3,10 @@
 The cube holds residual OPD (nm) sampled at the first stage's turbulence
 rate (2 kHz sky time). The SLM is commanded with frame ``j = floor(t *
 rate_hz)`` at bench time t (350 Hz nominal), wrapping around at the end of
-the cube, whatever the loop rate. With ``flat=True`` it shows a flat screen
-(calibration).
+the cube, whatever the loop rate. Before t = 0 it rests on the cube's first
+frame (the player loads its first screen before it starts), so what it shows
+from t = 0 on does not depend on how long the cube is. With ``flat=True`` it
+shows a flat screen (calibration).
 
 Liquid-crystal response. A nematic LCoS does not switch instantly: the
 displayed phase relaxes towards each new frame with a time constant tau,
@@ -72,7 +74,9 @@ class SLMPlayer:
         return self.cube[self.frame_index(t_s)]
 
     def _frame(self, j: int) -> np.ndarray:
-        return self._zero if self.flat else self.cube[j % self.n_frames]
+        if self.flat:
+            return self._zero
+        return self.cube[j % self.n_frames] if j >= 0 else self.cube[0]
 
     def opd_nm(self, t_s: float, exposure_s: float = 0.0) -> np.ndarray:
         """OPD (nm) displayed at bench time t, averaged over ``[t, t + exposure_s]``."""

@@ -61,8 +61,8 @@ def lockstep_config(cfg: BenchConfig, n_ol: int, n_settle: int) -> BenchConfig:
     """``cfg`` on the lockstep clock, with aligned science read-outs and the in-process experiment's cube."""
     rate = cfg.loop.rate_hz
     r = readout_ticks(n_ol, n_settle, rate, cfg.runtime.sci.rate_hz)
-    # the SLM node's cube has the frames of the in-process one (``experiment_frames``): before t = 0
-    # the SLM's liquid-crystal memory reads the cube's last frames (it wraps around)
+    # the SLM node plays the in-process experiment's cube (``experiment_frames``, the same cache entry):
+    # long enough never to wrap around
     cube_s = (experiment_frames(cfg, n_ol, n_settle) - 0.5) / cfg.slm.rate_hz
     runtime = cfg.runtime.model_dump()
     runtime.update(clock=Clock.lockstep.value, sci={**runtime["sci"], "rate_hz": rate / r}, cube_seconds=cube_s)
