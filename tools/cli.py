@@ -22,8 +22,9 @@ from .progress import StageProgress, print_wide, progress_bar
 
 app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
                   no_args_is_help=True, add_completion=False)
-experiment_app = typer.Typer(help="Run the paper's experiments in the in-process lockstep loop.",
-                             no_args_is_help=True)
+experiment_app = typer.Typer(
+    help="Run the paper's experiments in the in-process lockstep loop, or over the nodes (--distributed).",
+    no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks; they print JSON.", no_args_is_help=True)
 app.add_typer(experiment_app, name="experiment")
 app.add_typer(bench_app, name="bench")
