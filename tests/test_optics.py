@@ -195,7 +195,6 @@ def test_slm_liquid_crystal_response():
     assert abs(late - 1) < abs(early - 1)
 
 
-
 def test_slm_rests_on_its_first_frame_before_it_starts():
     """From t = 0 the SLM shows the same screens whatever the cube's length: no memory of its last frames."""
     rng = np.random.default_rng(3)
@@ -207,6 +206,7 @@ def test_slm_rests_on_its_first_frame_before_it_starts():
         assert np.array_equal(long.opd_nm(t, 1 / 350.0), short.opd_nm(t, 1 / 350.0))
     # once it has played, the memory is physical: after the wrap, frame 0 relaxes from the cube's last frame
     assert not np.allclose(short.opd_nm(12 / 350.0), cube[0])
+
 
 def test_static_aberration_has_requested_rms():
     opd = random_static_aberration(72, 20.0, 36, np.random.default_rng(5))
