@@ -3,10 +3,11 @@
 The cube holds residual OPD (nm) sampled at the first stage's turbulence
 rate (2 kHz sky time). The SLM is commanded with frame ``j = floor(t *
 rate_hz)`` at bench time t (350 Hz nominal), wrapping around at the end of
-the cube, whatever the loop rate. Before t = 0 it rests on the cube's first
-frame (the player loads its first screen before it starts), so what it shows
-from t = 0 on does not depend on how long the cube is. With ``flat=True`` it
-shows a flat screen (calibration).
+the cube, whatever the loop rate. With ``flat=True`` it shows a flat screen
+(calibration). Before t = 0 it shows the flat screen too (the experiment
+calibrates with the SLM flat just before it starts the cube), so frame 0
+relaxes from the flat, and what it shows from t = 0 on does not depend on
+how long the cube is.
 
 Liquid-crystal response. A nematic LCoS does not switch instantly: the
 displayed phase relaxes towards each new frame with a time constant tau,
@@ -76,7 +77,7 @@ class SLMPlayer:
     def _frame(self, j: int) -> np.ndarray:
         if self.flat:
             return self._zero
-        return self.cube[j % self.n_frames] if j >= 0 else self.cube[0]
+        return self.cube[j % self.n_frames] if j >= 0 else self._zero
 
     def opd_nm(self, t_s: float, exposure_s: float = 0.0) -> np.ndarray:
         """OPD (nm) displayed at bench time t, averaged over ``[t, t + exposure_s]``."""

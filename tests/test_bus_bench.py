@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -28,6 +30,7 @@ from tools.lockstep import LockstepLoop
 from tools.recording import open_recording
 from tools.recording_report import summarise_recording
 from tools.runtime_config import cube_frames
+from tools.toml_out import dumps
 from tools.up import BenchRun, UpOptions, run_up
 from waiting import wait_until
 
@@ -134,6 +137,50 @@ def test_an_experiment_over_the_distributed_bench_gives_the_in_process_numbers()
     np.testing.assert_allclose(there.telemetry["cl"]["residual"], here.telemetry["cl"]["residual"],
                                rtol=0, atol=1e-7)
 
+
+
+def child_pids(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (the supervisor's nodes run in their own sessions)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+def test_sigterm_to_a_distributed_campaign_stops_its_nodes(tmp_path: Path) -> None:
+    """``kill PID`` of ``ghost experiment CAMPAIGN --distributed`` stops the bench's node processes."""
+    config = tmp_path / "bench.toml"
+    config.write_text(dumps(bench_config("lockstep").model_dump(mode="json")))
+    cmd = [sys.executable, "-m", "tools.cli", "experiment", "reference", "--distributed", "--seconds", "2",
+           "--config", str(config)]
+    proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+    nodes: list[int] = []
+    try:
+        # recorder, dm, slm, wfs, sci, rtc and the lockstep clock
+        assert wait_until(lambda: len(child_pids(proc.pid)) >= 7, 180, 0.2), "the bench's nodes did not start"
+        time.sleep(1.0)  # the clock ticks
+        nodes = child_pids(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        out = proc.communicate(timeout=60)[0].decode()
+        assert proc.returncode == 1, out
+        assert "interrupted" in out
+        assert wait_until(lambda: not any(Path(f"/proc/{p}").exists() for p in nodes), 30), "nodes left running"
+    finally:
+        if proc.poll() is None:
+            nodes += child_pids(proc.pid)
+        for p in [*nodes, proc.pid]:
+            try:
+                os.killpg(p, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+        proc.wait(10)
 
 def test_science_read_outs_are_aligned_with_the_experiment_windows() -> None:
     assert readout_ticks(70, 105, 350.0, 10.0) == 35

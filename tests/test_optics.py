@@ -195,12 +195,15 @@ def test_slm_liquid_crystal_response():
     assert abs(late - 1) < abs(early - 1)
 
 
-def test_slm_rests_on_its_first_frame_before_it_starts():
+def test_slm_starts_from_the_flat_screen():
     """From t = 0 the SLM shows the same screens whatever the cube's length: no memory of its last frames."""
     rng = np.random.default_rng(3)
     cube = rng.normal(size=(40, 4, 4)).astype(np.float32)
-    long, short = SLMPlayer(cube, 350.0, 1e-3), SLMPlayer(cube[:12], 350.0, 1e-3)
-    assert np.allclose(long.opd_nm(0.0), cube[0])  # settled on frame 0 at t = 0
+    tau, period = 1e-3, 1 / 350.0
+    long, short = SLMPlayer(cube, 350.0, tau), SLMPlayer(cube[:12], 350.0, tau)
+    assert np.all(long.opd_nm(0.0) == 0)  # frame 0 is commanded at t = 0; the flat is still displayed
+    a = tau / period * (1 - np.exp(-period / tau))  # weight of the starting state in a frame average
+    assert np.allclose(long.opd_nm(0.0, period), (1 - a) * cube[0], rtol=1e-5)
     for k in range(8):
         t = k / 350.0
         assert np.array_equal(long.opd_nm(t, 1 / 350.0), short.opd_nm(t, 1 / 350.0))

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,20 +128,25 @@ def count_runs(campaigns: list[Campaign]) -> int:
 class _Runner:
     """Runs configurations once each (results are deterministic) and counts progress."""
 
-    def __init__(self, settle_s: float, total: int, progress: Progress | None, distributed: bool = False) -> None:
+    def __init__(self, settle_s: float, total: int, progress: Progress | None, distributed: bool = False,
+                 stop: threading.Event | None = None) -> None:
         self.settle_s = settle_s
         self.total = total
         self.progress = progress
         self.distributed = distributed
+        self.stop = stop
         self.done = 0
         self.memo: dict[tuple[str, float], ExperimentResult] = {}
 
     def run(self, cfg: BenchConfig, phase_s: float) -> ExperimentResult:
         key = (cfg.model_dump_json(), phase_s)
         if key not in self.memo:
+            if self.stop is not None and self.stop.is_set():
+                raise RuntimeError("interrupted")
             if self.distributed:
                 from .experiment_bench import run_experiment_on_bench
-                res = run_experiment_on_bench(cfg, seconds=phase_s, settle_s=self.settle_s, progress=self.progress)
+                res = run_experiment_on_bench(cfg, seconds=phase_s, settle_s=self.settle_s, progress=self.progress,
+                                              stop=self.stop)
             else:
                 res = run_experiment(cfg, seconds=phase_s, settle_s=self.settle_s, progress=self.progress)
             self.memo[key] = dataclasses.replace(res, telemetry={})  # keep the numbers and images only
@@ -165,7 +171,7 @@ def _scan_gain(runner: _Runner, cfg: BenchConfig, gains: tuple[float, ...], phas
 def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progress: Progress | None = None,
                  out_dir: str | Path | None = None, settle_s: float = 0.3,
                  base: BenchConfig | None = None, seeds: Sequence[int] | None = None,
-                 distributed: bool = False) -> list[Row]:
+                 distributed: bool = False, stop: threading.Event | None = None) -> list[Row]:
     """Run a campaign (or ``all``): one row per configuration, and its figures in ``out_dir``.
 
     Parameters
@@ -190,6 +196,9 @@ def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progres
     distributed : bool
         Run each configuration over the distributed lockstep bench
         (``tools.experiment_bench``) instead of in one process: the same numbers, slower.
+    stop : threading.Event, optional
+        With ``distributed``: setting it stops the running bench's nodes and raises
+        ``RuntimeError("interrupted")`` (the CLI sets it on SIGINT and SIGTERM).
     """
     if seconds <= 0:
         raise ValueError(f"seconds must be > 0 (got {seconds})")
@@ -198,7 +207,7 @@ def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progres
     seeds = [base.seed] if not seeds else list(seeds)
     if len(set(seeds)) != len(seeds) or min(seeds) < 0:
         raise ValueError(f"seeds must be distinct and >= 0 (got {seeds})")
-    runner = _Runner(settle_s, count_runs(campaigns) * len(seeds), progress, distributed)
+    runner = _Runner(settle_s, count_runs(campaigns) * len(seeds), progress, distributed, stop)
     if progress is not None:
         progress("configurations", 0, runner.total)
     rows: list[Row] = []

@@ -225,17 +225,22 @@ def print_seed_summary(summary: list[dict]) -> None:
 def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[Path], out: Optional[Path],
                          seconds: float, settle: float, threads: int, verbose: bool,
                          seeds: list[int] | None = None, summary_out: Optional[Path] = None,
-                         distributed: bool = False) -> None:
+                         distributed: bool = False, config: Optional[Path] = None) -> None:
     """Arguments -> one ``run_campaign`` call -> table and files."""
     from .campaigns import run_campaign
     from .rows import seed_summary, write_csv, write_json
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
     limit_threads(threads)
+    try:
+        base = load_config(config)
+    except ConfigError as exc:
+        fail(str(exc))
     with progress_bar(console) as bar:
         try:
             rows = run_campaign(name, seconds=seconds, progress=StageProgress(bar), out_dir=out, settle_s=settle,
-                                seeds=seeds, distributed=distributed)
+                                base=base, seeds=seeds, distributed=distributed,
+                                stop=stop_on_signals() if distributed else None)
         except ValueError as exc:
             fail(str(exc))
         except RuntimeError as exc:
@@ -273,9 +278,11 @@ def campaign_command(name: str, summary: str):
                                                    "of each configuration to this JSON file"),
         distributed: bool = typer.Option(False, "--distributed", help="run every configuration over the "
                                          "distributed bench (lockstep clock): the same numbers, 3-5x slower"),
+        config: Optional[Path] = typer.Option(None, help="TOML bench configuration the campaign's settings "
+                                              "apply to (default: the paper's nominal bench)"),
     ) -> None:
         run_campaign_command(name, json_out, csv_out, out, seconds, settle, threads, verbose,
-                             parse_seeds(seeds), summary_out, distributed)
+                             parse_seeds(seeds), summary_out, distributed, config)
 
     command.__doc__ = summary
     return command
