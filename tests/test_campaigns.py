@@ -132,6 +132,22 @@ def test_cli_campaign_writes_json_csv_and_figures(tmp_path, monkeypatch):
     assert "dm-flat" in result.output
 
 
+
+def test_cli_campaign_applies_its_settings_on_the_config_file(tmp_path, monkeypatch):
+    import tools.campaigns as campaigns
+
+    monkeypatch.setitem(campaigns.CAMPAIGNS, "reference", shortened(CAMPAIGNS["reference"]))
+    config = tmp_path / "bench.toml"
+    config.write_text("seed = 2\n[loop]\ngain = 0.5\n")
+    result = CliRunner().invoke(app, ["experiment", "reference", "--seconds", str(TINY), "--settle", str(SETTLE),
+                                      "--config", str(config), "--json", str(tmp_path / "r.json")])
+    assert result.exit_code == 0, result.output
+    rows = json.loads((tmp_path / "r.json").read_text())
+    assert [(r["seed"], r["gain"], r["reference"]) for r in rows] == [(2, 0.5, "zwfs-flat"), (2, 0.5, "dm-flat")]
+    config.write_text("[loop]\ngian = 0.5\n")
+    result = CliRunner().invoke(app, ["experiment", "reference", "--config", str(config)])
+    assert result.exit_code != 0 and "loop.gian" in result.output
+
 def test_cli_all_runs_every_campaign(tmp_path, monkeypatch):
     import tools.campaigns as campaigns
 
