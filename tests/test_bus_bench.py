@@ -139,6 +139,24 @@ def test_an_experiment_over_the_distributed_bench_gives_the_in_process_numbers()
 
 
 
+
+def test_a_failed_distributed_run_keeps_its_node_logs(tmp_path: Path) -> None:
+    from tools.experiment_bench import kept_logs
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / "sci.log").write_text("".join(f"line {i}\n" for i in range(20)))
+    (logs / "dm.log").write_text("fine\n")
+    message = kept_logs(logs, {"sci": -9})
+    kept = Path(message.splitlines()[0].removeprefix("node logs kept in "))
+    try:
+        assert (kept / "sci.log").read_text() == (logs / "sci.log").read_text() and (kept / "dm.log").is_file()
+        assert "line 19" in message and "line 11" not in message and "fine" not in message
+    finally:
+        for f in kept.iterdir():
+            f.unlink()
+        kept.rmdir()
+
 def child_pids(pid: int) -> list[int]:
     """Processes whose parent is ``pid`` (the supervisor's nodes run in their own sessions)."""
     out = []
@@ -170,7 +188,7 @@ def test_sigterm_to_a_distributed_campaign_stops_its_nodes(tmp_path: Path) -> No
         proc.send_signal(signal.SIGTERM)
         out = proc.communicate(timeout=60)[0].decode()
         assert proc.returncode == 1, out
-        assert "interrupted" in out
+        assert "error: interrupted" in out and "Traceback" not in out, out
         assert wait_until(lambda: not any(Path(f"/proc/{p}").exists() for p in nodes), 30), "nodes left running"
     finally:
         if proc.poll() is None:

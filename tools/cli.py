@@ -17,7 +17,7 @@ from devices.config import Sensor
 
 from .campaigns import ALL, CAMPAIGNS, DEFAULT_SECONDS as DEFAULT_CAMPAIGN_SECONDS
 from .config import BenchConfig, ConfigError, describe_validation_error, load_config
-from .cli_common import stop_on_signals
+from .cli_common import fail, stop_on_signals
 from .progress import StageProgress, print_wide, progress_bar
 
 app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
@@ -36,11 +36,6 @@ class FieldStop(str, Enum):
     fs49 = "49"
     fs63 = "63"
     none = "none"
-
-
-def fail(message: str) -> None:
-    console.print(f"[red]error:[/red] {message}")
-    raise typer.Exit(2)
 
 
 def limit_threads(n: int) -> None:

@@ -24,7 +24,9 @@ as on the real bench.
 from __future__ import annotations
 
 import json
+import logging
 import math
+import shutil
 import tempfile
 import threading
 import time
@@ -39,6 +41,8 @@ from .experiment import ExperimentResult, Progress, contrast_table, experiment_f
 from .report_recording import from_recording
 from .runtime_config import MAX_SCI_RATE_HZ, Clock
 from .up import UpOptions, run_up
+
+log = logging.getLogger(__name__)
 
 def readout_ticks(n_ol: int, n_settle: int, loop_hz: float, sci_hz: float) -> int:
     """Ticks per science read-out: the largest divisor of ``n_ol`` and ``n_settle`` not above the
@@ -89,12 +93,17 @@ def run_experiment_on_bench(cfg: BenchConfig, seconds: float = 10.0, settle_s: f
         path = Path(record) if record is not None else Path(tmp) / "experiment.mcap"
         opts = UpOptions(bench_cfg, duration_s=(2 * n_ol + n_settle) / rate, loop="closed", record=path,
                          root=root, run_dir=Path(tmp) / "run", open_loop_s=n_ol / rate)
-        summary = run_up(opts, stop, log=lambda m: None, progress=progress)
+        summary = run_up(opts, stop, log=log.info, progress=progress)
         if summary["interrupted"]:
             raise RuntimeError("interrupted")
         failed = {n: c for n, c in summary["exit_codes"].items() if c not in (0, None)}
         if failed:
-            raise RuntimeError(f"nodes failed: {failed} (logs were in {summary['run_dir']}/logs)")
+            raise RuntimeError(f"nodes failed: {failed}; {kept_logs(Path(tmp) / 'run' / 'logs', failed)}")
+        r = bench_cfg.loop.rate_hz / bench_cfg.runtime.sci.rate_hz
+        want, got = int(round((2 * n_ol + n_settle) / r)), sci_readouts(path)
+        if got < want:
+            raise RuntimeError(f"the science camera published {got} of its {want} read-outs (it is not in the tick "
+                               f"barrier and fell behind); {kept_logs(Path(tmp) / 'run' / 'logs', {'sci': None})}")
         data = from_recording(path, settle_s)
         events = divergences(path, rate)
     # the in-process windows: OL before the close, CL every frame from settle_s after it (a loop that
@@ -115,6 +124,27 @@ def run_experiment_on_bench(cfg: BenchConfig, seconds: float = 10.0, settle_s: f
         loop_broken=data.loop_opened or bool(events), events=events, seconds=time.perf_counter() - t0,
         image_ol=data.image_ol, image_cl=data.image_cl, radius_lod=data.radius_lod, telemetry=telemetry,
         image_floor=data.image_floor)
+
+
+def kept_logs(logs: Path, nodes: dict[str, int | None], lines: int = 8) -> str:
+    """Copy the run's node logs out of its temporary directory; their path and the named nodes' last lines."""
+    keep = Path(tempfile.mkdtemp(prefix="ghost-experiment-logs-"))
+    if logs.is_dir():
+        shutil.copytree(logs, keep, dirs_exist_ok=True)
+    tails = []
+    for name in nodes:
+        f = keep / f"{name}.log"
+        if f.is_file():
+            tail = f.read_text(errors="replace").splitlines()[-lines:]
+            tails.append(f"--- {name}.log (last lines):\n" + "\n".join(tail))
+    return "\n".join([f"node logs kept in {keep}", *tails])
+
+
+def sci_readouts(path: Path) -> int:
+    """Science read-outs in a recording."""
+    from .recording import open_recording
+
+    return sum(t.count for t in open_recording(path).topics() if t.name.endswith("/sci/frame"))
 
 
 def divergences(path: Path, rate_hz: float) -> list[tuple[float, str]]:

@@ -123,13 +123,19 @@ class SciNode:
                 self._dm_start = commands
             self._cond.notify_all()
 
-    def integrate_tick(self, k: int, dm_frame: int | None) -> bool:
-        """Integrate the wavefront of tick k (screen k, DM state ``dm_frame``); read out every ``per_readout``."""
+    def integrate_tick(self, k: int, dm_frame: int | None, stop: threading.Event | None = None) -> bool:
+        """Integrate the wavefront of tick k (screen k, DM state ``dm_frame``); read out every ``per_readout``.
+
+        False if they have not arrived within ``WAIT_S`` or ``stop`` was set while waiting."""
         def ready() -> bool:
             return k in self._screens and (dm_frame is None or dm_frame in self._states)
+        deadline = time.monotonic() + WAIT_S
         with self._cond:
-            if not self._cond.wait_for(ready, WAIT_S):
-                return False
+            while not ready():  # in slices, so that a stop request is not held up for WAIT_S
+                left = deadline - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    return False
+                self._cond.wait(min(left, 0.1))
             t_screen, opd_slm = self._screens.pop(k)
             if dm_frame is None:
                 commands = self._dm_start
@@ -156,8 +162,11 @@ class SciNode:
                 continue  # a re-sent tick already integrated
             if k != self.tick + 1:
                 log.warning("tick %d follows tick %d: the exposures no longer cover whole ticks", k, self.tick)
-            if not self.integrate_tick(k, tick.get("dm_frame")):
-                log.error("tick %d: SLM screen or DM state %s did not arrive", k, tick.get("dm_frame"))
+            if not self.integrate_tick(k, tick.get("dm_frame"), stop) and not stop.is_set():
+                log.error("tick %d: SLM screen %s, DM state %s %s did not arrive within %g s", k,
+                          "ok" if k in self._screens else "missing", tick.get("dm_frame"),
+                          "ok" if tick.get("dm_frame") is None or tick.get("dm_frame") in self._states
+                          else "missing", WAIT_S)
 
     def run(self, stop: threading.Event) -> None:
         if self.ctx.lockstep:
