@@ -138,8 +138,6 @@ def test_an_experiment_over_the_distributed_bench_gives_the_in_process_numbers()
                                rtol=0, atol=1e-7)
 
 
-
-
 def test_a_failed_distributed_run_keeps_its_node_logs(tmp_path: Path) -> None:
     from tools.experiment_bench import kept_logs
 
@@ -156,6 +154,7 @@ def test_a_failed_distributed_run_keeps_its_node_logs(tmp_path: Path) -> None:
         for f in kept.iterdir():
             f.unlink()
         kept.rmdir()
+
 
 def child_pids(pid: int) -> list[int]:
     """Processes whose parent is ``pid`` (the supervisor's nodes run in their own sessions)."""
@@ -199,6 +198,7 @@ def test_sigterm_to_a_distributed_campaign_stops_its_nodes(tmp_path: Path) -> No
             except (ProcessLookupError, PermissionError):
                 pass
         proc.wait(10)
+
 
 def test_science_read_outs_are_aligned_with_the_experiment_windows() -> None:
     assert readout_ticks(70, 105, 350.0, 10.0) == 35

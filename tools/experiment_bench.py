@@ -44,6 +44,7 @@ from .up import UpOptions, run_up
 
 log = logging.getLogger(__name__)
 
+
 def readout_ticks(n_ol: int, n_settle: int, loop_hz: float, sci_hz: float) -> int:
     """Ticks per science read-out: the largest divisor of ``n_ol`` and ``n_settle`` not above the
     configured ``loop_hz / sci_hz``, so that the OL and CL windows hold whole read-outs."""
@@ -98,12 +99,12 @@ def run_experiment_on_bench(cfg: BenchConfig, seconds: float = 10.0, settle_s: f
             raise RuntimeError("interrupted")
         failed = {n: c for n, c in summary["exit_codes"].items() if c not in (0, None)}
         if failed:
-            raise RuntimeError(f"nodes failed: {failed}; {kept_logs(Path(tmp) / 'run' / 'logs', failed)}")
+            raise RuntimeError(f"nodes failed: {failed}; {kept_logs(opts.run_dir / 'logs', failed)}")
         r = bench_cfg.loop.rate_hz / bench_cfg.runtime.sci.rate_hz
         want, got = int(round((2 * n_ol + n_settle) / r)), sci_readouts(path)
         if got < want:
             raise RuntimeError(f"the science camera published {got} of its {want} read-outs (it is not in the tick "
-                               f"barrier and fell behind); {kept_logs(Path(tmp) / 'run' / 'logs', {'sci': None})}")
+                               f"barrier and fell behind); {kept_logs(opts.run_dir / 'logs', {'sci': None})}")
         data = from_recording(path, settle_s)
         events = divergences(path, rate)
     # the in-process windows: OL before the close, CL every frame from settle_s after it (a loop that
