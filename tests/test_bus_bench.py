@@ -20,7 +20,7 @@ import pytest
 import typer
 import zenoh
 
-from rtc import bus, keys, sched, wire
+from rtc import bus, keys, sched
 from rtc.latency import STAGES, stage_us, summarise_us
 from tools.build import build_bench, calibrate, make_pipeline, residual_cube
 from tools.config import BenchConfig
