@@ -145,7 +145,7 @@ def test_a_failed_distributed_run_keeps_its_node_logs(tmp_path: Path) -> None:
     logs.mkdir()
     (logs / "sci.log").write_text("".join(f"line {i}\n" for i in range(20)))
     (logs / "dm.log").write_text("fine\n")
-    message = kept_logs(logs, {"sci": -9})
+    message = kept_logs(logs, ["sci"])
     kept = Path(message.splitlines()[0].removeprefix("node logs kept in "))
     try:
         assert (kept / "sci.log").read_text() == (logs / "sci.log").read_text() and (kept / "dm.log").is_file()

@@ -30,6 +30,7 @@ import shutil
 import tempfile
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,7 @@ from .config import BenchConfig
 from .experiment import ExperimentResult, Progress, contrast_table, experiment_frames
 from .report_recording import from_recording
 from .runtime_config import MAX_SCI_RATE_HZ, Clock
+from .supervisor import last_lines
 from .up import UpOptions, run_up
 
 log = logging.getLogger(__name__)
@@ -104,7 +106,7 @@ def run_experiment_on_bench(cfg: BenchConfig, seconds: float = 10.0, settle_s: f
         want, got = int(round((2 * n_ol + n_settle) / r)), sci_readouts(path)
         if got < want:
             raise RuntimeError(f"the science camera published {got} of its {want} read-outs (it is not in the tick "
-                               f"barrier and fell behind); {kept_logs(opts.run_dir / 'logs', {'sci': None})}")
+                               f"barrier and fell behind); {kept_logs(opts.run_dir / 'logs', ['sci'])}")
         data = from_recording(path, settle_s)
         events = divergences(path, rate)
     # the in-process windows: OL before the close, CL every frame from settle_s after it (a loop that
@@ -127,17 +129,13 @@ def run_experiment_on_bench(cfg: BenchConfig, seconds: float = 10.0, settle_s: f
         image_floor=data.image_floor)
 
 
-def kept_logs(logs: Path, nodes: dict[str, int | None], lines: int = 8) -> str:
+def kept_logs(logs: Path, names: Iterable[str], n_lines: int = 8) -> str:
     """Copy the run's node logs out of its temporary directory; their path and the named nodes' last lines."""
     keep = Path(tempfile.mkdtemp(prefix="ghost-experiment-logs-"))
     if logs.is_dir():
         shutil.copytree(logs, keep, dirs_exist_ok=True)
-    tails = []
-    for name in nodes:
-        f = keep / f"{name}.log"
-        if f.is_file():
-            tail = f.read_text(errors="replace").splitlines()[-lines:]
-            tails.append(f"--- {name}.log (last lines):\n" + "\n".join(tail))
+    tails = [f"--- {name}.log (last lines):\n" + "\n".join(last_lines(keep / f"{name}.log", n_lines))
+             for name in names if (keep / f"{name}.log").is_file()]
     return "\n".join([f"node logs kept in {keep}", *tails])
 
 

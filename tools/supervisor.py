@@ -49,6 +49,12 @@ class NodeProcess:
         return None if self.proc is None else self.proc.pid
 
 
+def last_lines(path: Path, n_lines: int) -> list[str]:
+    """The last lines of a node's log (none if it has no log)."""
+    lines = path.read_text(errors="replace").strip().splitlines() if path.is_file() else []
+    return lines[-n_lines:]
+
+
 class Supervisor:
     """Start, watch and stop node processes (see module docstring).
 
@@ -120,8 +126,7 @@ class Supervisor:
 
     def log_tail(self, name: str, n_lines: int = 3) -> str:
         path = self.log_dir / f"{name}.log"
-        lines = path.read_text(errors="replace").strip().splitlines() if path.is_file() else []
-        return " | ".join(lines[-n_lines:]) or f"(no output; see {path})"
+        return " | ".join(last_lines(path, n_lines)) or f"(no output; see {path})"
 
     def start(self, specs: Sequence[tuple[str, list[str], bool]]) -> None:
         """Start ``(name, argv, restart)`` nodes in order, each once the previous one is alive."""

@@ -162,11 +162,12 @@ class SciNode:
                 continue  # a re-sent tick already integrated
             if k != self.tick + 1:
                 log.warning("tick %d follows tick %d: the exposures no longer cover whole ticks", k, self.tick)
-            if not self.integrate_tick(k, tick.get("dm_frame"), stop) and not stop.is_set():
-                log.error("tick %d: SLM screen %s, DM state %s %s did not arrive within %g s", k,
-                          "ok" if k in self._screens else "missing", tick.get("dm_frame"),
-                          "ok" if tick.get("dm_frame") is None or tick.get("dm_frame") in self._states
-                          else "missing", WAIT_S)
+            dm_frame = tick.get("dm_frame")
+            if not self.integrate_tick(k, dm_frame, stop) and not stop.is_set():
+                missing = [] if k in self._screens else [f"SLM screen {k}"]
+                if dm_frame is not None and dm_frame not in self._states:
+                    missing.append(f"DM state {dm_frame}")
+                log.error("tick %d: %s did not arrive within %g s", k, " and ".join(missing), WAIT_S)
 
     def run(self, stop: threading.Event) -> None:
         if self.ctx.lockstep:
