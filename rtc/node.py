@@ -72,7 +72,8 @@ class RtcNode:
         self.stats = LoopStats(int(round(self.settings.settle_s * cfg.loop.rate_hz)))
         self.residual_every = max(1, int(round(cfg.loop.rate_hz / self.settings.residual_max_hz)))
         self.counts = {"frames": 0, "commands": 0, "stale": 0, "missed": 0, "divergences": 0}
-        self._lock = threading.RLock()
+        self._lock = threading.RLock()  # the frame path's: held only for short, bounded work
+        self._set_lock = threading.Lock()  # one change of loop settings or pipeline at a time
         self._last_frame = -1
         self.last_divergence: dict[str, Any] | None = None  # frame and reason of the last self-opening
         self._measure: BusMeasure | None = None
@@ -205,16 +206,27 @@ class RtcNode:
         return {"loop": "closed", "open_loop_level": level}
 
     def _set(self, request: dict) -> dict:
+        """Compile the new matrices outside the frame lock, then swap them in under it.
+
+        A new number of modes takes two pseudo-inverses (~0.1 s here), a new gain or leak ~15 ms:
+        held, the frame lock would stop the loop that long (35-60 frames at 350 Hz for the
+        first). ``_set_lock`` keeps two changes, or a change and a calibration's new pipeline,
+        from racing each other instead.
+        """
         unknown = sorted(set(request) - set(SETTABLE))
         if unknown or not request:
             raise ValueError(f"refused: settable fields are {', '.join(SETTABLE)}; got {unknown or 'nothing'}")
-        with self._lock:
+        with self._set_lock:
+            pipeline = self.pipeline
             try:
-                config = self.pipeline.configure(**request)
+                control = pipeline.prepare(**request)
             except ValidationError as exc:
                 raise ValueError("refused: " + describe_validation_error(exc).replace("\n", " ")) from None
             except ValueError as exc:
                 raise ValueError(f"refused: {exc}") from None
+            with self._lock:
+                pipeline.install(control)
+        config = control.config
         self._event("config_changed", frame=self._last_frame, **request)
         return {"gain": config.gain, "leak": config.leak, "n_modes": config.n_modes}
 
@@ -274,10 +286,12 @@ class RtcNode:
             cal = calibrate_bench(self.cfg, self.bench, measure, session, topics, two_step,
                                   lambda stage, k, n: self._event("calibration_progress", stage=stage, k=k, n=n))
             save_calibration(out, cal)
-            with self._lock:
+            with self._set_lock:  # the new pipeline keeps the loop settings of the moment
                 loop = self.cfg.with_changes(loop=self.pipeline.config.model_dump())
-                self.pipeline = make_pipeline(loop, cal, self.bias_adu)
-                self.calibration, self.calibration_source = cal, str(out)
+                pipeline = make_pipeline(loop, cal, self.bias_adu)
+                with self._lock:
+                    self.pipeline = pipeline
+                    self.calibration, self.calibration_source = cal, str(out)
             try:
                 bus.query_json(session, topics.control("dm", "set_flat"), {"flat": cal.flat})
             except (TimeoutError, bus.RemoteError) as exc:

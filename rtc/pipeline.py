@@ -15,8 +15,11 @@ residual is recovered exactly from y, ``m = pinv(M2C_N) y / g``; each mode's
 value is m_i times the RMS over actuators of its command vector, the total
 their quadratic sum. ``step`` = ``react`` + ``telemetry`` + the safety test.
 Leaking the actuator offsets is the same as leaking every KL mode, so modes
-dropped when N decreases decay away. Matrices are rebuilt off the hot path
-when gain, modes or modal gains change, and swapped in at once.
+dropped when N decreases decay away. A change of gain, leak, modes or modal
+gains is compiled by ``prepare`` into new matrices without touching the
+running state (a new number of modes takes two pseudo-inverses, ~0.1 s here;
+the other changes reuse them, ~15 ms), so the RTC node does it outside its
+frame lock, and ``install`` swaps them in with one assignment.
 """
 from __future__ import annotations
 
@@ -35,6 +38,19 @@ def command_matrix(modal_im: np.ndarray, n_modes: int, rcond: float = 1e-4) -> n
     if not 1 <= n_modes <= modal_im.shape[1]:
         raise ValueError(f"n_modes={n_modes} outside 1..{modal_im.shape[1]} (modes of this calibration)")
     return np.linalg.pinv(modal_im[:, :n_modes], rcond=rcond)
+
+
+@dataclass(frozen=True)
+class Control:
+    """What a :class:`LoopConfig` compiles to: the matrices ``react`` and ``telemetry`` use."""
+
+    config: LoopConfig
+    cm_act: np.ndarray  # (n_act, n_valid) float32: M2C_N diag(g) CM_N
+    cm_bias: np.ndarray  # (n_act,) cm_act @ (bias * 1)
+    cm_ref: np.ndarray  # (n_act,) cm_act @ reference
+    proj: np.ndarray  # (n_modes, n_act) pinv(M2C_N) / g
+    weights: np.ndarray  # (n_modes,) RMS over actuators of each mode's command vector
+    leak: np.float32
 
 
 @dataclass(frozen=True)
@@ -101,8 +117,8 @@ class Pipeline:
         self._n_bias = self._n_valid * float(self.bias)
         # |u| below this cannot take any actuator out of 0..1: skip the clip test
         self._margin = float(np.min(np.minimum(self.flat, 1.0 - self.flat)))
-        self.config = config
-        self._apply_config(config)
+        self._inverted: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._control = self._compile(config)
 
     @property
     def n_modes(self) -> int:
@@ -113,7 +129,7 @@ class Pipeline:
         """Last commands sent (held when a frame is rejected)."""
         return self._commands
 
-    def _apply_config(self, config: LoopConfig) -> None:
+    def _compile(self, config: LoopConfig) -> Control:
         n = config.n_modes
         if n > self.n_max_modes:
             raise ValueError(f"n_modes={n} exceeds the {self.n_max_modes} modes of this calibration")
@@ -124,28 +140,50 @@ class Pipeline:
             g = g * np.asarray(config.modal_gains[:n], dtype=np.float64)
         if np.any(g <= 0):
             raise ValueError("modal_gains must make every controlled mode's gain > 0")
-        cm = command_matrix(self.modal_im, n, self.rcond)
-        m2c_n = self.m2c[:, :n].astype(np.float64)
+        cm, m2c_n, m2c_pinv = self._inverses(n)
         cm_act = (m2c_n * g) @ cm
-        # telemetry: m = pinv(M2C_N) y / g
-        proj = np.linalg.pinv(m2c_n) / g[:, None]
-        # swap everything at once: nothing half-applied
-        self._cm_act = np.ascontiguousarray(cm_act, dtype=np.float32)
         # folded into the MVM: y = k (CM v - bias CM 1) - CM ref, k = n / sum(v - bias)
-        self._cm_bias = (cm_act.sum(axis=1) * float(self.bias)).astype(np.float32)
-        self._cm_ref = (cm_act @ self.reference.astype(np.float64)).astype(np.float32)
-        self._proj = np.ascontiguousarray(proj, dtype=np.float32)
-        self._w = self._weights_all[:n]
-        self._leak = np.float32(config.leak)
-        self.config = config
+        return Control(config=config,
+                       cm_act=np.ascontiguousarray(cm_act, dtype=np.float32),
+                       cm_bias=(cm_act.sum(axis=1) * float(self.bias)).astype(np.float32),
+                       cm_ref=(cm_act @ self.reference.astype(np.float64)).astype(np.float32),
+                       proj=np.ascontiguousarray(m2c_pinv / g[:, None], dtype=np.float32),
+                       weights=self._weights_all[:n], leak=np.float32(config.leak))
+
+    def _inverses(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CM_N, M2C_N and pinv(M2C_N) for ``n`` modes; the last ``n``'s are kept.
+
+        The two pseudo-inverses are most of a change's cost (~90 ms against ~15 ms for the rest
+        here), and a change of gain, modal gains or leak keeps ``n``.
+        """
+        if self._inverted is None or self._inverted[0] != n:
+            m2c_n = self.m2c[:, :n].astype(np.float64)
+            self._inverted = (n, command_matrix(self.modal_im, n, self.rcond), m2c_n, np.linalg.pinv(m2c_n))
+        return self._inverted[1:]
+
+    @property
+    def config(self) -> LoopConfig:
+        return self._control.config
+
+    def prepare(self, **changes: object) -> Control:
+        """The current settings with ``changes``, validated and compiled; the pipeline is not touched.
+
+        Raises ``pydantic.ValidationError`` or ``ValueError`` (naming the field) for a refused change.
+        """
+        merged = self.config.model_dump()
+        merged.update(changes)
+        return self._compile(LoopConfig.model_validate(merged))
+
+    def install(self, control: Control) -> None:
+        """Swap in ``control`` (from this pipeline's :meth:`prepare`): one assignment, nothing half-applied."""
+        if control.cm_act.shape != (self.flat.size, self._index.size):
+            raise ValueError("these matrices were compiled for another calibration")
+        self._control = control
 
     def configure(self, **changes: object) -> LoopConfig:
         """Change gain, leak, n_modes, modal_gains while running; validated, atomic."""
-        merged = self.config.model_dump()
-        merged.update(changes)
-        config = LoopConfig.model_validate(merged)
-        self._apply_config(config)
-        return config
+        self.install(self.prepare(**changes))
+        return self.config
 
     def signal(self, frame: np.ndarray) -> np.ndarray:
         """Valid pixels, bias-subtracted, normalised to unit mean, minus the reference."""
@@ -174,17 +212,18 @@ class Pipeline:
         normalisation and the reference folded around the MVM so that only
         the raw valid pixels are touched.
         """
+        m = self._control
         v = self._sig
         np.copyto(v, frame.ravel().take(self._index), casting="unsafe")
         y = self._y
-        np.matmul(self._cm_act, v, out=y)
+        np.matmul(m.cm_act, v, out=y)
         k = self._n_valid / (float(v.sum()) - self._n_bias)
-        y -= self._cm_bias
+        y -= m.cm_bias
         y *= k
-        y -= self._cm_ref
+        y -= m.cm_ref
         if self.closed:
             u = self._u
-            u *= self._leak
+            u *= m.leak
             u -= y
             commands = self.flat + u
             if float(np.abs(u).max()) > self._margin and (commands.min() < 0.0 or commands.max() > 1.0):
@@ -203,7 +242,7 @@ class Pipeline:
         MVM takes ~50 us hot against ~90-130 us once the matrix has been
         evicted between two frames.
         """
-        cm = self._cm_act
+        cm = self._control.cm_act
         i = self._prime_row if self._prime_row < cm.shape[0] else 0
         j = i + PRIME_ROWS
         np.matmul(cm[i:j], self._sig, out=self._primed[i:j])
@@ -211,7 +250,8 @@ class Pipeline:
 
     def telemetry(self) -> tuple[np.ndarray, float]:
         """Per-mode residual (command units) and its quadratic sum for the last ``react``."""
-        residual = (self._proj @ self._y) * self._w
+        m = self._control
+        residual = (m.proj @ self._y) * m.weights
         return residual, float(np.sqrt(residual @ residual))
 
     def step(self, frame: np.ndarray) -> StepResult:

@@ -323,6 +323,21 @@ def test_out_of_range_control_requests_are_refused_and_nothing_half_applied(live
         live.control("calibrate", {})
 
 
+def test_changing_the_loop_settings_does_not_stop_the_loop(live: BenchRun) -> None:
+    """A ``set`` compiles its matrices outside the frame path's lock.
+
+    A new number of modes takes two pseudo-inverses (~0.1 s here): under the lock, each of these
+    four changes held the loop for 35-60 frames at 350 Hz.
+    """
+    ensure_closed(live)
+    before, t0 = live.control("status")["frames"], time.monotonic()
+    for modes in (340, 350, 340, 350):
+        assert live.control("set", {"n_modes": modes})["n_modes"] == modes
+    after, t1 = live.control("status")["frames"], time.monotonic()
+    rate = (after - before) / (t1 - t0)
+    assert rate > 0.5 * live.cfg.loop.rate_hz, f"{rate:.0f} frames/s handled while the settings changed"
+
+
 def test_bad_samples_are_rejected_and_never_reach_the_dm(live: BenchRun) -> None:
     states: list[np.ndarray] = []
     sub = bus.subscribe(live.session, live.topics.dm_state, lambda s, r: s is not None and states.append(s.array))

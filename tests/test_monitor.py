@@ -40,6 +40,10 @@ REPO = Path(__file__).resolve().parents[1]
 SMALL_TURBULENCE = {"n_act": 16, "n_modes": 120, "seeing_arcsec": 0.3}  # cheap first stage (test_bus_bench)
 GAIN = 0.3  # stable with the 3-4 frame delays of a loaded 2-core machine
 CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
+# The bench's real-time threads, Chromium and the monitor fill both cores of a 2-core machine: there
+# the RTC's control thread (an ordinary one) has waited over 5 s for a CPU. These tests are about
+# what a request does, not how fast the answer comes.
+CONTROL_TIMEOUT_S = 20.0
 CHROME_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
                 "--disable-dev-shm-usage", "--window-size=1300,1100")
@@ -48,6 +52,11 @@ CHROME_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
 
 def connect(port: int, lowlatency: bool) -> bus.BusConfig:
     return bus.BusConfig(listen=[], connect=[f"tcp/127.0.0.1:{port}"], lowlatency=lowlatency)
+
+
+def rtc(live: BenchRun, verb: str, request: dict | None = None):
+    """One control request to the live bench's RTC, with the CI-safe wait for its answer."""
+    return live.control(verb, request, timeout_s=CONTROL_TIMEOUT_S)
 
 
 @pytest.fixture(scope="module")
@@ -162,23 +171,23 @@ def test_numbers_change_while_the_bench_runs(monitor, browser) -> None:
 
 def test_control_clicks_reach_the_rtc(monitor, browser, live: BenchRun) -> None:
     driver = page(browser, monitor)
-    live.control("open")
+    rtc(live, "open")
     driver.find_element("id", "btn-close").click()
-    assert wait_until(lambda: live.control("status")["loop"] == "closed", 10.0)
+    assert wait_until(lambda: rtc(live, "status")["loop"] == "closed", 10.0)
     assert wait_until(lambda: text(driver, "loop-state") == "closed", 5.0)
     gain = driver.find_element("id", "in-gain")
     gain.clear()
     gain.send_keys("0.35")
     driver.find_element("id", "btn-set").click()
-    assert wait_until(lambda: abs(live.control("status")["gain"] - 0.35) < 1e-9, 10.0)
+    assert wait_until(lambda: abs(rtc(live, "status")["gain"] - 0.35) < 1e-9, 10.0)
     gain.clear()
     gain.send_keys("7")  # out of range: refused by the RTC, the reason shown, nothing applied
     driver.find_element("id", "btn-set").click()
     assert wait_until(lambda: "refused" in text(driver, "control-msg"), 10.0)
-    assert abs(live.control("status")["gain"] - 0.35) < 1e-9
+    assert abs(rtc(live, "status")["gain"] - 0.35) < 1e-9
     driver.find_element("id", "btn-open").click()
-    assert wait_until(lambda: live.control("status")["loop"] == "open", 10.0)
-    live.control("set", {"gain": GAIN})
+    assert wait_until(lambda: rtc(live, "status")["loop"] == "open", 10.0)
+    rtc(live, "set", {"gain": GAIN})
 
 
 def test_control_endpoint_refuses_cross_site_requests(monitor) -> None:
@@ -211,9 +220,9 @@ def test_ghost_status_prints_the_bench(live: BenchRun) -> None:
 
 def closed_loop_recording(live: BenchRun, dest: Path, closed_s: float = 3.0) -> Path:
     """Open loop, then ``closed_s`` of closed loop, then a copy of the live recording (last flushed chunk)."""
-    live.control("open")
+    rtc(live, "open")
     time.sleep(1.5)
-    live.control("close")
+    rtc(live, "close")
     time.sleep(closed_s)
     time.sleep(0.6)  # the recorder ends a chunk every 0.5 s
     shutil.copyfile(live.opts.record, dest)

@@ -62,6 +62,28 @@ def test_modes_gain_leak_change_while_running_and_bad_values_are_refused():
     assert pipe.config.gain == 0.3 and pipe.n_modes == 2  # nothing half-applied
 
 
+def test_prepared_settings_change_nothing_until_installed():
+    """``prepare`` (slow: a pseudo-inverse) runs beside the frame path; only ``install`` swaps."""
+    pipe, _, _ = toy_pipeline(gain=0.5)
+    twin, _, _ = toy_pipeline(gain=0.5)
+    pipe.close(), twin.close()
+    frame = frame_for(np.array([0.1, -0.1, 0.05, -0.05, 0.02, -0.02]))
+    control = pipe.prepare(gain=0.2, n_modes=2)
+    assert pipe.config.gain == 0.5 and pipe.n_modes == 3
+    assert np.array_equal(pipe.step(frame).commands, twin.step(frame).commands)
+    pipe.install(control)
+    twin.configure(gain=0.2, n_modes=2)
+    assert pipe.config == twin.config and np.array_equal(pipe.step(frame).commands, twin.step(frame).commands)
+    # a gain change reuses the last pseudo-inverses: the same matrices as a pipeline built with it
+    pipe.configure(gain=0.7)
+    fresh, _, _ = toy_pipeline(gain=0.7, n_modes=2)
+    assert all(np.array_equal(getattr(pipe.prepare(), f), getattr(fresh.prepare(), f))
+               for f in ("cm_act", "cm_bias", "cm_ref", "proj", "weights"))
+    other = Pipeline(np.ones((2, 4), bool), np.ones(8), np.eye(8, 3), np.eye(4, 3), np.full(4, 0.5), LoopConfig(n_modes=3))
+    with pytest.raises(ValueError, match="another calibration"):
+        pipe.install(other.prepare())
+
+
 def test_non_finite_frame_is_rejected_and_last_command_held():
     pipe, _, _ = toy_pipeline()
     pipe.close()
