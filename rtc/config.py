@@ -1,7 +1,7 @@
 """Typed configuration of the RTC loop (validated once, at the edge)."""
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class SafetyConfig(BaseModel):
@@ -43,7 +43,17 @@ class LoopConfig(BaseModel):
         None, description="optional per-mode gain multipliers (length >= n_modes)"
     )
     rate_hz: float = Field(350.0, gt=0.0, le=10000.0, description="loop rate")
+    controller: str = Field("rtc.pipeline:Pipeline", description="control law, 'module:Class': a subclass of "
+                            "rtc.pipeline.Pipeline (see rtc/controllers.py)")
     safety: SafetyConfig = SafetyConfig()
+
+    @field_validator("controller")
+    @classmethod
+    def _controller_is_a_pipeline(cls, value: str) -> str:
+        from .controllers import resolve  # here: rtc.controllers imports rtc.pipeline, which imports this
+
+        resolve(value)
+        return value
 
 
 class LatencyBudget(BaseModel):

@@ -244,6 +244,7 @@ class RtcNode:
             c = self.pipeline.config
             stamps = self.latency.rows()[1]
             status = {"loop": self.loop_state, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
+                      "controller": c.controller,
                       "frame": self._last_frame, **self.counts, "superseded": self._frames.superseded,
                       "rejected": self._frames.rejects.as_dict(),
                       "frames_via": {"link": self._frames.via_link, "zenoh": self._frames.via_bus},

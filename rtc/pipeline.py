@@ -129,6 +129,16 @@ class Pipeline:
         """Last commands sent (held when a frame is rejected)."""
         return self._commands
 
+    @property
+    def offset(self) -> np.ndarray:
+        """The DM offset from the flat that the law integrates, ``u`` (updated in place; zeroed by ``open``)."""
+        return self._u
+
+    @property
+    def leak(self) -> np.float32:
+        """The leak in force (``loop set`` changes it)."""
+        return self._control.leak
+
     def _compile(self, config: LoopConfig) -> Control:
         n = config.n_modes
         if n > self.n_max_modes:
@@ -206,7 +216,14 @@ class Pipeline:
             self._commands = self.flat.copy()
 
     def react(self, frame: np.ndarray) -> np.ndarray:
-        """Critical path: frame -> new commands (unchanged in open loop). No telemetry.
+        """Critical path: frame -> new commands (unchanged in open loop). No telemetry."""
+        y = self.measure(frame)
+        if self.closed:
+            self._commands = self.integrate(y)
+        return self._commands
+
+    def measure(self, frame: np.ndarray) -> np.ndarray:
+        """This frame's correction in actuator space, ``y = M2C_N diag(g) CM_N s`` (a view, reused).
 
         Same arithmetic as ``cm_act @ signal(frame)``, with the bias, the
         normalisation and the reference folded around the MVM so that only
@@ -221,18 +238,28 @@ class Pipeline:
         y -= m.cm_bias
         y *= k
         y -= m.cm_ref
-        if self.closed:
-            u = self._u
-            u *= m.leak
-            u -= y
-            commands = self.flat + u
-            if float(np.abs(u).max()) > self._margin and (commands.min() < 0.0 or commands.max() > 1.0):
-                self._n_clipped = int(np.count_nonzero((commands < 0.0) | (commands > 1.0)))
-                np.clip(commands, 0.0, 1.0, out=commands)
-            else:
-                self._n_clipped = 0
-            self._commands = commands
-        return self._commands
+        return y
+
+    def integrate(self, y: np.ndarray) -> np.ndarray:
+        """The control law, closed loop only: ``u <- leak u - y``, commands = flat + u, clipped.
+
+        A subclass named by ``loop.controller`` overrides this (and :meth:`open`, to reset
+        state of its own) to try another law; the measurement, telemetry and safety stay.
+        """
+        u = self._u
+        u *= self.leak
+        u -= y
+        return self.clip(u)
+
+    def clip(self, u: np.ndarray) -> np.ndarray:
+        """New commands ``flat + u``, limited to the stroke (0..1); counts the actuators clipped."""
+        commands = self.flat + u
+        if float(np.abs(u).max()) > self._margin and (commands.min() < 0.0 or commands.max() > 1.0):
+            self._n_clipped = int(np.count_nonzero((commands < 0.0) | (commands > 1.0)))
+            np.clip(commands, 0.0, 1.0, out=commands)
+        else:
+            self._n_clipped = 0
+        return commands
 
     def prime(self) -> None:
         """Read the next block of the command matrix (no state changes).

@@ -20,7 +20,7 @@ import pytest
 import typer
 import zenoh
 
-from rtc import bus, keys, sched
+from rtc import bus, controllers, keys, sched
 from rtc.latency import STAGES, stage_us, summarise_us
 from tools.build import build_bench, calibrate, make_pipeline, residual_cube
 from tools.config import BenchConfig
@@ -86,9 +86,12 @@ def in_process_run(cfg: BenchConfig, n_ol: int, n_cl: int) -> tuple[list, list, 
     return frames, commands, residuals
 
 
-def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Path) -> None:
+@pytest.mark.parametrize("controller", [controllers.DEFAULT, "rtc.controllers:AveragingIntegrator"])
+def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Path, controller: str) -> None:
+    """Also with another control law (``loop.controller``): the RTC node runs the class the configuration names."""
     n_ol, n_cl = 15, 30
     cfg = bench_config("lockstep", supervisor={"open_loop_s": n_ol / RATE_HZ})
+    cfg = cfg.with_changes(loop={"controller": controller})
     frames, commands, residuals = in_process_run(cfg, n_ol, n_cl)
     root, record = unique_root(), tmp_path / "lockstep.mcap"
     opts = UpOptions(cfg, duration_s=(n_ol + n_cl) / RATE_HZ, loop="closed", record=record, root=root,
@@ -108,6 +111,9 @@ def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Pa
         np.testing.assert_array_equal(got_residuals[k], residuals[k])
     for j, command in enumerate(commands):  # the closed-loop commands, bit for bit
         np.testing.assert_array_equal(got_commands[n_ol + j], command)
+    if controller != controllers.DEFAULT:  # and they are another law's
+        default_commands = in_process_run(cfg.with_changes(loop={"controller": controllers.DEFAULT}), n_ol, n_cl)[1]
+        assert not np.allclose(default_commands[-1], commands[-1], rtol=0, atol=1e-6)
     # the recording explains itself
     assert rec.attachments()["calibration.fits"] == (tmp_path / "run" / "calibration.fits").read_bytes()
     assert BenchConfig.model_validate_json(rec.metadata()["bench"]["config_json"]) == cfg

@@ -6,6 +6,7 @@ import pytest
 from pydantic import ValidationError
 
 from rtc.config import LoopConfig, SafetyConfig
+from rtc.controllers import AveragingIntegrator
 from rtc.pipeline import Pipeline
 
 
@@ -82,6 +83,31 @@ def test_prepared_settings_change_nothing_until_installed():
     other = Pipeline(np.ones((2, 4), bool), np.ones(8), np.eye(8, 3), np.eye(4, 3), np.full(4, 0.5), LoopConfig(n_modes=3))
     with pytest.raises(ValueError, match="another calibration"):
         pipe.install(other.prepare())
+
+
+def test_another_control_law_plugs_in_and_keeps_the_measurement():
+    """``AveragingIntegrator``: a constant correction y moves the DM by y/2, then by y at every frame."""
+    pipe, im, m2c = toy_pipeline(gain=0.5)
+    avg = AveragingIntegrator(np.ones((2, 3), bool), np.ones(6), im, m2c, np.full(4, 0.5),
+                              LoopConfig(gain=0.5, leak=1.0, n_modes=3))
+    s = np.array([0.1, -0.1, 0.05, -0.05, 0.02, -0.02])
+    pipe.close(), avg.close()
+    for k in range(1, 5):
+        base, new = pipe.step(frame_for(s)), avg.step(frame_for(s))
+        y = -(base.commands - 0.5) / k  # the integrator's step: k y after k frames
+        np.testing.assert_allclose(new.commands - 0.5, -(k - 0.5) * y, rtol=1e-5, atol=1e-7)
+        np.testing.assert_array_equal(new.residual, base.residual)  # the telemetry is the sensor's
+    avg.open(reset=True)
+    avg.close()
+    np.testing.assert_allclose(avg.step(frame_for(s)).commands - 0.5, -0.5 * y, rtol=1e-5, atol=1e-7)
+
+
+def test_the_controller_setting_names_what_is_wrong():
+    for path, words in (("nope", "module:Class"), ("rtc.nothing:X", "cannot import"),
+                        ("rtc.controllers:Nope", "has no"), ("rtc.controllers:resolve", "not a subclass")):
+        with pytest.raises(ValidationError, match=words) as err:
+            LoopConfig(controller=path)
+        assert "controller" in str(err.value)
 
 
 def test_non_finite_frame_is_rejected_and_last_command_held():

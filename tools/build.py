@@ -21,6 +21,7 @@ from devices.first_stage import FirstStage, FirstStageConfig
 from devices.optics import circular_pupil
 from devices.slm import SLMPlayer
 from devices.zernike import random_static_aberration
+from rtc.controllers import resolve as resolve_controller
 from rtc.pipeline import Pipeline
 
 from .cache import cached_arrays
@@ -152,11 +153,12 @@ def calibrate(cfg: BenchConfig, bench: OpticalBench, progress: Progress | None =
 
 
 def make_pipeline(cfg: BenchConfig, cal: Calibration, bias_adu: float) -> Pipeline:
-    """The RTC pipeline for a calibration and the loop configuration."""
+    """The RTC pipeline (``loop.controller``'s class) for a calibration and the loop configuration."""
     if cfg.loop.n_modes > cal.n_max_modes:
         raise ValueError(f"loop.n_modes={cfg.loop.n_modes} exceeds the {cal.n_max_modes} KL modes of the DM")
-    return Pipeline(cal.valid, cal.reference, cal.modal_im, cal.m2c, cal.flat, cfg.loop, bias_adu,
-                    cfg.calibration.rcond)
+    controller = resolve_controller(cfg.loop.controller)
+    return controller(cal.valid, cal.reference, cal.modal_im, cal.m2c, cal.flat, cfg.loop, bias_adu,
+                      cfg.calibration.rcond)
 
 
 @dataclass

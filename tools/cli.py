@@ -48,13 +48,13 @@ def limit_threads(n: int) -> None:
 OPTION_NAMES = {"turbulence.wind_ms": "--wind", "turbulence.seeing_arcsec": "--seeing", "source.dmag": "--dmag",
                 "loop.n_modes": "--modes", "loop.gain": "--gain", "loop.leak": "--leak", "loop.rate_hz": "--rate",
                 "wfs.field_stop_lod": "--field-stop", "wfs.sensor": "--sensor",
-                "calibration.reference": "--reference", "seed": "--seed"}
+                "calibration.reference": "--reference", "seed": "--seed", "loop.controller": "--controller"}
 
 
 def bench_config(config: Optional[Path], wind: Optional[float], seeing: Optional[float], dmag: Optional[float],
                  modes: Optional[int], gain: Optional[float], leak: Optional[float],
                  field_stop: Optional[FieldStop], reference: Optional[ReferenceKind], sensor: Optional[Sensor],
-                 rate: Optional[float], seed: Optional[int]) -> BenchConfig:
+                 rate: Optional[float], seed: Optional[int], controller: Optional[str] = None) -> BenchConfig:
     """Options on top of a configuration file on top of the defaults; errors name the option."""
     try:
         cfg = load_config(config)
@@ -75,6 +75,8 @@ def bench_config(config: Optional[Path], wind: Optional[float], seeing: Optional
         changes["loop"]["leak"] = leak
     if rate is not None:
         changes["loop"]["rate_hz"] = rate
+    if controller is not None:
+        changes["loop"]["controller"] = controller
     if field_stop is not None:
         changes["wfs"]["field_stop_lod"] = None if field_stop is FieldStop.none else float(field_stop.value)
     if sensor is not None:
@@ -129,6 +131,8 @@ def experiment_median(
     reference: Optional[ReferenceKind] = typer.Option(None, help="loop reference (default zwfs-flat)"),
     sensor: Optional[Sensor] = typer.Option(None, help="wavefront sensor (default zwfs)"),
     rate: Optional[float] = typer.Option(None, help="loop rate [Hz] (default 350)"),
+    controller: Optional[str] = typer.Option(None, help="control law, 'module:Class' (default the leaky "
+                                             "integrator, rtc.pipeline:Pipeline; see rtc/controllers.py)"),
     threads: int = typer.Option(1, help="BLAS threads", min=1),
     no_cache: bool = typer.Option(False, "--no-cache", help="regenerate cubes and calibrations"),
     distributed: bool = typer.Option(False, "--distributed", help="run it over the distributed bench (a process "
@@ -145,7 +149,8 @@ def experiment_median(
         fail("--record needs --distributed (the in-process experiment has no bus to record)")
     if no_cache and distributed:
         fail("--no-cache applies to the in-process run; the distributed bench uses the cache as ghost up does")
-    cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed)
+    cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed,
+                       controller)
     with progress_bar(console) as bar:
         try:
             if distributed:
