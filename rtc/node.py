@@ -42,6 +42,7 @@ from tools.runtime_config import isolates_rtc
 
 from . import bus, sched, wire
 from .bus_calibration import BusMeasure, calibrate_bench
+from .config import LoopConfig
 from .inputs import Poll, poll_lead_ns
 from .latency import STAMPS, LatencyLog, summarise_stamps
 from .shell import NodeContext, Shell, is_loop_frame, rate_since
@@ -49,6 +50,14 @@ from .telemetry import LoopStats
 
 log = logging.getLogger(__name__)
 SETTABLE = ("gain", "leak", "n_modes", "modal_gains")
+
+
+def describe_modal_gains(config: LoopConfig) -> dict[str, float] | None:
+    """The per-mode gain factors of the controlled modes in brief (None: every mode at ``gain``)."""
+    if config.modal_gains is None:
+        return None
+    g = np.asarray(config.modal_gains[:config.n_modes])
+    return {"n": int(g.size), "min": float(g.min()), "max": float(g.max()), "mean": float(g.mean())}
 FRAME_DTYPES = (np.dtype("<u2"), np.dtype("<f4"))
 EVENT_PERIOD_NS = 1_000_000_000  # overrun and reject events: at most one of each per second
 POLL_MAX_LEAD = 0.4  # busy-waiting starts at most this fraction of a frame period before a frame is due
@@ -228,7 +237,8 @@ class RtcNode:
                 pipeline.install(control)
         config = control.config
         self._event("config_changed", frame=self._last_frame, **request)
-        return {"gain": config.gain, "leak": config.leak, "n_modes": config.n_modes}
+        return {"gain": config.gain, "leak": config.leak, "n_modes": config.n_modes,
+                "modal_gains": describe_modal_gains(config)}
 
     def _reset(self, request: dict) -> dict:
         with self._lock:
@@ -244,7 +254,7 @@ class RtcNode:
             c = self.pipeline.config
             stamps = self.latency.rows()[1]
             status = {"loop": self.loop_state, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
-                      "controller": c.controller,
+                      "modal_gains": describe_modal_gains(c), "controller": c.controller,
                       "frame": self._last_frame, **self.counts, "superseded": self._frames.superseded,
                       "rejected": self._frames.rejects.as_dict(),
                       "frames_via": {"link": self._frames.via_link, "zenoh": self._frames.via_bus},

@@ -320,13 +320,35 @@ def test_out_of_range_control_requests_are_refused_and_nothing_half_applied(live
             live.control("set", request)
     status = live.control("status")
     assert (status["gain"], status["leak"], status["n_modes"]) == (0.4, 0.99, 350)
-    assert live.control("set", {"gain": 0.3}) == {"gain": 0.3, "leak": 0.99, "n_modes": 350}
+    assert live.control("set", {"gain": 0.3}) == {"gain": 0.3, "leak": 0.99, "n_modes": 350, "modal_gains": None}
     assert live.control("set", {"gain": 0.4})["gain"] == 0.4
     ensure_closed(live)
     with pytest.raises(bus.RemoteError, match="driving the DM"):
         bus.query_json(live.session, live.topics.control("dm", "flat"), {})
     with pytest.raises(bus.RemoteError, match="open it first"):
         live.control("calibrate", {})
+
+
+def test_per_mode_gains_are_set_from_a_file_with_the_cli(live: BenchRun, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from tools.cli_bench import register
+
+    app = typer.Typer()
+    register(app)
+    where = ["--port", str(live.cfg.runtime.bus.port), "--root", live.opts.root]
+    gains = tmp_path / "gains.txt"
+    gains.write_text("\n".join(["1.0"] * 300 + ["0.5"] * 50))
+    result = CliRunner().invoke(app, ["loop", "set", "--modal-gains", str(gains), *where])
+    assert result.exit_code == 0, result.output
+    assert live.control("status")["modal_gains"] == {"n": 350, "min": 0.5, "max": 1.0, "mean": pytest.approx(
+        (300 + 25) / 350)}
+    gains.write_text("1, 1, 1")  # fewer than the 350 controlled modes: refused, nothing applied
+    result = CliRunner().invoke(app, ["loop", "set", "--modal-gains", str(gains), *where])
+    assert result.exit_code == 1 and "modal_gains" in result.output, result.output
+    assert live.control("status")["modal_gains"]["n"] == 350
+    result = CliRunner().invoke(app, ["loop", "set", "--modal-gains", "none", *where])
+    assert result.exit_code == 0 and live.control("status")["modal_gains"] is None, result.output
 
 
 def test_changing_the_loop_settings_does_not_stop_the_loop(live: BenchRun) -> None:

@@ -7,9 +7,11 @@ prints the node's reason and exits 1; no answer exits 2.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 
 from .cli_common import CONFIG, PORT, ROOT, ZENOH, ask, bench_config, client, console, fail, stop_on_signals
@@ -32,14 +34,35 @@ def loop_close(port: Optional[int] = PORT, root: str = ROOT, zenoh_config: Optio
         print(json.dumps(ask(s, t.control("rtc", "close"), {})))
 
 
+def read_modal_gains(spec: str) -> list[float] | None:
+    """``none``, or a file of per-mode gain factors: ``.npy``, or numbers separated by spaces, commas, lines."""
+    if spec.lower() == "none":
+        return None
+    path = Path(spec)
+    try:
+        values = np.load(path) if path.suffix == ".npy" else np.array(re.split(r"[\s,]+", path.read_text().strip()),
+                                                                        dtype=float)
+    except (OSError, ValueError) as exc:
+        fail(f"--modal-gains {spec}: {exc}")
+    values = np.asarray(values, dtype=float).ravel()
+    if values.size == 0 or not np.all(np.isfinite(values)):
+        fail(f"--modal-gains {spec}: needs finite numbers, one per controlled mode")
+    return values.tolist()
+
+
 @loop_app.command("set")
 def loop_set(gain: Optional[float] = typer.Option(None, "--gain"), leak: Optional[float] = typer.Option(None, "--leak"),
              modes: Optional[int] = typer.Option(None, "--modes", help="controlled KL modes"),
+             modal_gains: Optional[str] = typer.Option(
+                 None, "--modal-gains", help="FILE of per-mode gain factors (as many as the controlled modes or "
+                 "more; .npy or numbers separated by spaces, commas or lines), or 'none' to drop them"),
              port: Optional[int] = PORT, root: str = ROOT, zenoh_config: Optional[Path] = ZENOH) -> None:
-    """Change gain, leak and controlled modes while running; out-of-range values are refused."""
-    request = {k: v for k, v in (("gain", gain), ("leak", leak), ("n_modes", modes)) if v is not None}
+    """Change gain, leak, controlled modes and per-mode gains while running; out-of-range values are refused."""
+    request: dict = {k: v for k, v in (("gain", gain), ("leak", leak), ("n_modes", modes)) if v is not None}
+    if modal_gains is not None:
+        request["modal_gains"] = read_modal_gains(modal_gains)
     if not request:
-        fail("nothing to set: give --gain, --leak and/or --modes")
+        fail("nothing to set: give --gain, --leak, --modes and/or --modal-gains")
     with client(port, root, zenoh_config) as (s, t):
         print(json.dumps(ask(s, t.control("rtc", "set"), request)))
 
