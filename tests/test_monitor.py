@@ -213,7 +213,7 @@ def test_ghost_status_prints_the_bench(live: BenchRun) -> None:
             proc.wait(5)
     assert proc.returncode == 0, err
     for fact in ("nodes alive", "rtc", "wfs", "gain / leak / modes", "residual WFE OL", "compute", "rate [Hz]",
-                 "frame thread / zenoh threads", "CPU wake-up latency limit"):
+                 "frame thread / zenoh threads", "CPU wake-up latency limit", "control law"):
         assert fact in out, fact
     assert re.search(r"frames \d+, commands \d+", out), out  # the RTC's counts; the DM's command list is not shown
 

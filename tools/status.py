@@ -74,6 +74,13 @@ def _fmt(x: Any) -> str:
     return str(x)
 
 
+def law_text(rtc: dict) -> str:
+    """The RTC's control law and its per-mode gain factors, if any."""
+    text = str(rtc.get("controller", "rtc.pipeline:Pipeline"))
+    g = rtc.get("modal_gains")
+    return text if not g else f"{text}, modal gains {g['min']:.2g}..{g['max']:.2g} (mean {g['mean']:.2g})"
+
+
 def status_tables(status: dict[str, Any]) -> list[Table]:
     """Nodes, loop and latency tables of a :func:`collect_status` result."""
     nodes = Table(title=f"bench '{status['root']}': {len(status['alive'])} nodes alive")
@@ -103,6 +110,7 @@ def status_tables(status: dict[str, Any]) -> list[Table]:
     ol, cl = rtc.get("wfe_ol"), rtc.get("wfe_cl")
     rows = [("state", rtc.get("loop")), ("gain / leak / modes", f"{rtc.get('gain')} / {rtc.get('leak')} / "
                                                                f"{rtc.get('n_modes')}"),
+            ("control law", law_text(rtc)),
             ("frames / commands", f"{rtc.get('frames')} / {rtc.get('commands')}"),
             ("loop rate [Hz] (mean)", rtc.get("rate_hz")), ("missed / stale frames",
                                                             f"{rtc.get('missed')} / {rtc.get('stale')}"),
