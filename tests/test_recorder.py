@@ -30,15 +30,6 @@ def unique_root() -> str:
     return f"test{uuid.uuid4().hex[:12]}"
 
 
-def wait_until(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
-
-
 @pytest.fixture()
 def sessions():
     port = bus.free_loopback_port()

@@ -19,7 +19,7 @@ from devices.science import annulus_contrast, radial_profile
 
 from .build import build_bench, calibrate, dm_kl_m2c, make_pipeline, residual_cube
 from .config import BenchConfig
-from .lockstep import LockstepLoop, Telemetry
+from .lockstep import LockstepLoop
 
 Progress = Callable[[str, int, int], None]
 # 3 lambda/D: where the paper quotes its seeing gains (2 at 0.5", 3.3 at 1.0"); 5 and 10 lambda/D: the
