@@ -3,8 +3,9 @@
 The RTC runs whatever ``loop.controller`` names, ``"module:Class"``, a
 subclass of :class:`rtc.pipeline.Pipeline` built with the pipeline's own
 arguments, in-process (``ghost experiment``, campaigns) and in the RTC node
-of the distributed bench alike (the module must be importable there too:
-installed, or on ``PYTHONPATH``). The default is the paper's leaky
+of the distributed bench alike (the module must be importable wherever the
+configuration is loaded, since every node validates it: installed, or on
+``PYTHONPATH``). The default is the paper's leaky
 integrator, ``rtc.pipeline:Pipeline``.
 
 A new law overrides :meth:`Pipeline.integrate` (this frame's correction
