@@ -138,12 +138,14 @@ def test_cli_campaign_applies_its_settings_on_the_config_file(tmp_path, monkeypa
 
     monkeypatch.setitem(campaigns.CAMPAIGNS, "reference", shortened(CAMPAIGNS["reference"]))
     config = tmp_path / "bench.toml"
-    config.write_text("seed = 2\n[loop]\ngain = 0.5\n")
+    law = "rtc.controllers:AveragingIntegrator"
+    config.write_text(f'seed = 2\n[loop]\ngain = 0.5\ncontroller = "{law}"\n')
     result = CliRunner().invoke(app, ["experiment", "reference", "--seconds", str(TINY), "--settle", str(SETTLE),
                                       "--config", str(config), "--json", str(tmp_path / "r.json")])
     assert result.exit_code == 0, result.output
     rows = json.loads((tmp_path / "r.json").read_text())
-    assert [(r["seed"], r["gain"], r["reference"]) for r in rows] == [(2, 0.5, "zwfs-flat"), (2, 0.5, "dm-flat")]
+    assert [(r["seed"], r["gain"], r["reference"], r["controller"]) for r in rows] == [
+        (2, 0.5, "zwfs-flat", law), (2, 0.5, "dm-flat", law)]
     config.write_text("[loop]\ngian = 0.5\n")
     result = CliRunner().invoke(app, ["experiment", "reference", "--config", str(config)])
     assert result.exit_code != 0 and "loop.gian" in result.output

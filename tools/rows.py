@@ -1,7 +1,8 @@
 """Result rows of the campaigns: one per configuration, written as JSON and CSV.
 
 A row has the configuration keys ``campaign, wind, seeing, dmag, modes,
-gain, leak, fieldstop, reference, sensor, rate_hz``, ``seed`` (of the
+gain, leak, fieldstop, reference, sensor, rate_hz``, ``controller`` (the
+control law, ``loop.controller``), ``seed`` (of the
 turbulence and the noise), ``phase_s`` (bench
 seconds of each of the OL and CL phases of that run), and the result fields
 of ``ghost experiment median`` (``ExperimentResult.summary()``), with the
@@ -23,7 +24,7 @@ from .config import BenchConfig
 from .experiment import SEPARATIONS_LOD, ExperimentResult
 
 CONFIG_KEYS = ("campaign", "wind", "seeing", "dmag", "modes", "gain", "leak", "fieldstop", "reference", "sensor",
-               "rate_hz", "seed", "phase_s")
+               "rate_hz", "controller", "seed", "phase_s")
 RESULT_KEYS = ("wfe_ol", "wfe_cl", "wfe_reduction", "per_mode_gain_min", "per_mode_gain_max", "contrast",
                "loop_broken", "seconds")
 CONTRAST_KEYS = ("ol", "ol_std", "cl", "cl_std", "gain")
@@ -52,6 +53,7 @@ class Row(TypedDict):
     reference: str  # zwfs-flat | dm-flat
     sensor: str  # zwfs | pwfs
     rate_hz: float  # loop rate [Hz]
+    controller: str  # the control law, "module:Class"
     seed: int  # of the turbulence and the noise
     phase_s: float  # bench seconds of open loop and of closed loop
     wfe_ol: float  # mean residual WFE [V]
@@ -69,7 +71,8 @@ def config_fields(cfg: BenchConfig) -> dict:
     return {"wind": cfg.turbulence.wind_ms, "seeing": cfg.turbulence.seeing_arcsec, "dmag": cfg.source.dmag,
             "modes": cfg.loop.n_modes, "gain": cfg.loop.gain, "leak": cfg.loop.leak,
             "fieldstop": cfg.wfs.field_stop_lod, "reference": cfg.calibration.reference.value,
-            "sensor": cfg.wfs.sensor.value, "rate_hz": cfg.loop.rate_hz, "seed": cfg.seed}
+            "sensor": cfg.wfs.sensor.value, "rate_hz": cfg.loop.rate_hz, "controller": cfg.loop.controller,
+            "seed": cfg.seed}
 
 
 def make_row(campaign: str, cfg: BenchConfig, result: ExperimentResult, phase_s: float) -> Row:
