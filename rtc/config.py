@@ -31,6 +31,9 @@ class SafetyConfig(BaseModel):
     max_command_rms: float = Field(0.1, gt=0.0)
 
 
+DEFAULT_CONTROLLER = "rtc.pipeline:Pipeline"  # the paper's leaky integrator
+
+
 class LoopConfig(BaseModel):
     """Leaky integrator and loop settings (defaults: the paper's nominal loop)."""
 
@@ -43,7 +46,7 @@ class LoopConfig(BaseModel):
         None, description="optional per-mode gain multipliers (length >= n_modes)"
     )
     rate_hz: float = Field(350.0, gt=0.0, le=10000.0, description="loop rate")
-    controller: str = Field("rtc.pipeline:Pipeline", description="control law, 'module:Class': a subclass of "
+    controller: str = Field(DEFAULT_CONTROLLER, description="control law, 'module:Class': a subclass of "
                             "rtc.pipeline.Pipeline (see rtc/controllers.py)")
     safety: SafetyConfig = SafetyConfig()
 

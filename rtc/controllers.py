@@ -5,16 +5,16 @@ subclass of :class:`rtc.pipeline.Pipeline` built with the pipeline's own
 arguments, in-process (``ghost experiment``, campaigns) and in the RTC node
 of the distributed bench alike (the module must be importable wherever the
 configuration is loaded, since every node validates it: installed, or on
-``PYTHONPATH``). The default is the paper's leaky
-integrator, ``rtc.pipeline:Pipeline``.
+``PYTHONPATH``). The default is the paper's leaky integrator,
+``rtc.pipeline:Pipeline``.
 
 A new law overrides :meth:`Pipeline.integrate` (this frame's correction
 ``y``, actuator space, gains folded in -> new commands, through
 :meth:`Pipeline.clip`; ``offset`` is the DM offset from the flat it
 integrates, ``leak`` the leak in force) and, if it keeps state of its own,
-:meth:`Pipeline.open` to reset it. The sensor's measurement, the per-mode residual of the
-telemetry, the safety test and the live settings (gain, leak, modes,
-modal gains) stay those of the pipeline.
+:meth:`Pipeline.open` to reset it. The sensor's measurement, the per-mode
+residual of the telemetry, the safety test and the live settings (gain,
+leak, modes, modal gains) stay those of the pipeline.
 """
 from __future__ import annotations
 
@@ -22,9 +22,10 @@ import importlib
 
 import numpy as np
 
+from .config import DEFAULT_CONTROLLER
 from .pipeline import Pipeline
 
-DEFAULT = "rtc.pipeline:Pipeline"
+DEFAULT = DEFAULT_CONTROLLER
 
 
 def resolve(path: str) -> type[Pipeline]:

@@ -50,6 +50,9 @@ from .telemetry import LoopStats
 
 log = logging.getLogger(__name__)
 SETTABLE = ("gain", "leak", "n_modes", "modal_gains")
+FRAME_DTYPES = (np.dtype("<u2"), np.dtype("<f4"))
+EVENT_PERIOD_NS = 1_000_000_000  # overrun and reject events: at most one of each per second
+POLL_MAX_LEAD = 0.4  # busy-waiting starts at most this fraction of a frame period before a frame is due
 
 
 def describe_modal_gains(config: LoopConfig) -> dict[str, float] | None:
@@ -58,9 +61,6 @@ def describe_modal_gains(config: LoopConfig) -> dict[str, float] | None:
         return None
     g = np.asarray(config.modal_gains[:config.n_modes])
     return {"n": int(g.size), "min": float(g.min()), "max": float(g.max()), "mean": float(g.mean())}
-FRAME_DTYPES = (np.dtype("<u2"), np.dtype("<f4"))
-EVENT_PERIOD_NS = 1_000_000_000  # overrun and reject events: at most one of each per second
-POLL_MAX_LEAD = 0.4  # busy-waiting starts at most this fraction of a frame period before a frame is due
 
 
 class RtcNode:

@@ -40,8 +40,10 @@ def read_modal_gains(spec: str) -> list[float] | None:
         return None
     path = Path(spec)
     try:
-        values = np.load(path) if path.suffix == ".npy" else np.array(re.split(r"[\s,]+", path.read_text().strip()),
-                                                                        dtype=float)
+        if path.suffix == ".npy":
+            values = np.load(path)
+        else:
+            values = np.array(re.split(r"[\s,]+", path.read_text().strip()), dtype=float)
     except (OSError, ValueError) as exc:
         fail(f"--modal-gains {spec}: {exc}")
     values = np.asarray(values, dtype=float).ravel()

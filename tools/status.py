@@ -76,7 +76,7 @@ def _fmt(x: Any) -> str:
 
 def law_text(rtc: dict) -> str:
     """The RTC's control law and its per-mode gain factors, if any."""
-    text = str(rtc.get("controller", "rtc.pipeline:Pipeline"))
+    text = str(rtc.get("controller", "-"))
     g = rtc.get("modal_gains")
     return text if not g else f"{text}, modal gains {g['min']:.2g}..{g['max']:.2g} (mean {g['mean']:.2g})"
 
