@@ -20,7 +20,7 @@ from rtc.config import LatencyBudget
 from rtc.latency import STAGES, LatencyLog, stage_us
 from tools.cli_bench import register
 from tools.config import BenchConfig, load_config
-from tools.recording_report import _missing, _split_residual
+from tools.recording_report import _missing, _not_applied, _split_residual
 from tools.toml_out import dumps
 
 REPO = Path(__file__).resolve().parents[1]
@@ -187,6 +187,13 @@ def test_recording_report_counts_missed_frames_and_splits_the_residual() -> None
     decimated = _missing(list(range(0, 100, 5)), [f * 1_000_000 for f in range(0, 100, 5)])
     assert (decimated["step"], decimated["missing"]) == (5, 0)  # a decimated stream misses nothing
     assert decimated["frame_rate_hz"] == pytest.approx(200.0)
+    # DM states missing where the command was recorded: commands the DM superseded, not lost states
+    period = 1000
+    sent = {f: f * period for f in (1, 2, 3, 4, 5, 6, 8, 9, 10)}  # 7 was never sent
+    sent[4] = sent[3] + 300  # 3 and 4 sent 0.3 periods apart: the DM applied 4 only
+    # no state for 3, 5 and 7: only 3 was not applied; 5 had its full period (its state was lost)
+    assert _not_applied([1, 2, 4, 6, 8, 9], sent, period) == 1
+    assert _not_applied([], sent, period) == 0
     residuals = [(f, 1.0 if f < 10 else 0.1) for f in range(30)]
     events = [{"event": "loop_closed", "frame": 9}]
     split = _split_residual(residuals, events, settle_frames=5)

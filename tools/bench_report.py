@@ -70,6 +70,10 @@ def print_info(report: dict[str, Any]) -> None:
                   "-" if frame_rate is None else f"{frame_rate:.1f}", "-" if missed is None else str(missed),
                   "-" if missed is None else f"{100 * s['missing_fraction']:.3f}")
     print_wide(t)
+    for name, s in report["topics"].items():
+        if s.get("not_applied"):
+            out.print(f"{name}: {s['not_applied']} commands not applied (not missed): a newer one came first, "
+                      "and the DM applies the newest")
     r = report["residual"]
     if r.get("wfe_ol") is not None or r.get("wfe_cl") is not None:
         fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731

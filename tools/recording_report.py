@@ -10,6 +10,12 @@ comes from ``rtc/residual`` (per-mode vector of each frame; its norm is the
 frame's residual WFE) split by the loop events on ``rtc/events``: open loop
 before the first close, closed loop from ``settle_s`` after it, the
 definitions of the in-process experiment.
+
+A DM state missing though its command was recorded, and the next command
+was published less than half a loop period after it, is a command the DM
+never applied: after a late frame the RTC sends two within a fraction of a
+millisecond, and the DM applies the newest. Those are counted apart, as
+``not_applied``, not as missed frames of the ``dm/state`` stream.
 """
 from __future__ import annotations
 
@@ -39,6 +45,21 @@ def _missing(frames: list[int], log_ns: list[int]) -> dict[str, Any]:
     missing = max(0, expected - int(f.size))
     return {"received": int(f.size), "expected": expected, "missing": missing,
             "missing_fraction": missing / expected, "step": step, **rate}
+
+
+def _not_applied(state_frames: list[int], commands: dict[int, int], period_ns: int) -> int:
+    """Commands with no DM state whose successor was published within half a loop period.
+
+    ``commands`` maps each recorded command's frame to its publish time. Such a command met a newer
+    one at the DM, which applies the newest; a state missing after a command that had its full
+    period is a lost state, and stays counted as missed.
+    """
+    states = set(state_frames)
+    if not states:
+        return 0
+    lo, hi = min(states), max(states)
+    return sum(1 for f, t in commands.items()
+               if lo < f < hi and f not in states and f + 1 in commands and commands[f + 1] - t < period_ns // 2)
 
 
 def _split_residual(residuals: list[tuple[int, float]], events: list[dict], settle_frames: int
@@ -78,10 +99,13 @@ def summarise_recording(path: str | Path, settle_s: float = 0.3) -> dict[str, An
     frame_times: dict[str, list[int]] = {t.name: [] for t in topics}
     residuals: list[tuple[int, float]] = []
     events: list[dict] = []
+    commands: dict[int, int] = {}  # dm/command: frame -> publish time
     for m in rec.messages():
         if m.frame is not None and is_loop_frame(m.frame):
             frames[m.topic].append(m.frame)
             frame_times[m.topic].append(m.log_time_ns)
+            if m.topic.endswith("/dm/command"):
+                commands[int(m.frame)] = int(m.t_publish_ns)
         if m.topic.endswith("/rtc/residual") and m.array is not None:
             residuals.append((int(m.frame), float(np.sqrt(np.sum(np.square(m.array, dtype=np.float64))))))
         elif m.topic.endswith("/rtc/events") and isinstance(m.data, dict):
@@ -93,6 +117,13 @@ def summarise_recording(path: str | Path, settle_s: float = 0.3) -> dict[str, An
         if frames[t.name]:
             entry.update(_missing(frames[t.name], frame_times[t.name]))
         table[t.name] = entry
+    state = next((t.name for t in topics if t.name.endswith("/dm/state")), None)
+    if state is not None and commands and "missing" in table[state]:
+        entry = table[state]
+        skipped = min(entry["missing"], _not_applied(frames[state], commands, int(1e9 / rate)))
+        entry["not_applied"] = skipped
+        entry["missing"] -= skipped
+        entry["missing_fraction"] = entry["missing"] / entry["expected"]
     return {"path": str(path), "truncated": rec.truncated, "topics": table,
             "metadata": sorted(metadata), "attachments": sorted(rec.attachments()),
             "config": json.loads(bench["config_json"]) if "config_json" in bench else None,
