@@ -72,8 +72,9 @@ def print_info(report: dict[str, Any]) -> None:
     print_wide(t)
     for name, s in report["topics"].items():
         if s.get("not_applied"):
-            out.print(f"{name}: {s['not_applied']} commands not applied (not missed): a newer one came first, "
-                      "and the DM applies the newest")
+            n = s["not_applied"]
+            out.print(f"{name}: {n} command{'s' if n > 1 else ''} not applied (not missed): a newer one came "
+                      "first, and the DM applies the newest")
     r = report["residual"]
     if r.get("wfe_ol") is not None or r.get("wfe_cl") is not None:
         fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731
