@@ -66,6 +66,17 @@ def ensure_closed(run: BenchRun) -> None:
         run.control("close")
 
 
+def ghost(live: BenchRun, *args: str):
+    """Run ``ghost ARGS --port P --root R`` against the live bench in this process (typer's runner)."""
+    from typer.testing import CliRunner
+
+    from tools.cli_bench import register
+
+    app = typer.Typer()
+    register(app)
+    return CliRunner().invoke(app, [*args, "--port", str(live.cfg.runtime.bus.port), "--root", live.opts.root])
+
+
 def in_process_run(cfg: BenchConfig, n_ol: int, n_cl: int) -> tuple[list, list, list]:
     """WFS frames, commands and residuals of the in-process LockstepLoop (OL then CL)."""
     cube = residual_cube(cfg.turbulence, cube_frames(cfg.runtime, cfg.slm.rate_hz), cfg.seed)
@@ -298,16 +309,9 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
 
 
 def test_loop_reset_from_the_cli_starts_a_new_measurement_window(live: BenchRun) -> None:
-    from typer.testing import CliRunner
-
-    from tools.cli_bench import register
-
-    app = typer.Typer()
-    register(app)
     time.sleep(0.5)
     before = live.control("status")["frames"]
-    port, root = str(live.cfg.runtime.bus.port), live.opts.root
-    result = CliRunner().invoke(app, ["loop", "reset", "--port", port, "--root", root])
+    result = ghost(live, "loop", "reset")
     assert result.exit_code == 0 and '"reset": true' in result.output, result.output
     after = live.control("status")
     assert before > 50 and after["frames"] < before and after["latency"]["compute"]["n"] <= after["frames"] + 1
@@ -330,24 +334,17 @@ def test_out_of_range_control_requests_are_refused_and_nothing_half_applied(live
 
 
 def test_per_mode_gains_are_set_from_a_file_with_the_cli(live: BenchRun, tmp_path: Path) -> None:
-    from typer.testing import CliRunner
-
-    from tools.cli_bench import register
-
-    app = typer.Typer()
-    register(app)
-    where = ["--port", str(live.cfg.runtime.bus.port), "--root", live.opts.root]
     gains = tmp_path / "gains.txt"
     gains.write_text("\n".join(["1.0"] * 300 + ["0.5"] * 50))
-    result = CliRunner().invoke(app, ["loop", "set", "--modal-gains", str(gains), *where])
+    result = ghost(live, "loop", "set", "--modal-gains", str(gains))
     assert result.exit_code == 0, result.output
     assert live.control("status")["modal_gains"] == {"n": 350, "min": 0.5, "max": 1.0, "mean": pytest.approx(
         (300 + 25) / 350)}
     gains.write_text("1, 1, 1")  # fewer than the 350 controlled modes: refused, nothing applied
-    result = CliRunner().invoke(app, ["loop", "set", "--modal-gains", str(gains), *where])
+    result = ghost(live, "loop", "set", "--modal-gains", str(gains))
     assert result.exit_code == 1 and "modal_gains" in result.output, result.output
     assert live.control("status")["modal_gains"]["n"] == 350
-    result = CliRunner().invoke(app, ["loop", "set", "--modal-gains", "none", *where])
+    result = ghost(live, "loop", "set", "--modal-gains", "none")
     assert result.exit_code == 0 and live.control("status")["modal_gains"] is None, result.output
 
 
@@ -443,18 +440,11 @@ def test_a_sigkilled_recorder_leaves_a_readable_file(live: BenchRun) -> None:
 
 
 def test_calibration_over_the_bus_matches_the_in_process_one(live: BenchRun, tmp_path: Path) -> None:
-    from typer.testing import CliRunner
-
     from calibration.fits import load_calibration
-    from tools.cli_bench import register
 
-    app = typer.Typer()
-    register(app)
-    port, root = str(live.cfg.runtime.bus.port), live.opts.root
-    assert CliRunner().invoke(app, ["loop", "open", "--port", port, "--root", root]).exit_code == 0
+    assert ghost(live, "loop", "open").exit_code == 0
     out = tmp_path / "bus.fits"
-    result = CliRunner().invoke(app, ["calibrate", "--one-step", "--out", str(out), "--port", port, "--root", root,
-                                      "--timeout", "300"])
+    result = ghost(live, "calibrate", "--one-step", "--out", str(out), "--timeout", "300")
     assert result.exit_code == 0, result.output
     bus_cal = load_calibration(out)
     cached = load_calibration(Path(live.run_dir) / "calibration.fits")
