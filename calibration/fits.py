@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 from astropy.io import fits
 
-from .two_step import Calibration
+from calibration.two_step import Calibration
 
 FORMAT_VERSION = 1
 _ARRAYS = ("valid", "reference", "zonal_im", "m2c", "modal_im", "flat")

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .interaction import Measure, hadamard_im, modal_im
+from calibration.interaction import Measure, hadamard_im, modal_im
 
 log = logging.getLogger(__name__)
 

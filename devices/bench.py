@@ -16,9 +16,9 @@ from typing import Protocol
 
 import numpy as np
 
-from .dm import DeformableMirror
-from .science import ScienceCamera
-from .slm import SLMPlayer
+from devices.dm import DeformableMirror
+from devices.science import ScienceCamera
+from devices.slm import SLMPlayer
 
 
 class WavefrontSensorCamera(Protocol):

@@ -15,11 +15,11 @@ from math import pi
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .detector import Detector, photons_per_frame
-from .dm import DeformableMirror, bmc492
-from .pwfs import PwfsOptics, PyramidWFS
-from .science import CoronagraphOptics, ScienceCamera
-from .zwfs import ZernikeWFS, ZwfsOptics
+from devices.detector import Detector, photons_per_frame
+from devices.dm import DeformableMirror, bmc492
+from devices.pwfs import PwfsOptics, PyramidWFS
+from devices.science import CoronagraphOptics, ScienceCamera
+from devices.zwfs import ZernikeWFS, ZwfsOptics
 
 
 class Sensor(str, Enum):

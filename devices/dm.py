@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .optics import pupil_coordinates
+from devices.optics import pupil_coordinates
 
 
 def bmc492_layout(n_side: int = 24, corner: int = 6) -> np.ndarray:

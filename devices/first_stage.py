@@ -52,10 +52,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from calibration.kl import KLBasis, make_kl_basis
-from .config import valid_actuators
-from .dm import DeformableMirror, square_layout
-from .optics import circular_pupil
-from .phase_screen import Atmosphere, fried_parameter_m, make_frozen_flow_layer
+from devices.config import valid_actuators
+from devices.dm import DeformableMirror, square_layout
+from devices.optics import circular_pupil
+from devices.phase_screen import Atmosphere, fried_parameter_m, make_frozen_flow_layer
 
 logger = logging.getLogger(__name__)
 

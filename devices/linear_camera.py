@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bench import WavefrontSensorCamera
+from devices.bench import WavefrontSensorCamera
 
 
 @dataclass(frozen=True)

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft as sfft
 
-from .detector import Detector
-from .optics import circular_pupil
-from .zwfs import pupil_field
+from devices.detector import Detector
+from devices.optics import circular_pupil
+from devices.zwfs import pupil_field
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .optics import MFT, circular_pupil, focal_coordinates, pupil_coordinates
-from .zwfs import disc_coverage, pupil_field
+from devices.optics import MFT, circular_pupil, focal_coordinates, pupil_coordinates
+from devices.zwfs import disc_coverage, pupil_field
 
 
 @dataclass(frozen=True)

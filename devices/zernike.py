@@ -5,7 +5,7 @@ from math import factorial
 
 import numpy as np
 
-from .optics import pupil_coordinates
+from devices.optics import pupil_coordinates
 
 
 def noll_to_nm(j: int) -> tuple[int, int]:

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .detector import Detector
-from .optics import MFT, bin_image, circular_pupil, focal_coordinates
+from devices.detector import Detector
+from devices.optics import MFT, bin_image, circular_pupil, focal_coordinates
 
 
 def disc_coverage(n_pix: int, extent_lod: float, diameter_lod: float, oversample: int = 8) -> np.ndarray:

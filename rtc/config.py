@@ -53,7 +53,7 @@ class LoopConfig(BaseModel):
     @field_validator("controller")
     @classmethod
     def _controller_is_a_pipeline(cls, value: str) -> str:
-        from .controllers import resolve  # here: rtc.controllers imports rtc.pipeline, which imports this
+        from rtc.controllers import resolve  # here: rtc.controllers imports rtc.pipeline, which imports this
 
         resolve(value)
         return value

@@ -22,8 +22,8 @@ import importlib
 
 import numpy as np
 
-from .config import DEFAULT_CONTROLLER
-from .pipeline import Pipeline
+from rtc.config import DEFAULT_CONTROLLER
+from rtc.pipeline import Pipeline
 
 DEFAULT = DEFAULT_CONTROLLER
 

@@ -23,7 +23,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-from .config import LatencyBudget
+from rtc.config import LatencyBudget
 
 STAMPS = ("exposure", "readout", "wfs_publish", "receive", "compute", "command", "applied")
 _COL = {name: i for i, name in enumerate(STAMPS)}

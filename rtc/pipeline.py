@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import LoopConfig
-from .safety import DivergenceDetector
+from rtc.config import LoopConfig
+from rtc.safety import DivergenceDetector
 
 PRIME_ROWS = 41  # command-matrix rows per ``prime`` call: ~170 kB, a few microseconds
 

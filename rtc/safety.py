@@ -5,7 +5,7 @@ from collections import deque
 
 import numpy as np
 
-from .config import SafetyConfig
+from rtc.config import SafetyConfig
 
 
 class DivergenceDetector:

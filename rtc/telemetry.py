@@ -4,7 +4,7 @@ The residual is the pipeline's (WFS residual x command matrix, normalised
 DM command units). ``wfe_ol`` is the mean over the open-loop frames since
 the loop was last opened; ``wfe_cl`` the mean over the closed-loop frames
 after the first ``settle_frames`` since it was last closed: the definitions
-of the in-process experiment (``tools.experiment``).
+of the in-process experiment (``tools.experiments.experiment``).
 """
 from __future__ import annotations
 

@@ -25,7 +25,7 @@ def _isolated_cache(tmp_path_factory):
 @pytest.fixture()
 def sessions():
     """Two Zenoh sessions on loopback, the second connected to the first."""
-    from rtc import bus
+    from rtc.transport import bus
 
     port = bus.free_loopback_port()
     a = bus.open_session(bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"]))
@@ -37,7 +37,7 @@ def sessions():
 
 @pytest.fixture(scope="session")
 def default_config():
-    from tools.config import BenchConfig
+    from tools.assembly.config import BenchConfig
 
     return BenchConfig()
 
@@ -45,7 +45,7 @@ def default_config():
 @pytest.fixture(scope="session")
 def static_bench(default_config):
     """The default bench with a flat SLM (zero residual cube)."""
-    from tools.build import build_bench
+    from tools.assembly.build import build_bench
 
     n = default_config.wfs.n_pix_prop
     return build_bench(default_config, np.zeros((2, n, n), np.float32))
@@ -53,6 +53,6 @@ def static_bench(default_config):
 
 @pytest.fixture(scope="session")
 def calibration(default_config, static_bench):
-    from tools.build import calibrate
+    from tools.assembly.build import calibrate
 
     return calibrate(default_config, static_bench)

@@ -15,13 +15,13 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from rtc import bus, wire
+from rtc.transport import bus, wire
 from rtc.config import LatencyBudget
 from rtc.latency import STAGES, LatencyLog, stage_us
-from tools.cli_bench import register
-from tools.config import BenchConfig, load_config
-from tools.recording_report import _missing, _not_applied, _split_residual
-from tools.toml_out import dumps
+from tools.cli.bench import register
+from tools.assembly.config import BenchConfig, load_config
+from tools.replay.info import _missing, _not_applied, _split_residual
+from tools.assembly.toml_out import dumps
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -58,7 +58,7 @@ def test_out_of_range_options_are_refused_naming_the_option(cli) -> None:
 
 
 def node_cmd(name: str, *args: str) -> list[str]:
-    return [sys.executable, "-m", "tools.cli_bench", "node", name, "--port", str(bus.free_loopback_port()),
+    return [sys.executable, "-m", "tools.cli.bench", "node", name, "--port", str(bus.free_loopback_port()),
             "--root", "tnocal", *args]
 
 
@@ -91,7 +91,7 @@ def test_control_verbs_say_when_no_bench_answers(cli) -> None:
 
 def test_router_routes_between_clients(tmp_path: Path) -> None:
     port = bus.free_loopback_port()
-    proc = subprocess.Popen([sys.executable, "-m", "tools.cli_bench", "router", "--port", str(port)], cwd=REPO,
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli.bench", "router", "--port", str(port)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     sessions = []
     try:
@@ -134,7 +134,7 @@ def test_deploy_zenoh_configs_are_loopback_without_multicast(name: str) -> None:
 
 
 def test_deploy_router_config_is_loopback() -> None:
-    from tools.router import router_config
+    from tools.ops.router import router_config
 
     conf = router_config(7447, DEPLOY / "zenoh-multi-host-router.json5")
     assert json.loads(conf.get_json("mode")) == "router"

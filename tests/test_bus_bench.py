@@ -1,6 +1,6 @@
 """The distributed bench: node processes on loopback, lockstep equivalence, real-time run and faults.
 
-Each test starts its bench through ``tools.up.BenchRun`` (the supervisor of
+Each test starts its bench through ``tools.ops.up.BenchRun`` (the supervisor of
 ``ghost up``) on a free port and a unique key root, and stops every process
 it started when it leaves the ``with`` block, whatever happens.
 """
@@ -20,18 +20,19 @@ import pytest
 import typer
 import zenoh
 
-from rtc import bus, controllers, keys, sched
+from rtc import controllers
+from rtc.transport import bus, keys, sched
 from rtc.latency import STAGES, stage_us, summarise_us
-from tools.build import build_bench, calibrate, make_pipeline, residual_cube
-from tools.config import BenchConfig
-from tools.experiment import run_experiment
-from tools.experiment_bench import readout_ticks, run_experiment_on_bench
-from tools.lockstep import LockstepLoop
-from tools.recording import open_recording
-from tools.recording_report import summarise_recording
-from tools.runtime_config import cube_frames
-from tools.toml_out import dumps
-from tools.up import BenchRun, UpOptions, run_up
+from tools.assembly.build import build_bench, calibrate, make_pipeline, residual_cube
+from tools.assembly.config import BenchConfig
+from tools.experiments.experiment import run_experiment
+from tools.experiments.distributed import readout_ticks, run_experiment_on_bench
+from tools.assembly.lockstep import LockstepLoop
+from rtc.recording.storage import open_recording
+from tools.replay.info import summarise_recording
+from rtc.transport.runtime import cube_frames
+from tools.assembly.toml_out import dumps
+from tools.ops.up import BenchRun, UpOptions, run_up
 from waiting import wait_until
 
 # a cheap first stage (4 s to set up instead of 30) whose residual (~70 nm) the ZWFS loop still closes on
@@ -70,7 +71,7 @@ def ghost(live: BenchRun, *args: str):
     """Run ``ghost ARGS --port P --root R`` against the live bench in this process (typer's runner)."""
     from typer.testing import CliRunner
 
-    from tools.cli_bench import register
+    from tools.cli.bench import register
 
     app = typer.Typer()
     register(app)
@@ -156,7 +157,7 @@ def test_an_experiment_over_the_distributed_bench_gives_the_in_process_numbers()
 
 
 def test_a_failed_distributed_run_keeps_its_node_logs(tmp_path: Path) -> None:
-    from tools.experiment_bench import kept_logs
+    from tools.experiments.distributed import kept_logs
 
     logs = tmp_path / "logs"
     logs.mkdir()
@@ -191,7 +192,7 @@ def test_sigterm_to_a_distributed_campaign_stops_its_nodes(tmp_path: Path) -> No
     """``kill PID`` of ``ghost experiment CAMPAIGN --distributed`` stops the bench's node processes."""
     config = tmp_path / "bench.toml"
     config.write_text(dumps(bench_config("lockstep").model_dump(mode="json")))
-    cmd = [sys.executable, "-m", "tools.cli", "experiment", "reference", "--distributed", "--seconds", "2",
+    cmd = [sys.executable, "-m", "tools.cli.app", "experiment", "reference", "--distributed", "--seconds", "2",
            "--config", str(config)]
     proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, start_new_session=True)

@@ -11,7 +11,7 @@ from devices.config import valid_actuators
 from devices.dm import DeformableMirror, bmc492_layout
 from devices.optics import circular_pupil
 from rtc.pipeline import command_matrix
-from tools.build import bench_measure, dm_kl_m2c
+from tools.assembly.build import bench_measure, dm_kl_m2c
 
 
 def test_hadamard_patterns_are_orthogonal():
@@ -73,7 +73,7 @@ def test_two_step_calibration_nulls_the_static_signal(default_config, static_ben
     meta = calibration.meta
     assert calibration.flat.shape == (492,)
     # the first closed loop on the static bench removed most of the bench aberration's signal
-    from tools.build import reference_signal
+    from tools.assembly.build import reference_signal
 
     measure = bench_measure(static_bench, np.random.default_rng(0))
     static_bench.slm.flat = True

@@ -8,10 +8,10 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from tools.campaigns import ALL, CAMPAIGNS, Campaign, campaign_names, count_runs, expand, run_campaign
-from tools.cli import app
-from tools.config import BenchConfig
-from tools.rows import (CONTRAST_KEYS, ROW_KEYS, csv_columns, describe_row, flatten_row, seed_summary, write_csv,
+from tools.experiments.campaigns import ALL, CAMPAIGNS, Campaign, campaign_names, count_runs, expand, run_campaign
+from tools.cli.app import app
+from tools.assembly.config import BenchConfig
+from tools.experiments.rows import (CONTRAST_KEYS, ROW_KEYS, csv_columns, describe_row, flatten_row, seed_summary, write_csv,
                         write_json)
 
 # The lengths of tests/test_experiment.py, so that every test shares the nominal turbulence cube (its
@@ -117,7 +117,7 @@ def test_json_and_csv_agree(tmp_path):
 
 
 def test_cli_campaign_writes_json_csv_and_figures(tmp_path, monkeypatch):
-    import tools.campaigns as campaigns
+    import tools.experiments.campaigns as campaigns
 
     monkeypatch.setitem(campaigns.CAMPAIGNS, "reference", shortened(CAMPAIGNS["reference"]))
     out = tmp_path / "figs"
@@ -134,7 +134,7 @@ def test_cli_campaign_writes_json_csv_and_figures(tmp_path, monkeypatch):
 
 
 def test_cli_campaign_applies_its_settings_on_the_config_file(tmp_path, monkeypatch):
-    import tools.campaigns as campaigns
+    import tools.experiments.campaigns as campaigns
 
     monkeypatch.setitem(campaigns.CAMPAIGNS, "reference", shortened(CAMPAIGNS["reference"]))
     config = tmp_path / "bench.toml"
@@ -151,7 +151,7 @@ def test_cli_campaign_applies_its_settings_on_the_config_file(tmp_path, monkeypa
     assert result.exit_code != 0 and "loop.gian" in result.output
 
 def test_cli_all_runs_every_campaign(tmp_path, monkeypatch):
-    import tools.campaigns as campaigns
+    import tools.experiments.campaigns as campaigns
 
     for name, camp in CAMPAIGNS.items():  # the last setting of each: `all` goes through every campaign once
         short = shortened(camp)
@@ -185,7 +185,7 @@ def test_several_seeds_give_one_row_each_and_a_summary_over_them(tmp_path):
 
 
 def test_the_seeds_option_parses_ranges_and_refuses_nonsense():
-    from tools.cli import parse_seeds
+    from tools.cli.app import parse_seeds
 
     assert parse_seeds("1-3,7") == [1, 2, 3, 7] and parse_seeds(None) is None
     result = CliRunner().invoke(app, ["experiment", "wind", "--seeds", "one"])

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tools.cli import app
-from tools.config import BenchConfig
-from tools.experiment import run_experiment
+from tools.cli.app import app
+from tools.assembly.config import BenchConfig
+from tools.experiments.experiment import run_experiment
 
 SHORT = 0.15  # bench seconds per phase: enough to exercise everything
 

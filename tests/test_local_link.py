@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from rtc import bus, keys, local_link, wire
-from rtc.inputs import REHEARSE_EVERY, Poll, SampleQueue
+from rtc.transport import bus, keys, local_link, wire
+from rtc.transport.inputs import REHEARSE_EVERY, Poll, SampleQueue
 from waiting import wait_until
 
 
@@ -199,7 +199,7 @@ def test_a_poll_needs_a_rehearsal_interval() -> None:
 
 def test_the_dm_busy_waits_only_where_its_window_can_catch_a_command() -> None:
     """dm_poll_us, capped at 30 % of a period (a shared CPU), and off below 200 us."""
-    from devices.nodes.dm_node import poll_lead_ns
+    from devices.nodes.dm import poll_lead_ns
 
     assert poll_lead_ns(400, int(1e9 / 350)) == 400_000
     assert poll_lead_ns(400, 1_000_000) == 300_000  # 1 kHz: 30 % of the period

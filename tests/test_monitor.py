@@ -1,6 +1,6 @@
 """The live monitor, ``ghost status`` and ``ghost report``, against one real-time bench on loopback.
 
-One bench (``tools.up.BenchRun``: the supervisor of ``ghost up``, recording)
+One bench (``tools.ops.up.BenchRun``: the supervisor of ``ghost up``, recording)
 is shared by the module; the monitor (``MonitorModel`` + ``MonitorHttpServer``)
 runs in this process and headless Chromium (Debian's ``chromium`` and
 ``chromium-driver``, see ``deploy/install-test-deps.sh``) drives its page
@@ -26,14 +26,14 @@ from pathlib import Path
 
 import pytest
 
-from rtc import bus
-from tools.config import BenchConfig
-from tools.monitor_model import MonitorModel
-from tools.monitor_server import MonitorHttpServer, check_host
-from tools.recording import open_recording
-from tools.replay import ReplayOptions, run_replay
-from tools.report import FIGURES
-from tools.up import BenchRun, UpOptions
+from rtc.transport import bus
+from tools.assembly.config import BenchConfig
+from tools.ops.monitor_model import MonitorModel
+from tools.ops.monitor_server import MonitorHttpServer, check_host
+from rtc.recording.storage import open_recording
+from tools.replay.replay import ReplayOptions, run_replay
+from tools.experiments.report import FIGURES
+from tools.ops.up import BenchRun, UpOptions
 from waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -201,7 +201,7 @@ def test_control_endpoint_refuses_cross_site_requests(monitor) -> None:
 
 
 def test_ghost_status_prints_the_bench(live: BenchRun) -> None:
-    argv = [sys.executable, "-m", "tools.cli_monitor", "status", "--port", str(live.cfg.runtime.bus.port),
+    argv = [sys.executable, "-m", "tools.cli.monitor", "status", "--port", str(live.cfg.runtime.bus.port),
             "--root", live.opts.root, "--interval", "0.5"]
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True, env={**os.environ, "COLUMNS": "160"})
@@ -232,7 +232,7 @@ def closed_loop_recording(live: BenchRun, dest: Path, closed_s: float = 3.0) -> 
 def test_ghost_report_on_a_recording_of_the_bench(live: BenchRun, tmp_path: Path) -> None:
     path = closed_loop_recording(live, tmp_path / "run.mcap")
     out = tmp_path / "report"
-    proc = subprocess.run([sys.executable, "-m", "tools.cli_monitor", "report", str(path), "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "tools.cli.monitor", "report", str(path), "--out", str(out)],
                           cwd=REPO, capture_output=True, text=True, timeout=180)
     assert proc.returncode == 0, proc.stderr
     for name in (*FIGURES, "summary.md"):
@@ -277,7 +277,7 @@ def test_a_replayed_bench_recording_shows_in_the_monitor(live: BenchRun, tmp_pat
 def test_ghost_monitor_serves_the_page_and_stops_on_sigterm() -> None:
     """The CLI verb as a process (no bench needed: it keeps trying to reach the hub)."""
     web, hub = bus.free_loopback_port(), bus.free_loopback_port()
-    argv = [sys.executable, "-m", "tools.cli_monitor", "monitor", "--port", str(web), "--bus-port", str(hub),
+    argv = [sys.executable, "-m", "tools.cli.monitor", "monitor", "--port", str(web), "--bus-port", str(hub),
             "--root", f"m{uuid.uuid4().hex[:8]}"]
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
@@ -298,6 +298,6 @@ def test_ghost_monitor_serves_the_page_and_stops_on_sigterm() -> None:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
-    refused = subprocess.run([sys.executable, "-m", "tools.cli_monitor", "monitor", "--host", "0.0.0.0"], cwd=REPO,
+    refused = subprocess.run([sys.executable, "-m", "tools.cli.monitor", "monitor", "--host", "0.0.0.0"], cwd=REPO,
                              capture_output=True, text=True, timeout=60)
     assert refused.returncode == 2 and "--allow-remote" in refused.stderr

@@ -17,9 +17,9 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from rtc import bus, keys, wire
-from rtc.recorder import Recorder
-from tools.recording import RecordingWriter, open_recording
+from rtc.transport import bus, keys, wire
+from rtc.recording.recorder import Recorder
+from rtc.recording.storage import RecordingWriter, open_recording
 from waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -177,8 +177,8 @@ def test_truncated_file_reads_up_to_last_flushed_chunk(tmp_path: Path) -> None:
 
 RECORDER_SCRIPT = """
 import sys, threading
-from rtc.bus import BusConfig
-from rtc.recorder import run_recorder
+from rtc.transport.bus import BusConfig
+from rtc.recording.recorder import run_recorder
 run_recorder(BusConfig.model_validate_json(sys.argv[1]), sys.argv[2], None, threading.Event(),
              root=sys.argv[3], flush_interval_s=0.2, metadata={"bench": {"run": "kill-test"}})
 """

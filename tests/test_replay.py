@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtc import bus, wire
-from tools.recording import Message, RecordingWriter, open_recording
-from tools.replay import ReplayOptions, Replayer, run_replay, wire_bytes
-from tools.report_recording import analysis_segment, loop_states, uniform
+from rtc.transport import bus, wire
+from rtc.recording.storage import Message, RecordingWriter, open_recording
+from tools.replay.replay import ReplayOptions, Replayer, run_replay, wire_bytes
+from tools.experiments.from_recording import analysis_segment, loop_states, uniform
 
 REPO = Path(__file__).resolve().parents[1]
 RECORDED_ROOT = "syn"
@@ -197,7 +197,7 @@ def test_ghost_replay_command_publishes_the_recording(synthetic) -> None:
     capture = Capture(port, f"{root}/**", listen=True)
     proc = None
     try:
-        argv = [sys.executable, "-m", "tools.cli_monitor", "replay", str(path), "--port", str(port), "--root", root,
+        argv = [sys.executable, "-m", "tools.cli.monitor", "replay", str(path), "--port", str(port), "--root", root,
                 "--lossless", "--speed", "2", "--topics", "wfs/frame,rtc/residual", "--topics", "rtc/telemetry"]
         proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 start_new_session=True)

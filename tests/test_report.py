@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tools import figures
-from tools.cli import app
-from tools.config import BenchConfig
-from tools.experiment import run_experiment
-from tools.report import FIGURES, ReportData, modal_psd, summary_numbers, write_report
+from tools.experiments import figures
+from tools.cli.app import app
+from tools.assembly.config import BenchConfig
+from tools.experiments.experiment import run_experiment
+from tools.experiments.report import FIGURES, ReportData, modal_psd, summary_numbers, write_report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from rtc import sched
+from rtc.transport import sched
 
 
 def in_thread(fn):
@@ -38,7 +38,7 @@ def test_priority_zero_leaves_the_thread_alone():
 
 
 def test_the_jitter_probe_counts_every_wakeup_and_its_lateness():
-    from tools.bench_jitter import measure_wakeups
+    from tools.benchmarks.jitter import measure_wakeups
 
     before = sched.policy()
     out = measure_wakeups(0.3, period_s=2e-3, rt_priority=7, loop_rate_hz=1000.0)
@@ -55,7 +55,7 @@ def test_the_jitter_probe_counts_every_wakeup_and_its_lateness():
 
 
 def test_the_jitter_probe_runs_on_the_cpu_asked_for_and_refuses_one_it_may_not_use():
-    from tools.bench_jitter import measure_wakeups
+    from tools.benchmarks.jitter import measure_wakeups
 
     cpu = max(os.sched_getaffinity(0))
     assert measure_wakeups(0.05, period_s=5e-3, rt_priority=0, cpu=cpu)["cpus"] == str(cpu)
@@ -129,7 +129,7 @@ def test_pinning_moves_every_thread_of_the_process(tmp_path):
     import subprocess
 
     cpu = min(os.sched_getaffinity(0))
-    code = ("import threading, time, os; from rtc import sched\n"
+    code = ("import threading, time, os; from rtc.transport import sched\n"
             "t = threading.Thread(target=time.sleep, args=(1,)); t.start()\n"
             f"assert sched.pin_process({{{cpu}}})\n"
             "late = []; u = threading.Thread(target=lambda: late.append(sched.cpus())); u.start(); u.join()\n"

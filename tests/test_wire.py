@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from rtc import bus, keys, wire
+from rtc.transport import bus, keys, wire
 
 DTYPES = ["float32", "float64", "uint16", "uint32", "int32", "uint8", "complex64"]
 

@@ -56,7 +56,7 @@ def dm_fit_commands(bench, cal, opd_nm: np.ndarray) -> np.ndarray:
 
 
 def test_zwfs_flat_reference_is_the_clear_pupil_image(default_config, static_bench):
-    from tools.build import reference_signal
+    from tools.assembly.build import reference_signal
 
     wfs = ZernikeWFS(ZwfsOptics(field_stop_lod=None), complex64=False)
     lit = bin_image(wfs.pupil, wfs.bin) / wfs.bin**2  # geometric fraction of each camera pixel inside the pupil
@@ -106,7 +106,7 @@ def test_frequencies_beyond_the_dm_alias_into_its_modes_through_a_larger_field_s
     cos phi term of Eq. 1: difference frequencies of the OPD with itself) lands at low spatial
     frequencies and passes either stop.
     """
-    from tools.build import build_bench, calibrate
+    from tools.assembly.build import build_bench, calibrate
 
     n = default_config.wfs.n_pix_prop
     opd = band_limited_opd(n, 19.0, 24.0, 40.0, seed=5)

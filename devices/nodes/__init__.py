@@ -1,6 +1,6 @@
 """Process shells of the devices: each subscribes, calls its core object, publishes.
 
-Nodes never import each other; they meet only on the bus (see ``rtc.keys``).
+Nodes never import each other; they meet only on the bus (see ``rtc.transport.keys``).
 """
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import logging
 
 import numpy as np
 
-from rtc import bus
-from rtc.shell import Shell
+from rtc.transport import bus
+from rtc.transport.shell import Shell
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,215 @@
+"""DM node: the BMC-492 driver. Validates and applies commands, reports the applied state.
+
+* ``<root>/dm/command`` (float32, (492,), normalised 0..1): a sample of the
+  wrong shape or dtype, a malformed header or any NaN/Inf is rejected and
+  counted; the last good command stays applied. Values outside 0..1 are
+  clipped and counted.
+* ``<root>/dm/state`` (float32 (24, 24) command map, absent actuators 0):
+  published on every apply. Header: frame = frame counter of the command
+  (the WFS frame it was computed from), t_exposure = the command's publish
+  stamp, t_readout = its receive stamp, t_aux = the applied stamp, from
+  which the RTC closes its latency chain. States the RTC did not command
+  (start, control, watchdog) carry DM-local frame counters (``rtc.transport.shell``).
+* Busy-waiting (real time, ``runtime.sched.dm_poll_us``): the command
+  thread polls the link from shortly before each command is due, decoding
+  the last command again meanwhile, so that the decoding and checks of the
+  real one find their code and data in the CPU's caches (its CPU is shared
+  with the other devices; see :data:`POLL_MAX_LEAD`).
+* Watchdog (real time): while the loop is closed (``loop_closed`` on the RTC
+  events), no command for ``runtime.dm.watchdog_ms`` puts the DM in its safe
+  state (calibrated flat, or hold) and says so on ``<root>/dm/events``.
+* Control ``<root>/dm/control/{flat,zero}``: the calibrated flat, or the zero
+  surface (mid-stroke 0.5); refused while the RTC drives the DM.
+  ``set_flat`` ``{"flat": [...]}`` replaces the calibrated flat (the RTC sends
+  it after a calibration).
+
+The optical effect of the surface is computed where the light meets it, in
+the camera nodes, from the applied state.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from calibration.fits import load_calibration
+from devices.config import make_dm
+from rtc.transport import bus, inputs, sched, wire
+from rtc.transport.inputs import Poll
+from tools.assembly.build import build_bench, calibrate
+from rtc.transport.runtime import SafeState
+
+from rtc.transport.shell import DM_LOCAL_FRAME0, NodeContext, Shell, rate_since
+
+log = logging.getLogger(__name__)
+POLL_MAX_LEAD = 0.30  # busy-wait from at most this fraction of a period before a command is due
+POLL_MIN_LEAD_US = 200  # a 150 us window gained nothing at 1 kHz here: a timed wake-up comes ~120 us late
+
+
+def poll_lead_ns(poll_us: int, period_ns: int) -> int:
+    """How long before a command is due the DM busy-waits: ``poll_us``, capped, or 0 (it blocks).
+
+    At most :data:`POLL_MAX_LEAD` of a period (the DM's CPU is shared), and
+    none below :data:`POLL_MIN_LEAD_US`: with 400 us, up to 1.5 kHz.
+    """
+    return inputs.poll_lead_ns(poll_us, period_ns, POLL_MAX_LEAD, POLL_MIN_LEAD_US)
+
+
+class DmNode:
+    name = "dm"
+
+    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
+        cfg = ctx.config
+        self.ctx, self.shell = ctx, shell
+        self.settings = cfg.runtime.dm
+        self.dm = make_dm(cfg.dm, cfg.wfs.n_pix_prop)
+        self.zero = self.dm.flat.astype(np.float32)
+        self.flat = self._calibrated_flat(ctx)
+        self.commands = self.flat.copy()
+        self.frame = DM_LOCAL_FRAME0
+        self._local_frames = 0
+        self.t0_ns = time.time_ns()
+        self.counts = {"received": 0, "applied": 0, "clipped_commands": 0, "clipped_actuators": 0,
+                       "watchdog": 0}
+        self.loop_closed = False
+        self._last_command_ns = 0
+        self._lock = threading.Lock()
+        t = shell.topics
+        self._state = shell.publisher(t.dm_state, link=True)  # the WFS camera takes the link
+        self._events = shell.publisher(t.dm_events, lossless=True)
+        self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
+                                     reject_nonfinite=True, realtime=cfg.runtime.sched.rt_priority,
+                                     link=True, poll=self._poll())
+        shell.subscribe_json(t.rtc_events, self._on_rtc_event)
+        shell.serve(t.control("dm", "flat"), self._control("flat", lambda: self.flat))
+        shell.serve(t.control("dm", "zero"), self._control("zero", lambda: self.zero))
+        shell.serve(t.control("dm", "set_flat"), self._set_flat)
+        self._loop_state_from_rtc()
+        self.apply_local(self.commands)
+
+    def _poll(self) -> Poll | None:
+        """Busy-wait for commands (``runtime.sched.dm_poll_us``) in real time, on a local link.
+
+        Each idle turn decodes the last command again and clips the current one: at 350 Hz this
+        took a command's receive -> applied from ~95 to ~30 us (median; its CPU is shared).
+        """
+        cfg = self.ctx.config
+        period_ns = int(1e9 / cfg.loop.rate_hz)
+        lead_ns = poll_lead_ns(cfg.runtime.sched.dm_poll_us, period_ns)
+        if self.ctx.lockstep or not self.shell.links or lead_ns == 0:
+            return None
+        return Poll(period_ns, lead_ns, lambda: self.dm.clip(self.commands), rehearse_every=1)
+
+    @staticmethod
+    def _calibrated_flat(ctx: NodeContext) -> np.ndarray:
+        """The calibration's flat: from the file given, else the cached calibration of the bench."""
+        if ctx.calibration is not None:
+            return load_calibration(ctx.calibration).flat.astype(np.float32)
+        n = ctx.config.wfs.n_pix_prop
+        return calibrate(ctx.config, build_bench(ctx.config, np.zeros((1, n, n), np.float32))).flat.astype(np.float32)
+
+    def _loop_state_from_rtc(self) -> None:
+        try:
+            status = bus.query_json(self.shell.session, self.shell.topics.state("rtc"), timeout_s=0.3)
+            self.loop_closed = status.get("loop") == "closed"
+        except (TimeoutError, bus.RemoteError, AttributeError):
+            self.loop_closed = False
+
+    def apply(self, commands: np.ndarray, frame: int, t_command_ns: int, t_receive_ns: int) -> None:
+        """Hold ``commands`` (already validated) and publish the applied state."""
+        with self._lock:
+            self.commands = commands
+            self.frame = frame
+            t_applied = time.time_ns()
+            self._state.put(self.dm.to_grid(commands, 0.0), frame, t_command_ns, t_receive_ns, t_applied)
+            self.counts["applied"] += 1
+
+    def apply_local(self, commands: np.ndarray) -> None:
+        """Apply a state the RTC did not command (start, control, watchdog): a DM-local frame."""
+        self._local_frames += 1
+        self.apply(commands, DM_LOCAL_FRAME0 + self._local_frames, 0, 0)
+
+    def _on_command(self, sample: wire.Sample, t_receive: int) -> None:
+        """The newest good command (rejected ones were counted by the queue; the last good one holds)."""
+        self.counts["received"] += 1
+        self._last_command_ns = t_receive
+        clipped, n_clipped = self.dm.clip(sample.array)
+        if n_clipped:
+            self.counts["clipped_commands"] += 1
+            self.counts["clipped_actuators"] += n_clipped
+        self.apply(clipped.astype(np.float32, copy=False), sample.frame, sample.t_publish_ns, t_receive)
+
+    def _on_rtc_event(self, msg: bus.JsonMessage | None, reason: Any) -> None:
+        if msg is None or not isinstance(msg.value, dict):
+            return
+        if msg.value.get("event") == "loop_closed":
+            self.loop_closed = True
+        elif msg.value.get("event") == "loop_opened":
+            self.loop_closed = False
+
+    def _driven(self) -> bool:
+        recent_ns = max(5e8, 2e6 * self.settings.watchdog_ms)
+        return self.loop_closed and time.time_ns() - self._last_command_ns < recent_ns
+
+    def _control(self, verb: str, target: Callable[[], np.ndarray]):
+        def handler(_key: str, _request: Any) -> dict[str, Any]:
+            if self._driven():
+                raise RuntimeError(f"refused: the RTC is driving the DM (loop closed); "
+                                   f"open the loop before 'dm {verb}'")
+            commands = target().copy()
+            self.apply_local(commands)
+            return {"applied": verb, "rms_from_bias": float(np.sqrt(np.mean((commands - self.zero) ** 2)))}
+        return handler
+
+    def _set_flat(self, _key: str, request: Any) -> dict[str, Any]:
+        """A new calibrated flat (after a calibration): validated like a command, never applied half."""
+        flat = np.asarray(request.get("flat") if isinstance(request, dict) else None, dtype=np.float32)
+        if flat.shape != (self.dm.n_act,) or not np.all(np.isfinite(flat)) or flat.min() < 0 or flat.max() > 1:
+            raise ValueError(f"refused: a flat is {self.dm.n_act} finite values in 0..1")
+        self.flat = flat
+        return {"flat_rms_from_bias": float(np.sqrt(np.mean((flat - self.zero) ** 2)))}
+
+    def _watchdog_fired(self, silence_ms: float) -> None:
+        self.counts["watchdog"] += 1
+        safe = self.settings.safe_state
+        if safe is SafeState.flat:
+            self.apply_local(self.flat.copy())
+        self._events.put_json({"event": "watchdog", "safe_state": safe.value, "silence_ms": silence_ms,
+                               "frame": self.frame, "t_publish_ns": time.time_ns()})
+        log.warning("DM watchdog: no command for %.0f ms in closed loop -> %s", silence_ms, safe.value)
+
+    def run(self, stop: threading.Event) -> None:
+        if self.ctx.lockstep:  # a tick, not the wall clock, paces the loop: no watchdog
+            stop.wait()
+            return
+        timeout_ns = self.settings.watchdog_ms * 1e6
+        tripped_at = -1
+        while not stop.wait(self.settings.watchdog_ms / 4e3):
+            last = self._last_command_ns
+            silence = time.time_ns() - last
+            if self.loop_closed and last and silence > timeout_ns and tripped_at != last:
+                tripped_at = last
+                self._watchdog_fired(silence / 1e6)
+
+    def describe(self) -> dict[str, Any]:
+        return {"n_act": self.dm.n_act, "n_side": self.dm.n_side, "stroke_nm": self.dm.stroke_nm,
+                "watchdog_ms": self.settings.watchdog_ms, "safe_state": self.settings.safe_state.value,
+                "flat_from": str(self.ctx.calibration) if self.ctx.calibration else "cached calibration"}
+
+    def state(self) -> dict[str, Any]:
+        with self._lock:
+            commands = self.commands.tolist()
+        return {**self.counts, "rejected": self._commands.rejects.as_dict(),
+                "superseded": self._commands.superseded, "frame": self.frame,
+                "commands_polled": self._commands.polled,
+                "commands_via": {"link": self._commands.via_link, "zenoh": self._commands.via_bus},
+                "command_sched": self._commands.policy, "bus_sched": self.shell.bus_sched, "cpus": sched.cpus(),
+                "loop_closed": self.loop_closed, "rate_hz": rate_since(self.counts["applied"], self.t0_ns),
+                "commands": commands}
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,193 @@
+"""WFS camera node: exposes the wavefront the SLM and the DM make, publishes frames.
+
+On each exposure the node combines the latest SLM screen (``<root>/slm/phase``)
+with the static common aberration and the DM surface of the latest applied
+state (``<root>/dm/state``; in real time by the local link too, on a thread
+at the loop's priority: light meets the mirror at once, and through Zenoh
+the state arrived ~3 frames late at 1 kHz), as ``OpticalBench.wfs_opd_nm``
+does, and calls the WFS camera core object (ZWFS or PWFS, ``devices.config.make_wfs``) with
+the noise generator ``default_rng([seed, 11])`` of ``tools.assembly.build.build_bench``.
+
+Frames go out on ``<root>/wfs/frame`` (uint16) with frame = exposure index,
+t_exposure = exposure start, t_readout = frame ready, t_aux = the frame
+counter of the DM state seen (the RTC's calibration waits on it).
+
+Clocks: real time exposes at ``epoch + (k + 1/2) / loop.rate_hz`` (half a
+period after the SLM's frames); lockstep exposes on tick k once it holds SLM
+screen k and the DM state named by the tick.
+
+Camera modes (``runtime.wfs.camera``, see ``rtc.transport.runtime.CameraMode``):
+physical frames on the exposure path (lockstep default: bit-identical to the
+in-process loop), or ``devices.linear_camera`` frames (real-time default): a
+worker thread makes the physical image of each new SLM screen with the DM
+state of that moment, and every exposure adds the calibrated linear response
+to the DM's change since then, so the exposure costs ~0.1 ms instead of the
+model's ~1 ms and the loop delay stays one frame. In lockstep a linear
+camera makes its references synchronously (deterministic).
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from calibration.fits import load_calibration
+from devices.linear_camera import LinearisedCamera, LinearReference
+from devices.nodes import dm_state_now
+from rtc.transport import sched, wire
+from tools.assembly.build import build_bench, calibrate
+from rtc.transport.runtime import use_linear_camera
+
+from rtc.transport.shell import NodeContext, Pacer, Shell, rate_since
+
+log = logging.getLogger(__name__)
+WAIT_S = 10.0
+REFERENCE_NICE = 10  # nice of the reference worker thread (absolute)
+
+
+class WfsNode:
+    name = "wfs"
+
+    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
+        cfg = ctx.config
+        self.ctx, self.shell = ctx, shell
+        n = cfg.wfs.n_pix_prop
+        self.bench = build_bench(cfg, np.zeros((1, n, n), np.float32))
+        self.k_rad_per_nm = 2 * np.pi / cfg.source.wavelength_nm
+        self.rate_hz = cfg.loop.rate_hz
+        self.linear: LinearisedCamera | None = None
+        if use_linear_camera(cfg.runtime):
+            cal = load_calibration(ctx.calibration) if ctx.calibration else calibrate(cfg, self.bench)
+            self.linear = LinearisedCamera(self.bench.wfs, cal.zonal_im, gaussian_noise=not ctx.lockstep)
+        self._cond = threading.Condition()
+        self._slm: tuple[int, np.ndarray] = (-1, np.zeros((n, n), np.float32))
+        self._dm: tuple[int, np.ndarray] = dm_state_now(shell, self.bench.dm.flat)
+        self._surface: tuple[np.ndarray, np.ndarray] | None = None
+        self._ref: LinearReference | None = None
+        self._ref_lock = threading.Lock()
+        self._new_screen = threading.Event()
+        self._ticks: queue.SimpleQueue[dict] = queue.SimpleQueue()
+        self.published = 0
+        self.references = 0
+        self.policy = sched.policy()
+        self.t0_ns = time.time_ns()
+        # real time: exposures start half a period after the SLM's frames (same epoch), time for the
+        # worker to have the physical image of the new screen ready
+        self._pacer = Pacer(self.rate_hz, ctx.epoch_ns + int(5e8 / self.rate_hz))
+        t = shell.topics
+        self._pub = shell.publisher(t.wfs_frame, link=True)
+        shell.subscribe(t.slm_phase, self._on_slm, expect=("<f4", (n, n)), reject_nonfinite=True)
+        side = self.bench.dm.n_side
+        dm_expect = ("<f4", (side, side))
+        if shell.links:  # the DM's state by the local link, on a loop thread: part of the loop delay
+            shell.queue(t.dm_state, lambda s, _t: self._on_dm(s, None), expect=dm_expect, reject_nonfinite=True,
+                        realtime=cfg.runtime.sched.rt_priority, link=True)
+        else:  # lockstep waits for the very state a tick names: every one, in order
+            shell.subscribe(t.dm_state, self._on_dm, expect=dm_expect, reject_nonfinite=True)
+        if ctx.lockstep:
+            shell.subscribe_json(t.clock_tick, lambda m, r: m is not None and self._ticks.put(m.value))
+
+    def _on_slm(self, sample: wire.Sample | None, reason: Any) -> None:
+        if sample is None:
+            return
+        with self._cond:
+            new = not np.array_equal(sample.array, self._slm[1])
+            self._slm = (sample.frame, sample.array)
+            self._cond.notify_all()
+        if new:
+            self._new_screen.set()
+
+    def _on_dm(self, sample: wire.Sample | None, reason: Any) -> None:
+        if sample is None:
+            return
+        commands = sample.array[self.bench.dm.layout].astype(np.float32)
+        with self._cond:
+            self._dm = (sample.frame, commands)
+            self._cond.notify_all()
+
+    def _phase(self, opd_slm: np.ndarray, commands: np.ndarray) -> np.ndarray:
+        """Phase (rad) at the WFS: the arithmetic of ``OpticalBench.wfs_opd_nm``."""
+        surface = self._surface
+        if surface is None or surface[0] is not commands:
+            surface = (commands, self.bench.dm.surface_nm(commands))
+            self._surface = surface
+        return self.k_rad_per_nm * (opd_slm + self.bench.common_opd_nm - 2.0 * surface[1])
+
+    def _make_reference(self) -> None:
+        with self._ref_lock:  # the DM model's surface buffer is not shared between threads
+            _, opd = self._slm
+            _, commands = self._dm
+            self._ref = self.linear.reference(self._phase(opd, commands), commands)
+            self.references += 1
+
+    def expose(self, k: int) -> None:
+        """Expose frame k with the current SLM screen and DM state, publish it."""
+        t_exposure = time.time_ns()
+        _, opd = self._slm
+        dm_frame, commands = self._dm
+        if self.linear is None:
+            frame = self.bench.wfs.expose(self._phase(opd, commands), self.bench.rng)
+        else:
+            if self._ref is None or self.ctx.lockstep and self._new_screen.is_set():
+                self._new_screen.clear()
+                self._make_reference()
+            frame = self.linear.expose(self._ref, commands, self.bench.rng)
+        self._pub.put(frame, k, t_exposure, time.time_ns(), max(dm_frame, 0))
+        self.published += 1
+
+    def _reference_worker(self, stop: threading.Event) -> None:
+        sched.set_normal(REFERENCE_NICE)  # the exposures come first: this thread yields the CPU to them
+        while not stop.is_set():
+            if self._new_screen.wait(0.1):
+                self._new_screen.clear()
+                self._make_reference()
+
+    def _wait_inputs(self, k: int, dm_frame: int | None) -> bool:
+        def ready() -> bool:
+            return self._slm[0] == k and (dm_frame is None or self._dm[0] == dm_frame)
+        with self._cond:
+            return self._cond.wait_for(ready, WAIT_S)
+
+    def run(self, stop: threading.Event) -> None:
+        if self.ctx.lockstep:
+            while not stop.is_set():
+                try:
+                    tick = self._ticks.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                k = int(tick["tick"])
+                if k <= self._pacer.last:
+                    continue  # a re-sent tick already exposed
+                self._pacer.last = k
+                if not self._wait_inputs(k, tick.get("dm_frame")):
+                    log.error("tick %d: SLM screen or DM state %s did not arrive", k, tick.get("dm_frame"))
+                self.expose(k)
+            return
+        if self.linear is not None:
+            threading.Thread(target=self._reference_worker, args=(stop,), name="wfs-reference",
+                             daemon=True).start()
+        sched.set_realtime(self.ctx.config.runtime.sched.rt_priority)  # the exposure clock
+        self.policy = sched.policy()
+        while (k := self._pacer.wait(stop)) is not None:
+            self.expose(k)
+
+    def describe(self) -> dict[str, Any]:
+        wfs = self.bench.wfs
+        return {"sensor": self.ctx.config.wfs.sensor.value, "frame_shape": list(wfs.frame_shape),
+                "dtype": "uint16", "rate_hz": self.rate_hz,
+                "camera": "linear" if self.linear is not None else "physical",
+                "photons_per_frame": float(getattr(wfs, "photons_per_frame", 0.0)),
+                "clock": self.ctx.config.runtime.clock.value}
+
+    def state(self) -> dict[str, Any]:
+        return {"published": self.published, "rate_hz": rate_since(self.published, self.t0_ns),
+                "skipped": self._pacer.skipped, "references": self.references,
+                "slm_frame": self._slm[0], "dm_frame": self._dm[0], "exposure_sched": self.policy,
+                "bus_sched": self.shell.bus_sched}
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,67 @@
+"""Recorder node: every stream of the bench to one MCAP file (``rtc.recording.recorder``).
+
+The recording explains itself: the bench configuration goes in the
+``bench`` metadata (JSON and TOML) and as a ``bench.toml`` attachment, the
+calibration the run used as a ``calibration.fits`` attachment. A recorder
+restarted after a crash writes ``<stem>.part<N>.mcap`` next to the first
+file instead of overwriting it (the first file reads back up to its last
+flushed chunk).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from rtc.recording.storage import RecordingWriter
+from tools.assembly.toml_out import dumps
+
+from rtc.recording.recorder import Recorder
+from rtc.transport.shell import NodeContext, Shell, rate_since
+
+
+def free_path(path: Path) -> Path:
+    """``path``, or ``<stem>.part<N><suffix>`` if it exists: a restarted recorder never overwrites."""
+    path = Path(path)
+    n = 1
+    candidate = path
+    while candidate.exists() and candidate.stat().st_size > 0:
+        candidate = path.with_name(f"{path.stem}.part{n}{path.suffix}")
+        n += 1
+    return candidate
+
+
+class RecorderNode:
+    name = "recorder"
+
+    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
+        if ctx.record is None:
+            raise ValueError("the recorder node needs a recording path")
+        cfg = ctx.config
+        self.ctx = ctx
+        self.path = free_path(ctx.record)
+        self.recorder = Recorder(RecordingWriter(self.path), flush_interval_s=0.5)
+        toml = dumps(cfg.model_dump(mode="json"))
+        self.recorder.start(shell.session, [shell.topics.everything])
+        self.recorder.add_metadata("bench", {"config_json": cfg.model_dump_json(), "config_toml": toml,
+                                             "root": ctx.root, "clock": cfg.runtime.clock.value,
+                                             "loop_rate_hz": repr(cfg.loop.rate_hz),
+                                             "started_ns": str(time.time_ns())})
+        self.recorder.add_attachment("bench.toml", toml.encode(), "application/toml")
+        if ctx.calibration is not None:
+            self.recorder.add_attachment("calibration.fits", ctx.calibration.read_bytes(), "application/fits")
+        self.t0_ns = time.time_ns()
+
+    def run(self, stop: threading.Event) -> None:
+        stop.wait()
+
+    def describe(self) -> dict[str, Any]:
+        return {"path": str(self.path), "keys": [self.ctx.topics.everything]}
+
+    def state(self) -> dict[str, Any]:
+        stats = self.recorder.stats()
+        return {**stats, "path": str(self.path), "rate_hz": rate_since(stats["received"], self.t0_ns)}
+
+    def close(self) -> None:
+        self.recorder.close()

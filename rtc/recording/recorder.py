@@ -1,0 +1,223 @@
+"""Bus recorder: every sample under some key expressions, to one recording file.
+
+Zenoh's receive threads never run Python here: each subscription delivers
+into a zenoh FIFO channel (``capacity`` messages, in Rust), a receiver thread
+per subscription takes the bytes out and stamps the receive time into a
+``queue.SimpleQueue``, and one writer thread decodes, encodes, compresses and
+writes (:class:`rtc.recording.storage.RecordingWriter`). So the receive path never
+waits on the disk, nor on the GIL while the writer compresses (with a Python
+callback on zenoh's thread, a busy recorder stalled its links and the
+publishers dropped samples for it). The writer thread also owns every file
+operation (metadata and attachments are queued too) and ends the current
+chunk every ``flush_interval_s``, which bounds what a SIGKILL can lose.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from rtc.transport import bus, keys, wire
+from rtc.recording.storage import RecordingWriter
+
+log = logging.getLogger(__name__)
+
+_SAMPLE, _METADATA, _ATTACHMENT, _STOP = range(4)
+
+
+def classify(key: str, payload: bytes, attachment: bytes | None) -> wire.Sample | Any:
+    """Decode one bus message: a wire array if it has a GHST header, else JSON.
+
+    Raises
+    ------
+    rtc.transport.wire.WireError
+        For a malformed array or undecodable JSON.
+    """
+    if attachment is not None and attachment[:4] == wire.MAGIC:
+        return wire.decode(payload, attachment, key=key)
+    if attachment is not None:
+        raise wire.WireError(wire.Reason.BAD_MAGIC, f"attachment {attachment[:4]!r} on {key}")
+    return wire.decode_json(payload)
+
+
+class Recorder:
+    """Record bus samples to a :class:`RecordingWriter`.
+
+    Parameters
+    ----------
+    writer : RecordingWriter
+        Destination; opened by :meth:`start`, closed by :meth:`close`.
+    flush_interval_s : float, optional
+        Longest time a received message waits before its chunk reaches the OS.
+    """
+
+    def __init__(self, writer: RecordingWriter, *, flush_interval_s: float = 1.0, capacity: int = 16384) -> None:
+        self.writer = writer
+        self.capacity = capacity
+        self.flush_interval_s = flush_interval_s
+        self.rejects = wire.RejectCounter()
+        self.received = 0
+        self.written = 0
+        self._queue: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self._subscribers: list[tuple[str, Any, threading.Thread]] = []
+        self._session: zenoh.Session | None = None
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def start(self, session: zenoh.Session, key_exprs: Sequence[str] = (keys.ALL,)) -> None:
+        """Open the file, start the writer thread and subscribe to ``key_exprs``."""
+        if self._thread is not None or self._closed:
+            raise RuntimeError("recorder already started")
+        self.writer.open()
+        self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
+        self._thread.start()
+        self._session = session
+        for key_expr in key_exprs:
+            sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(self.capacity))
+            thread = threading.Thread(target=self._receive, args=(sub,), name=f"recorder-receive {key_expr}",
+                                      daemon=True)
+            thread.start()
+            self._subscribers.append((key_expr, sub, thread))
+        log.info("recording %s to %s", list(key_exprs), self.writer.path)
+
+    def _receive(self, sub: Any) -> None:
+        """Move every message of one subscription from zenoh's channel to the writer's queue."""
+        while True:
+            zs = sub.recv()
+            t_recv = time.time_ns()
+            if self._stopping and bus.is_wake(zs):
+                return  # the wake-up of close(): everything before it in the channel is queued
+            if zs.kind == zenoh.SampleKind.PUT:
+                att = zs.attachment
+                self._queue.put((_SAMPLE, str(zs.key_expr), zs.payload.to_bytes(),
+                                 None if att is None else att.to_bytes(), t_recv))
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Queue a named ``{str: str}`` map for the file (bench configuration...)."""
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
+            raise TypeError(f"metadata {name!r} must map str to str")
+        self._put(_METADATA, name, dict(data))
+
+    def add_attachment(self, name: str, data: bytes,
+                       media_type: str = "application/octet-stream") -> None:
+        """Queue a named file for the recording (e.g. calibration FITS bytes)."""
+        self._put(_ATTACHMENT, name, bytes(data), media_type, time.time_ns())
+
+    def _put(self, *item: Any) -> None:
+        if self._closed:
+            raise RuntimeError("recorder is closed")
+        self._queue.put(item)
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception:
+            log.exception("recorder writer thread failed; recording stops here")
+        finally:
+            self.writer.close()
+
+    def _loop(self) -> None:
+        last_flush = time.monotonic()
+        dirty = False
+        while True:
+            try:
+                item = self._queue.get(timeout=self.flush_interval_s)
+            except queue.Empty:
+                item = None
+            if item is not None and item[0] == _STOP:
+                break
+            if item is not None:
+                dirty |= self._handle(item)
+            if dirty and time.monotonic() - last_flush >= self.flush_interval_s:
+                self.writer.flush()
+                last_flush, dirty = time.monotonic(), False
+
+    def _handle(self, item: tuple[Any, ...]) -> bool:
+        tag = item[0]
+        if tag == _METADATA:
+            self.writer.add_metadata(item[1], item[2])
+            return False
+        if tag == _ATTACHMENT:
+            self.writer.add_attachment(item[1], item[2], item[3], item[4])
+            return False
+        _, key, payload, attachment, t_recv = item
+        self.received += 1
+        try:
+            value = classify(key, payload, attachment)
+            self.writer.write(key, value, t_recv)
+        except wire.WireError as exc:
+            self.rejects.count(exc.reason)
+            log.debug("not recorded (%s): %s", key, exc)
+            return False
+        except (ValueError, TypeError) as exc:  # e.g. NaN in a JSON message
+            self.rejects.count(wire.Reason.BAD_JSON)
+            log.debug("not recorded (%s): %s", key, exc)
+            return False
+        self.written += 1
+        return True
+
+    def stats(self) -> dict[str, Any]:
+        """Counts of received, written and rejected messages, and the queue depth."""
+        return {"received": self.received, "written": self.written,
+                "queued": self._queue.qsize(), "rejected": self.rejects.as_dict()}
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Stop subscribing, write what is queued, finalise the file."""
+        if self._closed:
+            return
+        self._stopping = True
+        for key_expr, sub, thread in self._subscribers:
+            bus.wake_receiver(self._session, key_expr)
+            thread.join(2.0)
+            if not thread.is_alive():
+                sub.undeclare()
+        self._subscribers.clear()
+        self._closed = True
+        if self._thread is not None:
+            self._queue.put((_STOP,))
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.error("recorder writer thread did not finish within %.1f s", timeout_s)
+        log.info("recorder closed: %s", self.stats())
+
+
+def run_recorder(
+    bus_config: bus.BusConfig,
+    path: str | Path,
+    keys_to_record: Sequence[str] | None,
+    stop_event: threading.Event,
+    *,
+    root: str = keys.ROOT,
+    node_name: str = "recorder",
+    metadata: dict[str, dict[str, str]] | None = None,
+    flush_interval_s: float = 1.0,
+) -> dict[str, Any]:
+    """Run a recorder until ``stop_event`` is set; return its final stats.
+
+    Opens a session, records ``keys_to_record`` (``<root>/**`` when ``None``),
+    announces ``<root>/alive/<node_name>`` once subscribed, and closes
+    everything on exit.
+    """
+    recorder = Recorder(RecordingWriter(path), flush_interval_s=flush_interval_s)
+    for name, data in (metadata or {}).items():
+        recorder.add_metadata(name, data)
+    session = bus.open_session(bus_config)
+    try:
+        recorder.start(session, list(keys_to_record or [keys.everything(root)]))
+        token = bus.announce(session, node_name, root)
+        try:
+            stop_event.wait()
+        finally:
+            token.undeclare()
+    finally:
+        recorder.close()
+        session.close()
+    return recorder.stats()

@@ -1,0 +1,377 @@
+"""Recordings: one writer and one reader, so that no other code touches MCAP.
+
+Storage layout (MCAP, JSON message encoding, one topic per key expression):
+
+* 2-D float32 / uint16 / uint8 arrays -> ``foxglove.RawImage`` (``32FC1``,
+  ``mono16``, ``mono8``), which Foxglove and Lichtblick display; the extra
+  ``ghost`` object holds dtype, shape, frame counter and every stamp;
+* any other array -> ``ghost.Array`` (dtype, shape, frame, stamps, base64
+  little-endian C-order bytes); lossless for every wire dtype;
+* JSON messages -> ``ghost.Json`` (the value itself).
+
+``log_time`` is the receive time and ``publish_time`` the source's
+``t_publish_ns``; the MCAP ``sequence`` is the frame counter modulo 2**32.
+Configuration and calibration products go in metadata and attachments. The
+reader streams the file record by record and stops cleanly at the first
+incomplete record, so a file whose writer was killed reads back up to its
+last flushed chunk.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import importlib.util
+import json
+import logging
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO, Literal
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Metadata, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from rtc.transport import wire
+
+log = logging.getLogger(__name__)
+
+TopicKind = Literal["image", "array", "json"]
+IMAGE_ENCODINGS = {np.dtype("<f4"): "32FC1", np.dtype("<u2"): "mono16", np.dtype("u1"): "mono8"}
+_ENCODING_DTYPES = {"32FC1": "<f4", "mono16": "<u2", "16UC1": "<u2", "mono8": "u1", "8UC1": "u1"}
+_STAMPS = {"frame": {"type": "integer"}, "t_exposure_ns": {"type": "integer"},
+           "t_readout_ns": {"type": "integer"}, "t_publish_ns": {"type": "integer"},
+           "t_aux_ns": {"type": "integer"}, "dtype": {"type": "string"},
+           "shape": {"type": "array", "items": {"type": "integer"}}}
+_B64 = {"type": "string", "contentEncoding": "base64"}
+_INT = {"type": "integer", "minimum": 0}
+SCHEMAS: dict[TopicKind, tuple[str, dict[str, Any]]] = {
+    "image": ("foxglove.RawImage", {
+        "title": "foxglove.RawImage", "type": "object", "properties": {
+            "timestamp": {"type": "object", "properties": {"sec": _INT, "nsec": _INT}},
+            "frame_id": {"type": "string"}, "width": _INT, "height": _INT,
+            "encoding": {"type": "string"}, "step": _INT, "data": _B64,
+            "ghost": {"type": "object", "properties": _STAMPS}}}),
+    "array": ("ghost.Array", {"title": "ghost.Array", "type": "object",
+                              "properties": {**_STAMPS, "data": _B64}}),
+    "json": ("ghost.Json", {"title": "ghost.Json"}),
+}
+_KIND_OF_SCHEMA = {name: kind for kind, (name, _) in SCHEMAS.items()}
+_DATA_PREFIX = b'{"data":"'
+
+
+def _truncation_errors() -> tuple[type[BaseException], ...]:
+    errors: list[type[BaseException]] = [McapError, struct.error, ValueError, EOFError]
+    if importlib.util.find_spec("zstandard"):
+        import zstandard
+        errors.append(zstandard.ZstdError)
+    if importlib.util.find_spec("lz4"):
+        errors.append(RuntimeError)  # lz4.frame reports corrupt frames as RuntimeError
+    return tuple(errors)
+
+
+_TRUNCATION_ERRORS = _truncation_errors()
+
+
+def _best_compression() -> CompressionType:
+    for module, kind in (("zstandard", CompressionType.ZSTD), ("lz4", CompressionType.LZ4)):
+        if importlib.util.find_spec(module):
+            return kind
+    return CompressionType.NONE
+
+
+def _stamps(sample: wire.Sample) -> dict[str, Any]:
+    return {"frame": sample.frame, "t_exposure_ns": sample.t_exposure_ns,
+            "t_readout_ns": sample.t_readout_ns, "t_publish_ns": sample.t_publish_ns,
+            "t_aux_ns": sample.t_aux_ns, "dtype": sample.dtype.name, "shape": list(sample.shape)}
+
+
+def kind_of(value: Any) -> TopicKind:
+    """Storage kind of a value: ``image`` for displayable 2-D arrays, else array/json."""
+    if isinstance(value, wire.Sample):
+        return "image" if value.array.ndim == 2 and value.dtype in IMAGE_ENCODINGS else "array"
+    return "json"
+
+
+class RecordingWriter:
+    """Write a recording (rosbag2-like: ``open``, ``create_topic``, ``write``, ``close``).
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (``.mcap``).
+    chunk_size : int, optional
+        Uncompressed chunk size in bytes; a chunk is the unit that survives a crash.
+    compression : {"auto", "zstd", "lz4", "none"}, optional
+        Chunk compression; ``auto`` takes zstd, else lz4, else none.
+    """
+
+    def __init__(self, path: str | Path, *, chunk_size: int = 512 * 1024,
+                 compression: str = "auto") -> None:
+        self.path = Path(path)
+        self.chunk_size = chunk_size
+        self.compression = (_best_compression() if compression == "auto"
+                            else CompressionType[compression.upper()])
+        self._stream: BinaryIO | None = None
+        self._mcap: Writer | None = None
+        self._schemas: dict[TopicKind, int] = {}
+        self._channels: dict[tuple[str, TopicKind], int] = {}
+
+    def open(self) -> None:
+        """Create the file and write the MCAP header."""
+        self._stream = open(self.path, "wb")
+        self._mcap = Writer(self._stream, chunk_size=self.chunk_size, compression=self.compression)
+        self._mcap.start(profile="", library="ghost-recorder")
+        log.info("recording to %s (%s, chunks of %d B)", self.path, self.compression.name, self.chunk_size)
+
+    def _writer(self) -> Writer:
+        if self._mcap is None:
+            raise RuntimeError(f"recording {self.path} is not open")
+        return self._mcap
+
+    def create_topic(self, name: str, kind: TopicKind) -> int:
+        """Register topic ``name`` for values of ``kind``; return its channel id."""
+        writer = self._writer()
+        if (name, kind) in self._channels:
+            return self._channels[(name, kind)]
+        if kind not in self._schemas:
+            schema_name, schema = SCHEMAS[kind]
+            self._schemas[kind] = writer.register_schema(schema_name, "jsonschema",
+                                                         json.dumps(schema).encode())
+        channel = writer.register_channel(name, "json", self._schemas[kind], {"ghost.kind": kind})
+        self._channels[(name, kind)] = channel
+        return channel
+
+    def write(self, topic: str, value: wire.Sample | Any, log_time_ns: int,
+              publish_time_ns: int | None = None) -> None:
+        """Write one array sample or JSON value.
+
+        ``publish_time_ns`` defaults to the sample's ``t_publish_ns`` (arrays),
+        a ``t_publish_ns`` field (JSON objects), else ``log_time_ns``.
+        """
+        kind = kind_of(value)
+        channel = self.create_topic(topic, kind)
+        if isinstance(value, wire.Sample):
+            data, publish, sequence = self._encode_array(topic, value, kind), value.t_publish_ns, value.frame
+        else:
+            data = wire.encode_json(value)
+            stamp = value.get("t_publish_ns") if isinstance(value, dict) else None
+            publish = stamp if isinstance(stamp, int) else log_time_ns
+            frame = value.get("frame") if isinstance(value, dict) else None
+            sequence = frame if isinstance(frame, int) else 0
+        publish = publish_time_ns if publish_time_ns is not None else publish
+        self._writer().add_message(channel, log_time=log_time_ns, data=data,
+                                   publish_time=max(publish, 0), sequence=sequence % 2**32)
+
+    @staticmethod
+    def _encode_array(topic: str, sample: wire.Sample, kind: TopicKind) -> bytes:
+        raw = np.asarray(sample.array, dtype=wire.wire_dtype(sample.dtype), order="C").tobytes()
+        if kind == "array":
+            fields: dict[str, Any] = _stamps(sample)
+        else:
+            height, width = sample.shape
+            stamp = max(sample.t_exposure_ns or sample.t_publish_ns, 0)
+            fields = {"timestamp": {"sec": stamp // 10**9, "nsec": stamp % 10**9},
+                      "frame_id": topic, "width": width, "height": height,
+                      "encoding": IMAGE_ENCODINGS[sample.dtype],
+                      "step": width * sample.dtype.itemsize, "ghost": _stamps(sample)}
+        # base64 needs no JSON escaping: splice it in rather than let json scan it
+        b64 = binascii.b2a_base64(raw, newline=False)
+        return _DATA_PREFIX + b64 + b'",' + json.dumps(fields).encode()[1:]
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Store a named string-to-string map (bench configuration, versions)."""
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
+            raise TypeError(f"metadata {name!r} must map str to str")
+        self._writer().add_metadata(name, dict(data))
+        self.flush()
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
+                       log_time_ns: int = 0) -> None:
+        """Store a named file (e.g. a calibration product as FITS bytes)."""
+        self._writer().add_attachment(create_time=log_time_ns, log_time=log_time_ns, name=name,
+                                      media_type=media_type, data=bytes(data))
+        self.flush()
+
+    def flush(self) -> None:
+        """End the current chunk and push everything to the OS (crash-safe point)."""
+        self._writer().flush()
+
+    def close(self) -> None:
+        """Write the summary and close the file."""
+        if self._mcap is None:
+            return
+        self._mcap.finish()
+        if self._stream is not None:
+            self._stream.close()
+        self._mcap, self._stream = None, None
+        log.info("recording %s closed", self.path)
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """Summary of one topic: message count, first/last receive time, mean rate."""
+
+    name: str
+    count: int
+    first_ns: int
+    last_ns: int
+    rate_hz: float
+    schema: str
+
+
+@dataclass(frozen=True, eq=False)
+class Message:
+    """One recorded message, decoded.
+
+    ``data`` is a numpy array (image and array topics) or the JSON value;
+    the stamps are ``None`` for JSON messages.
+    """
+
+    topic: str
+    log_time_ns: int
+    publish_time_ns: int
+    schema: str
+    data: Any
+    frame: int | None = None
+    t_exposure_ns: int | None = None
+    t_readout_ns: int | None = None
+    t_publish_ns: int | None = None
+    t_aux_ns: int | None = None
+
+    @property
+    def array(self) -> np.ndarray | None:
+        """The array, or ``None`` for a JSON message."""
+        return self.data if isinstance(self.data, np.ndarray) else None
+
+
+def _loads_with_data(data: bytes) -> dict[str, Any]:
+    """``json.loads`` with a fast path for our own layout (base64 ``data`` first)."""
+    end = data.find(b'"', len(_DATA_PREFIX)) if data.startswith(_DATA_PREFIX) else -1
+    if end < 0 or data[end + 1:end + 2] != b",":
+        return json.loads(data)
+    obj = json.loads(b"{" + data[end + 2:])
+    obj["data"] = data[len(_DATA_PREFIX):end]
+    return obj
+
+
+def _decode_array(obj: dict[str, Any], kind: TopicKind) -> tuple[np.ndarray, dict[str, Any]]:
+    raw = bytearray(base64.b64decode(obj["data"]))
+    meta = obj.get("ghost", {}) if kind == "image" else obj
+    if "dtype" in meta:
+        dtype, shape = wire.wire_dtype(meta["dtype"]), tuple(meta["shape"])
+        return np.frombuffer(raw, dtype=dtype).reshape(shape), meta
+    dtype = np.dtype(_ENCODING_DTYPES[obj["encoding"]])  # a RawImage from another writer
+    height, width, step = obj["height"], obj["width"], obj["step"]
+    rows = np.frombuffer(raw, dtype=np.uint8).reshape(height, step)[:, : width * dtype.itemsize]
+    return np.ascontiguousarray(rows).view(dtype).reshape(height, width), meta
+
+
+class Recording:
+    """Read access to one recording; see :func:`open_recording`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.truncated = False
+        self._index: tuple[dict[str, TopicInfo], dict[str, dict[str, str]], dict[str, bytes]] | None = None
+
+    def _records(self) -> Iterator[Any]:
+        with open(self.path, "rb") as stream:
+            records = StreamReader(stream, validate_crcs=True).records
+            count = 0
+            try:
+                for record in records:
+                    count += 1
+                    yield record
+            except _TRUNCATION_ERRORS as exc:
+                self.truncated = True
+                log.warning("%s is incomplete after %d records (%s); reading what was flushed",
+                            self.path, count, exc or type(exc).__name__)
+
+    def _scan(self) -> tuple[dict[str, TopicInfo], dict[str, dict[str, str]], dict[str, bytes]]:
+        if self._index is None:
+            stats: dict[str, list[Any]] = {}
+            channels: dict[int, str] = {}
+            schemas: dict[int, str] = {}
+            metadata: dict[str, dict[str, str]] = {}
+            attachments: dict[str, bytes] = {}
+            for rec in self._records():
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                    entry = stats.setdefault(rec.topic, [0, None, None, set()])
+                    entry[3].add(schemas.get(rec.schema_id, ""))
+                elif isinstance(rec, McapMessage) and rec.channel_id in channels:
+                    entry = stats[channels[rec.channel_id]]
+                    entry[0] += 1
+                    entry[1] = rec.log_time if entry[1] is None else min(entry[1], rec.log_time)
+                    entry[2] = rec.log_time if entry[2] is None else max(entry[2], rec.log_time)
+                elif isinstance(rec, Metadata):
+                    metadata[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, Attachment):
+                    attachments[rec.name] = bytes(rec.data)
+            topics = {}
+            for name, (count, first, last, names) in sorted(stats.items()):
+                span_s = ((last or 0) - (first or 0)) / 1e9
+                rate = (count - 1) / span_s if count > 1 and span_s > 0 else 0.0
+                topics[name] = TopicInfo(name, count, first or 0, last or 0, rate, ",".join(sorted(names)))
+            self._index = (topics, metadata, attachments)
+        return self._index
+
+    def topics(self) -> list[TopicInfo]:
+        """Every topic with its message count, time span and mean rate (receive clock)."""
+        return list(self._scan()[0].values())
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Named metadata maps stored in the recording."""
+        return dict(self._scan()[1])
+
+    def attachments(self) -> dict[str, bytes]:
+        """Named attachments (configuration files, calibration products)."""
+        return dict(self._scan()[2])
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[Message]:
+        """Yield messages in file (receive) order, optionally only from ``topics``."""
+        wanted = None if topics is None else set(topics)
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}
+        for rec in self._records():
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec.name
+            elif isinstance(rec, Channel):
+                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+            elif isinstance(rec, McapMessage) and rec.channel_id in channels:
+                topic, schema = channels[rec.channel_id]
+                if wanted is None or topic in wanted:
+                    yield self._decode(topic, schema, rec)
+
+    @staticmethod
+    def _decode(topic: str, schema: str, rec: McapMessage) -> Message:
+        kind = _KIND_OF_SCHEMA.get(schema, "json")
+        obj = _loads_with_data(rec.data) if kind != "json" else json.loads(rec.data)
+        if kind == "json":
+            return Message(topic, rec.log_time, rec.publish_time, schema, obj)
+        array, meta = _decode_array(obj, kind)
+        stamps = {k: meta.get(k) for k in ("frame", "t_exposure_ns", "t_readout_ns",
+                                            "t_publish_ns", "t_aux_ns")}
+        return Message(topic, rec.log_time, rec.publish_time, schema, array, **stamps)
+
+
+def open_recording(path: str | Path) -> Recording:
+    """Open a recording for reading (a truncated file reads up to its last chunk).
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no recording at {path}")
+    return Recording(path)

@@ -1,0 +1,383 @@
+"""Thin Zenoh helpers: sessions, publishers, decoding subscribers, JSON queries.
+
+Everything a node needs to meet the others on the bus, and nothing more: the
+node's own logic stays in plain objects. Sessions are loopback-only by
+construction: multicast scouting is always disabled and every listen/connect
+endpoint must be ``tcp/`` on 127.0.0.0/8, ``localhost`` or ``[::1]``.
+
+QoS choice for loop data (WFS frames, DM commands): ``express=True`` (no
+batching), ``CongestionControl.DROP`` (a stale frame is dropped rather than
+blocking the loop) and ``Priority.REAL_TIME``. With zenoh 1.10 defaults every
+priority has a 2-batch transmit queue and DROP waits 1 ms before dropping, so
+a burst into a receiver that is not draining (e.g. one holding the GIL) loses
+samples; streams that must not lose messages (events, tests) use
+``CongestionControl.BLOCK``.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from rtc.transport import keys, wire
+from rtc.transport.local_link import LinkSender
+
+log = logging.getLogger(__name__)
+
+# zenoh's runtime for a node process (env ZENOH_RUNTIME, read when the first session opens): one
+# application worker thread, and the receive, transmit, accept and network tasks handed over to it
+# instead of running on runtimes of their own. A node has a handful of streams, so more threads only
+# add wake-ups and GIL traffic: measured here (2 cores, Python, 2.6 kB at 1 kHz) this cuts the CPU per
+# message by ~30 % and, at a 1 kHz loop, the frame -> DM-applied median from 754 to 629 us.
+NODE_RUNTIME = ("(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
+                "acc: (handover: app), net: (handover: app))")
+
+SampleCallback = Callable[[wire.Sample | None, wire.Reason | None], None]
+_WAKE_CHUNK = "_wake"  # stands for the wildcards of a key expression in its wake-up key
+
+
+def wake_receiver(session: zenoh.Session, key_expr: str) -> None:
+    """Wake a thread blocked on a channel subscriber of ``key_expr`` in ``session``.
+
+    Sends an empty message (no attachment) that only this session sees, on a
+    key the expression matches; the receiver recognises it with :func:`is_wake`.
+    (A channel cannot be undeclared while a thread waits on it.)
+    """
+    key = key_expr.replace("**", _WAKE_CHUNK).replace("*", _WAKE_CHUNK)
+    session.put(key, b"", allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+
+def is_wake(zs: zenoh.Sample) -> bool:
+    """True for the message of :func:`wake_receiver` (empty, no attachment: never a bench sample)."""
+    return zs.attachment is None and len(zs.payload) == 0
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True for ``tcp/<loopback host>:<port>`` endpoints (127.0.0.0/8, localhost, ::1)."""
+    proto, _, rest = endpoint.partition("/")
+    host = rest.split("?")[0].split("#")[0].rpartition(":")[0].strip("[]")
+    if proto != "tcp" or not host:
+        return False
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _require_loopback(endpoints: Any, where: str) -> None:
+    flat = [e for v in endpoints.values() for e in v] if isinstance(endpoints, dict) else endpoints or []
+    bad = [e for e in flat if not is_loopback_endpoint(e)]
+    if bad:
+        raise ValueError(f"{where}: non-loopback endpoints {bad} are not allowed")
+
+
+class BusConfig(BaseModel):
+    """Zenoh session options, loopback only.
+
+    Attributes
+    ----------
+    mode : {"peer", "client"}
+        Zenoh mode; a client needs at least one ``connect`` endpoint.
+    listen : list of str
+        Endpoints to listen on (peer mode), default an ephemeral loopback port.
+    connect : list of str
+        Endpoints of peers or a router to connect to.
+    config_file : Path, optional
+        A zenoh json5 file loaded first; fields set explicitly here override
+        it, multicast scouting is forced off and its endpoints are checked.
+    lowlatency : bool
+        Zenoh's low-latency unicast transport (no batching task, QoS off, so
+        priorities are ignored). Every session of one bench must agree.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    connect: list[str] = Field(default_factory=list)
+    config_file: Path | None = None
+    lowlatency: bool = False
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _loopback_only(cls, value: list[str]) -> list[str]:
+        _require_loopback(value, "BusConfig")
+        return value
+
+    @model_validator(mode="after")
+    def _client_connects(self) -> BusConfig:
+        if self.mode == "client" and not self.connect and self.config_file is None:
+            raise ValueError("client mode needs at least one connect endpoint")
+        return self
+
+    def to_zenoh(self) -> zenoh.Config:
+        """Build the ``zenoh.Config`` (loads and validates ``config_file``)."""
+        if self.config_file is not None:
+            conf = zenoh.Config.from_file(str(self.config_file))
+            explicit = self.model_fields_set
+        else:
+            conf = zenoh.Config()
+            explicit = {"mode", "listen", "connect"}
+        if "mode" in explicit:
+            conf.insert_json5("mode", json.dumps(self.mode))
+        if "listen" in explicit or self.mode == "client":
+            conf.insert_json5("listen/endpoints", json.dumps(self.listen if self.mode == "peer" else []))
+        if "connect" in explicit:
+            conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if self.lowlatency:
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
+        for section in ("listen", "connect"):
+            _require_loopback(json.loads(conf.get_json(f"{section}/endpoints")), f"zenoh {section}")
+        return conf
+
+
+def open_session(config: BusConfig) -> zenoh.Session:
+    """Open a Zenoh session from a :class:`BusConfig` (loopback only)."""
+    session = zenoh.open(config.to_zenoh())
+    log.info("zenoh session %s open (mode=%s listen=%s connect=%s)",
+             session.zid(), config.mode, config.listen, config.connect)
+    return session
+
+
+def free_loopback_port() -> int:
+    """An unused TCP port on 127.0.0.1 (for tests and benchmarks)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class Publisher:
+    """Publisher of wire-encoded arrays and JSON messages on one key.
+
+    Create it with :meth:`declare`; the constructor only wraps. With a
+    ``link`` (:class:`rtc.transport.local_link.LinkSender`) :meth:`put` sends each
+    sample as a datagram to the key's consumer on this host first, then
+    publishes it on Zenoh as always.
+    """
+
+    def __init__(self, publisher: zenoh.Publisher, link: LinkSender | None = None) -> None:
+        self._pub = publisher
+        self.link = link
+        self._matched = threading.Event()
+        self._listener: Any = None
+
+    @classmethod
+    def declare(
+        cls,
+        session: zenoh.Session,
+        key: str,
+        *,
+        priority: zenoh.Priority = zenoh.Priority.REAL_TIME,
+        congestion: zenoh.CongestionControl = zenoh.CongestionControl.DROP,
+        express: bool = True,
+        link: LinkSender | None = None,
+    ) -> Publisher:
+        """Declare a publisher with low-latency defaults (see module docstring)."""
+        pub = session.declare_publisher(
+            key, priority=priority, congestion_control=congestion, express=express
+        )
+        return cls(pub, link)
+
+    @property
+    def key(self) -> str:
+        """Key expression published to."""
+        return str(self._pub.key_expr)
+
+    def put(self, array: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int,
+            t_aux_ns: int = 0) -> int:
+        """Encode and publish an array; return its ``t_publish_ns`` stamp."""
+        t_publish_ns = time.time_ns()
+        payload, attachment = wire.encode(array, frame, t_exposure_ns, t_readout_ns,
+                                          t_publish_ns, t_aux_ns)
+        if self.link is not None:
+            self.link.send(attachment, payload)
+        self._pub.put(payload, attachment=attachment)
+        return t_publish_ns
+
+    def put_encoded(self, payload: bytes, attachment: bytes | None) -> None:
+        """Publish already-encoded bytes (e.g. replay, or fault injection in tests)."""
+        self._pub.put(payload, attachment=attachment)
+
+    def put_json(self, obj: Any) -> None:
+        """Publish a JSON message (no attachment)."""
+        self._pub.put(wire.encode_json(obj))
+
+    def wait_matched(self, timeout_s: float = 2.0) -> bool:
+        """Block until at least one subscriber matches, or ``timeout_s`` passes."""
+        if self._listener is None:
+            def on_status(status: zenoh.MatchingStatus) -> None:
+                if status.matching:
+                    self._matched.set()
+            self._listener = self._pub.declare_matching_listener(on_status)
+        if self._pub.matching_status.matching:
+            return True
+        return self._matched.wait(timeout_s)
+
+    def close(self) -> None:
+        """Undeclare the publisher."""
+        if self._listener is not None:
+            self._listener.undeclare()
+        self._pub.undeclare()
+        if self.link is not None:
+            self.link.close()
+
+
+class Subscription:
+    """A live subscription; :attr:`rejects` counts malformed messages."""
+
+    def __init__(self, subscriber: Any, rejects: wire.RejectCounter) -> None:
+        self._sub = subscriber
+        self.rejects = rejects
+
+    def close(self) -> None:
+        """Undeclare the subscriber."""
+        self._sub.undeclare()
+
+
+def _call(callback: Callable[..., None], rejects: wire.RejectCounter, *args: Any) -> None:
+    try:
+        callback(*args)
+    except Exception:  # noqa: BLE001 - never let a node's bug kill the zenoh thread
+        rejects.count(wire.Reason.CALLBACK_ERROR)
+        log.exception("subscriber callback failed")
+
+
+def subscribe(
+    session: zenoh.Session,
+    key: str,
+    callback: SampleCallback,
+    *,
+    expect: tuple[Any, tuple[int, ...]] | None = None,
+    reject_nonfinite: bool = False,
+    rejects: wire.RejectCounter | None = None,
+) -> Subscription:
+    """Subscribe to wire-encoded arrays; malformed samples are counted, not raised.
+
+    ``callback(sample, None)`` is called for a good sample and
+    ``callback(None, reason)`` for a rejected one, after counting it, so that a
+    node can e.g. hold its last good command. ``expect`` and
+    ``reject_nonfinite`` add checks (see :func:`rtc.transport.wire.decode`).
+    """
+    counter = rejects if rejects is not None else wire.RejectCounter()
+
+    def on_sample(zs: zenoh.Sample) -> None:
+        if zs.kind != zenoh.SampleKind.PUT:
+            return
+        att = zs.attachment
+        try:
+            sample = wire.decode(zs.payload.to_bytes(), None if att is None else att.to_bytes(),
+                                 expect, str(zs.key_expr))
+            if reject_nonfinite and wire.has_nonfinite(sample.array):
+                raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
+        except wire.WireError as exc:
+            counter.count(exc.reason)
+            log.debug("rejected sample on %s: %s", zs.key_expr, exc)
+            _call(callback, counter, None, exc.reason)
+            return
+        _call(callback, counter, sample, None)
+
+    return Subscription(session.declare_subscriber(key, on_sample), counter)
+
+
+@dataclass(frozen=True)
+class JsonMessage:
+    """A decoded JSON message and the key it arrived on."""
+
+    key: str
+    value: Any
+
+
+def subscribe_json(
+    session: zenoh.Session,
+    key: str,
+    callback: Callable[[JsonMessage | None, wire.Reason | None], None],
+    *,
+    rejects: wire.RejectCounter | None = None,
+) -> Subscription:
+    """Subscribe to JSON messages; undecodable ones are counted as ``BAD_JSON``."""
+    counter = rejects if rejects is not None else wire.RejectCounter()
+
+    def on_sample(zs: zenoh.Sample) -> None:
+        if zs.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            value = wire.decode_json(zs.payload.to_bytes())
+        except wire.WireError as exc:
+            counter.count(exc.reason)
+            _call(callback, counter, None, exc.reason)
+            return
+        _call(callback, counter, JsonMessage(str(zs.key_expr), value), None)
+
+    return Subscription(session.declare_subscriber(key, on_sample), counter)
+
+
+def announce(session: zenoh.Session, node_name: str, root: str = keys.ROOT) -> zenoh.LivelinessToken:
+    """Declare the liveliness token ``<root>/alive/<node_name>``; keep it alive."""
+    return session.liveliness().declare_token(keys.alive(node_name, root))
+
+
+def alive_nodes(session: zenoh.Session, root: str = keys.ROOT, timeout_s: float = 1.0) -> list[str]:
+    """Names of the nodes whose liveliness token is currently present."""
+    prefix = keys.key("alive", root=root) + "/"
+    replies = session.liveliness().get(keys.alive("*", root), timeout=timeout_s)
+    return sorted(str(r.ok.key_expr)[len(prefix):] for r in replies if r.ok is not None)
+
+
+def serve_json(session: zenoh.Session, key: str, handler: Callable[[str, Any], Any]) -> Any:
+    """Declare a queryable answering JSON with ``handler(query_key, request)``.
+
+    ``request`` is the decoded JSON payload (``None`` if empty). A handler
+    exception or an undecodable request is answered with ``reply_err`` holding
+    ``{"error": ...}``. Returns the zenoh ``Queryable`` (keep a reference).
+    """
+    def on_query(query: zenoh.Query) -> None:
+        qkey = str(query.key_expr)
+        try:
+            payload = query.payload
+            request = wire.decode_json(None if payload is None else payload.to_bytes())
+            query.reply(query.key_expr, wire.encode_json(handler(qkey, request)))
+        except Exception as exc:  # noqa: BLE001 - report to the caller instead of dying
+            log.warning("query on %s failed: %s", qkey, exc)
+            query.reply_err(wire.encode_json({"error": f"{type(exc).__name__}: {exc}"}))
+
+    return session.declare_queryable(key, on_query)
+
+
+class RemoteError(RuntimeError):
+    """A queryable answered with an error."""
+
+
+def query_json(session: zenoh.Session, key: str, payload: Any = None, timeout_s: float = 2.0) -> Any:
+    """Send a JSON query and return the first reply's decoded JSON.
+
+    Raises
+    ------
+    TimeoutError
+        If no queryable replied within ``timeout_s`` (names the key).
+    RemoteError
+        If the queryable answered with an error.
+    """
+    body = None if payload is None else wire.encode_json(payload)
+    for reply in session.get(key, payload=body, timeout=timeout_s):
+        if reply.ok is not None:
+            return wire.decode_json(reply.ok.payload.to_bytes())
+        err = reply.err
+        detail = err.payload.to_bytes().decode(errors="replace") if err is not None else "?"
+        raise RemoteError(f"query {key!r} failed: {detail}")
+    raise TimeoutError(f"no reply to query {key!r} within {timeout_s} s")

@@ -1,0 +1,338 @@
+"""A node's inputs: the newest sample of a stream on demand, and the loop's sample queues.
+
+:class:`LatestSample` keeps the newest sample of a fast stream for a node
+that samples it slowly; :class:`SampleQueue` feeds the loop's critical
+path (the RTC's frames, the DM's commands) from Zenoh and, on one host,
+from the key's local link (:mod:`rtc.transport.local_link`).
+"""
+from __future__ import annotations
+
+import logging
+import select
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from rtc.transport import bus, local_link, sched, wire
+
+log = logging.getLogger(__name__)
+BUS_DRAIN_S = 0.02  # a linked queue whose link is silent this long takes Zenoh's own samples
+REHEARSE_EVERY = 4  # busy-waiting (Poll): by default, decode the last datagram again every n-th idle call
+
+
+class LatestSample:
+    """The newest sample of a stream, pulled when the node needs it.
+
+    A one-slot zenoh ring channel keeps only the newest message, so a node
+    that samples a fast stream slowly (the science camera reading the 350 Hz
+    SLM) does no Python work per message. ``latest()`` decodes what arrived
+    since the last call and returns the newest good sample (or the previous
+    one if none); rejects are counted.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, expect: tuple[Any, tuple[int, ...]] | None = None) -> None:
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._expect = expect
+        self.rejects = wire.RejectCounter()
+        self.sample: wire.Sample | None = None
+        self.received = 0
+
+    def latest(self) -> wire.Sample | None:
+        zs = self._sub.try_recv()
+        if zs is not None and zs.kind == zenoh.SampleKind.PUT:
+            att = zs.attachment
+            try:
+                sample = wire.decode(zs.payload.to_bytes(), None if att is None else att.to_bytes(), self._expect,
+                                     str(zs.key_expr))
+                if wire.has_nonfinite(sample.array):
+                    raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
+                self.sample = sample
+                self.received += 1
+            except wire.WireError as exc:
+                self.rejects.count(exc.reason)
+        return self.sample
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+Check = Callable[[wire.Sample], "wire.Reason | None"]
+
+
+@dataclass(frozen=True)
+class Poll:
+    """Busy-wait on a link for samples due every ``period_ns`` (a real RTC's polling core).
+
+    After a sample, the link thread blocks until ``lead_ns`` before the next
+    one is due, then polls the socket until a datagram comes or ``2 *
+    lead_ns`` have passed, then blocks again. Between polls it calls ``idle``
+    (a few microseconds of work that keeps the handler's data in the CPU's
+    caches) and, every ``rehearse_every`` calls, decodes the last datagram
+    again (:meth:`SampleQueue._rehearse`). For that window nothing else of
+    the thread's priority or lower runs on its CPU: the RTC polls on a CPU of
+    its own, the DM for a shorter window on a shared one.
+    """
+
+    period_ns: int
+    lead_ns: int
+    idle: Callable[[], None]
+    rehearse_every: int = REHEARSE_EVERY
+
+    def __post_init__(self) -> None:
+        if self.rehearse_every < 1:
+            raise ValueError(f"rehearse_every must be >= 1, got {self.rehearse_every}")
+
+
+def poll_lead_ns(poll_us: int, period_ns: int, max_fraction: float, min_lead_us: int = 0) -> int:
+    """A :class:`Poll`'s ``lead_ns``: ``poll_us``, at most ``max_fraction`` of a period; 0 (block) if
+    that is 0 or under ``min_lead_us``."""
+    lead_ns = min(poll_us * 1000, int(max_fraction * period_ns))
+    return lead_ns if lead_ns > 0 and lead_ns >= min_lead_us * 1000 else 0
+
+
+class SampleQueue:
+    """The loop's inputs: every sample of a key through a bounded FIFO, the newest one processed.
+
+    A thread of the node blocks on the FIFO, drains whatever else has queued
+    meanwhile, decodes and checks every message (rejects are counted, never
+    passed on) and hands only the newest good one to ``handle(sample,
+    t_receive_ns)``; older good ones are counted as ``superseded``. A node
+    that falls behind thus acts on the newest frame or command instead of
+    working through a backlog, and the zenoh threads never run node code.
+
+    With a ``link`` address (:mod:`rtc.transport.local_link`) a thread blocks on the
+    link instead: it handles the newest good datagram at once, then drains
+    the Zenoh subscription (a ring of ``capacity`` samples) off the critical
+    path, where the copies of samples the link already brought are dropped
+    after reading their header, and any other sample (a publisher with no
+    link here: on another host, or injected by a test) is checked and
+    handled as above; one published before the newest the link brought
+    (its datagram was dropped, a full receive queue) is checked, then
+    counted as superseded. While the link brings samples, nothing waits on Zenoh,
+    so its copies cost no wake-up. When the link has been silent for
+    :data:`BUS_DRAIN_S` and Zenoh brought a sample of its own, a second
+    thread takes Zenoh's samples as they come, until the link speaks again.
+    ``handle`` is never called from both threads at once; ``via_link`` and
+    ``via_bus`` count the samples handled from each.
+
+    Parameters
+    ----------
+    expect, reject_nonfinite
+        As for :func:`rtc.transport.bus.subscribe`.
+    check : callable(sample) -> Reason or None, optional
+        Further checks (e.g. a set of accepted shapes).
+    realtime : int
+        ``SCHED_FIFO`` priority of the queue threads (0: normal priority); see
+        :mod:`rtc.transport.sched`. The loop's queues (RTC frames, DM commands, the WFS's DM states) use it.
+    link : bytes, optional
+        Local-link address to consume as well; if another process holds it,
+        the queue logs a warning and takes the key from Zenoh only.
+    poll : Poll, optional
+        Busy-wait for the link's next sample (:class:`Poll`); ``polled``
+        counts the samples caught so.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, handle: Callable[[wire.Sample, int], None], *,
+                 expect: tuple[Any, tuple[int, ...]] | None = None, reject_nonfinite: bool = False,
+                 check: Check | None = None, capacity: int = 256, realtime: int = 0,
+                 link: bytes | None = None, poll: Poll | None = None) -> None:
+        self.session, self.key, self._handle = session, key, handle
+        self._poll = poll
+        self._due_ns = 0  # when the link's next sample is due (polling), 0: not known
+        self._last_datagram: bytes | None = None
+        self.polled = 0
+        self._realtime = realtime
+        self.policy = "other"
+        self._expect, self._nonfinite, self._check = expect, reject_nonfinite, check
+        self.rejects = wire.RejectCounter()
+        self.superseded = 0
+        self.via_bus = 0
+        self.via_link = 0
+        self._stop = threading.Event()
+        self._lock = threading.Lock()  # claims, counters and handle: one thread at a time
+        self._claims = local_link.Claims()
+        self._link_t_publish = 0  # publish stamp of the newest sample the link brought
+        self._link: local_link.LinkReceiver | None = None
+        if link is not None:
+            try:
+                self._link = local_link.LinkReceiver(link, timeout_s=BUS_DRAIN_S)
+            except local_link.LinkBusy as exc:
+                log.warning("%s: %s comes by Zenoh only", exc, key)
+        # without a link Zenoh's thread always takes samples as they come; with one, only while it is silent
+        self._by_bus = threading.Event()
+        if self._link is None:
+            self._by_bus.set()
+        channel = zenoh.handlers.FifoChannel if self._link is None else zenoh.handlers.RingChannel
+        self._sub = session.declare_subscriber(key, channel(capacity))
+        self._threads = [threading.Thread(target=self._run, name=f"queue {key}", daemon=True)]
+        if self._link is not None:
+            self._threads.append(threading.Thread(target=self._run_link, args=(self._link,),
+                                                 name=f"link {key}", daemon=True))
+        for thread in self._threads:
+            thread.start()
+
+    @property
+    def linked(self) -> bool:
+        """Whether this queue consumes its local link."""
+        return self._link is not None
+
+    @property
+    def by_bus(self) -> bool:
+        """Whether a thread takes Zenoh's samples as they come (no link, or a silent one)."""
+        return self._by_bus.is_set()
+
+    def _decode(self, payload: bytes | memoryview, attachment: bytes | None, key: str) -> wire.Sample | None:
+        try:
+            sample = wire.decode(payload, attachment, self._expect, key)
+            if self._nonfinite and wire.has_nonfinite(sample.array):
+                raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
+            reason = self._check(sample) if self._check is not None else None
+            if reason is not None:
+                raise wire.WireError(reason)
+            return sample
+        except wire.WireError as exc:
+            self.rejects.count(exc.reason)
+            return None
+
+    def _deliver(self, sample: wire.Sample, t_receive: int, older: int) -> None:
+        self.superseded += older
+        try:
+            self._handle(sample, t_receive)
+        except Exception:  # noqa: BLE001 - a bug in one frame must not stop the loop
+            self.rejects.count(wire.Reason.CALLBACK_ERROR)
+            log.exception("handling a sample of %s failed", self.key)
+
+    def _start_thread(self) -> None:
+        if self._realtime:
+            sched.set_realtime(self._realtime)
+        self.policy = sched.policy()
+
+    def _from_bus(self, zs: zenoh.Sample) -> wire.Sample | None:
+        """A Zenoh sample decoded and checked, unless the link brought it, or a newer one, first.
+
+        Every sample the link did not bring is checked (rejects counted), even one found stale.
+        """
+        if zs.kind != zenoh.SampleKind.PUT or bus.is_wake(zs):
+            return None
+        att = zs.attachment
+        att = None if att is None else att.to_bytes()
+        if not self._claims.claim(att):
+            return None  # the link brought this one
+        sample = self._decode(zs.payload.to_bytes(), att, str(zs.key_expr))
+        if sample is not None and sample.t_publish_ns < self._link_t_publish:
+            self.superseded += 1  # its datagram was dropped (a full receive queue) and a newer one came
+            return None
+        return sample
+
+    def _take_bus(self, zs: zenoh.Sample | None, t_zs: int) -> bool:
+        """Handle the newest good one of the Zenoh samples from ``zs`` on (under the lock); True if any."""
+        newest, t_receive, good = None, 0, 0
+        while zs is not None:
+            sample = self._from_bus(zs)
+            if sample is not None:
+                good += 1
+                newest, t_receive = sample, t_zs
+            zs = self._sub.try_recv()
+            t_zs = time.time_ns()
+        if newest is not None:
+            self.via_bus += 1
+            self._deliver(newest, t_receive, good - 1)
+        return newest is not None
+
+    def _run(self) -> None:
+        self._start_thread()
+        while True:
+            self._by_bus.wait()
+            if self._stop.is_set():
+                return
+            zs = self._sub.recv()
+            t_zs = time.time_ns()
+            if self._stop.is_set():
+                return
+            with self._lock:
+                self._take_bus(zs, t_zs)
+
+    def _next_datagram(self, link: local_link.LinkReceiver) -> bytes | None:
+        """The link's next datagram: blocking, or by :class:`Poll` around the time it is due."""
+        poll, due = self._poll, self._due_ns
+        if poll is None or due == 0:
+            return link.recv()  # None when the link was silent for BUS_DRAIN_S
+        self._due_ns = 0
+        wait_ns = due - poll.lead_ns - time.time_ns()
+        if wait_ns > 0 and select.select((link,), (), (), wait_ns / 1e9)[0]:
+            return link.try_recv()
+        give_up = due + poll.lead_ns
+        idle, every = poll.idle, poll.rehearse_every
+        n = 0
+        while (datagram := link.try_recv()) is None:
+            if time.time_ns() > give_up:
+                return link.recv()
+            idle()
+            n += 1
+            if n % every == 0:
+                self._rehearse()
+        self.polled += 1
+        return datagram
+
+    def _rehearse(self) -> None:
+        """Split, identify and decode the last good datagram again, discarding the result.
+
+        Code not run for a frame period runs several times slower here (its
+        instructions and data leave the caches): in the RTC at 350 Hz,
+        decoding a frame took ~60 us when the busy-wait only read the command
+        matrix, ~20 us with this rehearsal too (6 us back to back).
+        The datagram decoded before, so it decodes again: no reject is counted.
+        """
+        if self._last_datagram is not None:
+            payload, att = local_link.split(self._last_datagram)
+            wire.identity(att)
+            self._decode(payload, att, self.key)
+
+    def _run_link(self, link: local_link.LinkReceiver) -> None:
+        self._start_thread()
+        while True:
+            datagram = self._next_datagram(link)
+            t_dg = time.time_ns()
+            if self._stop.is_set():
+                return
+            with self._lock:
+                newest, t_receive, good = None, 0, 0
+                while datagram is not None:
+                    if datagram:  # empty: a wake-up
+                        payload, att = local_link.split(datagram)
+                        if self._claims.claim(att):
+                            sample = self._decode(payload, att, self.key)
+                            if sample is not None:
+                                self._last_datagram = datagram
+                                good += 1
+                                newest, t_receive = sample, t_dg
+                    datagram = link.try_recv()
+                    t_dg = time.time_ns()
+                if newest is not None:
+                    self._by_bus.clear()
+                    if self._poll is not None:
+                        self._due_ns = t_receive + self._poll.period_ns
+                    self._link_t_publish = newest.t_publish_ns
+                    self.via_link += 1
+                    self._deliver(newest, t_receive, good - 1)
+                # off the critical path: Zenoh's copies (dropped unread) and samples only Zenoh brought
+                if self._take_bus(self._sub.try_recv(), time.time_ns()) and newest is None:
+                    self._by_bus.set()
+
+    def close(self) -> None:
+        """Stop the threads (woken by an empty, session-local message or datagram) and undeclare."""
+        self._stop.set()
+        self._by_bus.set()
+        bus.wake_receiver(self.session, self.key)
+        if self._link is not None:
+            self._link.wake()
+        for thread in self._threads:
+            thread.join(2.0)
+        if not any(thread.is_alive() for thread in self._threads):
+            self._sub.undeclare()
+            if self._link is not None:
+                self._link.close()

@@ -1,0 +1,251 @@
+"""What every node shell shares: its context, its session helpers and a wall-clock pacer.
+
+Frame counters (wire header ``frame``) live in three disjoint ranges so that
+any stamp can be traced to its origin: WFS exposures and the loop commands
+computed from them count from 0; calibration pokes count from
+:data:`CALIBRATION_FRAME0`; DM states not caused by a command (start,
+``dm flat``, watchdog) count from :data:`DM_LOCAL_FRAME0`.
+
+A node is a small class with ``describe()`` (its configuration, served on
+``<root>/<node>/config``), ``state()`` (live counters, served on
+``<root>/<node>/state``), ``run(stop)`` and ``close()``. :func:`run_node`
+opens the session, builds the node, declares the queryables and the
+liveliness token ``<root>/alive/<node>`` once the node is ready, runs it
+until ``stop`` is set and undeclares everything.
+"""
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import zenoh
+
+from rtc.transport import bus, keys, local_link, sched, wire
+from rtc.transport.inputs import LatestSample, SampleQueue
+from tools.assembly.config import BenchConfig
+from rtc.transport.runtime import Clock
+
+log = logging.getLogger(__name__)
+
+CALIBRATION_FRAME0 = 1 << 48
+DM_LOCAL_FRAME0 = 1 << 49
+
+
+def is_loop_frame(frame: int) -> bool:
+    """True for a WFS exposure (or the command computed from it)."""
+    return 0 <= frame < CALIBRATION_FRAME0
+
+
+@dataclass(frozen=True)
+class NodeContext:
+    """Everything a node is started with (validated at the edge, passed in explicitly).
+
+    Attributes
+    ----------
+    config : BenchConfig
+        The whole bench configuration.
+    bus : BusConfig
+        How to join the bus (loopback only).
+    root : str
+        Key-expression root of this bench.
+    calibration : Path, optional
+        Calibration FITS file (RTC, DM flat, linear camera).
+    epoch_ns : int
+        Wall-clock origin of the frame counters, ns since the Unix epoch (the
+        supervisor passes its start; 0, the Unix epoch itself, keeps nodes
+        started separately, e.g. by systemd, on one count across restarts).
+    run_s, close_at_s : float, optional
+        Lockstep clock only: bench seconds to run, and when to close the loop.
+    record : Path, optional
+        Recorder only: the recording file.
+    """
+
+    config: BenchConfig
+    bus: bus.BusConfig = field(default_factory=bus.BusConfig)
+    root: str = keys.ROOT
+    calibration: Path | None = None
+    epoch_ns: int = 0
+    run_s: float | None = None
+    close_at_s: float | None = None
+    record: Path | None = None
+
+    @property
+    def topics(self) -> keys.Topics:
+        return keys.Topics(self.root)
+
+    @property
+    def lockstep(self) -> bool:
+        return self.config.runtime.clock is Clock.lockstep
+
+
+class Node(Protocol):
+    name: str
+
+    def describe(self) -> dict[str, Any]: ...
+
+    def state(self) -> dict[str, Any]: ...
+
+    def run(self, stop: threading.Event) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class Shell:
+    """A node's bus handles; everything declared through it is undeclared by :meth:`close`."""
+
+    def __init__(self, ctx: NodeContext, session: zenoh.Session) -> None:
+        self.ctx = ctx
+        self.session = session
+        self.topics = ctx.topics
+        self.bus_sched = "other"  # what zenoh's threads run at (set by run_node)
+        self.cpu_latency = "system default"  # the CPU wake-up latency limit held (set by run_node)
+        self._handles: list[Any] = []
+
+    @property
+    def links(self) -> bool:
+        """Whether the loop's hops also go by the local link (real time, ``runtime.bus.local_link``)."""
+        return self.ctx.config.runtime.bus.local_link and not self.ctx.lockstep
+
+    def _link_address(self, key: str) -> bytes:
+        return local_link.link_address(self.ctx.config.runtime.bus.port, key)
+
+    def publisher(self, key: str, lossless: bool = False, link: bool = False) -> bus.Publisher:
+        """Loop data drops when congested in real time; lockstep and ``lossless`` streams block.
+
+        ``link``: the samples also go by the key's local link (see :attr:`links`).
+        """
+        block = lossless or self.ctx.lockstep
+        sender = local_link.LinkSender(self._link_address(key)) if link and self.links else None
+        pub = bus.Publisher.declare(self.session, key, congestion=zenoh.CongestionControl.BLOCK if block
+                                    else zenoh.CongestionControl.DROP, link=sender)
+        self._handles.append(pub)
+        return pub
+
+    def subscribe(self, key: str, callback: bus.SampleCallback, **kwargs: Any) -> bus.Subscription:
+        sub = bus.subscribe(self.session, key, callback, **kwargs)
+        self._handles.append(sub)
+        return sub
+
+    def subscribe_json(self, key: str, callback: Callable[[bus.JsonMessage | None, Any], None]
+                       ) -> bus.Subscription:
+        sub = bus.subscribe_json(self.session, key, callback)
+        self._handles.append(sub)
+        return sub
+
+    def queue(self, key: str, handle: Callable[[wire.Sample, int], None], link: bool = False,
+              **kwargs: Any) -> SampleQueue:
+        """A :class:`SampleQueue`; ``link``: it also consumes the key's local link (see :attr:`links`)."""
+        address = self._link_address(key) if link and self.links else None
+        q = SampleQueue(self.session, key, handle, link=address, **kwargs)
+        self._handles.append(q)
+        return q
+
+    def latest(self, key: str, expect: tuple[Any, tuple[int, ...]] | None = None) -> LatestSample:
+        sub = LatestSample(self.session, key, expect)
+        self._handles.append(sub)
+        return sub
+
+    def serve(self, key: str, handler: Callable[[str, Any], Any]) -> None:
+        self._handles.append(bus.serve_json(self.session, key, handler))
+
+    def close(self) -> None:
+        for handle in reversed(self._handles):
+            try:
+                handle.close() if hasattr(handle, "close") else handle.undeclare()
+            except Exception:  # noqa: BLE001 - closing must go on
+                log.debug("undeclare failed", exc_info=True)
+        self._handles.clear()
+
+
+def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
+             bus_priority: int = 0, cpu_latency_us: int = -1) -> None:
+    """Open the session, build the node, announce it, run it until ``stop``, close everything.
+
+    ``bus_priority`` > 0 puts zenoh's worker threads (started with the session) at ``SCHED_FIFO``
+    of that priority where permitted; ``Shell.bus_sched`` says what they run at. ``cpu_latency_us``
+    >= 0 holds that CPU wake-up latency limit while the node runs (:class:`rtc.transport.sched.CpuLatencyRequest`;
+    ``Shell.cpu_latency`` says whether it holds).
+    """
+    with sched.CpuLatencyRequest(cpu_latency_us) as latency:
+        _run_node(factory, ctx, stop, bus_priority, latency.describe())
+
+
+def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
+              bus_priority: int, cpu_latency: str) -> None:
+    session = bus.open_session(ctx.bus)
+    raised = sched.set_threads_realtime(bus_priority)
+    # what the imports built lives as long as the process: out of the collector's sight, so that a
+    # full collection (milliseconds over the libraries' objects) never stalls a frame
+    gc.collect()
+    gc.freeze()
+    shell = Shell(ctx, session)
+    shell.bus_sched = f"fifo:{bus_priority} ({', '.join(raised)})" if raised else "other"
+    shell.cpu_latency = cpu_latency
+    node: Node | None = None
+    token = None
+    try:
+        node = factory(ctx, shell)
+        gc.freeze()  # and so does the node (no collection here: its queues already run)
+        shell.serve(ctx.topics.config(node.name), lambda _k, _r: node.describe())
+        shell.serve(ctx.topics.state(node.name), lambda _k, _r: node.state())
+        token = bus.announce(session, node.name, ctx.root)
+        log.info("node %s up", node.name)
+        node.run(stop)
+    finally:
+        if token is not None:
+            token.undeclare()
+        if node is not None:
+            node.close()
+        shell.close()
+        session.close()
+
+
+class Pacer:
+    """Deadlines ``epoch_ns + k / rate_hz`` on the wall clock; late frames are skipped and counted.
+
+    ``wait`` returns the index k of the next deadline, sleeping until it; if
+    the caller is more than one period late, the missed deadlines are
+    skipped (a real camera drops frames it cannot read out).
+    """
+
+    def __init__(self, rate_hz: float, epoch_ns: int = 0) -> None:
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.epoch_ns = epoch_ns
+        self.last = -1
+        self.skipped = 0
+
+    def deadline_ns(self, k: int) -> int:
+        return self.epoch_ns + k * self.period_ns
+
+    def wait(self, stop: threading.Event) -> int | None:
+        """Index of the next deadline once reached, or None when ``stop`` is set."""
+        now = time.time_ns()
+        passed = (now - self.epoch_ns) // self.period_ns
+        k = max(self.last + 1, passed) if self.last >= 0 else max(passed + 1, 0)
+        if self.last >= 0:
+            self.skipped += k - self.last - 1
+        self.last = k
+        while not stop.is_set():
+            remaining = self.deadline_ns(k) - time.time_ns()
+            if remaining <= 0:
+                return k
+            time.sleep(min(remaining / 1e9, 0.05))
+        return None
+
+
+def rate_since(count: int, t0_ns: int) -> float:
+    """Mean rate (Hz) of ``count`` events since ``t0_ns``."""
+    dt = (time.time_ns() - t0_ns) / 1e9
+    return count / dt if dt > 0 else 0.0
+
+
+def finite_or_none(x: float) -> float | None:
+    """JSON-safe float (NaN and infinities become null)."""
+    return float(x) if math.isfinite(x) else None

@@ -1,0 +1,171 @@
+"""Assemble the bench and its calibration from a BenchConfig, using the cache.
+
+This is the composition root: it turns configuration into the plain device
+and RTC objects. Expensive generated data (residual cubes, KL bases,
+calibrations) is cached on disk keyed by the parameters that made it.
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.kl import make_kl_basis
+from calibration.reference import ReferenceKind, flat_intensity_reference, normalised
+from calibration.two_step import Calibration, two_step_calibration
+from devices.bench import OpticalBench
+from devices.config import Sensor, make_dm, make_science, make_wfs, valid_actuators
+from devices.first_stage import FirstStage, FirstStageConfig
+from devices.optics import circular_pupil
+from devices.slm import SLMPlayer
+from devices.zernike import random_static_aberration
+from rtc.controllers import resolve as resolve_controller
+from rtc.pipeline import Pipeline
+
+from tools.assembly.cache import cached_arrays
+from tools.assembly.config import BenchConfig
+
+log = logging.getLogger(__name__)
+
+CUBE_VERSION = 1
+#: bump when the calibration's physics changes (2: ZWFS-flat reference = clear-pupil image)
+CALIBRATION_VERSION = 2
+Progress = Callable[[str, int, int], None]
+
+
+def residual_cube(turb: FirstStageConfig, n_frames: int, seed: int, use_cache: bool = True,
+                  progress: Progress | None = None) -> np.ndarray:
+    """First-stage residual OPD cube (nm, float32, (n_frames, n, n)) at 2 kHz sky time."""
+
+    def make() -> dict[str, np.ndarray]:
+        stage = FirstStage(turb, np.random.default_rng([seed, 7]))
+        out = np.zeros((n_frames, turb.n_pix, turb.n_pix), np.float32)
+        for i, frame in enumerate(stage.iter_frames(n_frames)):
+            out[i] = frame
+            if progress is not None and (i % 50 == 0 or i == n_frames - 1):
+                progress("first-stage residuals", i + 1, n_frames)
+        return {"cube": out}
+
+    params = {"turbulence": turb.model_dump(), "n_frames": n_frames, "seed": seed, "version": CUBE_VERSION}
+    return cached_arrays("cube", params, make, use_cache)["cube"]
+
+
+def dm_kl_m2c(cfg: BenchConfig, use_cache: bool = True) -> np.ndarray:
+    """M2C (492 x n_max) of the BMC-492's KL basis over its valid actuators."""
+    n = cfg.wfs.n_pix_prop
+
+    def make() -> dict[str, np.ndarray]:
+        dm = make_dm(cfg.dm, n)
+        pupil = circular_pupil(n) > 0
+        valid = valid_actuators(dm, pupil)
+        influence = dm.influence_matrix(pupil)[:, valid]
+        turb = cfg.turbulence
+        kl = make_kl_basis(influence, pupil, turb.diameter_m / n, turb.r0_m, turb.L0_m)
+        m2c = np.zeros((dm.n_act, kl.n_modes))
+        m2c[valid] = kl.m2c
+        return {"m2c": m2c}
+
+    params = {"dm": cfg.dm.model_dump(), "n_pix": n, "L0_m": cfg.turbulence.L0_m,
+              "D": cfg.turbulence.diameter_m}
+    return cached_arrays("kl", params, make, use_cache)["m2c"]
+
+
+def build_bench(cfg: BenchConfig, cube: np.ndarray) -> OpticalBench:
+    """The optical bench replaying ``cube`` on the SLM."""
+    n = cfg.wfs.n_pix_prop
+    if cube.shape[1:] != (n, n):
+        raise ValueError(f"residual cube is {cube.shape[1:]}, the bench propagates at {n}x{n}")
+    srng = np.random.default_rng(cfg.static.seed)
+    common = random_static_aberration(n, cfg.static.common_rms_nm, cfg.static.n_zernike, srng)
+    ncpa = random_static_aberration(n, cfg.science.ncpa_rms_nm, cfg.science.ncpa_n_zernike, srng)
+    return OpticalBench(
+        slm=SLMPlayer(cube, cfg.slm.rate_hz, cfg.slm.response_time_ms * 1e-3),
+        dm=make_dm(cfg.dm, n),
+        wfs=make_wfs(cfg.wfs, cfg.source, cfg.loop.rate_hz),
+        science=make_science(cfg.science, n),
+        wavelength_nm=cfg.source.wavelength_nm,
+        common_opd_nm=common,
+        ncpa_opd_nm=ncpa,
+        rng=np.random.default_rng([cfg.seed, 11]),
+        exposure_s=1.0 / cfg.loop.rate_hz,
+    )
+
+
+def reference_signal(cfg: BenchConfig, bench: OpticalBench) -> np.ndarray:
+    """The loop's reference signal for the configured reference kind."""
+    valid = bench.wfs.valid
+    kind = cfg.calibration.reference
+    if kind is ReferenceKind.zwfs_flat:
+        if cfg.wfs.sensor is not Sensor.zwfs:
+            raise ValueError("reference 'zwfs-flat' only applies to the ZWFS; use 'dm-flat' for the PWFS")
+        return flat_intensity_reference(bench.wfs.clear_pupil_image()[valid])
+    return normalised(bench.zero_aberration_image()[valid])
+
+
+def bench_measure(bench: OpticalBench, rng: np.random.Generator, t_s: float = 0.0
+                  ) -> Callable[[np.ndarray], np.ndarray]:
+    """The calibration's device interface on the in-process bench: commands -> normalised signal.
+
+    Calibration frames draw their noise from ``rng``, not from the bench's
+    generator, so a run is the same whether its calibration came from the
+    cache or was measured.
+    """
+    valid = bench.wfs.valid
+    bias = bench.wfs.detector.bias_adu
+
+    def measure(commands: np.ndarray) -> np.ndarray:
+        clipped, _ = bench.dm.clip(commands)
+        frame = bench.wfs_frame(t_s, clipped, rng=rng).astype(np.float64) - bias
+        return normalised(frame[valid])
+
+    return measure
+
+
+def calibrate(cfg: BenchConfig, bench: OpticalBench, progress: Progress | None = None,
+              use_cache: bool = True) -> Calibration:
+    """Two-step calibration with the SLM flat (cached per bench configuration)."""
+    c = cfg.calibration
+    m2c = dm_kl_m2c(cfg, use_cache)
+    reference = reference_signal(cfg, bench)
+
+    def make() -> dict[str, np.ndarray]:
+        bench.slm.flat = True
+        try:
+            cal = two_step_calibration(
+                bench_measure(bench, np.random.default_rng([cfg.seed, 13])), bench.wfs.valid, bench.dm.flat, m2c, reference,
+                amplitude=c.amplitude, n_modes=min(cfg.loop.n_modes, m2c.shape[1]), two_step=c.two_step,
+                null_gain=c.null_gain, null_iterations=c.null_iterations, rcond=c.rcond, progress=progress)
+        finally:
+            bench.slm.flat = False
+        return {"zonal_im": cal.zonal_im, "modal_im": cal.modal_im, "flat": cal.flat}
+
+    params = {k: getattr(cfg, k).model_dump() for k in ("source", "wfs", "dm", "static", "calibration")}
+    params.update(n_modes=cfg.loop.n_modes, rate=cfg.loop.rate_hz, seed=cfg.seed,
+                  L0=cfg.turbulence.L0_m, version=CALIBRATION_VERSION)
+    arrays = cached_arrays("calibration", params, make, use_cache)
+    meta = {"sensor": cfg.wfs.sensor.value, "reference": c.reference.value, "amplitude": c.amplitude,
+            "two_step": c.two_step, "n_modes_null": cfg.loop.n_modes, "seed": cfg.seed,
+            "field_stop_lod": cfg.wfs.field_stop_lod if cfg.wfs.field_stop_lod is not None else "none",
+            "dmag": cfg.source.dmag}
+    return Calibration(valid=bench.wfs.valid, reference=reference, m2c=m2c, meta=meta, **arrays)
+
+
+def make_pipeline(cfg: BenchConfig, cal: Calibration, bias_adu: float) -> Pipeline:
+    """The RTC pipeline (``loop.controller``'s class) for a calibration and the loop configuration."""
+    if cfg.loop.n_modes > cal.n_max_modes:
+        raise ValueError(f"loop.n_modes={cfg.loop.n_modes} exceeds the {cal.n_max_modes} KL modes of the DM")
+    controller = resolve_controller(cfg.loop.controller)
+    return controller(cal.valid, cal.reference, cal.modal_im, cal.m2c, cal.flat, cfg.loop, bias_adu,
+                      cfg.calibration.rcond)
+
+
+@dataclass
+class AssembledBench:
+    """A bench, its calibration and a pipeline, ready to run."""
+
+    config: BenchConfig
+    bench: OpticalBench
+    calibration: Calibration
+    pipeline: Pipeline

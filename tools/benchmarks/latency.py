@@ -1,0 +1,125 @@
+"""``ghost bench latency``: the distributed bench in real time at several loop rates.
+
+For each rate: start the bench (real-time clock, no recording), close the
+loop (at a gain that keeps it stable with the loop delay of that rate, see
+:func:`stable_gain`), let it settle for ``warmup_s``, reset the RTC's counters and latency
+log, run ``duration_s``, read the RTC status. Reported per rate: p50, p99,
+p99.9 and max of every latency stage (``rtc.latency.STAGES``), the achieved
+loop rate, the frames handled and dropped against the nominal rate, budget
+overruns, the WFS camera mode, and each node's resident memory (VmRSS) at
+the start and the end of the measured window. Before the first rate, with
+no node running, a ``jitter_probe_s`` probe of the machine's own wake-up
+lateness (:mod:`tools.benchmarks.jitter`) goes into ``machine_jitter``: the floor
+under every figure, which on a virtual machine changes from host to host.
+Prints JSON.
+"""
+from __future__ import annotations
+
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from rtc.transport import bus
+
+from tools.benchmarks.jitter import measure_wakeups
+from tools.assembly.config import BenchConfig
+from tools.ops.up import BenchRun, Progress, UpOptions, rss_mb
+
+Log = Callable[[str], None]
+
+
+def stable_gain(rate_hz: float, gain: float, chain_s: float = 3e-3) -> float:
+    """The configured gain, or less above 350 Hz where the loop delay spans several frames.
+
+    An integrator with a d-frame loop delay is stable for g < 2 sin(pi / (4 d - 2))
+    (2, 1, 0.62, 0.45 ... for d = 1, 2, 3, 4). Taking 3 ms for the camera
+    model, bus, RTC and DM chain with its tail on a shared machine, d = 1 +
+    ceil(3 ms x rate); above 350 Hz the benchmark takes half that limit so
+    that the loop stays closed and the whole chain is measured: it measures
+    time, not correction.
+    """
+    if rate_hz <= 350.0:
+        return gain
+    d = 1 + math.ceil(chain_s * rate_hz)
+    return min(gain, math.sin(math.pi / (4 * d - 2)))
+
+
+def _loadavg() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: float, stop: threading.Event,
+                 root: str, log: Log, progress: Progress | None = None) -> dict[str, Any]:
+    """One rate: the bench up, loop closed, ``duration_s`` measured after ``warmup_s``."""
+    gain = stable_gain(rate_hz, cfg.loop.gain)
+    c = cfg.with_changes(loop={"rate_hz": rate_hz, "gain": gain}, runtime={"clock": "realtime"})
+    opts = UpOptions(c, duration_s=duration_s, loop="closed", root=root)
+    with BenchRun(opts, log, progress) as run:
+        camera = bus.query_json(run.session, run.topics.config("wfs"))["camera"]
+        stop.wait(0.5)
+        run.want_closed = True
+        run.control("close")
+        stop.wait(warmup_s)
+        opened_in_warmup = run.control("status")["loop"] != "closed"
+        if opened_in_warmup:  # it diverged (reported below); measure the closed loop anyway
+            run.control("close")
+        run.control("reset")
+        pids = run.pids()
+        # states first: a node's first reply to the supervisor's session grows its RSS once (~10 MB
+        # for the DM, zenoh's buffers for that link), which is not the run's memory behaviour
+        before, t0 = run.states(), time.monotonic()
+        rss_start = {n: rss_mb(p) for n, p in pids.items()}
+        load_start = _loadavg()
+        stop.wait(duration_s)
+        status = run.control("status")
+        after, dt = run.states(), time.monotonic() - t0
+        rss_end = {n: rss_mb(p) for n, p in pids.items()}
+    expected = rate_hz * dt
+    skipped = after.get("wfs", {}).get("skipped", 0) - before.get("wfs", {}).get("skipped", 0)
+    return {
+        "rate_hz": rate_hz, "gain": gain, "window_s": dt, "camera": camera,
+        "superseded_frames": status.get("superseded"),
+        "achieved_rate_hz": status["frames"] / dt, "expected_frames": int(round(expected)),
+        "handled_frames": status["frames"], "handled_fraction": status["frames"] / expected,
+        "frames_dropped": max(0, int(round(expected)) - status["frames"]),
+        "wfs_skipped": skipped, "rtc_missed": status["missed"], "rtc_stale": status["stale"],
+        "rejected": status["rejected"], "overruns": status["overruns"], "budget_us": status["budget_us"],
+        "loop": status["loop"], "divergences": status["divergences"], "opened_in_warmup": opened_in_warmup,
+        "rtc_frame_thread": status.get("frame_sched"),
+        "rtc_bus_threads": status.get("bus_sched"),
+        "cpu_latency_limit": status.get("cpu_latency"),
+        "rtc_cpus": status.get("cpus"),
+        "rtc_frames_via": status.get("frames_via"),
+        "rtc_frames_polled": status.get("frames_polled"),
+        "dm_commands_via": after.get("dm", {}).get("commands_via"),
+        "dm_commands_polled": after.get("dm", {}).get("commands_polled"),
+        "last_divergence": status.get("last_divergence"),
+        "wfe_cl": status["wfe_cl"], "latency": status["latency"],
+        "rss_mb": {n: {"start": rss_start[n], "end": rss_end[n]} for n in pids},
+        "loadavg": {"start": load_start, "end": _loadavg()}, "run_dir": str(run.run_dir),
+    }
+
+
+def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.0, 5000.0),
+                      duration_s: float = 10.0, warmup_s: float = 2.0, stop: threading.Event | None = None,
+                      root: str = "ghostlat", log: Log = print, progress: Progress | None = None,
+                      jitter_probe_s: float = 3.0) -> dict[str, Any]:
+    """All rates, one after the other (see module docstring); ``jitter_probe_s`` 0 skips the probe."""
+    stop = stop or threading.Event()
+    out: dict[str, Any] = {"clock": "realtime (wall clock)", "duration_s": duration_s, "warmup_s": warmup_s,
+                           "cpus": os.cpu_count(), "budget_us": cfg.runtime.rtc.budget.model_dump(), "rates": {}}
+    if jitter_probe_s > 0:
+        log(f"machine wake-up jitter, {jitter_probe_s:g} s with no node running")
+        out["machine_jitter"] = measure_wakeups(jitter_probe_s, rt_priority=cfg.runtime.sched.rt_priority,
+                                                loop_rate_hz=cfg.loop.rate_hz,
+                                                cpu_latency_us=cfg.runtime.sched.cpu_latency_us)
+    for rate in rates:
+        if stop.is_set():
+            break
+        log(f"latency bench at {rate:g} Hz")
+        out["rates"][f"{rate:g}"] = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}",
+                                                  log, progress)
+    return out

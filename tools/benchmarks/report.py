@@ -1,0 +1,142 @@
+"""The terminal side of the bench CLI: progress bars, summary tables, waiting on events."""
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from rtc.transport import bus, keys
+from rtc.latency import STAGES
+
+from tools.cli.progress import print_wide
+
+SUMMARY_STAGES = ("camera", "transport", "compute", "publish", "dm", "frame_to_dm", "readout_to_dm")
+
+
+def _us(x: float | None) -> str:
+    return "-" if x is None else f"{x:,.0f}" if x >= 100 else f"{x:.1f}"
+
+
+def latency_table(latency: dict[str, dict] | None, title: str) -> Table:
+    t = Table(title=title)
+    for col in ("stage", "from -> to", "n", "p50 [us]", "p99 [us]", "p99.9 [us]", "max [us]"):
+        t.add_column(col, justify="left" if col in ("stage", "from -> to") else "right")
+    for stage in SUMMARY_STAGES:
+        s = (latency or {}).get(stage)
+        if s:
+            a, b = STAGES[stage]
+            t.add_row(stage, f"{a} -> {b}", str(s["n"]), _us(s["p50_us"]), _us(s["p99_us"]), _us(s["p999_us"]),
+                      _us(s["max_us"]))
+    return t
+
+
+def print_summary(summary: dict[str, Any]) -> None:
+    out = Console()
+    t = Table(title=f"ghost up: {summary['clock']} clock, loop {summary['rate_hz']:g} Hz, "
+                    f"{summary['duration_s']:.1f} s")
+    t.add_column("stream")
+    t.add_column("messages", justify="right")
+    t.add_column("rate [Hz]", justify="right")
+    for name, s in summary["streams"].items():
+        t.add_row(name, str(s["count"]), f"{s['rate_hz']:.1f}")
+    out.print(t)
+    out.print(latency_table(summary.get("latency"), "latency (RTC stamps, wall clock)"))
+    r = summary["residual"]
+    red = f"   reduction x{r['reduction']:.2f}" if r.get("reduction") else ""
+    fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731
+    out.print(f"residual WFE [V]: open loop {fmt(r['wfe_ol'])}   closed loop {fmt(r['wfe_cl'])}{red}")
+    out.print(f"rtc: {summary['rtc']}")
+    if summary.get("restarts"):
+        out.print(f"restarts: {summary['restarts']}")
+    if summary.get("recording_report"):
+        print_info(summary["recording_report"])
+    out.print(f"run directory (logs): {summary['run_dir']}")
+    if summary.get("recording"):
+        out.print(f"recording: {summary['recording']}")
+
+
+def print_info(report: dict[str, Any]) -> None:
+    out = Console()
+    t = Table(title=f"{report['path']}" + ("  (truncated: read up to the last complete chunk)"
+                                          if report["truncated"] else ""))
+    for col in ("topic", "schema", "messages", "rate [Hz]", "loop frames [Hz]", "missed", "missed [%]"):
+        t.add_column(col, justify="left" if col in ("topic", "schema") else "right", no_wrap=True)
+    for name, s in report["topics"].items():
+        missed = s.get("missing")
+        frame_rate = s.get("frame_rate_hz")
+        t.add_row(name, s["schema"], str(s["count"]), f"{s['rate_hz']:.1f}",
+                  "-" if frame_rate is None else f"{frame_rate:.1f}", "-" if missed is None else str(missed),
+                  "-" if missed is None else f"{100 * s['missing_fraction']:.3f}")
+    print_wide(t)
+    for name, s in report["topics"].items():
+        if s.get("not_applied"):
+            n = s["not_applied"]
+            out.print(f"{name}: {n} command{'s' if n > 1 else ''} not applied (not missed): a newer one came "
+                      "first, and the DM applies the newest")
+    r = report["residual"]
+    if r.get("wfe_ol") is not None or r.get("wfe_cl") is not None:
+        fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731
+        red = f"   reduction x{r['reduction']:.2f}" if r.get("reduction") else ""
+        out.print(f"residual WFE [V]: open loop {fmt(r['wfe_ol'])} ({r['n_ol']} frames)   "
+                  f"closed loop {fmt(r['wfe_cl'])} ({r['n_cl']} frames){red}")
+    out.print(f"metadata: {', '.join(report['metadata']) or '-'}   attachments: "
+              f"{', '.join(report['attachments']) or '-'}")
+
+
+def print_latency_bench(result: dict[str, Any]) -> None:
+    out = Console(stderr=True)
+    j = result.get("machine_jitter")
+    if j:
+        out.print(f"machine alone ({j['policy']}, CPU latency limit {j.get('cpu_latency')}, {j['seconds']:g} s): "
+                  f"wake-up late p50 {j['p50_us']:.0f} us, "
+                  f"p99.9 {j['p999_us']:.0f} us, max {j['max_us']:.0f} us, "
+                  f"{j['late_over_loop_period_per_s']:.1f}/s later than a {j['loop_rate_hz']:g} Hz period")
+    for rate, r in result["rates"].items():
+        out.print(latency_table(r["latency"], f"{rate} Hz: {r['achieved_rate_hz']:.0f} Hz achieved, "
+                                              f"{100 * r['handled_fraction']:.2f} % handled, camera {r['camera']}"))
+        rss = ", ".join(f"{n} {v['start']:.0f}->{v['end']:.0f}" for n, v in r["rss_mb"].items()
+                        if v["start"] is not None and v["end"] is not None)
+        out.print(f"RSS [MB]: {rss}")
+        frames, commands = r.get("rtc_frames_via"), r.get("dm_commands_via")
+        if frames and commands:
+            out.print(f"by local link / by Zenoh since the nodes started: frames {frames['link']} / "
+                      f"{frames['zenoh']}, commands {commands['link']} / {commands['zenoh']}; "
+                      f"caught busy-waiting: frames {r.get('rtc_frames_polled') or 0}, "
+                      f"commands {r.get('dm_commands_polled') or 0}")
+        if r.get("loop") != "closed":
+            why = (r.get("last_divergence") or {}).get("reason", "unknown")
+            when = "during the warm-up" if r.get("opened_in_warmup") else "during the measured window"
+            out.print(f"[yellow]the loop opened itself {when} ({why}): the RTC then sends no commands, so "
+                      f"these figures are not those of a closed loop[/yellow]")
+
+
+class CalibrationWaiter:
+    """Waits on the RTC events for the end of a calibration (``calibration_done|failed``)."""
+
+    def __init__(self, session: Any, topics: keys.Topics, console: Console | None = None) -> None:
+        self.result: dict | None = None
+        self.console = console or Console(stderr=True)
+        self._done = threading.Event()
+        self._sub = bus.subscribe_json(session, topics.rtc_events, self._on_event)
+
+    def _on_event(self, msg: bus.JsonMessage | None, reason: Any) -> None:
+        if msg is None or not isinstance(msg.value, dict):
+            return
+        event = msg.value.get("event", "")
+        if event == "calibration_progress":
+            v = msg.value
+            self.console.print(f"  {v['stage']}: {v['k']}/{v['n']}")
+        elif event in ("calibration_done", "calibration_failed"):
+            self.result = msg.value
+            self._done.set()
+
+    def wait(self, timeout_s: float) -> dict | None:
+        self._done.wait(timeout_s)
+        self._sub.close()
+        return self.result
+
+
+def wait_calibration(session: Any, topics: keys.Topics) -> CalibrationWaiter:
+    return CalibrationWaiter(session, topics)

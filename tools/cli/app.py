@@ -1,0 +1,369 @@
+"""The ``ghost`` command line. Verbs are thin: arguments -> options model -> one library call."""
+from __future__ import annotations
+
+import json
+import logging
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+from pydantic import ValidationError
+from rich.console import Console
+from rich.table import Table
+
+from calibration.reference import ReferenceKind
+from devices.config import Sensor
+
+from tools.experiments.campaigns import ALL, CAMPAIGNS, DEFAULT_SECONDS as DEFAULT_CAMPAIGN_SECONDS
+from tools.assembly.config import BenchConfig, ConfigError, describe_validation_error, load_config
+from tools.cli.common import fail, stop_on_signals
+from tools.cli.progress import StageProgress, print_wide, progress_bar
+
+app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
+                  no_args_is_help=True, add_completion=False)
+experiment_app = typer.Typer(
+    help="Run the paper's experiments in the in-process lockstep loop, or over the nodes (--distributed).",
+    no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks; they print JSON.", no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
+app.add_typer(bench_app, name="bench")
+console = Console(stderr=True)
+
+
+class FieldStop(str, Enum):
+    fs35 = "35"
+    fs49 = "49"
+    fs63 = "63"
+    none = "none"
+
+
+def limit_threads(n: int) -> None:
+    """BLAS threads per process (1 by default: on 2 cores, pools fighting cost 10-100x)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=n)
+
+
+OPTION_NAMES = {"turbulence.wind_ms": "--wind", "turbulence.seeing_arcsec": "--seeing", "source.dmag": "--dmag",
+                "loop.n_modes": "--modes", "loop.gain": "--gain", "loop.leak": "--leak", "loop.rate_hz": "--rate",
+                "wfs.field_stop_lod": "--field-stop", "wfs.sensor": "--sensor",
+                "calibration.reference": "--reference", "seed": "--seed", "loop.controller": "--controller"}
+
+
+def bench_config(config: Optional[Path], wind: Optional[float], seeing: Optional[float], dmag: Optional[float],
+                 modes: Optional[int], gain: Optional[float], leak: Optional[float],
+                 field_stop: Optional[FieldStop], reference: Optional[ReferenceKind], sensor: Optional[Sensor],
+                 rate: Optional[float], seed: Optional[int], controller: Optional[str] = None) -> BenchConfig:
+    """Options on top of a configuration file on top of the defaults; errors name the option."""
+    try:
+        cfg = load_config(config)
+    except ConfigError as exc:
+        fail(str(exc))
+    changes: dict[str, dict] = {"turbulence": {}, "source": {}, "loop": {}, "wfs": {}, "calibration": {}}
+    if wind is not None:
+        changes["turbulence"]["wind_ms"] = wind
+    if seeing is not None:
+        changes["turbulence"]["seeing_arcsec"] = seeing
+    if dmag is not None:
+        changes["source"]["dmag"] = dmag
+    if modes is not None:
+        changes["loop"]["n_modes"] = modes
+    if gain is not None:
+        changes["loop"]["gain"] = gain
+    if leak is not None:
+        changes["loop"]["leak"] = leak
+    if rate is not None:
+        changes["loop"]["rate_hz"] = rate
+    if controller is not None:
+        changes["loop"]["controller"] = controller
+    if field_stop is not None:
+        changes["wfs"]["field_stop_lod"] = None if field_stop is FieldStop.none else float(field_stop.value)
+    if sensor is not None:
+        changes["wfs"]["sensor"] = sensor
+        if sensor is Sensor.pwfs and reference is None:
+            changes["calibration"]["reference"] = ReferenceKind.dm_flat
+    if reference is not None:
+        changes["calibration"]["reference"] = reference
+    try:
+        cfg = cfg.with_changes(**{k: v for k, v in changes.items() if v})
+        if seed is not None:
+            cfg = cfg.model_copy(update={"seed": seed})
+    except ValidationError as exc:
+        fail(describe_validation_error(exc, OPTION_NAMES))
+    if cfg.calibration.reference is ReferenceKind.zwfs_flat and cfg.wfs.sensor is Sensor.pwfs:
+        fail("--reference zwfs-flat only applies to --sensor zwfs; the PWFS uses dm-flat")
+    return cfg
+
+
+def print_result_table(res) -> None:
+    s = res.summary()
+    t = Table(title="open loop -> closed loop")
+    t.add_column("quantity")
+    t.add_column("open loop", justify="right")
+    t.add_column("closed loop", justify="right")
+    t.add_column("gain", justify="right")
+    t.add_row("residual WFE [V]", f"{res.wfe_ol:.2e} ± {res.wfe_ol_std:.1e}",
+              f"{res.wfe_cl:.2e} ± {res.wfe_cl_std:.1e}", f"{s['wfe_reduction']:.2f}")
+    t.add_row("per-mode gain (min..max)", "", "", f"{s['per_mode_gain_min']:.1f} .. {s['per_mode_gain_max']:.1f}")
+    for r, c in res.contrast.items():
+        t.add_row(f"contrast at {r} λ/D", f"{c['ol']:.2e}", f"{c['cl']:.2e}", f"{c['gain']:.2f}")
+    t.caption = (f"loop broken: {s['loop_broken']}   wall time {s['seconds']:.1f} s   "
+                 + ("events: " + "; ".join(e for _, e in res.events) if res.events else ""))
+    Console().print(t)
+
+
+@experiment_app.command("median")
+def experiment_median(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write the result keys to this JSON file"),
+    report: Optional[Path] = typer.Option(None, "--report", help="write the figures and summary.md of the run "
+                                          "(with the no-turbulence floor) into this directory"),
+    seconds: float = typer.Option(10.0, help="bench seconds of open loop and of closed loop", min=0.05),
+    seed: int = typer.Option(1, help="seed of turbulence and noise", min=0),
+    config: Optional[Path] = typer.Option(None, help="TOML bench configuration"),
+    wind: Optional[float] = typer.Option(None, help="first-stage wind speed [m/s] (default 10)"),
+    seeing: Optional[float] = typer.Option(None, help="seeing at 500 nm [arcsec] (default 0.7)"),
+    dmag: Optional[float] = typer.Option(None, help="source flux relative to the reference [mag] (default 0)"),
+    modes: Optional[int] = typer.Option(None, help="controlled KL modes (default 350)"),
+    gain: Optional[float] = typer.Option(None, help="integrator gain (default 0.8)"),
+    leak: Optional[float] = typer.Option(None, help="integrator leak (default 0.99)"),
+    field_stop: Optional[FieldStop] = typer.Option(None, help="field stop diameter [λ/D] (default 35)"),
+    reference: Optional[ReferenceKind] = typer.Option(None, help="loop reference (default zwfs-flat)"),
+    sensor: Optional[Sensor] = typer.Option(None, help="wavefront sensor (default zwfs)"),
+    rate: Optional[float] = typer.Option(None, help="loop rate [Hz] (default 350)"),
+    controller: Optional[str] = typer.Option(None, help="control law, 'module:Class' (default the leaky "
+                                             "integrator, rtc.pipeline:Pipeline; see rtc/controllers.py)"),
+    threads: int = typer.Option(1, help="BLAS threads", min=1),
+    no_cache: bool = typer.Option(False, "--no-cache", help="regenerate cubes and calibrations"),
+    distributed: bool = typer.Option(False, "--distributed", help="run it over the distributed bench (a process "
+                                     "per node, lockstep clock, recorded): the same numbers, 3-5x slower"),
+    record: Optional[Path] = typer.Option(None, "--record", help="with --distributed: keep the recording here"),
+    verbose: bool = typer.Option(False, "-v", help="log progress details"),
+) -> None:
+    """The paper's nominal case (10 m/s, 0.7", 350 modes, gain 0.8, leak 0.99, 35 λ/D, ZWFS flat): OL then CL."""
+    from tools.experiments.experiment import run_experiment
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
+    limit_threads(threads)
+    if record is not None and not distributed:
+        fail("--record needs --distributed (the in-process experiment has no bus to record)")
+    if no_cache and distributed:
+        fail("--no-cache applies to the in-process run; the distributed bench uses the cache as ghost up does")
+    cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed,
+                       controller)
+    with progress_bar(console) as bar:
+        try:
+            if distributed:
+                from tools.experiments.distributed import run_experiment_on_bench
+
+                res = run_experiment_on_bench(cfg, seconds=seconds, record=record, progress=StageProgress(bar),
+                                              stop=stop_on_signals())
+            else:
+                res = run_experiment(cfg, seconds=seconds, floor=report is not None, progress=StageProgress(bar),
+                                     use_cache=not no_cache)
+        except ValueError as exc:
+            fail(str(exc))
+        except RuntimeError as exc:
+            fail(str(exc), code=1)
+    print_result_table(res)
+    if json_out is not None:
+        json_out.write_text(json.dumps(res.summary(), indent=2) + "\n")
+        console.print(f"wrote {json_out}")
+    if record is not None:
+        console.print(f"recording: {record}")
+    if report is not None:
+        from tools.experiments.report import ReportData, write_report
+
+        paths = write_report(ReportData.from_experiment(res), report)
+        console.print(f"wrote {len(paths)} files into {report}")
+
+
+def print_rows_table(rows: list, title: str) -> None:
+    from tools.experiments.rows import describe_row
+
+    t = Table(title=title, caption="contrast: mean over a 1 λ/D annulus (std in the JSON/CSV); gain = OL / CL")
+    for col in ("campaign", "setting", "WFE OL [V]", "WFE CL [V]", "red.", "gain 3", "C5 OL", "C5 CL", "gain 5",
+                "C10 OL", "C10 CL", "gain 10", "broken"):
+        t.add_column(col, justify="left" if col in ("campaign", "setting") else "right",
+                     no_wrap=col != "setting", overflow="fold")
+    for r in rows:
+        c3, c5, c10 = r["contrast"]["3"], r["contrast"]["5"], r["contrast"]["10"]
+        t.add_row(r["campaign"], describe_row(r), f"{r['wfe_ol']:.2e}", f"{r['wfe_cl']:.2e}",
+                  f"{r['wfe_reduction']:.1f}", f"{c3['gain']:.2f}", f"{c5['ol']:.1e}", f"{c5['cl']:.1e}",
+                  f"{c5['gain']:.2f}", f"{c10['ol']:.1e}", f"{c10['cl']:.1e}", f"{c10['gain']:.2f}",
+                  "yes" if r["loop_broken"] else "")
+    print_wide(t, 160)
+
+
+def parse_seeds(text: str | None) -> list[int] | None:
+    """``"1,2,3"`` or ``"1-3"`` (or a mix) -> [1, 2, 3]; None -> None."""
+    if text is None:
+        return None
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            seeds += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    except ValueError:
+        raise typer.BadParameter(f"{text!r}: give seeds as 1,2,3 or 1-3", param_hint="--seeds") from None
+    if not seeds:
+        raise typer.BadParameter("no seed given", param_hint="--seeds")
+    return seeds
+
+
+def print_seed_summary(summary: list[dict]) -> None:
+    t = Table(title="over the seeds: mean ± std (gain = OL / CL contrast)")
+    for col in ("campaign", "setting", "seeds", "opened", "reduction", "gain 3", "gain 5", "gain 10"):
+        t.add_column(col, justify="left" if col in ("campaign", "setting") else "right")
+    fmt = lambda s: f"{s['mean']:.2f} ± {s['std']:.2f}"  # noqa: E731
+    for e in summary:
+        t.add_row(e["campaign"], e["setting"], ",".join(map(str, e["seeds"])), str(e["broken"]),
+                  fmt(e["wfe_reduction"]), fmt(e["gain"]["3"]), fmt(e["gain"]["5"]), fmt(e["gain"]["10"]))
+    print_wide(t)
+
+
+def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[Path], out: Optional[Path],
+                         seconds: float, settle: float, threads: int, verbose: bool,
+                         seeds: list[int] | None = None, summary_out: Optional[Path] = None,
+                         distributed: bool = False, config: Optional[Path] = None) -> None:
+    """Arguments -> one ``run_campaign`` call -> table and files."""
+    from tools.experiments.campaigns import run_campaign
+    from tools.experiments.rows import seed_summary, write_csv, write_json
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
+    limit_threads(threads)
+    try:
+        base = load_config(config)
+    except ConfigError as exc:
+        fail(str(exc))
+    with progress_bar(console) as bar:
+        try:
+            rows = run_campaign(name, seconds=seconds, progress=StageProgress(bar), out_dir=out, settle_s=settle,
+                                base=base, seeds=seeds, distributed=distributed,
+                                stop=stop_on_signals() if distributed else None)
+        except ValueError as exc:
+            fail(str(exc))
+        except RuntimeError as exc:
+            fail(str(exc), code=1)
+    print_rows_table(rows, f"campaign {name}: {seconds:g} bench s per phase (times the campaign's fraction)")
+    summary = seed_summary(rows)
+    if seeds is not None and len(seeds) > 1:
+        print_seed_summary(summary)
+    if summary_out is not None:
+        summary_out.write_text(json.dumps(summary, indent=1) + "\n")
+        console.print(f"wrote {summary_out}")
+    for path, write in ((json_out, write_json), (csv_out, write_csv)):
+        if path is not None:
+            write(rows, path)
+            console.print(f"wrote {path}")
+    if out is not None:
+        console.print(f"wrote the figures into {out}")
+
+
+def campaign_command(name: str, summary: str):
+    """The typer command of one campaign (every campaign takes the same options)."""
+
+    def command(
+        json_out: Optional[Path] = typer.Option(None, "--json", help="write the rows to this JSON file"),
+        csv_out: Optional[Path] = typer.Option(None, "--csv", help="write the rows to this CSV file"),
+        out: Optional[Path] = typer.Option(None, "--out", help="write the campaign figures into this directory"),
+        seconds: float = typer.Option(DEFAULT_CAMPAIGN_SECONDS, help="bench seconds of open loop and of closed "
+                                      "loop per configuration", min=0.01),
+        settle: float = typer.Option(0.3, help="bench seconds after closing the loop that are not analysed", min=0),
+        threads: int = typer.Option(1, help="BLAS threads", min=1),
+        verbose: bool = typer.Option(False, "-v", help="log progress details (and the gain scans)"),
+        seeds: Optional[str] = typer.Option(None, "--seeds", help="run once per seed of the turbulence and "
+                                            "noise, e.g. 1-3 or 1,4 (default: the bench's seed, 1)"),
+        summary_out: Optional[Path] = typer.Option(None, "--summary", help="write the mean ± std over the seeds "
+                                                   "of each configuration to this JSON file"),
+        distributed: bool = typer.Option(False, "--distributed", help="run every configuration over the "
+                                         "distributed bench (lockstep clock): the same numbers, 3-5x slower"),
+        config: Optional[Path] = typer.Option(None, help="TOML bench configuration the campaign's settings "
+                                              "apply to (default: the paper's nominal bench)"),
+    ) -> None:
+        run_campaign_command(name, json_out, csv_out, out, seconds, settle, threads, verbose,
+                             parse_seeds(seeds), summary_out, distributed, config)
+
+    command.__doc__ = summary
+    return command
+
+
+for _campaign in CAMPAIGNS.values():
+    experiment_app.command(_campaign.name)(campaign_command(
+        _campaign.name, f"Campaign: {_campaign.title} ({len(_campaign.settings)} configurations)."))
+experiment_app.command(ALL)(campaign_command(ALL, "Every campaign of the paper, one after the other."))
+
+
+@bench_app.command("core")
+def bench_core(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+    repeats: int = typer.Option(300, help="timed repetitions per item", min=10),
+    threads: int = typer.Option(1, help="BLAS threads", min=1),
+    residual_seconds: float = typer.Option(10.0, help="bench seconds of residuals to generate (no cache)"),
+    memory: bool = typer.Option(True, help="also measure peak memory of a short median experiment"),
+) -> None:
+    """Median and p99 microseconds of the core kernels, residual generation time, peak memory."""
+    from tools.benchmarks.core import run_core_bench
+
+    limit_threads(threads)
+    out = run_core_bench(repeats=repeats, residual_seconds=residual_seconds, memory=memory,
+                         log=lambda msg: console.print(msg))
+    text = json.dumps(out, indent=2)
+    print(text)
+    if json_out is not None:
+        json_out.write_text(text + "\n")
+
+
+@bench_app.command("jitter")
+def bench_jitter(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+    seconds: float = typer.Option(10.0, "--seconds", min=0.1, help="length of the probe"),
+    period_us: float = typer.Option(1000.0, "--period-us", min=50.0, help="time between wake-up deadlines"),
+    priority: int = typer.Option(10, "--priority", min=0, max=99, help="SCHED_FIFO priority (0: normal)"),
+    rate: float = typer.Option(350.0, "--rate", min=1.0, help="loop rate whose period counts as a lost frame"),
+    cpu_latency_us: int = typer.Option(-1, "--cpu-latency-us", min=-1,
+                                       help="hold this CPU wake-up latency limit, as the loop nodes do (0); "
+                                            "-1: the system's"),
+    cpu: Optional[int] = typer.Option(None, "--cpu", min=0, help="probe on this CPU only (the RTC's, say)"),
+) -> None:
+    """How late this machine wakes a real-time thread (cyclictest-like): the floor under the latency figures.
+
+    Wake-ups later than one loop period are listed with their wall-clock time (``late_events``), to set
+    beside the gaps of a recording made at the same time.
+    """
+    from tools.benchmarks.jitter import measure_wakeups
+
+    console.print(f"probing wake-ups every {period_us:g} us for {seconds:g} s")
+    try:
+        out = measure_wakeups(seconds, period_us / 1e6, priority, rate, cpu_latency_us, cpu)
+    except (RuntimeError, ValueError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    console.print(f"{out['policy']}, CPU latency limit {out['cpu_latency']}: late p50 {out['p50_us']:.0f} us, "
+                  f"p99 {out['p99_us']:.0f} us, p99.9 {out['p999_us']:.0f} us, max {out['max_us']:.0f} us; "
+                  f"{out['late_over_loop_period']} wake-ups later than a {rate:g} Hz period (CPUs {out['cpus']})")
+    text = json.dumps(out, indent=2)
+    print(text)
+    if json_out is not None:
+        json_out.write_text(text + "\n")
+
+
+def _register_bench_commands() -> None:
+    """The distributed bench (up, node, loop, calibrate, dm, router, info, bench latency) and the
+    live tools (replay, monitor, status, report) live in their own modules."""
+    from tools.cli.bench import register as register_bench
+    from tools.cli.monitor import register as register_monitor
+
+    register_bench(app)
+    register_monitor(app)
+
+
+_register_bench_commands()
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,145 @@
+"""CLI verbs of the distributed bench; :func:`register` adds them to the ``ghost`` app.
+
+``ghost up``, ``ghost node NAME``, ``ghost info FILE``, ``ghost bench latency``
+here; ``ghost loop open|close|set|status``, ``ghost calibrate``, ``ghost dm
+flat|zero`` and ``ghost router`` in ``tools.cli.control``. Thin verbs:
+arguments -> options -> one library call; the library never prints. Also
+runnable on its own as ``python -m tools.cli.bench`` (what the supervisor
+uses to start nodes).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from tools.benchmarks.report import print_info, print_latency_bench, print_summary
+from tools.cli.progress import StageProgress, progress_bar
+from tools.cli.common import (CONFIG, PORT, ROOT, ZENOH, LoopMode, bench_config, bus_config, console, fail,
+                         stop_on_signals)
+from tools.cli.control import calibrate, dm_app, loop_app, router
+from rtc.transport.runtime import Clock
+
+
+def up(config: Optional[Path] = CONFIG,
+       duration: float = typer.Option(20.0, "--duration", min=0.5, help="seconds (bench seconds in lockstep)"),
+       loop: LoopMode = typer.Option(LoopMode.closed, "--loop", help="close the loop after the open-loop phase"),
+       record: Optional[Path] = typer.Option(None, "--record", help="record every stream to this MCAP file"),
+       rate: Optional[float] = typer.Option(None, "--rate", help="loop rate [Hz] (default 350; SLM stays 350)"),
+       clock: Optional[Clock] = typer.Option(None, "--clock", help="realtime (wall clock) or lockstep (ticks)"),
+       port: Optional[int] = PORT, root: str = ROOT,
+       run_dir: Optional[Path] = typer.Option(None, "--run-dir", help="where logs and shared files go"),
+       calibration: Optional[Path] = typer.Option(None, "--calibration", help="calibration FITS to use"),
+       json_out: Optional[Path] = typer.Option(None, "--json", help="also write the summary here"),
+       verbose: bool = typer.Option(False, "-v", help="log supervisor details")) -> None:
+    """Start every node under the supervisor, run the loop, print rates, latency and OL/CL residual."""
+    from calibration.fits import CalibrationFileError
+
+    from tools.ops.up import BenchError, UpOptions, run_up
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
+    cfg = bench_config(config, rate, clock, port)
+    stop = stop_on_signals()
+    opts = UpOptions(cfg, duration_s=duration, loop=loop.value, record=record, root=root, run_dir=run_dir,
+                     calibration=calibration)
+    try:
+        with progress_bar(console, transient=True) as bar:
+            summary = run_up(opts, stop, log=lambda m: console.log(m) if verbose else None,
+                             progress=StageProgress(bar))
+    except (BenchError, CalibrationFileError, RuntimeError) as exc:
+        fail(str(exc), code=1)
+    print_summary(summary)
+    if json_out is not None:
+        json_out.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    if any(code not in (0, None) for code in summary["exit_codes"].values()):
+        fail(f"some nodes did not stop cleanly: {summary['exit_codes']} (logs in {summary['run_dir']}/logs)", 1)
+    if summary["interrupted"]:
+        raise typer.Exit(130)
+
+
+def node(name: str = typer.Argument(..., help="recorder, dm, slm, wfs, sci, rtc or clock"),
+         config: Optional[Path] = CONFIG, port: Optional[int] = PORT, root: str = ROOT,
+         zenoh_config: Optional[Path] = ZENOH,
+         calibration: Optional[Path] = typer.Option(None, "--calibration", help="calibration FITS file"),
+         epoch_ns: int = typer.Option(0, "--epoch-ns", help="origin of the frame counters (0: now)"),
+         run_s: Optional[float] = typer.Option(None, "--run-s", help="clock: bench seconds to run"),
+         close_at_s: Optional[float] = typer.Option(None, "--close-at-s", help="clock: close the loop then"),
+         record: Optional[Path] = typer.Option(None, "--record", help="recorder: the MCAP file"),
+         threads: int = typer.Option(1, "--threads", min=1, help="BLAS threads"),
+         verbose: bool = typer.Option(False, "-v", help="info logging")) -> None:
+    """Run one node alone (what the supervisor starts; for running nodes on several hosts)."""
+    from rtc.transport.shell import NodeContext
+
+    from tools.assembly.nodes import node_main
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
+                        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s")
+    cfg = bench_config(config, port=port)
+    ctx = NodeContext(cfg, bus_config(cfg.runtime.bus, zenoh_config or cfg.runtime.bus.zenoh_config),
+                      root, calibration, epoch_ns, run_s, close_at_s, record)
+    raise typer.Exit(node_main(name, ctx, threads))
+
+
+def info(path: Path = typer.Argument(..., help="an MCAP recording of the bench"),
+         json_out: Optional[Path] = typer.Option(None, "--json", help="also write the report here")) -> None:
+    """Every topic of a recording with its message count, rate and missed frames; OL/CL residual."""
+    from tools.replay.info import summarise_recording
+
+    try:
+        report = summarise_recording(path)
+    except FileNotFoundError as exc:
+        fail(str(exc))
+    print_info(report)
+    if json_out is not None:
+        json_out.write_text(json.dumps(report, indent=2, default=str) + "\n")
+
+
+def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+                  rates: list[float] = typer.Option([350.0, 1000.0, 5000.0], "--rate", help="loop rates [Hz]"),
+                  duration: float = typer.Option(10.0, "--duration", min=1.0, help="measured seconds per rate"),
+                  warmup: float = typer.Option(2.0, "--warmup", min=0.0, help="closed-loop seconds first"),
+                  config: Optional[Path] = CONFIG, port: Optional[int] = PORT) -> None:
+    """The bench in real time at 350 Hz, 1 kHz and 5 kHz: latency per stage, rate, drops, memory."""
+    from tools.benchmarks.latency import run_latency_bench
+
+    cfg = bench_config(config, port=port)
+    stop = stop_on_signals()
+    with progress_bar(console, transient=True) as bar:
+        out = run_latency_bench(cfg, tuple(rates), duration, warmup, stop, log=console.log,
+                                progress=StageProgress(bar))
+    print_latency_bench(out)
+    text = json.dumps(out, indent=2)
+    print(text)
+    if json_out is not None:
+        json_out.write_text(text + "\n")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the distributed-bench verbs to ``app`` (and ``latency`` to its ``bench`` group)."""
+    app.command("up")(up)
+    app.command("node")(node)
+    app.command("info")(info)
+    app.command("calibrate")(calibrate)
+    app.command("router")(router)
+    app.add_typer(loop_app, name="loop")
+    app.add_typer(dm_app, name="dm")
+    groups = {g.name: g.typer_instance for g in app.registered_groups}
+    bench = groups.get("bench")
+    if bench is None:
+        bench = typer.Typer(help="Benchmarks; they print JSON.", no_args_is_help=True)
+        app.add_typer(bench, name="bench")
+    bench.command("latency")(bench_latency)
+
+
+def main() -> None:  # pragma: no cover
+    app = typer.Typer(help="GHOST distributed bench.", no_args_is_help=True, add_completion=False)
+    register(app)
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""Supervisor: node processes started in order, watched, restarted, stopped.
+
+Each node runs as ``python -m tools.cli.bench node NAME ...`` in its own
+process group, its output in ``<log_dir>/<name>.log``. ``start`` launches the
+nodes one after the other and waits for each liveliness token
+(``<root>/alive/<name>``); a node that dies afterwards is restarted at once
+(``max_restarts`` times at most); ``stop`` sends SIGTERM to every group in
+reverse start order, then SIGKILL to what is left after ``grace_s``.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from rtc.transport import keys
+
+log = logging.getLogger(__name__)
+POLL_S = 0.02
+KILL_WAIT_S = 5.0  # after SIGKILL, how long to wait for a node to exit before stopping the others
+
+
+class NodeStartError(RuntimeError):
+    """A node exited or did not announce itself while starting."""
+
+
+@dataclass
+class NodeProcess:
+    name: str
+    argv: list[str]
+    restart: bool = True
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    exit_codes: list[int] = field(default_factory=list)
+    restart_s: list[float] = field(default_factory=list)  # death detected -> alive again
+    finished: bool = False
+    announced_before: int = 0
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.proc is None else self.proc.pid
+
+
+def last_lines(path: Path, n_lines: int) -> list[str]:
+    """The last lines of a node's log (none if it has no log)."""
+    lines = path.read_text(errors="replace").strip().splitlines() if path.is_file() else []
+    return lines[-n_lines:]
+
+
+class Supervisor:
+    """Start, watch and stop node processes (see module docstring).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        Session used to watch liveliness tokens.
+    root : str
+        Key-expression root of the bench.
+    log_dir : Path
+        Where each node's output goes.
+    max_restarts : int
+        Restarts per node before it is left dead.
+    on_event : callable(dict), optional
+        Called with ``{"event": "restarted"|"died"|"finished", "node": ...}``.
+    """
+
+    def __init__(self, session: zenoh.Session, root: str, log_dir: Path, *, max_restarts: int = 10,
+                 start_timeout_s: float = 60.0, grace_s: float = 10.0,
+                 on_event: Callable[[dict], None] | None = None) -> None:
+        self.session, self.root, self.log_dir = session, root, Path(log_dir)
+        self.max_restarts, self.start_timeout_s, self.grace_s = max_restarts, start_timeout_s, grace_s
+        self.on_event = on_event
+        self.nodes: dict[str, NodeProcess] = {}
+        self._alive: dict[str, int] = {}
+        self._announced: dict[str, int] = {}  # tokens seen per name (a short-lived node may be gone already)
+        self._cond = threading.Condition()
+        self._stopping = threading.Event()
+        self._monitor: threading.Thread | None = None
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        prefix = keys.key("alive", root=root) + "/"
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr)[len(prefix):]
+            with self._cond:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self._alive[name] = time.monotonic_ns()
+                    self._announced[name] = self._announced.get(name, 0) + 1
+                else:
+                    self._alive.pop(name, None)
+                self._cond.notify_all()
+
+        self._watcher = session.liveliness().declare_subscriber(keys.alive("*", root), on_token, history=True)
+
+    def is_alive(self, name: str) -> bool:
+        return name in self._alive
+
+    def _spawn(self, node: NodeProcess) -> None:
+        node.announced_before = self._announced.get(node.name, 0)
+        logfile = open(self.log_dir / f"{node.name}.log", "ab")  # noqa: SIM115 - owned by the child
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
+               "MKL_NUM_THREADS": "1"}
+        node.proc = subprocess.Popen(node.argv, stdout=logfile, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     env=env, start_new_session=True)
+        logfile.close()
+
+    def _wait_alive(self, node: NodeProcess, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._announced.get(node.name, 0) <= node.announced_before:
+                if node.proc is not None and node.proc.poll() is not None:
+                    raise NodeStartError(f"node {node.name} exited with code {node.proc.returncode} while "
+                                         f"starting: {self.log_tail(node.name)}")
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise NodeStartError(f"node {node.name} did not come up within {timeout_s:.0f} s: "
+                                         f"{self.log_tail(node.name)}")
+                self._cond.wait(min(remaining, 0.1))
+
+    def log_tail(self, name: str, n_lines: int = 3) -> str:
+        path = self.log_dir / f"{name}.log"
+        return " | ".join(last_lines(path, n_lines)) or f"(no output; see {path})"
+
+    def start(self, specs: Sequence[tuple[str, list[str], bool]]) -> None:
+        """Start ``(name, argv, restart)`` nodes in order, each once the previous one is alive."""
+        for name, argv, restart in specs:
+            node = NodeProcess(name, list(argv), restart)
+            self.nodes[name] = node
+            self._spawn(node)
+            self._wait_alive(node, self.start_timeout_s)
+            log.info("node %s alive (pid %d)", name, node.pid)
+        if self._monitor is None:
+            self._monitor = threading.Thread(target=self._watch, name="supervisor", daemon=True)
+            self._monitor.start()
+
+    def _emit(self, event: dict) -> None:
+        if self.on_event is not None:
+            try:
+                self.on_event(event)
+            except Exception:  # noqa: BLE001
+                log.exception("supervisor event handler failed")
+
+    def _watch(self) -> None:
+        while not self._stopping.wait(POLL_S):
+            for node in list(self.nodes.values()):
+                if node.finished or node.proc is None or node.proc.poll() is None:
+                    continue
+                code = node.proc.returncode
+                node.exit_codes.append(code)
+                if self._stopping.is_set():
+                    return
+                if not node.restart or node.restarts >= self.max_restarts:
+                    node.finished = True
+                    self._emit({"event": "finished" if code == 0 else "died", "node": node.name, "code": code})
+                    continue
+                t_dead = time.monotonic()
+                log.warning("node %s exited with code %s; restarting", node.name, code)
+                node.restarts += 1
+                with self._cond:
+                    self._alive.pop(node.name, None)
+                self._spawn(node)
+                try:
+                    self._wait_alive(node, self.start_timeout_s)
+                except NodeStartError as exc:
+                    log.error("%s", exc)
+                    continue
+                node.restart_s.append(time.monotonic() - t_dead)
+                self._emit({"event": "restarted", "node": node.name, "code": code,
+                            "restart_s": node.restart_s[-1], "restarts": node.restarts})
+
+    def wait_finished(self, name: str, stop: threading.Event, timeout_s: float | None = None) -> bool:
+        """Block until node ``name`` exits for good (or ``stop`` is set / the timeout passes)."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while not stop.is_set():
+            if self.nodes[name].finished:
+                return True
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            stop.wait(0.05)
+        return False
+
+    def stop(self, order: Sequence[str] = ()) -> dict[str, int | None]:
+        """Stop every node, those named in ``order`` first, then the rest in reverse start order;
+        return each final exit code."""
+        self._stopping.set()
+        if self._monitor is not None:
+            self._monitor.join(2.0)
+        first = [self.nodes[n] for n in order if n in self.nodes]
+        for node in first + [n for n in reversed(list(self.nodes.values())) if n not in first]:
+            self._terminate(node)
+        for node in self.nodes.values():  # one killed while the CPUs were starved exits once they are not
+            if node.proc is not None and node.proc.poll() is None:
+                try:
+                    node.proc.wait(KILL_WAIT_S)
+                except subprocess.TimeoutExpired:
+                    log.error("node %s (pid %d) still has not exited after SIGKILL", node.name, node.proc.pid)
+        self._watcher.undeclare()
+        return {n.name: (None if n.proc is None else n.proc.returncode) for n in self.nodes.values()}
+
+    def _terminate(self, node: NodeProcess) -> None:
+        proc = node.proc
+        if proc is None or proc.poll() is not None:
+            return
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(self.grace_s)
+        except subprocess.TimeoutExpired:
+            log.warning("node %s ignored SIGTERM; killing it", node.name)
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            try:
+                proc.wait(KILL_WAIT_S)
+            except subprocess.TimeoutExpired:  # starved of CPU (e.g. by real-time threads): stop the others first
+                log.warning("node %s has not exited %g s after SIGKILL; stopping the others first",
+                            node.name, KILL_WAIT_S)

@@ -1,0 +1,4 @@
+"""Replaying and summarising recordings.
+
+May import: ``tools.assembly`` and below.
+"""
