@@ -2,6 +2,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 
 .PHONY: demo test install bench clean
 
@@ -9,9 +10,15 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
+# the package and its run-time dependencies only: what `make demo` needs
 $(STAMP): $(BIN)/python pyproject.toml
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e .
 	touch $(STAMP)
+
+# plus the test-only dependencies (pytest, selenium)
+$(TEST_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(TEST_STAMP)
 
 install: $(STAMP)
 
@@ -19,7 +26,7 @@ demo: $(STAMP)
 	$(BIN)/ghost experiment median --seconds 1.5
 	$(BIN)/ghost up --duration 10 --loop closed --record demo.mcap
 
-test: $(STAMP)
+test: $(TEST_STAMP)
 	sh deploy/install-test-deps.sh
 	$(BIN)/python -m pytest -q
 

@@ -32,6 +32,41 @@ class WavefrontSensorCamera(Protocol):
     def expose(self, phase_rad: np.ndarray, rng: np.random.Generator | None) -> np.ndarray: ...
 
 
+class OpticalPath:
+    """The static optics between the SLM, the DM and the two cameras: OPDs in, phases out.
+
+    The one place where the bench's wavefront sums are written: the in-process
+    bench (:class:`OpticalBench`) and the camera nodes of the distributed bench
+    both call it, so the two runtimes agree by construction.
+
+    Parameters
+    ----------
+    wavelength_nm : float
+        Source wavelength (770 nm SLED).
+    common_opd_nm, ncpa_opd_nm : ndarray
+        Static aberrations (nm) on the propagation grid: common to both arms,
+        and the science arm's alone (NCPA).
+    """
+
+    def __init__(self, wavelength_nm: float, common_opd_nm: np.ndarray, ncpa_opd_nm: np.ndarray) -> None:
+        self.wavelength_nm = wavelength_nm
+        self.common_opd_nm = common_opd_nm
+        self.ncpa_opd_nm = ncpa_opd_nm
+        self.k_rad_per_nm = 2 * np.pi / wavelength_nm
+
+    def wfs_opd_nm(self, slm_opd_nm: np.ndarray, dm_surface_nm: np.ndarray) -> np.ndarray:
+        """OPD (nm) reaching the cameras: SLM + common aberration - 2 x DM surface (reflection)."""
+        return slm_opd_nm + self.common_opd_nm - 2.0 * dm_surface_nm
+
+    def wfs_phase(self, slm_opd_nm: np.ndarray, dm_surface_nm: np.ndarray) -> np.ndarray:
+        """Phase (rad) at the WFS."""
+        return self.k_rad_per_nm * self.wfs_opd_nm(slm_opd_nm, dm_surface_nm)
+
+    def science_phase(self, slm_opd_nm: np.ndarray, dm_surface_nm: np.ndarray) -> np.ndarray:
+        """Phase (rad) at the science camera: the WFS's OPD plus the NCPA."""
+        return self.k_rad_per_nm * (self.wfs_opd_nm(slm_opd_nm, dm_surface_nm) + self.ncpa_opd_nm)
+
+
 class OpticalBench:
     """Composes the devices; holds no loop logic.
 
@@ -39,10 +74,8 @@ class OpticalBench:
     ----------
     slm, dm, wfs, science :
         The devices.
-    wavelength_nm : float
-        Source wavelength (770 nm SLED).
-    common_opd_nm, ncpa_opd_nm : ndarray
-        Static aberrations on the propagation grid.
+    path : OpticalPath
+        The static optics (wavelength, common and NCPA aberrations).
     rng : numpy.random.Generator
         Noise source of the WFS camera.
     exposure_s : float
@@ -50,15 +83,24 @@ class OpticalBench:
     """
 
     def __init__(self, slm: SLMPlayer, dm: DeformableMirror, wfs: WavefrontSensorCamera,
-                 science: ScienceCamera, wavelength_nm: float, common_opd_nm: np.ndarray,
-                 ncpa_opd_nm: np.ndarray, rng: np.random.Generator, exposure_s: float = 0.0) -> None:
+                 science: ScienceCamera, path: OpticalPath, rng: np.random.Generator,
+                 exposure_s: float = 0.0) -> None:
         self.slm, self.dm, self.wfs, self.science = slm, dm, wfs, science
-        self.wavelength_nm = wavelength_nm
-        self.common_opd_nm = common_opd_nm
-        self.ncpa_opd_nm = ncpa_opd_nm
+        self.path = path
         self.rng = rng
         self.exposure_s = exposure_s
-        self._k = 2 * np.pi / wavelength_nm
+
+    @property
+    def wavelength_nm(self) -> float:
+        return self.path.wavelength_nm
+
+    @property
+    def common_opd_nm(self) -> np.ndarray:
+        return self.path.common_opd_nm
+
+    @property
+    def ncpa_opd_nm(self) -> np.ndarray:
+        return self.path.ncpa_opd_nm
 
     def wfs_opd_nm(self, t_s: float, commands: np.ndarray) -> np.ndarray:
         """OPD (nm) reaching the cameras for an exposure starting at bench time t.
@@ -66,17 +108,17 @@ class OpticalBench:
         The SLM's displayed phase is averaged over the exposure
         (``exposure_s``, one loop period by default).
         """
-        return self.slm.opd_nm(t_s, self.exposure_s) + self.common_opd_nm - 2.0 * self.dm.surface_nm(commands)
+        return self.path.wfs_opd_nm(self.slm.opd_nm(t_s, self.exposure_s), self.dm.surface_nm(commands))
 
     def wfs_frame(self, t_s: float, commands: np.ndarray, noise: bool = True,
                   rng: np.random.Generator | None = None) -> np.ndarray:
         """One WFS detector frame (uint16 ADU); noise from ``rng`` if given, else the bench's."""
         gen = (rng if rng is not None else self.rng) if noise else None
-        return self.wfs.expose(self._k * self.wfs_opd_nm(t_s, commands), gen)
+        return self.wfs.expose(self.path.k_rad_per_nm * self.wfs_opd_nm(t_s, commands), gen)
 
     def science_phase(self, t_s: float, commands: np.ndarray) -> np.ndarray:
         """Phase (rad) at the science camera."""
-        return self._k * (self.wfs_opd_nm(t_s, commands) + self.ncpa_opd_nm)
+        return self.path.science_phase(self.slm.opd_nm(t_s, self.exposure_s), self.dm.surface_nm(commands))
 
     def science_integrate(self, t_s: float, commands: np.ndarray) -> None:
         """Add the current science image to the exposure."""

@@ -96,15 +96,21 @@ class StaticConfig(_Frozen):
     seed: int = 2024
 
 
+def make_wfs_optics(wfs: WfsConfig) -> ZwfsOptics | PwfsOptics:
+    """The configured sensor's geometry (plain data: its frame shape without building the camera)."""
+    if wfs.sensor is Sensor.zwfs:
+        return ZwfsOptics(wfs.dot_diameter_lod, wfs.phase_shift_rad, wfs.field_stop_lod,
+                          wfs.n_pix_prop, wfs.n_pix_cam)
+    return PwfsOptics(wfs.modulation_lod, wfs.n_modulation, wfs.n_pix_cam, field_stop_lod=wfs.field_stop_lod)
+
+
 def make_wfs(wfs: WfsConfig, source: SourceConfig, rate_hz: float) -> ZernikeWFS | PyramidWFS:
     """The configured WFS camera with its photon budget for a loop at ``rate_hz``."""
     n_ph = photons_per_frame(source.flux_photons_per_s, source.dmag, rate_hz)
     det = wfs.detector.build()
-    if wfs.sensor is Sensor.zwfs:
-        optics = ZwfsOptics(wfs.dot_diameter_lod, wfs.phase_shift_rad, wfs.field_stop_lod,
-                            wfs.n_pix_prop, wfs.n_pix_cam)
+    optics = make_wfs_optics(wfs)
+    if isinstance(optics, ZwfsOptics):
         return ZernikeWFS(optics, det, n_ph)
-    optics = PwfsOptics(wfs.modulation_lod, wfs.n_modulation, wfs.n_pix_cam, field_stop_lod=wfs.field_stop_lod)
     return PyramidWFS(optics, det, n_ph, n_pix_prop=wfs.n_pix_prop)
 
 

@@ -31,6 +31,12 @@ class PwfsOptics:
     fft_size: int = 96
     field_stop_lod: float | None = 35.0
 
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        """Detector frame (px): the four pupil images and the gaps between them."""
+        m = self.fft_size // 2 + self.n_pix_pupil
+        return (m, m)
+
 
 class PyramidWFS:
     """PWFS camera: incoming phase (rad, propagation grid) -> frame with four pupils."""
@@ -88,8 +94,7 @@ class PyramidWFS:
 
     @property
     def frame_shape(self) -> tuple[int, int]:
-        m = self.optics.fft_size // 2 + self.optics.n_pix_pupil
-        return (m, m)
+        return self.optics.frame_shape
 
     def _throughput_flat(self) -> float:
         """Fraction of the light inside the four pupil images for a flat wavefront."""

@@ -56,6 +56,11 @@ class ZwfsOptics:
     focal_sampling: float = 2.0
     n_pix_dot: int = 16
 
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        """Detector frame (px): the pupil image."""
+        return (self.n_pix_cam, self.n_pix_cam)
+
 
 class ZernikeWFS:
     """ZWFS camera: incoming phase (rad, on the propagation grid) -> detector frame.
@@ -110,7 +115,7 @@ class ZernikeWFS:
 
     @property
     def frame_shape(self) -> tuple[int, int]:
-        return (self.optics.n_pix_cam, self.optics.n_pix_cam)
+        return self.optics.frame_shape
 
     def field(self, phase_rad: np.ndarray, dot: bool = True) -> np.ndarray:
         """Complex field in the relayed pupil plane C (propagation grid).

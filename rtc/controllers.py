@@ -22,10 +22,9 @@ import importlib
 
 import numpy as np
 
-from rtc.config import DEFAULT_CONTROLLER
 from rtc.pipeline import Pipeline
 
-DEFAULT = DEFAULT_CONTROLLER
+DEFAULT_CONTROLLER = "rtc.pipeline:Pipeline"  # the paper's leaky integrator
 
 
 def resolve(path: str) -> type[Pipeline]:

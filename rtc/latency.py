@@ -22,8 +22,7 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import numpy as np
-
-from rtc.config import LatencyBudget
+from pydantic import BaseModel, ConfigDict, Field
 
 STAMPS = ("exposure", "readout", "wfs_publish", "receive", "compute", "command", "applied")
 _COL = {name: i for i, name in enumerate(STAMPS)}
@@ -39,6 +38,21 @@ STAGES: dict[str, tuple[str, str]] = {
 }
 PERCENTILES = (50.0, 99.0, 99.9)
 _MAX_PENDING = 4096
+
+
+
+class LatencyBudget(BaseModel):
+    """Latency budget of the RTC, in microseconds (COSMIC: 110 us last pixel -> DM voltages).
+
+    ``compute_us`` bounds RTC receive -> commands ready; ``chain_us``, when
+    set, bounds WFS frame published -> DM applied. A frame over a budget
+    counts as an overrun of that budget.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    compute_us: float = Field(110.0, gt=0.0, description="RTC receive -> commands ready")
+    chain_us: float | None = Field(None, gt=0.0, description="WFS frame published -> DM applied")
 
 
 def stage_us(stamps: np.ndarray, stage: str) -> np.ndarray:

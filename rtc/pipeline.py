@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtc.config import LoopConfig
 from rtc.safety import DivergenceDetector
 
 PRIME_ROWS = 41  # command-matrix rows per ``prime`` call: ~170 kB, a few microseconds
@@ -80,8 +79,8 @@ class Pipeline:
         Modes-to-commands matrix.
     flat : ndarray (n_act,)
         Command vector around which the integrator works (calibrated flat).
-    config : LoopConfig
-        Gain, leak, modes, safety.
+    config : rtc.config.LoopConfig
+        Gain, leak, modes, safety (the module that configures the laws sits above them).
     bias_adu : float
         Camera bias subtracted from frames.
     rcond : float
@@ -89,7 +88,7 @@ class Pipeline:
     """
 
     def __init__(self, valid: np.ndarray, reference: np.ndarray, modal_im: np.ndarray, m2c: np.ndarray,
-                 flat: np.ndarray, config: LoopConfig = LoopConfig(), bias_adu: float = 0.0,
+                 flat: np.ndarray, config: LoopConfig, bias_adu: float = 0.0,
                  rcond: float = 1e-4) -> None:
         self._index = np.flatnonzero(np.asarray(valid, dtype=bool))
         if reference.shape != (self._index.size,):
@@ -182,7 +181,7 @@ class Pipeline:
         """
         merged = self.config.model_dump()
         merged.update(changes)
-        return self._compile(LoopConfig.model_validate(merged))
+        return self._compile(type(self.config).model_validate(merged))
 
     def install(self, control: Control) -> None:
         """Swap in ``control`` (from this pipeline's :meth:`prepare`): one assignment, nothing half-applied."""
@@ -194,14 +193,6 @@ class Pipeline:
         """Change gain, leak, n_modes, modal_gains while running; validated, atomic."""
         self.install(self.prepare(**changes))
         return self.config
-
-    def signal(self, frame: np.ndarray) -> np.ndarray:
-        """Valid pixels, bias-subtracted, normalised to unit mean, minus the reference."""
-        v = self._sig
-        np.subtract(frame.ravel().take(self._index), self.bias, out=v, casting="unsafe")
-        v *= np.float32(v.size) / v.sum()
-        v -= self.reference
-        return v
 
     def close(self, open_loop_level: float | None = None) -> None:
         """Close the loop; ``open_loop_level`` arms the divergence test."""

@@ -5,7 +5,34 @@ from collections import deque
 
 import numpy as np
 
-from rtc.config import SafetyConfig
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SafetyConfig(BaseModel):
+    """When the loop counts as broken and opens itself.
+
+    The loop is declared broken when, over ``window`` consecutive frames,
+    the mean residual exceeds ``divergence_factor`` times the open-loop
+    residual measured just before closing, or more than
+    ``max_clipped_fraction`` of the actuators sit on a stroke limit, or the
+    RMS command offset from the flat exceeds ``max_command_rms`` (normalised
+    units; 0.1 = 150 nm surface, several times the ZWFS capture range), or a
+    non-finite value appears.
+
+    The command limit is consistent with the physics: the DM command that
+    best fits the hardest first-stage residuals of the paper (seeing 1.0",
+    wind 34 m/s) on the 350 controlled modes has an RMS of 0.009-0.012 and
+    0.020-0.024 (tests/test_zwfs_loop_physics.py checks < 0.1 / 3), so a
+    loop that reaches 0.1 has truly diverged: when it trips, the residual
+    OPD at the sensor is 260-410 nm RMS (Strehl ~0 at 770 nm).
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    window: int = Field(50, ge=1, description="frames averaged by the divergence test")
+    divergence_factor: float = Field(2.0, gt=1.0)
+    max_clipped_fraction: float = Field(0.05, gt=0.0, le=1.0)
+    max_command_rms: float = Field(0.1, gt=0.0)
 
 
 class DivergenceDetector:

@@ -98,7 +98,7 @@ def in_process_run(cfg: BenchConfig, n_ol: int, n_cl: int) -> tuple[list, list, 
     return frames, commands, residuals
 
 
-@pytest.mark.parametrize("controller", [controllers.DEFAULT, "rtc.controllers:AveragingIntegrator"])
+@pytest.mark.parametrize("controller", [controllers.DEFAULT_CONTROLLER, "rtc.controllers:AveragingIntegrator"])
 def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Path, controller: str) -> None:
     """Also with another control law (``loop.controller``): the RTC node runs the class the configuration names."""
     n_ol, n_cl = 15, 30
@@ -123,8 +123,8 @@ def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Pa
         np.testing.assert_array_equal(got_residuals[k], residuals[k])
     for j, command in enumerate(commands):  # the closed-loop commands, bit for bit
         np.testing.assert_array_equal(got_commands[n_ol + j], command)
-    if controller != controllers.DEFAULT:  # and they are another law's
-        default_commands = in_process_run(cfg.with_changes(loop={"controller": controllers.DEFAULT}), n_ol, n_cl)[1]
+    if controller != controllers.DEFAULT_CONTROLLER:  # and they are another law's
+        default_commands = in_process_run(cfg.with_changes(loop={"controller": controllers.DEFAULT_CONTROLLER}), n_ol, n_cl)[1]
         assert not np.allclose(default_commands[-1], commands[-1], rtol=0, atol=1e-6)
     # the recording explains itself
     assert rec.attachments()["calibration.fits"] == (tmp_path / "run" / "calibration.fits").read_bytes()

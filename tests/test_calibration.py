@@ -77,8 +77,8 @@ def test_two_step_calibration_nulls_the_static_signal(default_config, static_ben
 
     measure = bench_measure(static_bench, np.random.default_rng(0))
     static_bench.slm.flat = True
-    s_bias = measure(static_bench.dm.flat) - reference_signal(default_config, static_bench)
-    s_flat = measure(calibration.flat) - reference_signal(default_config, static_bench)
+    s_bias = measure(static_bench.dm.flat) - reference_signal(default_config, static_bench.wfs)
+    s_flat = measure(calibration.flat) - reference_signal(default_config, static_bench.wfs)
     static_bench.slm.flat = False
     cm = command_matrix(calibration.modal_im, 350)
     assert np.linalg.norm(cm @ s_flat) < 0.2 * np.linalg.norm(cm @ s_bias)

@@ -65,7 +65,7 @@ def test_zwfs_flat_reference_is_the_clear_pupil_image(default_config, static_ben
     edge = lit[wfs.valid] < 1
     assert 40 <= edge.sum() <= 50  # 44 of the 1020 valid pixels are half or three-quarter lit
     # with the nominal 35 lambda/D stop the clear pupil also rings near the edge; the reference keeps it
-    ref = reference_signal(default_config, static_bench)
+    ref = reference_signal(default_config, static_bench.wfs)
     assert np.allclose(ref, normalised(static_bench.wfs.clear_pupil_image()[static_bench.wfs.valid]))
     assert ref[edge].mean() < 0.8 * ref[~edge].mean()
 

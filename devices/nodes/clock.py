@@ -43,7 +43,7 @@ class ClockNode:
         if not ctx.lockstep:
             raise ValueError("the clock node only runs with runtime.clock = 'lockstep'")
         self.ctx, self.shell = ctx, shell
-        self.rate_hz = ctx.config.loop.rate_hz
+        self.rate_hz = ctx.rate_hz
         self.n_ticks = None if ctx.run_s is None else int(round(ctx.run_s * self.rate_hz))
         self.close_tick = None if ctx.close_at_s is None else int(round(ctx.close_at_s * self.rate_hz))
         self.tick = -1

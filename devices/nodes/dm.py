@@ -36,13 +36,10 @@ from typing import Any
 
 import numpy as np
 
-from calibration.fits import load_calibration
-from devices.config import make_dm
+from devices.dm import DeformableMirror
 from rtc.transport import bus, inputs, sched, wire
 from rtc.transport.inputs import Poll
-from tools.assembly.build import build_bench, calibrate
 from rtc.transport.runtime import SafeState
-
 from rtc.transport.shell import DM_LOCAL_FRAME0, NodeContext, Shell, rate_since
 
 log = logging.getLogger(__name__)
@@ -60,15 +57,30 @@ def poll_lead_ns(poll_us: int, period_ns: int) -> int:
 
 
 class DmNode:
+    """The DM driver process.
+
+    Parameters
+    ----------
+    ctx, shell :
+        The node's context and bus handles.
+    dm : DeformableMirror
+        The DM model (actuator layout, stroke, clipping).
+    flat : ndarray (n_act,)
+        The calibrated flat, applied at start and by ``dm flat``.
+    flat_from : str
+        Where the flat came from, for ``describe``.
+    """
+
     name = "dm"
 
-    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
-        cfg = ctx.config
+    def __init__(self, ctx: NodeContext, shell: Shell, dm: DeformableMirror, flat: np.ndarray,
+                 flat_from: str) -> None:
         self.ctx, self.shell = ctx, shell
-        self.settings = cfg.runtime.dm
-        self.dm = make_dm(cfg.dm, cfg.wfs.n_pix_prop)
+        self.settings = ctx.runtime.dm
+        self.dm = dm
         self.zero = self.dm.flat.astype(np.float32)
-        self.flat = self._calibrated_flat(ctx)
+        self.flat = np.asarray(flat, dtype=np.float32)
+        self.flat_from = flat_from
         self.commands = self.flat.copy()
         self.frame = DM_LOCAL_FRAME0
         self._local_frames = 0
@@ -82,7 +94,7 @@ class DmNode:
         self._state = shell.publisher(t.dm_state, link=True)  # the WFS camera takes the link
         self._events = shell.publisher(t.dm_events, lossless=True)
         self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
-                                     reject_nonfinite=True, realtime=cfg.runtime.sched.rt_priority,
+                                     reject_nonfinite=True, realtime=ctx.runtime.sched.rt_priority,
                                      link=True, poll=self._poll())
         shell.subscribe_json(t.rtc_events, self._on_rtc_event)
         shell.serve(t.control("dm", "flat"), self._control("flat", lambda: self.flat))
@@ -94,23 +106,14 @@ class DmNode:
     def _poll(self) -> Poll | None:
         """Busy-wait for commands (``runtime.sched.dm_poll_us``) in real time, on a local link.
 
-        Each idle turn decodes the last command again and clips the current one: at 350 Hz this
-        took a command's receive -> applied from ~95 to ~30 us (median; its CPU is shared).
+        Each idle turn decodes the last command again and clips the current one, so that the real
+        command finds its code and data in the CPU's caches (docs/performance.md).
         """
-        cfg = self.ctx.config
-        period_ns = int(1e9 / cfg.loop.rate_hz)
-        lead_ns = poll_lead_ns(cfg.runtime.sched.dm_poll_us, period_ns)
+        period_ns = int(1e9 / self.ctx.rate_hz)
+        lead_ns = poll_lead_ns(self.ctx.runtime.sched.dm_poll_us, period_ns)
         if self.ctx.lockstep or not self.shell.links or lead_ns == 0:
             return None
         return Poll(period_ns, lead_ns, lambda: self.dm.clip(self.commands), rehearse_every=1)
-
-    @staticmethod
-    def _calibrated_flat(ctx: NodeContext) -> np.ndarray:
-        """The calibration's flat: from the file given, else the cached calibration of the bench."""
-        if ctx.calibration is not None:
-            return load_calibration(ctx.calibration).flat.astype(np.float32)
-        n = ctx.config.wfs.n_pix_prop
-        return calibrate(ctx.config, build_bench(ctx.config, np.zeros((1, n, n), np.float32))).flat.astype(np.float32)
 
     def _loop_state_from_rtc(self) -> None:
         try:
@@ -198,7 +201,7 @@ class DmNode:
     def describe(self) -> dict[str, Any]:
         return {"n_act": self.dm.n_act, "n_side": self.dm.n_side, "stroke_nm": self.dm.stroke_nm,
                 "watchdog_ms": self.settings.watchdog_ms, "safe_state": self.settings.safe_state.value,
-                "flat_from": str(self.ctx.calibration) if self.ctx.calibration else "cached calibration"}
+                "flat_from": self.flat_from}
 
     def state(self) -> dict[str, Any]:
         with self._lock:

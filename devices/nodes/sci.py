@@ -1,7 +1,7 @@
 """Science camera node: integrates the coronagraphic image, publishes it at a low rate.
 
-The science arm sees the WFS wavefront plus the NCPA (``OpticalBench.science_phase``):
-the node takes the newest SLM screen and DM state (pulled from one-slot
+The science arm sees the WFS wavefront plus the NCPA (``OpticalPath.science_phase``,
+the sum the in-process bench uses): the node takes the newest SLM screen and DM state (pulled from one-slot
 ring channels when it integrates: no work per message) like the WFS node,
 integrates ``runtime.sci.integrate_hz`` wavefronts per second into the
 ``ScienceCamera`` core object and publishes the mean image (contrast,
@@ -30,28 +30,43 @@ from typing import Any
 
 import numpy as np
 
-from devices.nodes import dm_state_now
+from devices.bench import OpticalPath
+from devices.dm import DeformableMirror
+from devices.nodes.dm_state import dm_state_now
+from devices.science import ScienceCamera
 from rtc.transport import wire
 from rtc.transport.shell import NodeContext, Pacer, Shell, is_loop_frame, rate_since
-from tools.assembly.build import build_bench
 
 log = logging.getLogger(__name__)
 WAIT_S = 10.0  # lockstep: longest wait for the screen and the DM state of a tick
 
 
 class SciNode:
+    """The science camera process.
+
+    Parameters
+    ----------
+    ctx, shell :
+        The node's context and bus handles.
+    science : ScienceCamera
+        The coronagraph and camera core object.
+    dm : DeformableMirror
+        The DM model: the surface of an applied state.
+    path : OpticalPath
+        The static optics between the SLM, the DM and the camera.
+    """
+
     name = "sci"
 
-    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
-        cfg = ctx.config
+    def __init__(self, ctx: NodeContext, shell: Shell, science: ScienceCamera, dm: DeformableMirror,
+                 path: OpticalPath) -> None:
         self.ctx = ctx
-        n = cfg.wfs.n_pix_prop
-        self.bench = build_bench(cfg, np.zeros((1, n, n), np.float32))
-        self.k_rad_per_nm = 2 * np.pi / cfg.source.wavelength_nm
-        self.settings = cfg.runtime.sci
+        self.science, self.dm, self.path = science, dm, path
+        n = path.common_opd_nm.shape[0]
+        self.settings = ctx.runtime.sci
         self.per_readout = max(1, int(round(self.settings.integrate_hz / self.settings.rate_hz)))
         self._zero_opd = np.zeros((n, n), np.float32)
-        self._flat = self.bench.dm.flat.astype(np.float32)
+        self._flat = self.dm.flat.astype(np.float32)
         self.published = 0
         self.integrated = 0
         self.t0_ns = time.time_ns()
@@ -59,9 +74,9 @@ class SciNode:
         self._lock = threading.Lock()
         t = shell.topics
         self._pub = shell.publisher(t.sci_frame)
-        side = self.bench.dm.n_side
+        side = self.dm.n_side
         if ctx.lockstep:
-            self.per_readout = max(1, int(round(cfg.loop.rate_hz / self.settings.rate_hz)))
+            self.per_readout = max(1, int(round(ctx.rate_hz / self.settings.rate_hz)))
             self.tick = -1  # the last tick integrated
             self._cond = threading.Condition()
             self._screens: dict[int, tuple[int, np.ndarray]] = {}  # tick -> (SLM stamp, OPD)
@@ -81,16 +96,14 @@ class SciNode:
         """The newest SLM OPD and DM commands (zero OPD and the mid-stroke flat before the first)."""
         slm, dm = self._slm.latest(), self._dm.latest()
         opd = self._zero_opd if slm is None else slm.array
-        commands = self._flat if dm is None else dm.array[self.bench.dm.layout].astype(np.float32)
+        commands = self._flat if dm is None else dm.array[self.dm.layout].astype(np.float32)
         return opd, commands
 
     def _add(self, opd_slm: np.ndarray, commands: np.ndarray) -> np.ndarray | None:
-        """Add one wavefront (the arithmetic of ``OpticalBench.science_phase``); the image once complete."""
-        b = self.bench
-        opd = opd_slm + b.common_opd_nm - 2.0 * b.dm.surface_nm(commands)
-        b.science.integrate(self.k_rad_per_nm * (opd + b.ncpa_opd_nm))
+        """Add one wavefront (``OpticalPath.science_phase``); the image once complete."""
+        self.science.integrate(self.path.science_phase(opd_slm, self.dm.surface_nm(commands)))
         self.integrated += 1
-        return b.science.read_out().astype(np.float32) if b.science.n_integrated >= self.per_readout else None
+        return self.science.read_out().astype(np.float32) if self.science.n_integrated >= self.per_readout else None
 
     def _publish(self, image: np.ndarray, t_exposure_ns: int, t_readout_ns: int) -> None:
         self._pub.put(image, self.published, t_exposure_ns, t_readout_ns)
@@ -99,7 +112,7 @@ class SciNode:
     def integrate(self) -> None:
         """Add the current wavefront to the exposure; read out and publish when it is complete."""
         with self._lock:
-            if self.bench.science.n_integrated == 0:
+            if self.science.n_integrated == 0:
                 self._t_start_ns = time.time_ns()
             image = self._add(*self._wavefront())
             if image is not None:
@@ -115,7 +128,7 @@ class SciNode:
     def _on_state(self, sample: wire.Sample | None, reason: Any) -> None:
         if sample is None:
             return
-        commands = sample.array[self.bench.dm.layout].astype(np.float32)
+        commands = sample.array[self.dm.layout].astype(np.float32)
         with self._cond:
             if is_loop_frame(sample.frame):
                 self._states[sample.frame] = commands
@@ -143,7 +156,7 @@ class SciNode:
                 commands = self._states[dm_frame]
                 for old in [f for f in self._states if f < dm_frame]:
                     del self._states[old]
-        if self.bench.science.n_integrated == 0:
+        if self.science.n_integrated == 0:
             self._exposure_ns = t_screen
         image = self._add(opd_slm, commands)
         self.tick = k
@@ -178,7 +191,7 @@ class SciNode:
             self.integrate()
 
     def describe(self) -> dict[str, Any]:
-        o = self.bench.science.optics
+        o = self.science.optics
         return {"rate_hz": self.settings.rate_hz, "integrate_hz": self.settings.integrate_hz,
                 "shape": [o.n_pix_image, o.n_pix_image], "px_per_lod": o.px_per_lod,
                 "fpm_diameter_lod": o.fpm_diameter_lod, "lyot_stop_fraction": o.lyot_stop_fraction}

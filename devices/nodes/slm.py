@@ -17,28 +17,34 @@ import threading
 import time
 from typing import Any
 
-from tools.assembly.build import build_bench, residual_cube
-from rtc.transport.runtime import cube_frames
-
+from devices.slm import SLMPlayer
 from rtc.transport import sched
 from rtc.transport.shell import NodeContext, Pacer, Shell, rate_since
 
 
 class SlmNode:
+    """The SLM process.
+
+    Parameters
+    ----------
+    ctx, shell :
+        The node's context and bus handles.
+    player : SLMPlayer
+        The SLM replaying the first-stage residual cube.
+    """
+
     name = "slm"
 
-    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
-        cfg = ctx.config
+    def __init__(self, ctx: NodeContext, shell: Shell, player: SLMPlayer) -> None:
         self.ctx = ctx
         self.policy = sched.policy()
-        self.n_frames = cube_frames(cfg.runtime, cfg.slm.rate_hz)
-        bench = build_bench(cfg, residual_cube(cfg.turbulence, self.n_frames, cfg.seed))
-        self.player = bench.slm
-        self.loop_rate_hz = cfg.loop.rate_hz
-        self.exposure_s = bench.exposure_s
+        self.player = player
+        self.n_frames = player.cube.shape[0]
+        self.loop_rate_hz = ctx.rate_hz
+        self.exposure_s = 1.0 / ctx.rate_hz  # lockstep: one loop period, as the in-process bench
         self.published = 0
         self._last_tick = -1
-        self._pacer = Pacer(cfg.slm.rate_hz, ctx.epoch_ns)
+        self._pacer = Pacer(player.rate_hz, ctx.epoch_ns)
         self.t0_ns = time.time_ns()
         self._pub = shell.publisher(shell.topics.slm_phase)
         shell.serve(shell.topics.control("slm", "flat"), self._control_flat)
@@ -71,7 +77,7 @@ class SlmNode:
             stop.wait()
             return
         # the display clock, like the camera's exposure clock: a late wake-up is a dropped screen
-        sched.set_realtime(self.ctx.config.runtime.sched.rt_priority)
+        sched.set_realtime(self.ctx.runtime.sched.rt_priority)
         self.policy = sched.policy()
         while (k := self._pacer.wait(stop)) is not None:
             self.show(k, k / self.player.rate_hz, 1.0 / self.player.rate_hz)
@@ -80,7 +86,7 @@ class SlmNode:
     def describe(self) -> dict[str, Any]:
         return {"rate_hz": self.player.rate_hz, "n_frames": self.n_frames,
                 "duration_s": self.player.duration_s, "shape": list(self.player.cube.shape[1:]),
-                "clock": self.ctx.config.runtime.clock.value}
+                "clock": self.ctx.runtime.clock.value}
 
     def state(self) -> dict[str, Any]:
         return {"published": self.published, "rate_hz": rate_since(self.published, self.t0_ns),

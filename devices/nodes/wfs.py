@@ -1,12 +1,13 @@
 """WFS camera node: exposes the wavefront the SLM and the DM make, publishes frames.
 
 On each exposure the node combines the latest SLM screen (``<root>/slm/phase``)
-with the static common aberration and the DM surface of the latest applied
-state (``<root>/dm/state``; in real time by the local link too, on a thread
-at the loop's priority: light meets the mirror at once, and through Zenoh
-the state arrived ~3 frames late at 1 kHz), as ``OpticalBench.wfs_opd_nm``
-does, and calls the WFS camera core object (ZWFS or PWFS, ``devices.config.make_wfs``) with
-the noise generator ``default_rng([seed, 11])`` of ``tools.assembly.build.build_bench``.
+with the DM surface of the latest applied state (``<root>/dm/state``; in real
+time by the local link too, on a thread at the loop's priority: light meets
+the mirror at once, while through Zenoh the state came late) through
+``OpticalPath.wfs_phase``, the sum the in-process bench uses, and calls the
+WFS camera core object (ZWFS or PWFS) with the noise generator of the
+in-process bench (``tools.assembly.build.wfs_noise``). The composition root
+(``tools.assembly.nodes``) builds the camera, the DM model and the path.
 
 Frames go out on ``<root>/wfs/frame`` (uint16) with frame = exposure index,
 t_exposure = exposure start, t_readout = frame ready, t_aux = the frame
@@ -21,8 +22,8 @@ physical frames on the exposure path (lockstep default: bit-identical to the
 in-process loop), or ``devices.linear_camera`` frames (real-time default): a
 worker thread makes the physical image of each new SLM screen with the DM
 state of that moment, and every exposure adds the calibrated linear response
-to the DM's change since then, so the exposure costs ~0.1 ms instead of the
-model's ~1 ms and the loop delay stays one frame. In lockstep a linear
+to the DM's change since then, so the exposure is a fraction of the optical
+model's cost and the loop delay stays one frame (docs/performance.md). In lockstep a linear
 camera makes its references synchronously (deterministic).
 """
 from __future__ import annotations
@@ -35,13 +36,11 @@ from typing import Any
 
 import numpy as np
 
-from calibration.fits import load_calibration
+from devices.bench import OpticalPath, WavefrontSensorCamera
+from devices.dm import DeformableMirror
 from devices.linear_camera import LinearisedCamera, LinearReference
-from devices.nodes import dm_state_now
+from devices.nodes.dm_state import dm_state_now
 from rtc.transport import sched, wire
-from tools.assembly.build import build_bench, calibrate
-from rtc.transport.runtime import use_linear_camera
-
 from rtc.transport.shell import NodeContext, Pacer, Shell, rate_since
 
 log = logging.getLogger(__name__)
@@ -50,22 +49,39 @@ REFERENCE_NICE = 10  # nice of the reference worker thread (absolute)
 
 
 class WfsNode:
+    """The WFS camera process.
+
+    Parameters
+    ----------
+    ctx, shell :
+        The node's context and bus handles.
+    camera : WavefrontSensorCamera
+        The camera core object (ZWFS or PWFS).
+    dm : DeformableMirror
+        The DM model: the surface of an applied state.
+    path : OpticalPath
+        The static optics between the SLM, the DM and the camera.
+    rng : numpy.random.Generator
+        The camera's noise.
+    linear : LinearisedCamera, optional
+        Given: exposures from the calibrated linear model (``runtime.wfs.camera``).
+    sensor : str
+        The sensor's name, for ``describe``.
+    """
+
     name = "wfs"
 
-    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
-        cfg = ctx.config
+    def __init__(self, ctx: NodeContext, shell: Shell, camera: WavefrontSensorCamera, dm: DeformableMirror,
+                 path: OpticalPath, rng: np.random.Generator, linear: LinearisedCamera | None,
+                 sensor: str) -> None:
         self.ctx, self.shell = ctx, shell
-        n = cfg.wfs.n_pix_prop
-        self.bench = build_bench(cfg, np.zeros((1, n, n), np.float32))
-        self.k_rad_per_nm = 2 * np.pi / cfg.source.wavelength_nm
-        self.rate_hz = cfg.loop.rate_hz
-        self.linear: LinearisedCamera | None = None
-        if use_linear_camera(cfg.runtime):
-            cal = load_calibration(ctx.calibration) if ctx.calibration else calibrate(cfg, self.bench)
-            self.linear = LinearisedCamera(self.bench.wfs, cal.zonal_im, gaussian_noise=not ctx.lockstep)
+        self.camera, self.dm, self.path, self.rng, self.sensor = camera, dm, path, rng, sensor
+        n = path.common_opd_nm.shape[0]
+        self.rate_hz = ctx.rate_hz
+        self.linear = linear
         self._cond = threading.Condition()
         self._slm: tuple[int, np.ndarray] = (-1, np.zeros((n, n), np.float32))
-        self._dm: tuple[int, np.ndarray] = dm_state_now(shell, self.bench.dm.flat)
+        self._dm: tuple[int, np.ndarray] = dm_state_now(shell, self.dm.flat)
         self._surface: tuple[np.ndarray, np.ndarray] | None = None
         self._ref: LinearReference | None = None
         self._ref_lock = threading.Lock()
@@ -81,11 +97,11 @@ class WfsNode:
         t = shell.topics
         self._pub = shell.publisher(t.wfs_frame, link=True)
         shell.subscribe(t.slm_phase, self._on_slm, expect=("<f4", (n, n)), reject_nonfinite=True)
-        side = self.bench.dm.n_side
+        side = self.dm.n_side
         dm_expect = ("<f4", (side, side))
         if shell.links:  # the DM's state by the local link, on a loop thread: part of the loop delay
             shell.queue(t.dm_state, lambda s, _t: self._on_dm(s, None), expect=dm_expect, reject_nonfinite=True,
-                        realtime=cfg.runtime.sched.rt_priority, link=True)
+                        realtime=ctx.runtime.sched.rt_priority, link=True)
         else:  # lockstep waits for the very state a tick names: every one, in order
             shell.subscribe(t.dm_state, self._on_dm, expect=dm_expect, reject_nonfinite=True)
         if ctx.lockstep:
@@ -104,18 +120,18 @@ class WfsNode:
     def _on_dm(self, sample: wire.Sample | None, reason: Any) -> None:
         if sample is None:
             return
-        commands = sample.array[self.bench.dm.layout].astype(np.float32)
+        commands = sample.array[self.dm.layout].astype(np.float32)
         with self._cond:
             self._dm = (sample.frame, commands)
             self._cond.notify_all()
 
     def _phase(self, opd_slm: np.ndarray, commands: np.ndarray) -> np.ndarray:
-        """Phase (rad) at the WFS: the arithmetic of ``OpticalBench.wfs_opd_nm``."""
+        """Phase (rad) at the WFS (``OpticalPath.wfs_phase``); the DM surface is kept per state."""
         surface = self._surface
         if surface is None or surface[0] is not commands:
-            surface = (commands, self.bench.dm.surface_nm(commands))
+            surface = (commands, self.dm.surface_nm(commands))
             self._surface = surface
-        return self.k_rad_per_nm * (opd_slm + self.bench.common_opd_nm - 2.0 * surface[1])
+        return self.path.wfs_phase(opd_slm, surface[1])
 
     def _make_reference(self) -> None:
         with self._ref_lock:  # the DM model's surface buffer is not shared between threads
@@ -130,12 +146,12 @@ class WfsNode:
         _, opd = self._slm
         dm_frame, commands = self._dm
         if self.linear is None:
-            frame = self.bench.wfs.expose(self._phase(opd, commands), self.bench.rng)
+            frame = self.camera.expose(self._phase(opd, commands), self.rng)
         else:
             if self._ref is None or self.ctx.lockstep and self._new_screen.is_set():
                 self._new_screen.clear()
                 self._make_reference()
-            frame = self.linear.expose(self._ref, commands, self.bench.rng)
+            frame = self.linear.expose(self._ref, commands, self.rng)
         self._pub.put(frame, k, t_exposure, time.time_ns(), max(dm_frame, 0))
         self.published += 1
 
@@ -170,18 +186,18 @@ class WfsNode:
         if self.linear is not None:
             threading.Thread(target=self._reference_worker, args=(stop,), name="wfs-reference",
                              daemon=True).start()
-        sched.set_realtime(self.ctx.config.runtime.sched.rt_priority)  # the exposure clock
+        sched.set_realtime(self.ctx.runtime.sched.rt_priority)  # the exposure clock
         self.policy = sched.policy()
         while (k := self._pacer.wait(stop)) is not None:
             self.expose(k)
 
     def describe(self) -> dict[str, Any]:
-        wfs = self.bench.wfs
-        return {"sensor": self.ctx.config.wfs.sensor.value, "frame_shape": list(wfs.frame_shape),
+        wfs = self.camera
+        return {"sensor": self.sensor, "frame_shape": list(wfs.frame_shape),
                 "dtype": "uint16", "rate_hz": self.rate_hz,
                 "camera": "linear" if self.linear is not None else "physical",
                 "photons_per_frame": float(getattr(wfs, "photons_per_frame", 0.0)),
-                "clock": self.ctx.config.runtime.clock.value}
+                "clock": self.ctx.runtime.clock.value}
 
     def state(self) -> dict[str, Any]:
         return {"published": self.published, "rate_hz": rate_since(self.published, self.t0_ns),

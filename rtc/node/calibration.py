@@ -6,23 +6,22 @@ the first WFS frame whose header says it was exposed with that DM state
 (the WFS puts the frame counter of the DM state it saw in ``t_aux``). No
 sleeps: the frame counters order the poke, its application and the exposure.
 ``calibrate_over_bus`` hands it to the paper's two-step calibration, and
-``calibrate_bench`` wraps that with the bench's settings, showing a flat
-screen on the SLM meanwhile.
+``calibrate_bench`` wraps that with a :class:`BusCalibrationPlan` (what the
+composition root computed from the configuration), showing a flat screen on
+the SLM meanwhile.
 """
 from __future__ import annotations
 
 import logging
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from calibration.reference import normalised
 from calibration.two_step import Calibration, Progress, two_step_calibration
-
-from tools.assembly.build import dm_kl_m2c, reference_signal
-from tools.assembly.config import BenchConfig
 
 from rtc.transport import bus, keys, wire
 from rtc.transport.shell import CALIBRATION_FRAME0
@@ -94,27 +93,49 @@ def calibrate_over_bus(measure: BusMeasure, valid: np.ndarray, bias: np.ndarray,
     return cal
 
 
-def calibrate_bench(cfg: BenchConfig, bench: Any, measure: BusMeasure, session: Any, topics: keys.Topics,
-                    two_step: bool, progress: Progress | None = None) -> Calibration:
-    """Calibrate the running bench with ``cfg.calibration``'s settings, the SLM flat meanwhile.
+@dataclass(frozen=True)
+class BusCalibrationPlan:
+    """Everything a calibration over the bus needs besides the light (built by ``tools.assembly.build``).
 
-    ``bench`` is the RTC's local ``OpticalBench`` (valid pixels, DM bias and
-    the reference image only: the light goes through the device nodes).
+    Attributes
+    ----------
+    valid : ndarray of bool
+        Valid pixels of the WFS frame (the camera model's).
+    bias : ndarray (n_act,)
+        The DM command the pokes are around at first (mid-stroke).
+    m2c : ndarray (n_act, n_max)
+        KL modes to commands.
+    reference : ndarray (n_valid,)
+        The loop's reference signal.
+    amplitude, n_modes, null_gain, null_iterations, rcond :
+        The ``[calibration]`` settings and the number of modes nulled.
     """
-    c = cfg.calibration
+
+    valid: np.ndarray
+    bias: np.ndarray
+    m2c: np.ndarray
+    reference: np.ndarray
+    amplitude: float
+    n_modes: int
+    null_gain: float
+    null_iterations: int
+    rcond: float
+
+
+def calibrate_bench(plan: BusCalibrationPlan, measure: BusMeasure, session: Any, topics: keys.Topics,
+                    two_step: bool, progress: Progress | None = None) -> Calibration:
+    """Calibrate the running bench as ``plan`` says, the SLM flat meanwhile."""
     slm_flat = topics.control("slm", "flat")
     bus.query_json(session, slm_flat, {"flat": True})
     try:
-        m2c = dm_kl_m2c(cfg)
-
         def every_64(stage: str, k: int, n: int) -> None:
             if progress is not None and (k % 64 == 0 or k == n):
                 progress(stage, k, n)
 
-        return calibrate_over_bus(measure, bench.wfs.valid, bench.dm.flat, m2c, reference_signal(cfg, bench),
-                                  amplitude=c.amplitude, n_modes=min(cfg.loop.n_modes, m2c.shape[1]),
-                                  two_step=two_step, null_gain=c.null_gain, null_iterations=c.null_iterations,
-                                  rcond=c.rcond, progress=every_64)
+        return calibrate_over_bus(measure, plan.valid, plan.bias, plan.m2c, plan.reference,
+                                  amplitude=plan.amplitude, n_modes=plan.n_modes, two_step=two_step,
+                                  null_gain=plan.null_gain, null_iterations=plan.null_iterations,
+                                  rcond=plan.rcond, progress=every_64)
     finally:
         try:
             bus.query_json(session, slm_flat, {"flat": False})

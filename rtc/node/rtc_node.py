@@ -29,20 +29,20 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
 
-from calibration.fits import load_calibration, save_calibration
-from tools.assembly.build import build_bench, calibrate, make_pipeline
-from tools.assembly.config import describe_validation_error
-from rtc.transport.runtime import isolates_rtc
-
+from calibration.fits import save_calibration
+from calibration.two_step import Calibration
+from rtc.config import LoopConfig, describe_validation_error
+from rtc.node.calibration import BusCalibrationPlan, BusMeasure, calibrate_bench
+from rtc.pipeline import Pipeline
 from rtc.transport import bus, sched, wire
-from rtc.node.calibration import BusMeasure, calibrate_bench
-from rtc.config import LoopConfig
+from rtc.transport.runtime import isolates_rtc
 from rtc.transport.inputs import Poll, poll_lead_ns
 from rtc.latency import STAMPS, LatencyLog, summarise_stamps
 from rtc.transport.shell import NodeContext, Shell, is_loop_frame, rate_since
@@ -63,23 +63,51 @@ def describe_modal_gains(config: LoopConfig) -> dict[str, float] | None:
     return {"n": int(g.size), "min": float(g.min()), "max": float(g.max()), "mean": float(g.mean())}
 
 
+PipelineFor = Callable[[Calibration, LoopConfig], Pipeline]
+
+
 class RtcNode:
+    """The RTC process.
+
+    Parameters
+    ----------
+    ctx, shell :
+        The node's context and bus handles.
+    calibration : Calibration
+        The calibration the loop starts with, and ``calibration_source`` where it came from.
+    pipeline : Pipeline
+        The control law built for it (``loop.controller``).
+    pipeline_for : callable(calibration, loop) -> Pipeline
+        Builds the law for a new calibration (after ``calibrate``) with the loop settings in force.
+    plan : callable() -> BusCalibrationPlan
+        What a calibration over the bus needs; asked for when one starts.
+    frame_shape : tuple of int
+        The WFS frame (px); other shapes are rejected.
+    bias_adu : float
+        The WFS camera's bias.
+    two_step : bool
+        Whether ``calibrate`` runs the paper's two steps unless the request says.
+    """
+
     name = "rtc"
 
-    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
-        cfg = ctx.config
-        self.ctx, self.shell, self.cfg = ctx, shell, cfg
-        self.settings = cfg.runtime.rtc
-        n = cfg.wfs.n_pix_prop
-        self.bench = build_bench(cfg, np.zeros((1, n, n), np.float32))
-        self.bias_adu = self.bench.wfs.detector.bias_adu
-        self.calibration = load_calibration(ctx.calibration) if ctx.calibration else calibrate(cfg, self.bench)
-        self.calibration_source = str(ctx.calibration) if ctx.calibration else "cache"
-        self.pipeline = make_pipeline(cfg, self.calibration, self.bias_adu)
-        self.frame_shape = tuple(self.bench.wfs.frame_shape)
+    def __init__(self, ctx: NodeContext, shell: Shell, calibration: Calibration, calibration_source: str,
+                 pipeline: Pipeline, pipeline_for: PipelineFor, plan: Callable[[], BusCalibrationPlan],
+                 frame_shape: tuple[int, int], bias_adu: float, two_step: bool) -> None:
+        self.ctx, self.shell = ctx, shell
+        self.settings = ctx.runtime.rtc
+        self.rate_hz = ctx.rate_hz
+        self.bias_adu = bias_adu
+        self.calibration = calibration
+        self.calibration_source = calibration_source
+        self.pipeline = pipeline
+        self._pipeline_for = pipeline_for
+        self._plan = plan
+        self._two_step = two_step
+        self.frame_shape = tuple(frame_shape)
         self.latency = LatencyLog(self.settings.budget, self.settings.history_frames)
-        self.stats = LoopStats(int(round(self.settings.settle_s * cfg.loop.rate_hz)))
-        self.residual_every = max(1, int(round(cfg.loop.rate_hz / self.settings.residual_max_hz)))
+        self.stats = LoopStats(int(round(self.settings.settle_s * self.rate_hz)))
+        self.residual_every = max(1, int(round(self.rate_hz / self.settings.residual_max_hz)))
         self.counts = {"frames": 0, "commands": 0, "stale": 0, "missed": 0, "divergences": 0}
         self._lock = threading.RLock()  # the frame path's: held only for short, bounded work
         self._set_lock = threading.Lock()  # one change of loop settings or pipeline at a time
@@ -99,7 +127,7 @@ class RtcNode:
         self._events = shell.publisher(t.rtc_events, lossless=True)
         self._warm_up()
         self._frames = shell.queue(t.wfs_frame, self._on_frame, reject_nonfinite=True, check=self._check_frame,
-                                   realtime=cfg.runtime.sched.rt_priority, link=True, poll=self._poll())
+                                   realtime=ctx.runtime.sched.rt_priority, link=True, poll=self._poll())
         shell.subscribe(t.dm_state, self._on_dm_state)
         handlers = {"open": self._open, "close": self._close, "set": self._set, "status": self._status,
                     "reset": self._reset, "calibrate": self._calibrate}
@@ -118,9 +146,9 @@ class RtcNode:
 
     def _poll(self) -> Poll | None:
         """Busy-wait for frames (``runtime.sched.rtc_poll_us``) only in real time, on a CPU of its own."""
-        sched_cfg = self.cfg.runtime.sched
-        own_cpu = isolates_rtc(sched_cfg, self.cfg.loop.rate_hz) and len(sched.affinity()) == 1
-        period_ns = int(1e9 / self.cfg.loop.rate_hz)
+        sched_cfg = self.ctx.runtime.sched
+        own_cpu = isolates_rtc(sched_cfg, self.rate_hz) and len(sched.affinity()) == 1
+        period_ns = int(1e9 / self.rate_hz)
         lead_ns = poll_lead_ns(sched_cfg.rtc_poll_us, period_ns, POLL_MAX_LEAD)
         if self.ctx.lockstep or not self.shell.links or lead_ns == 0 or not own_cpu:
             return None
@@ -281,7 +309,7 @@ class RtcNode:
             if self._calibrating or self.pipeline.closed:
                 raise RuntimeError(f"refused: the loop is {self.loop_state}; open it first")
             self._calibrating = True
-        two_step = bool(request.get("two_step", self.cfg.calibration.two_step))
+        two_step = bool(request.get("two_step", self._two_step))
         out = Path(request.get("out") or "calibration.fits").expanduser().resolve()
         threading.Thread(target=self._run_calibration, args=(two_step, out), name="rtc-calibration",
                          daemon=True).start()
@@ -294,12 +322,11 @@ class RtcNode:
         self._measure = measure  # frames now go to the calibration, not the pipeline
         try:
             self._event("calibration_started", two_step=two_step, out=str(out))
-            cal = calibrate_bench(self.cfg, self.bench, measure, session, topics, two_step,
+            cal = calibrate_bench(self._plan(), measure, session, topics, two_step,
                                   lambda stage, k, n: self._event("calibration_progress", stage=stage, k=k, n=n))
             save_calibration(out, cal)
             with self._set_lock:  # the new pipeline keeps the loop settings of the moment
-                loop = self.cfg.with_changes(loop=self.pipeline.config.model_dump())
-                pipeline = make_pipeline(loop, cal, self.bias_adu)
+                pipeline = self._pipeline_for(cal, self.pipeline.config)
                 with self._lock:
                     self.pipeline = pipeline
                     self.calibration, self.calibration_source = cal, str(out)
@@ -325,7 +352,7 @@ class RtcNode:
         are computed after it is released.
         """
         now = time.time_ns()
-        window = max(1, int(self.cfg.loop.rate_hz))
+        window = max(1, int(self.rate_hz))
         with self._lock:
             wfe_mean, residual_rms, n = self.stats.take_window()
             frames, stamps = self.latency.rows(self.latency.n_recorded - self._last_rows)
@@ -362,9 +389,9 @@ class RtcNode:
 
     def describe(self) -> dict[str, Any]:
         return {"frame_shape": list(self.frame_shape), "n_act": int(self.calibration.flat.size),
-                "n_max_modes": self.pipeline.n_max_modes, "rate_hz": self.cfg.loop.rate_hz,
+                "n_max_modes": self.pipeline.n_max_modes, "rate_hz": self.rate_hz,
                 "calibration": self.calibration_source, "budget_us": self.settings.budget.model_dump(),
-                "clock": self.cfg.runtime.clock.value, "loop": self.pipeline.config.model_dump()}
+                "clock": self.ctx.runtime.clock.value, "loop": self.pipeline.config.model_dump()}
 
     def state(self) -> dict[str, Any]:
         return self._status({})

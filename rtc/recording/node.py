@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 from rtc.recording.storage import RecordingWriter
-from tools.assembly.toml_out import dumps
 
 from rtc.recording.recorder import Recorder
 from rtc.transport.shell import NodeContext, Shell, rate_since
@@ -33,20 +32,29 @@ def free_path(path: Path) -> Path:
 
 
 class RecorderNode:
+    """The recorder process.
+
+    Parameters
+    ----------
+    ctx, shell :
+        The node's context and bus handles; ``ctx.record`` is the recording's path.
+    config_json, config_toml : str
+        The whole bench configuration, as the recording's ``bench`` metadata carries it.
+    """
+
     name = "recorder"
 
-    def __init__(self, ctx: NodeContext, shell: Shell) -> None:
+    def __init__(self, ctx: NodeContext, shell: Shell, config_json: str, config_toml: str) -> None:
         if ctx.record is None:
             raise ValueError("the recorder node needs a recording path")
-        cfg = ctx.config
         self.ctx = ctx
         self.path = free_path(ctx.record)
         self.recorder = Recorder(RecordingWriter(self.path), flush_interval_s=0.5)
-        toml = dumps(cfg.model_dump(mode="json"))
+        toml = config_toml
         self.recorder.start(shell.session, [shell.topics.everything])
-        self.recorder.add_metadata("bench", {"config_json": cfg.model_dump_json(), "config_toml": toml,
-                                             "root": ctx.root, "clock": cfg.runtime.clock.value,
-                                             "loop_rate_hz": repr(cfg.loop.rate_hz),
+        self.recorder.add_metadata("bench", {"config_json": config_json, "config_toml": toml,
+                                             "root": ctx.root, "clock": ctx.runtime.clock.value,
+                                             "loop_rate_hz": repr(ctx.rate_hz),
                                              "started_ns": str(time.time_ns())})
         self.recorder.add_attachment("bench.toml", toml.encode(), "application/toml")
         if ctx.calibration is not None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from rtc.config import LatencyBudget
+from rtc.latency import LatencyBudget
 
 
 class _Frozen(BaseModel):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -29,8 +28,7 @@ import zenoh
 
 from rtc.transport import bus, keys, local_link, sched, wire
 from rtc.transport.inputs import LatestSample, SampleQueue
-from tools.assembly.config import BenchConfig
-from rtc.transport.runtime import Clock
+from rtc.transport.runtime import Clock, RuntimeConfig
 
 log = logging.getLogger(__name__)
 
@@ -47,10 +45,15 @@ def is_loop_frame(frame: int) -> bool:
 class NodeContext:
     """Everything a node is started with (validated at the edge, passed in explicitly).
 
+    What a node builds its device from is not here: the composition root
+    (``tools.assembly.nodes``) hands each node its device objects.
+
     Attributes
     ----------
-    config : BenchConfig
-        The whole bench configuration.
+    runtime : RuntimeConfig
+        How the distributed bench runs (clock, bus, node and scheduling settings).
+    rate_hz : float
+        The loop rate (``loop.rate_hz``): the WFS exposures, the RTC's frames, the clock's ticks.
     bus : BusConfig
         How to join the bus (loopback only).
     root : str
@@ -67,7 +70,8 @@ class NodeContext:
         Recorder only: the recording file.
     """
 
-    config: BenchConfig
+    runtime: RuntimeConfig
+    rate_hz: float
     bus: bus.BusConfig = field(default_factory=bus.BusConfig)
     root: str = keys.ROOT
     calibration: Path | None = None
@@ -82,7 +86,7 @@ class NodeContext:
 
     @property
     def lockstep(self) -> bool:
-        return self.config.runtime.clock is Clock.lockstep
+        return self.runtime.clock is Clock.lockstep
 
 
 class Node(Protocol):
@@ -111,10 +115,10 @@ class Shell:
     @property
     def links(self) -> bool:
         """Whether the loop's hops also go by the local link (real time, ``runtime.bus.local_link``)."""
-        return self.ctx.config.runtime.bus.local_link and not self.ctx.lockstep
+        return self.ctx.runtime.bus.local_link and not self.ctx.lockstep
 
     def _link_address(self, key: str) -> bytes:
-        return local_link.link_address(self.ctx.config.runtime.bus.port, key)
+        return local_link.link_address(self.ctx.runtime.bus.port, key)
 
     def publisher(self, key: str, lossless: bool = False, link: bool = False) -> bus.Publisher:
         """Loop data drops when congested in real time; lockstep and ``lossless`` streams block.
@@ -245,7 +249,3 @@ def rate_since(count: int, t0_ns: int) -> float:
     dt = (time.time_ns() - t0_ns) / 1e9
     return count / dt if dt > 0 else 0.0
 
-
-def finite_or_none(x: float) -> float | None:
-    """JSON-safe float (NaN and infinities become null)."""
-    return float(x) if math.isfinite(x) else None

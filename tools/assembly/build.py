@@ -1,27 +1,32 @@
-"""Assemble the bench and its calibration from a BenchConfig, using the cache.
+"""The composition root: every device, calibration and pipeline is built here from a BenchConfig.
 
-This is the composition root: it turns configuration into the plain device
-and RTC objects. Expensive generated data (residual cubes, KL bases,
-calibrations) is cached on disk keyed by the parameters that made it.
+Both runtimes build their objects through these functions: the in-process
+bench (``build_bench``) and each node of the distributed bench, which builds
+only the device it runs (``tools.assembly.nodes``). Expensive generated data
+(residual cubes, KL bases, calibrations) is cached on disk keyed by the
+parameters that made it.
 """
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from calibration.kl import make_kl_basis
 from calibration.reference import ReferenceKind, flat_intensity_reference, normalised
+from calibration.fits import load_calibration
 from calibration.two_step import Calibration, two_step_calibration
-from devices.bench import OpticalBench
+from devices.bench import OpticalBench, OpticalPath, WavefrontSensorCamera
 from devices.config import Sensor, make_dm, make_science, make_wfs, valid_actuators
 from devices.first_stage import FirstStage, FirstStageConfig
 from devices.optics import circular_pupil
 from devices.slm import SLMPlayer
 from devices.zernike import random_static_aberration
+from rtc.config import LoopConfig
 from rtc.controllers import resolve as resolve_controller
+from rtc.node.calibration import BusCalibrationPlan
 from rtc.pipeline import Pipeline
 
 from tools.assembly.cache import cached_arrays
@@ -72,36 +77,61 @@ def dm_kl_m2c(cfg: BenchConfig, use_cache: bool = True) -> np.ndarray:
     return cached_arrays("kl", params, make, use_cache)["m2c"]
 
 
-def build_bench(cfg: BenchConfig, cube: np.ndarray) -> OpticalBench:
-    """The optical bench replaying ``cube`` on the SLM."""
+def optical_path(cfg: BenchConfig) -> OpticalPath:
+    """The static optics: the common aberration, then the NCPA, drawn in that order from one seeded generator."""
     n = cfg.wfs.n_pix_prop
-    if cube.shape[1:] != (n, n):
-        raise ValueError(f"residual cube is {cube.shape[1:]}, the bench propagates at {n}x{n}")
     srng = np.random.default_rng(cfg.static.seed)
     common = random_static_aberration(n, cfg.static.common_rms_nm, cfg.static.n_zernike, srng)
     ncpa = random_static_aberration(n, cfg.science.ncpa_rms_nm, cfg.science.ncpa_n_zernike, srng)
-    return OpticalBench(
-        slm=SLMPlayer(cube, cfg.slm.rate_hz, cfg.slm.response_time_ms * 1e-3),
-        dm=make_dm(cfg.dm, n),
-        wfs=make_wfs(cfg.wfs, cfg.source, cfg.loop.rate_hz),
-        science=make_science(cfg.science, n),
-        wavelength_nm=cfg.source.wavelength_nm,
-        common_opd_nm=common,
-        ncpa_opd_nm=ncpa,
-        rng=np.random.default_rng([cfg.seed, 11]),
-        exposure_s=1.0 / cfg.loop.rate_hz,
-    )
+    return OpticalPath(cfg.source.wavelength_nm, common, ncpa)
 
 
-def reference_signal(cfg: BenchConfig, bench: OpticalBench) -> np.ndarray:
+def wfs_camera(cfg: BenchConfig) -> WavefrontSensorCamera:
+    """The WFS camera (ZWFS or PWFS) with its photon budget at the loop rate."""
+    return make_wfs(cfg.wfs, cfg.source, cfg.loop.rate_hz)
+
+
+def deformable_mirror(cfg: BenchConfig):
+    """The BMC-492 on the propagation grid."""
+    return make_dm(cfg.dm, cfg.wfs.n_pix_prop)
+
+
+def science_camera(cfg: BenchConfig):
+    """The coronagraphic science camera on the propagation grid."""
+    return make_science(cfg.science, cfg.wfs.n_pix_prop)
+
+
+def wfs_noise(cfg: BenchConfig) -> np.random.Generator:
+    """The WFS camera's noise generator: the same stream in both runtimes."""
+    return np.random.default_rng([cfg.seed, 11])
+
+
+def slm_player(cfg: BenchConfig, cube: np.ndarray) -> SLMPlayer:
+    """The SLM replaying ``cube`` (nm) at its rate, with its liquid-crystal response."""
+    return SLMPlayer(cube, cfg.slm.rate_hz, cfg.slm.response_time_ms * 1e-3)
+
+
+def build_bench(cfg: BenchConfig, cube: np.ndarray | None = None) -> OpticalBench:
+    """The in-process optical bench replaying ``cube`` on the SLM (None: one flat screen)."""
+    n = cfg.wfs.n_pix_prop
+    if cube is None:
+        cube = np.zeros((1, n, n), np.float32)
+    if cube.shape[1:] != (n, n):
+        raise ValueError(f"residual cube is {cube.shape[1:]}, the bench propagates at {n}x{n}")
+    return OpticalBench(slm=slm_player(cfg, cube), dm=deformable_mirror(cfg), wfs=wfs_camera(cfg), science=science_camera(cfg),
+                        path=optical_path(cfg), rng=wfs_noise(cfg), exposure_s=1.0 / cfg.loop.rate_hz)
+
+
+def reference_signal(cfg: BenchConfig, wfs: WavefrontSensorCamera) -> np.ndarray:
     """The loop's reference signal for the configured reference kind."""
-    valid = bench.wfs.valid
+    valid = wfs.valid
     kind = cfg.calibration.reference
     if kind is ReferenceKind.zwfs_flat:
         if cfg.wfs.sensor is not Sensor.zwfs:
             raise ValueError("reference 'zwfs-flat' only applies to the ZWFS; use 'dm-flat' for the PWFS")
-        return flat_intensity_reference(bench.wfs.clear_pupil_image()[valid])
-    return normalised(bench.zero_aberration_image()[valid])
+        return flat_intensity_reference(wfs.clear_pupil_image()[valid])
+    n = cfg.wfs.n_pix_prop
+    return normalised(wfs.expected(np.zeros((n, n)))[valid])
 
 
 def bench_measure(bench: OpticalBench, rng: np.random.Generator, t_s: float = 0.0
@@ -128,7 +158,7 @@ def calibrate(cfg: BenchConfig, bench: OpticalBench, progress: Progress | None =
     """Two-step calibration with the SLM flat (cached per bench configuration)."""
     c = cfg.calibration
     m2c = dm_kl_m2c(cfg, use_cache)
-    reference = reference_signal(cfg, bench)
+    reference = reference_signal(cfg, bench.wfs)
 
     def make() -> dict[str, np.ndarray]:
         bench.slm.flat = True
@@ -152,20 +182,35 @@ def calibrate(cfg: BenchConfig, bench: OpticalBench, progress: Progress | None =
     return Calibration(valid=bench.wfs.valid, reference=reference, m2c=m2c, meta=meta, **arrays)
 
 
-def make_pipeline(cfg: BenchConfig, cal: Calibration, bias_adu: float) -> Pipeline:
+def calibration_for(cfg: BenchConfig, path: Path | None) -> tuple[Calibration, str]:
+    """The calibration a node runs with, and where it came from: the FITS file given, else the cache.
+
+    A cache miss measures it on the in-process bench (with the SLM flat), as ``ghost up`` does first.
+    """
+    if path is not None:
+        return load_calibration(path), str(path)
+    return calibrate(cfg, build_bench(cfg)), "cache"
+
+
+def make_pipeline(cfg: BenchConfig, cal: Calibration, bias_adu: float | None = None) -> Pipeline:
     """The RTC pipeline (``loop.controller``'s class) for a calibration and the loop configuration."""
-    if cfg.loop.n_modes > cal.n_max_modes:
-        raise ValueError(f"loop.n_modes={cfg.loop.n_modes} exceeds the {cal.n_max_modes} KL modes of the DM")
-    controller = resolve_controller(cfg.loop.controller)
-    return controller(cal.valid, cal.reference, cal.modal_im, cal.m2c, cal.flat, cfg.loop, bias_adu,
-                      cfg.calibration.rcond)
+    return pipeline_for(cal, cfg.loop, cfg.wfs.detector.bias_adu if bias_adu is None else bias_adu,
+                        cfg.calibration.rcond)
 
 
-@dataclass
-class AssembledBench:
-    """A bench, its calibration and a pipeline, ready to run."""
+def pipeline_for(cal: Calibration, loop: LoopConfig, bias_adu: float, rcond: float) -> Pipeline:
+    """The pipeline of ``loop.controller`` for ``cal`` with the loop settings ``loop``."""
+    if loop.n_modes > cal.n_max_modes:
+        raise ValueError(f"loop.n_modes={loop.n_modes} exceeds the {cal.n_max_modes} KL modes of the DM")
+    controller = resolve_controller(loop.controller)
+    return controller(cal.valid, cal.reference, cal.modal_im, cal.m2c, cal.flat, loop, bias_adu, rcond)
 
-    config: BenchConfig
-    bench: OpticalBench
-    calibration: Calibration
-    pipeline: Pipeline
+
+def bus_calibration_plan(cfg: BenchConfig) -> BusCalibrationPlan:
+    """What a calibration over the bus needs: the model's valid pixels and reference, the DM's bias, the KL M2C."""
+    wfs = wfs_camera(cfg)
+    m2c = dm_kl_m2c(cfg)
+    c = cfg.calibration
+    return BusCalibrationPlan(valid=wfs.valid, bias=deformable_mirror(cfg).flat, m2c=m2c, reference=reference_signal(cfg, wfs),
+                              amplitude=c.amplitude, n_modes=min(cfg.loop.n_modes, m2c.shape[1]),
+                              null_gain=c.null_gain, null_iterations=c.null_iterations, rcond=c.rcond)

@@ -15,7 +15,7 @@ from calibration.reference import ReferenceKind
 from devices.config import (DetectorConfig, DmConfig, ScienceConfig, Sensor, SourceConfig, StaticConfig,
                             WfsConfig)
 from devices.first_stage import FirstStageConfig
-from rtc.config import LoopConfig
+from rtc.config import LoopConfig, describe_validation_error
 
 from rtc.transport.runtime import RuntimeConfig
 
@@ -72,17 +72,6 @@ class BenchConfig(BaseModel):
 
 class ConfigError(ValueError):
     """A configuration file or option is invalid; the message names the field."""
-
-
-def describe_validation_error(exc: ValidationError, aliases: dict[str, str] | None = None) -> str:
-    """One line per error, each naming the field (and its CLI option when ``aliases`` has it)."""
-    lines = []
-    for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(root)"
-        if aliases and loc in aliases:
-            loc = f"{aliases[loc]} ({loc})"
-        lines.append(f"{loc}: {err['msg']}")
-    return "; ".join(lines)
 
 
 def load_config(path: str | Path | None) -> BenchConfig:

@@ -1,4 +1,7 @@
-"""The node processes of the bench: their names, start order and one process's main.
+"""The node processes of the bench: their names, start order, how each is built, and one process's main.
+
+Each factory builds the one device its node runs, through ``tools.assembly.build``
+(the composition root), and hands it to the node's constructor.
 
 ``ghost node NAME`` (and the supervisor, through ``python -m tools.cli.bench
 node NAME``) end in :func:`node_main`: one BLAS thread, SIGTERM/SIGINT stop
@@ -13,14 +16,19 @@ import sys
 import threading
 import traceback
 from collections.abc import Callable
+from pathlib import Path
 
 from calibration.fits import CalibrationFileError
 from rtc.transport.bus import NODE_RUNTIME
 from rtc.transport.sched import cpu_plan, pin_process, set_nice
 from rtc.transport.shell import Node, NodeContext, Shell, run_node
 
-from tools.assembly.config import ConfigError
-from rtc.transport.runtime import isolates_rtc
+from devices.config import make_wfs_optics
+from rtc.transport.bus import BusConfig
+from rtc.transport.runtime import cube_frames, isolates_rtc, use_linear_camera
+from tools.assembly import build
+from tools.assembly.config import BenchConfig, ConfigError
+from tools.assembly.toml_out import dumps
 
 Factory = Callable[[NodeContext, Shell], Node]
 
@@ -37,47 +45,92 @@ BACKGROUND_NODES = ("recorder", "sci")
 SWITCH_INTERVAL_S = 1e-4
 
 
-def _recorder() -> Factory:
+def _recorder(cfg: BenchConfig) -> Factory:
     from rtc.recording.node import RecorderNode
-    return RecorderNode
+
+    def make(ctx: NodeContext, shell: Shell) -> Node:
+        return RecorderNode(ctx, shell, config_json=cfg.model_dump_json(),
+                            config_toml=dumps(cfg.model_dump(mode="json")))
+    return make
 
 
-def _dm() -> Factory:
+def _dm(cfg: BenchConfig) -> Factory:
     from devices.nodes.dm import DmNode
-    return DmNode
+
+    def make(ctx: NodeContext, shell: Shell) -> Node:
+        cal, _ = build.calibration_for(cfg, ctx.calibration)
+        flat_from = str(ctx.calibration) if ctx.calibration else "cached calibration"
+        return DmNode(ctx, shell, dm=build.deformable_mirror(cfg), flat=cal.flat, flat_from=flat_from)
+    return make
 
 
-def _slm() -> Factory:
+def _slm(cfg: BenchConfig) -> Factory:
     from devices.nodes.slm import SlmNode
-    return SlmNode
+
+    def make(ctx: NodeContext, shell: Shell) -> Node:
+        cube = build.residual_cube(cfg.turbulence, cube_frames(cfg.runtime, cfg.slm.rate_hz), cfg.seed)
+        return SlmNode(ctx, shell, player=build.slm_player(cfg, cube))
+    return make
 
 
-def _wfs() -> Factory:
+def _wfs(cfg: BenchConfig) -> Factory:
+    from devices.linear_camera import LinearisedCamera
     from devices.nodes.wfs import WfsNode
-    return WfsNode
+
+    def make(ctx: NodeContext, shell: Shell) -> Node:
+        camera = build.wfs_camera(cfg)
+        linear = None
+        if use_linear_camera(cfg.runtime):
+            cal, _ = build.calibration_for(cfg, ctx.calibration)
+            linear = LinearisedCamera(camera, cal.zonal_im, gaussian_noise=not ctx.lockstep)
+        return WfsNode(ctx, shell, camera=camera, dm=build.deformable_mirror(cfg), path=build.optical_path(cfg),
+                       rng=build.wfs_noise(cfg), linear=linear, sensor=cfg.wfs.sensor.value)
+    return make
 
 
-def _sci() -> Factory:
+def _sci(cfg: BenchConfig) -> Factory:
     from devices.nodes.sci import SciNode
-    return SciNode
+
+    def make(ctx: NodeContext, shell: Shell) -> Node:
+        return SciNode(ctx, shell, science=build.science_camera(cfg), dm=build.deformable_mirror(cfg),
+                       path=build.optical_path(cfg))
+    return make
 
 
-def _rtc() -> Factory:
+def _rtc(cfg: BenchConfig) -> Factory:
     from rtc.node.rtc_node import RtcNode
-    return RtcNode
+
+    def make(ctx: NodeContext, shell: Shell) -> Node:
+        cal, source = build.calibration_for(cfg, ctx.calibration)
+        bias = cfg.wfs.detector.bias_adu
+        rcond = cfg.calibration.rcond
+        return RtcNode(ctx, shell, calibration=cal, calibration_source=source,
+                       pipeline=build.make_pipeline(cfg, cal, bias),
+                       pipeline_for=lambda c, loop: build.pipeline_for(c, loop, bias, rcond),
+                       plan=lambda: build.bus_calibration_plan(cfg),
+                       frame_shape=make_wfs_optics(cfg.wfs).frame_shape, bias_adu=bias,
+                       two_step=cfg.calibration.two_step)
+    return make
 
 
-def _clock() -> Factory:
+def _clock(cfg: BenchConfig) -> Factory:
     from devices.nodes.clock import ClockNode
     return ClockNode
 
 
-FACTORIES: dict[str, Callable[[], Factory]] = {
+FACTORIES: dict[str, Callable[[BenchConfig], Factory]] = {
     "recorder": _recorder, "dm": _dm, "slm": _slm, "wfs": _wfs, "sci": _sci, "rtc": _rtc, "clock": _clock}
 
 
-def node_main(name: str, ctx: NodeContext, threads: int = 1) -> int:
-    """Run node ``name`` until SIGTERM/SIGINT; return the process exit code."""
+def node_context(cfg: BenchConfig, bus: BusConfig, root: str, calibration: Path | None = None, epoch_ns: int = 0,
+                 run_s: float | None = None, close_at_s: float | None = None,
+                 record: Path | None = None) -> NodeContext:
+    """What every node process starts with, from the bench configuration and the command line."""
+    return NodeContext(cfg.runtime, cfg.loop.rate_hz, bus, root, calibration, epoch_ns, run_s, close_at_s, record)
+
+
+def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -> int:
+    """Run node ``name`` of the bench ``cfg`` until SIGTERM/SIGINT; return the process exit code."""
     from threadpoolctl import threadpool_limits
 
     if name not in FACTORIES:
@@ -85,8 +138,8 @@ def node_main(name: str, ctx: NodeContext, threads: int = 1) -> int:
         return 2
     threadpool_limits(limits=threads)
     os.environ.setdefault("ZENOH_RUNTIME", NODE_RUNTIME)  # read when the session opens; the user's wins
-    sched = ctx.config.runtime.sched
-    cpus = cpu_plan(name, isolates_rtc(sched, ctx.config.loop.rate_hz), sched.rtc_cpu)
+    sched = cfg.runtime.sched
+    cpus = cpu_plan(name, isolates_rtc(sched, cfg.loop.rate_hz), sched.rtc_cpu)
     if cpus is not None:
         pin_process(cpus)  # before the session opens: zenoh's threads inherit it
     if name in CRITICAL_NODES:
@@ -101,7 +154,7 @@ def node_main(name: str, ctx: NodeContext, threads: int = 1) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         critical = name in CRITICAL_NODES
-        run_node(FACTORIES[name](), ctx, stop, bus_priority=sched.bus_priority if critical else 0,
+        run_node(FACTORIES[name](cfg), ctx, stop, bus_priority=sched.bus_priority if critical else 0,
                  cpu_latency_us=sched.cpu_latency_us if critical else -1)
     except (CalibrationFileError, ConfigError, FileNotFoundError) as exc:
         print(f"ghost node {name}: error: {exc}", file=sys.stderr)

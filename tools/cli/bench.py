@@ -17,7 +17,7 @@ from typing import Optional
 
 import typer
 
-from tools.benchmarks.report import print_info, print_latency_bench, print_summary
+from tools.cli.tables import print_info, print_latency_bench, print_summary
 from tools.cli.progress import StageProgress, progress_bar
 from tools.cli.common import (CONFIG, PORT, ROOT, ZENOH, LoopMode, bench_config, bus_config, console, fail,
                          stop_on_signals)
@@ -72,16 +72,14 @@ def node(name: str = typer.Argument(..., help="recorder, dm, slm, wfs, sci, rtc 
          threads: int = typer.Option(1, "--threads", min=1, help="BLAS threads"),
          verbose: bool = typer.Option(False, "-v", help="info logging")) -> None:
     """Run one node alone (what the supervisor starts; for running nodes on several hosts)."""
-    from rtc.transport.shell import NodeContext
-
-    from tools.assembly.nodes import node_main
+    from tools.assembly.nodes import node_context, node_main
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s")
     cfg = bench_config(config, port=port)
-    ctx = NodeContext(cfg, bus_config(cfg.runtime.bus, zenoh_config or cfg.runtime.bus.zenoh_config),
-                      root, calibration, epoch_ns, run_s, close_at_s, record)
-    raise typer.Exit(node_main(name, ctx, threads))
+    ctx = node_context(cfg, bus_config(cfg.runtime.bus, zenoh_config or cfg.runtime.bus.zenoh_config),
+                       root, calibration, epoch_ns, run_s, close_at_s, record)
+    raise typer.Exit(node_main(name, cfg, ctx, threads))
 
 
 def info(path: Path = typer.Argument(..., help="an MCAP recording of the bench"),

@@ -102,7 +102,7 @@ def calibrate(two_step: bool = typer.Option(True, "--two-step/--one-step", help=
               timeout: float = typer.Option(600.0, "--timeout", help="longest wait [s]"),
               port: Optional[int] = PORT, root: str = ROOT, zenoh_config: Optional[Path] = ZENOH) -> None:
     """Calibrate through the bus: Hadamard pokes on the DM, WFS frames back, command matrix (loop open)."""
-    from tools.benchmarks.report import wait_calibration
+    from tools.cli.tables import wait_calibration
 
     with client(port, root, zenoh_config) as (s, t):
         events = wait_calibration(s, t)

@@ -148,10 +148,11 @@ def report(path: Path = typer.Argument(..., help="an MCAP recording of an OL -> 
            settle: Optional[float] = typer.Option(None, "--settle", help="closed-loop seconds not analysed "
                                                   "(default: the recording's runtime.rtc.settle_s)")) -> None:
     """Figures in the style of the paper and summary.md from a recording (ghost up --record)."""
-    from tools.experiments.report import ReportData, write_report
+    from tools.experiments.from_recording import from_recording
+    from tools.experiments.report import write_report
 
     try:
-        data = ReportData.from_recording(path, settle)
+        data = from_recording(path, settle)
     except (FileNotFoundError, ValueError) as exc:
         fail(str(exc), code=1)
     paths = write_report(data, out)

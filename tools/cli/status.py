@@ -15,7 +15,7 @@ from rich.table import Table
 
 from rtc.transport import bus, keys
 
-from tools.benchmarks.report import latency_table
+from tools.cli.tables import latency_table
 from tools.ops.up import stream_rates
 
 NODE_COUNTERS = ("published", "applied", "received", "commands_polled", "frames", "commands", "written", "tick")

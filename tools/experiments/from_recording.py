@@ -37,7 +37,7 @@ import numpy as np
 
 from calibration.fits import load_calibration
 
-from tools.assembly.build import build_bench
+from tools.assembly import build
 from tools.assembly.config import BenchConfig
 from rtc.recording.storage import Recording, open_recording
 from tools.experiments.report import ReportData, describe_config
@@ -77,18 +77,16 @@ def uniform(frames: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def floor_image(cfg: BenchConfig, recording: Recording) -> tuple[np.ndarray, np.ndarray]:
     """(image, radius map [lambda/D]) of the bench with the SLM flat and the DM at the recorded calibrated flat."""
-    n = cfg.wfs.n_pix_prop
-    bench = build_bench(cfg, np.zeros((1, n, n), np.float32))
-    flat = bench.dm.flat
+    dm, science, optics = build.deformable_mirror(cfg), build.science_camera(cfg), build.optical_path(cfg)
+    flat = dm.flat
     blob = recording.attachments().get("calibration.fits")
     if blob is not None:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "calibration.fits"
             path.write_bytes(blob)
             flat = load_calibration(path).flat
-    opd_nm = bench.common_opd_nm - 2.0 * bench.dm.surface_nm(np.asarray(flat, np.float32))
-    k_rad_per_nm = 2 * np.pi / cfg.source.wavelength_nm
-    return bench.science.image(k_rad_per_nm * (opd_nm + bench.ncpa_opd_nm)), bench.science.radius_lod
+    phase = optics.science_phase(0.0, dm.surface_nm(np.asarray(flat, np.float32)))
+    return science.image(phase), science.radius_lod
 
 
 def analysis_segment(events: list[dict]) -> tuple[float, float | None, float]:

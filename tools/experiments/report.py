@@ -5,8 +5,8 @@ of data can feed ``write_report``:
 
 - ``ReportData.from_experiment(result)``: an in-process lockstep run
   (``tools.experiments.experiment.run_experiment``).
-- ``ReportData.from_recording(path)``: a recording of the distributed bench
-  (``tools.experiments.from_recording``, which says what comes from which topic).
+- ``tools.experiments.from_recording.from_recording(path)``: a recording of the
+  distributed bench (that module says what comes from which topic).
 
 Analysis windows (the same as ``run_experiment``): open loop = frames before
 the first closed frame; closed loop = closed frames from ``settle_s`` after
@@ -90,12 +90,6 @@ class ReportData:
                    closed=np.concatenate([p["closed"] for p in phases]), image_ol=result.image_ol,
                    image_cl=result.image_cl, radius_lod=result.radius_lod, image_floor=result.image_floor,
                    settle_s=settle_s, description=describe_config(result.config))
-
-    @classmethod
-    def from_recording(cls, path: str | Path, settle_s: float | None = None) -> ReportData:
-        """The report data of a bench recording (``tools.experiments.from_recording.from_recording``)."""
-        from tools.experiments.from_recording import from_recording
-        return from_recording(path, settle_s)
 
     # analysis -----------------------------------------------------------------------------------------
 

@@ -60,8 +60,7 @@ def prepare(cfg: BenchConfig, run_dir: Path, calibration: Path | None, progress:
     if calibration is not None:
         load_calibration(calibration)  # a missing or corrupt file is a clear error here
         return Path(calibration).resolve()
-    n = cfg.wfs.n_pix_prop
-    cal = calibrate(cfg, build_bench(cfg, np.zeros((1, n, n), np.float32)), progress)
+    cal = calibrate(cfg, build_bench(cfg), progress)
     return save_calibration(run_dir / "calibration.fits", cal)
 
 
