@@ -19,6 +19,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import logging
+import queue
 import socket
 import threading
 import time
@@ -31,7 +32,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from rtc.transport import keys, wire
+from rtc.transport import keys, sched, wire
 from rtc.transport.local_link import LinkSender
 
 log = logging.getLogger(__name__)
@@ -339,24 +340,67 @@ def alive_nodes(session: zenoh.Session, root: str = keys.ROOT, timeout_s: float 
     return sorted(str(r.ok.key_expr)[len(prefix):] for r in replies if r.ok is not None)
 
 
-def serve_json(session: zenoh.Session, key: str, handler: Callable[[str, Any], Any]) -> Any:
+def _answer(query: zenoh.Query, handler: Callable[[str, Any], Any]) -> None:
+    """Decode the request, call ``handler``, reply with its JSON (or the error it raised)."""
+    qkey = str(query.key_expr)
+    try:
+        payload = query.payload
+        request = wire.decode_json(None if payload is None else payload.to_bytes())
+        query.reply(query.key_expr, wire.encode_json(handler(qkey, request)))
+    except Exception as exc:  # noqa: BLE001 - report to the caller instead of dying
+        log.warning("query on %s failed: %s", qkey, exc)
+        query.reply_err(wire.encode_json({"error": f"{type(exc).__name__}: {exc}"}))
+
+
+def serve_json(session: zenoh.Session, key: str, handler: Callable[[str, Any], Any],
+               worker: QueryWorker | None = None) -> Any:
     """Declare a queryable answering JSON with ``handler(query_key, request)``.
 
     ``request`` is the decoded JSON payload (``None`` if empty). A handler
     exception or an undecodable request is answered with ``reply_err`` holding
-    ``{"error": ...}``. Returns the zenoh ``Queryable`` (keep a reference).
+    ``{"error": ...}``. Without ``worker`` the handler runs on Zenoh's receive
+    thread (keep it short); with one, on the worker's thread. Returns the
+    zenoh ``Queryable`` (keep a reference).
     """
-    def on_query(query: zenoh.Query) -> None:
-        qkey = str(query.key_expr)
-        try:
-            payload = query.payload
-            request = wire.decode_json(None if payload is None else payload.to_bytes())
-            query.reply(query.key_expr, wire.encode_json(handler(qkey, request)))
-        except Exception as exc:  # noqa: BLE001 - report to the caller instead of dying
-            log.warning("query on %s failed: %s", qkey, exc)
-            query.reply_err(wire.encode_json({"error": f"{type(exc).__name__}: {exc}"}))
+    if worker is None:
+        return session.declare_queryable(key, lambda query: _answer(query, handler))
+    return session.declare_queryable(key, lambda query: worker.submit(query, handler))
 
-    return session.declare_queryable(key, on_query)
+
+class QueryWorker:
+    """A thread that answers queries in the order they came, off Zenoh's receive threads.
+
+    A queryable declared with a worker (``serve_json(..., worker=)``) only
+    queues the query; the worker calls the handler, replies and finalises the
+    query (``Query.drop``: the reply is complete then). So a slow handler holds
+    up neither Zenoh's threads nor the queryables answered on them.
+
+    ``priority`` > 0 runs the thread ``SCHED_FIFO`` at that priority where
+    permitted (``rtc.transport.sched.set_realtime``).
+    """
+
+    def __init__(self, name: str, priority: int = 0) -> None:
+        self._queue: queue.SimpleQueue[tuple[zenoh.Query, Callable[[str, Any], Any]] | None] = queue.SimpleQueue()
+        self._priority = priority
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, query: zenoh.Query, handler: Callable[[str, Any], Any]) -> None:
+        self._queue.put((query, handler))
+
+    def _run(self) -> None:
+        sched.set_realtime(self._priority)
+        while (item := self._queue.get()) is not None:
+            query, handler = item
+            try:
+                _answer(query, handler)
+            finally:
+                query.drop()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Answer what is queued, then stop."""
+        self._queue.put(None)
+        self._thread.join(timeout_s)
 
 
 class RemoteError(RuntimeError):

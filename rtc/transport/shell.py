@@ -156,8 +156,15 @@ class Shell:
         self._handles.append(sub)
         return sub
 
-    def serve(self, key: str, handler: Callable[[str, Any], Any]) -> None:
-        self._handles.append(bus.serve_json(self.session, key, handler))
+    def worker(self, name: str, priority: int = 0) -> bus.QueryWorker:
+        """A thread that answers the queries given to it in order (see ``serve``); closed with the shell."""
+        worker = bus.QueryWorker(name, priority)
+        self._handles.append(worker)
+        return worker
+
+    def serve(self, key: str, handler: Callable[[str, Any], Any], worker: bus.QueryWorker | None = None) -> None:
+        """Answer JSON queries on ``key``: on Zenoh's receive thread, or on ``worker``'s."""
+        self._handles.append(bus.serve_json(self.session, key, handler, worker))
 
     def close(self) -> None:
         for handle in reversed(self._handles):

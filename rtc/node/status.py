@@ -1,0 +1,125 @@
+"""What the RTC says about its loop: the status (``rtc/control/status``, ``rtc/state``) and the telemetry.
+
+One model: :meth:`Reporter.loop` is what both say about the loop (its state,
+settings, counters, rejects and overruns), copied under the frame lock. The
+status adds the rest of the node's state and the latency of every frame kept;
+the telemetry (``rtc/telemetry`` at ``runtime.rtc.telemetry_hz``) adds the
+residual of the last window and the latency of the last second, and the new
+rows of raw stamps go out on ``rtc/latency``. Overrun and reject events are
+aggregated: at most one of each per second on ``rtc/events``. Percentiles
+are computed after the lock is released.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from rtc.latency import STAMPS, summarise_stamps
+from rtc.node.control import ControlVerbs, describe_modal_gains
+from rtc.node.frame_path import Event, FramePath
+from rtc.transport import bus, sched
+from rtc.transport.inputs import SampleQueue
+from rtc.transport.runtime import RtcNodeConfig
+from rtc.transport.shell import rate_since
+
+EVENT_PERIOD_NS = 1_000_000_000  # overrun and reject events: at most one of each per second
+FINAL_AFTER_NS = 20_000_000  # latency rows this old have all their stamps (the DM's applied one came)
+
+
+class Reporter:
+    """Status and telemetry of the RTC node.
+
+    Parameters
+    ----------
+    path : FramePath
+        The loop.
+    control : ControlVerbs
+        The calibration in force.
+    frames : SampleQueue
+        The WFS frames' queue (superseded, rejects, which way they came).
+    settings : RtcNodeConfig
+        ``runtime.rtc``: the budget.
+    rate_hz : float
+        The loop rate: one second of frames is the telemetry's latency window.
+    telemetry, latency : Publisher
+        ``rtc/telemetry`` and ``rtc/latency``.
+    event : callable(name, **fields)
+        Publishes an ``rtc/events`` message.
+    shell_state : callable() -> dict
+        The process's scheduling as the shell knows it (``bus_sched``, ``cpu_latency``).
+    """
+
+    def __init__(self, path: FramePath, control: ControlVerbs, frames: SampleQueue, settings: RtcNodeConfig,
+                 rate_hz: float, telemetry: bus.Publisher, latency: bus.Publisher, event: Event,
+                 shell_state: Callable[[], dict[str, Any]]) -> None:
+        self.path, self.control, self.frames = path, control, frames
+        self.settings = settings
+        self.window = max(1, int(rate_hz))
+        self._telemetry, self._latency = telemetry, latency
+        self._event = event
+        self._shell_state = shell_state
+        self._last_rows = 0
+        self._reported = {"overruns": 0, "rejects": 0}
+        self._reported_ns = 0
+
+    def reset(self) -> None:
+        """After the loop's counters were reset (the caller holds the frame lock)."""
+        self._last_rows = 0
+        self._reported["overruns"] = 0
+
+    def loop(self) -> dict[str, Any]:
+        """What status and telemetry both say about the loop (the caller holds the frame lock)."""
+        p = self.path
+        c = p.pipeline.config
+        return {"loop": p.loop_state, "frame": p.last_frame, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
+                **p.counts, "rejected": self.frames.rejects.as_dict(), "overruns": dict(p.latency.overruns)}
+
+    def status(self, request: Any = None) -> dict[str, Any]:
+        """The whole state of the node: the loop, the law, rates, residuals, scheduling, latency."""
+        p = self.path
+        with p.lock:  # copies under the lock, percentiles after it
+            c = p.pipeline.config
+            stamps = p.latency.rows()[1]
+            status = {**self.loop(), "modal_gains": describe_modal_gains(c), "controller": c.controller,
+                      "superseded": self.frames.superseded,
+                      "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
+                      "frames_polled": self.frames.polled,
+                      "rate_hz": rate_since(p.counts["frames"], p.t0_ns),
+                      "wfe_ol": p.stats.ol.mean, "wfe_cl": p.stats.cl.mean,
+                      "n_ol": p.stats.ol.n, "n_cl": p.stats.cl.n,
+                      "budget_us": self.settings.budget.model_dump(),
+                      "calibration": self.control.calibration_source, "frame_sched": self.frames.policy,
+                      **self._shell_state(), "cpus": sched.cpus(), "last_divergence": p.last_divergence}
+        status["latency"] = summarise_stamps(stamps)
+        return status
+
+    def publish_telemetry(self) -> None:
+        """One telemetry message, the new latency rows, and overrun/reject events if any."""
+        p = self.path
+        now = time.time_ns()
+        with p.lock:
+            wfe_mean, residual_rms, n = p.stats.take_window()
+            frames, stamps = p.latency.rows(p.latency.n_recorded - self._last_rows)
+            window_stamps = p.latency.rows(self.window)[1]
+            final = stamps[:, STAMPS.index("receive")] < now - FINAL_AFTER_NS
+            self._last_rows += int(final.sum())
+            message = {**self.loop(), "wfe": p.stats.last_wfe, "wfe_mean": wfe_mean, "n": n,
+                       "residual_rms": residual_rms, "t_publish_ns": now}
+        message["latency"] = summarise_stamps(window_stamps)
+        self._telemetry.put_json(message)
+        if final.any():
+            self._latency.put_json({"columns": ["frame", *STAMPS], "rows": np.column_stack(
+                [frames[final], stamps[final]]).tolist(), "t_publish_ns": now})
+        if now - self._reported_ns < EVENT_PERIOD_NS:
+            return
+        self._reported_ns = now
+        overruns, rejects = sum(p.latency.overruns.values()), self.frames.rejects.total
+        if overruns > self._reported["overruns"]:
+            self._event("overrun", count=overruns - self._reported["overruns"], total=dict(p.latency.overruns),
+                        worst_us=dict(p.latency.worst_us), budget_us=self.settings.budget.model_dump())
+        if rejects > self._reported["rejects"]:
+            self._event("rejected", count=rejects - self._reported["rejects"], reasons=self.frames.rejects.as_dict())
+        self._reported = {"overruns": overruns, "rejects": rejects}
