@@ -238,3 +238,48 @@ def test_queryables_liveliness_and_json_stream(sessions) -> None:
         token.undeclare()
         state.undeclare()
         queryable.undeclare()
+
+
+def test_a_slow_verb_on_a_worker_holds_up_no_other_query(sessions) -> None:
+    """``serve_json(..., worker=)``: the handler runs on the worker, replies come in order, and a
+    queryable answered on Zenoh's thread replies while the worker's handler is still busy."""
+    a, b = sessions
+    root = unique_root()
+    release = threading.Event()
+    order: list[int] = []
+
+    def slow(_key: str, request: dict) -> dict:
+        assert release.wait(10.0)
+        order.append(request["n"])
+        return {"n": request["n"], "thread": threading.current_thread().name}
+
+    worker = bus.QueryWorker("test-verbs")
+    handles = [bus.serve_json(a, keys.rtc_control("set", root=root), slow, worker),
+               bus.serve_json(a, keys.rtc_control("status", root=root), lambda k, r: {"loop": "open"})]
+    replies: dict[int, object] = {}
+    try:
+        deadline = time.monotonic() + 5.0  # the two queryables' routes reach the other session first
+        while True:
+            try:
+                assert bus.query_json(b, keys.rtc_control("status", root=root), timeout_s=0.5) == {"loop": "open"}
+                break
+            except TimeoutError:
+                assert time.monotonic() < deadline
+        askers = [threading.Thread(target=lambda n=n: replies.__setitem__(
+            n, bus.query_json(b, keys.rtc_control("set", root=root), {"n": n}, timeout_s=10.0))) for n in (1, 2)]
+        askers[0].start()
+        time.sleep(0.2)  # the first request reaches the worker before the second is sent
+        askers[1].start()
+        t0 = time.monotonic()
+        assert bus.query_json(b, keys.rtc_control("status", root=root), timeout_s=5.0) == {"loop": "open"}
+        assert time.monotonic() - t0 < 5.0 and not replies  # answered while the worker is blocked
+        release.set()
+        for t in askers:
+            t.join(10.0)
+        assert replies == {1: {"n": 1, "thread": "test-verbs"}, 2: {"n": 2, "thread": "test-verbs"}}
+        assert order == [1, 2]
+    finally:
+        release.set()
+        for h in handles:
+            h.undeclare()
+        worker.close()
