@@ -1,8 +1,8 @@
 """A fast WFS camera: physical at a reference state, first order in the DM around it.
 
-The physical ZWFS model costs ~0.5-0.7 ms per frame on this machine, so a
-loop at 1-5 kHz cannot expose every frame physically in real time on two
-shared cores. This camera keeps the physics where it matters and linearises
+The physical ZWFS model costs a large part of a 1-5 kHz loop's period
+(docs/performance.md), so such a loop cannot expose every frame physically
+in real time on two shared cores. This camera keeps the physics where it matters and linearises
 the rest:
 
 * a *reference* is a full physical, noiseless image E0 (electrons) of the
@@ -17,9 +17,8 @@ the rest:
 
 With ``gaussian_noise=True`` (the real-time default) photon noise is drawn
 as Gaussian with the Poisson variance (2 x 1296 standard normals per frame,
-~30 us here, ~6x cheaper than ``Generator.poisson``; drawn per frame, not
-in blocks: a block of 256 frames took 7 ms and stalled every 256th
-exposure); at the tens to thousands of photo-electrons per pixel of the
+several times cheaper than ``Generator.poisson``; drawn per frame, not in
+blocks, which stalled every block's first exposure); at the tens to thousands of photo-electrons per pixel of the
 bench the difference is a skewness of 1/sqrt(N) (0.1 at 100 e-). Lockstep runs keep the detector's exact model.
 
 What it gets wrong, knowingly: the sensor's response to DM changes is the

@@ -125,7 +125,7 @@ class FrozenFlowLayer:
     Sub-pixel positions are read by cubic B-spline interpolation
     (``scipy.ndimage.map_coordinates``, order 3). The strip is spline
     prefiltered once with periodic boundaries, so each frame costs only a
-    16-tap interpolation on the sample points (~0.5 ms for 4000 pixels), and
+    16-tap interpolation on the sample points, and
     integer-pixel shifts reproduce the strip samples exactly. A Fourier shift
     would be exact in band but needs a periodic window: shifting a 72-pixel
     pupil window by FFT wraps its edges, and shifting the whole strip costs

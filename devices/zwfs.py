@@ -74,7 +74,7 @@ class ZernikeWFS:
     photons_per_frame : float
         Photons in the entrance pupil per frame (before the field stop).
     complex64 : bool
-        Propagate in single precision (about 2x faster, ~1e-6 relative error).
+        Propagate in single precision (faster; ~1e-6 relative error).
     """
 
     def __init__(

@@ -17,8 +17,8 @@ their quadratic sum. ``step`` = ``react`` + ``telemetry`` + the safety test.
 Leaking the actuator offsets is the same as leaking every KL mode, so modes
 dropped when N decreases decay away. A change of gain, leak, modes or modal
 gains is compiled by ``prepare`` into new matrices without touching the
-running state (a new number of modes takes two pseudo-inverses, ~0.1 s here;
-the other changes reuse them, ~15 ms), so the RTC node does it outside its
+running state (a new number of modes takes two pseudo-inverses; the other
+changes reuse them), so the RTC node does it outside its
 frame lock, and ``install`` swaps them in with one assignment.
 """
 from __future__ import annotations
@@ -162,8 +162,8 @@ class Pipeline:
     def _inverses(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """CM_N, M2C_N and pinv(M2C_N) for ``n`` modes; the last ``n``'s are kept.
 
-        The two pseudo-inverses are most of a change's cost (~90 ms against ~15 ms for the rest
-        here), and a change of gain, modal gains or leak keeps ``n``.
+        The two pseudo-inverses are most of a change's cost, and a change of gain, modal gains or
+        leak keeps ``n``.
         """
         if self._inverted is None or self._inverted[0] != n:
             m2c_n = self.m2c[:, :n].astype(np.float64)
@@ -256,9 +256,9 @@ class Pipeline:
         """Read the next block of the command matrix (no state changes).
 
         Called over and over while the RTC busy-waits for a frame, it keeps
-        the matrix in the CPU's caches, where ``react`` finds it: here the
-        MVM takes ~50 us hot against ~90-130 us once the matrix has been
-        evicted between two frames.
+        the matrix in the CPU's caches, where ``react`` finds it: an MVM on
+        a matrix evicted between two frames is about twice as slow
+        (docs/performance.md).
         """
         cm = self._control.cm_act
         i = self._prime_row if self._prime_row < cm.shape[0] else 0

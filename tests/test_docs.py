@@ -1,6 +1,6 @@
 """The documentation stays true to the repository.
 
-* every relative link of README.md and docs/**/*.md resolves (file, and heading for a ``#anchor``);
+* every relative link of README.md, deploy/README.md and docs/**/*.md resolves (file, and heading for a ``#anchor``);
 * README.md stays a short user's guide;
 * the README's layout table names every package folder, and only folders that exist;
 * every `calibration/…`, `devices/…`, `rtc/…`, `tools/…`, `tests/…`, `deploy/…` or `docs/…` file or
@@ -38,7 +38,7 @@ CONTROL_CALL = re.compile(r"""\.control\(\s*["']([\w-]+)["']\s*,\s*["']([\w-]+)[
 
 
 def markdown_files() -> list[Path]:
-    return [README, *sorted(DOCS.rglob("*.md"))]
+    return [README, REPO / "deploy" / "README.md", *sorted(DOCS.rglob("*.md"))]
 
 
 def prose_lines(path: Path) -> list[str]:

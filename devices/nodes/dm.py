@@ -44,7 +44,7 @@ from rtc.transport.shell import DM_LOCAL_FRAME0, NodeContext, Shell, rate_since
 
 log = logging.getLogger(__name__)
 POLL_MAX_LEAD = 0.30  # busy-wait from at most this fraction of a period before a command is due
-POLL_MIN_LEAD_US = 200  # a 150 us window gained nothing at 1 kHz here: a timed wake-up comes ~120 us late
+POLL_MIN_LEAD_US = 200  # a shorter window gained nothing: a timed wake-up comes about that late (docs/performance.md)
 
 
 def poll_lead_ns(poll_us: int, period_ns: int) -> int:

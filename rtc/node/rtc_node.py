@@ -89,7 +89,7 @@ class RtcNode:
                                                        "cpu_latency": shell.cpu_latency})
         shell.subscribe(t.dm_state, self.path.on_dm_state)
         # the verbs' thread runs below the loop and Zenoh's threads, above every ordinary thread: on a
-        # full CPU an ordinary thread waited seconds for a 10 ms change (docs/performance.md)
+        # full CPU an ordinary thread waited for a CPU far longer than the change took (docs/performance.md)
         worker = shell.worker("rtc-control", priority=max(0, ctx.runtime.sched.bus_priority - 1))
         for verb, handler in self.control.verbs.items():
             shell.serve(t.control("rtc", verb), lambda _k, req, h=handler: h(req if req is not None else {}),

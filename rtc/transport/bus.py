@@ -40,8 +40,8 @@ log = logging.getLogger(__name__)
 # zenoh's runtime for a node process (env ZENOH_RUNTIME, read when the first session opens): one
 # application worker thread, and the receive, transmit, accept and network tasks handed over to it
 # instead of running on runtimes of their own. A node has a handful of streams, so more threads only
-# add wake-ups and GIL traffic: measured here (2 cores, Python, 2.6 kB at 1 kHz) this cuts the CPU per
-# message by ~30 % and, at a 1 kHz loop, the frame -> DM-applied median from 754 to 629 us.
+# add wake-ups and GIL traffic: it lowers both the CPU per message and the frame -> DM-applied
+# latency (docs/performance.md).
 NODE_RUNTIME = ("(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), "
                 "acc: (handover: app), net: (handover: app))")
 

@@ -281,10 +281,9 @@ class SampleQueue:
     def _rehearse(self) -> None:
         """Split, identify and decode the last good datagram again, discarding the result.
 
-        Code not run for a frame period runs several times slower here (its
-        instructions and data leave the caches): in the RTC at 350 Hz,
-        decoding a frame took ~60 us when the busy-wait only read the command
-        matrix, ~20 us with this rehearsal too (6 us back to back).
+        Code not run for a frame period runs several times slower (its
+        instructions and data leave the caches); rehearsed, the real frame's
+        decoding finds them there (docs/performance.md).
         The datagram decoded before, so it decodes again: no reject is counted.
         """
         if self._last_datagram is not None:

@@ -5,29 +5,8 @@ so that a test, or a second bench on the same host, can use another root and
 never see this one. The module-level constants use :data:`ROOT`; the
 functions take ``root=`` for isolation.
 
-Layout (see DESIGN.md, "Wire conventions"; header fields of rtc.transport.wire)::
-
-    key                       payload                       frame / stamps
-    ghost/slm/phase           f4 (72, 72) OPD nm            SLM frame (lockstep: tick); t_exp = t_read = shown
-    ghost/wfs/frame           u2 (36, 36) ADU               exposure index; t_exp, t_read; t_aux = DM frame seen
-    ghost/dm/command          f4 (492,) 0..1                WFS frame it answers; t_exp, t_read = that frame's;
-                                                            t_aux = RTC commands ready
-    ghost/dm/state            f4 (24, 24) applied map       command's frame (or DM-local); t_exp = command
-                                                            publish, t_read = received, t_aux = applied
-    ghost/dm/events           JSON                          watchdog (safe state)
-    ghost/sci/frame           f4 (129, 129) contrast        read-out counter; t_exp = start, t_read = read-out
-    ghost/rtc/residual        f4 (n_modes,) command units   WFS frame; t_aux = commands ready
-    ghost/rtc/telemetry       JSON, runtime.rtc.telemetry_hz loop state, settings, residual, counters, latency
-    ghost/rtc/latency         JSON batches of raw stamps    rows [frame, exposure .. applied] (ns)
-    ghost/rtc/events          JSON                          loop_opened/closed, divergence, overrun, rejected,
-                                                            config_changed, calibration_*
-    ghost/clock/tick          JSON {tick, t_s, dm_frame}    lockstep clock
-    ghost/alive/<node>        liveliness token              recorder, dm, slm, wfs, sci, rtc, clock
-    ghost/<node>/config       queryable: configuration (JSON)
-    ghost/<node>/state        queryable: live state and counters (JSON; for the DM, its commands)
-    ghost/rtc/control/<verb>  queryable: open, close, set, status, reset, calibrate
-    ghost/dm/control/<verb>   queryable: flat, zero, set_flat
-    ghost/slm/control/flat    queryable: {"flat": bool}
+The topic table (every key, its payload and its header fields) is kept once,
+in docs/protocol.md; tests/test_docs.py holds it against this module.
 
 Frame counters: WFS exposures count periods since the bench epoch (the
 supervisor's start, or the Unix epoch), calibration pokes from 2**48,

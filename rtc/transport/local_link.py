@@ -1,9 +1,9 @@
 """The loop's short cut on one host: wire samples as Unix datagrams, beside Zenoh.
 
 Zenoh carries every stream, but a hop through it between two Python
-processes costs ~100-170 us here (the sender's and receiver's zenoh threads,
-TCP on loopback, a channel, the GIL), where a Unix datagram between two
-``SCHED_FIFO`` threads takes ~15-20 us. So the hops of the loop's
+processes goes through the sender's and receiver's zenoh threads, TCP on
+loopback, a channel and the GIL, where a Unix datagram between two
+``SCHED_FIFO`` threads is several times faster (docs/performance.md). So the hops of the loop's
 critical path, WFS frame -> RTC, RTC command -> DM and DM state -> WFS
 camera, also go as one datagram each (the 64-byte wire header, then the payload: the exact bytes
 Zenoh carries) to a socket the consumer binds on Linux's abstract namespace,

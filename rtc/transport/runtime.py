@@ -29,13 +29,14 @@ class Clock(str, Enum):
 class CameraMode(str, Enum):
     """How the WFS node makes frames (see ``devices.linear_camera`` and ``devices.nodes.wfs``).
 
-    ``physical`` runs the full optical model on the exposure path: ~0.7-1.5 ms
-    per frame here, which adds to the loop delay (at 350 Hz the command then
-    often misses the next exposure, and at gain 0.8 a two- or three-frame
-    delay is at or past the stability limit). ``linear`` keeps the physical
-    model off the exposure path: a worker thread makes a physical image of
-    every new SLM screen, and each exposure adds the calibrated linear
-    response to the DM's change since that image (~0.1 ms). ``auto``:
+    ``physical`` runs the full optical model on the exposure path, which adds
+    its cost to the loop delay (at 350 Hz the command then often misses the
+    next exposure, and at gain 0.8 a two- or three-frame delay is at or past
+    the stability limit). ``linear`` keeps the physical model off the
+    exposure path: a worker thread makes a physical image of every new SLM
+    screen, and each exposure adds the calibrated linear response to the
+    DM's change since that image, a fraction of the model's cost
+    (docs/performance.md). ``auto``:
     physical in lockstep (exactly the in-process loop), linear in real time.
     """
 
@@ -59,8 +60,8 @@ class BusSection(_Frozen):
     host, which a consumer takes if they come first (``rtc.transport.local_link``);
     nodes on other hosts get them by Zenoh as before.
 
-    ``lowlatency`` (zenoh's low-latency unicast transport) cuts ~30-50 us per
-    hop here, but with zenoh 1.10 a peer joining through the hub then often
+    ``lowlatency`` (zenoh's low-latency unicast transport) makes each hop
+    faster (docs/performance.md), but with zenoh 1.10 a peer joining through the hub then often
     fails to link to some of the other peers (gossip auto-connect), so
     queries and streams between them are lost: off by default.
     """

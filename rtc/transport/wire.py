@@ -266,7 +266,7 @@ def has_nonfinite(array: np.ndarray) -> bool:
 
     A real array is summed first: a sum of finite values is finite unless it
     overflows, and a NaN or an infinity makes it non-finite, so one reduction
-    clears the usual case (2 us instead of 4 for a DM command, hot) and only a
+    clears the usual case, twice as fast as the element-wise test, and only a
     non-finite sum is checked element by element.
     """
     arr = np.asarray(array)

@@ -136,7 +136,7 @@ def experiment_median(
     threads: int = typer.Option(1, help="BLAS threads", min=1),
     no_cache: bool = typer.Option(False, "--no-cache", help="regenerate cubes and calibrations"),
     distributed: bool = typer.Option(False, "--distributed", help="run it over the distributed bench (a process "
-                                     "per node, lockstep clock, recorded): the same numbers, 3-5x slower"),
+                                     "per node, lockstep clock, recorded): the same numbers, slower"),
     record: Optional[Path] = typer.Option(None, "--record", help="with --distributed: keep the recording here"),
     verbose: bool = typer.Option(False, "-v", help="log progress details"),
 ) -> None:
@@ -277,7 +277,7 @@ def campaign_command(name: str, summary: str):
         summary_out: Optional[Path] = typer.Option(None, "--summary", help="write the mean ± std over the seeds "
                                                    "of each configuration to this JSON file"),
         distributed: bool = typer.Option(False, "--distributed", help="run every configuration over the "
-                                         "distributed bench (lockstep clock): the same numbers, 3-5x slower"),
+                                         "distributed bench (lockstep clock): the same numbers, slower"),
         config: Optional[Path] = typer.Option(None, help="TOML bench configuration the campaign's settings "
                                               "apply to (default: the paper's nominal bench)"),
     ) -> None:

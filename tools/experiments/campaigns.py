@@ -247,7 +247,7 @@ def _run_campaigns(campaigns: list[Campaign], runner: _Runner, seconds: float, o
 
 def _write_figures(out: Path, camp: Campaign, shown: list[tuple[str, ExperimentResult]], scans: dict,
                    chosen: dict, phase_s: float) -> None:
-    # matplotlib is imported only when figures are written: it costs 0.5 s of every CLI start-up
+    # matplotlib is imported only when figures are written: importing it slows every CLI start-up
     from tools.experiments.figures import ProfilePair, image_half_width_lod, plot_campaign, plot_gain_scan
 
     pairs = []

@@ -264,8 +264,8 @@ def run_replay(bus_config: bus.BusConfig, recording: Recording, options: ReplayO
 
     ``on_ready(replayer)`` is called once the publishers are declared, before the first message.
     While it runs, the interpreter's GIL switch interval is at most :data:`SWITCH_INTERVAL_S`: the
-    sending thread then waits at most that long for the reading thread to yield (with the 5 ms
-    default, the p99 lateness on a loaded 2-core machine was 11 ms; with 0.5 ms, 4 ms).
+    sending thread then waits at most that long for the reading thread to yield (the 5 ms default
+    made the replay's lateness several times worse on a loaded machine: docs/performance.md).
     """
     session = bus.open_session(bus_config)
     interval = sys.getswitchinterval()
