@@ -60,11 +60,23 @@ def realtime_permitted() -> bool:
     return out[0]
 
 
+# On a full 2-core machine (the bench's real-time threads, the test process, the host's steal) a
+# control answer has taken more than 5 s to come back, in the CI run of the issue 15 layout and at
+# 8f5e18d alike (docs/performance.md). These tests are about what a request does, not how fast the
+# answer comes: they wait as long as the monitor tests do.
+CONTROL_TIMEOUT_S = 20.0
+
+
+def control(run: BenchRun, verb: str, request: dict | None = None):
+    """One control request to the bench's RTC, with the CI-safe wait for its answer."""
+    return run.control(verb, request, timeout_s=CONTROL_TIMEOUT_S)
+
+
 def ensure_closed(run: BenchRun) -> None:
     """Close the loop again if it opened itself (on a loaded CI machine the loop delay can exceed
     what the integrator tolerates and the divergence test opens it, as it should)."""
-    if run.control("status")["loop"] != "closed":
-        run.control("close")
+    if control(run, "status")["loop"] != "closed":
+        control(run, "close")
 
 
 def ghost(live: BenchRun, *args: str):
@@ -250,7 +262,7 @@ def live(tmp_path_factory):
         sub = bus.subscribe_json(run.session, run.topics.rtc_events, on_event)
         time.sleep(1.0)  # open loop first: the divergence test is armed with its residual
         run.want_closed = True
-        run.control("close")
+        control(run, "close")
         nodes = run.supervisor.nodes
         try:
             yield run
@@ -267,10 +279,10 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
     try:
         time.sleep(1.0)
         ensure_closed(live)
-        live.control("reset")
+        control(live, "reset")
         rows.clear()
         time.sleep(2.5)
-        status = live.control("status")
+        status = control(live, "status")
     finally:
         sub.close()
         ev.close()
@@ -314,10 +326,10 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
 
 def test_loop_reset_from_the_cli_starts_a_new_measurement_window(live: BenchRun) -> None:
     time.sleep(0.5)
-    before = live.control("status")["frames"]
+    before = control(live, "status")["frames"]
     result = ghost(live, "loop", "reset")
     assert result.exit_code == 0 and '"reset": true' in result.output, result.output
-    after = live.control("status")
+    after = control(live, "status")
     assert before > 50 and after["frames"] < before and after["latency"]["compute"]["n"] <= after["frames"] + 1
 
 
@@ -325,16 +337,16 @@ def test_out_of_range_control_requests_are_refused_and_nothing_half_applied(live
     for request, word in (({"gain": 5.0}, "gain"), ({"n_modes": 10**6}, "n_modes"), ({"leak": -1}, "leak"),
                           ({"gain": 0.5, "n_modes": 10**6}, "n_modes"), ({"speed": 1}, "settable")):
         with pytest.raises(bus.RemoteError, match=word):
-            live.control("set", request)
-    status = live.control("status")
+            control(live, "set", request)
+    status = control(live, "status")
     assert (status["gain"], status["leak"], status["n_modes"]) == (0.4, 0.99, 350)
-    assert live.control("set", {"gain": 0.3}) == {"gain": 0.3, "leak": 0.99, "n_modes": 350, "modal_gains": None}
-    assert live.control("set", {"gain": 0.4})["gain"] == 0.4
+    assert control(live, "set", {"gain": 0.3}) == {"gain": 0.3, "leak": 0.99, "n_modes": 350, "modal_gains": None}
+    assert control(live, "set", {"gain": 0.4})["gain"] == 0.4
     ensure_closed(live)
     with pytest.raises(bus.RemoteError, match="driving the DM"):
         bus.query_json(live.session, live.topics.control("dm", "flat"), {})
     with pytest.raises(bus.RemoteError, match="open it first"):
-        live.control("calibrate", {})
+        control(live, "calibrate", {})
 
 
 def test_per_mode_gains_are_set_from_a_file_with_the_cli(live: BenchRun, tmp_path: Path) -> None:
@@ -342,14 +354,14 @@ def test_per_mode_gains_are_set_from_a_file_with_the_cli(live: BenchRun, tmp_pat
     gains.write_text("\n".join(["1.0"] * 300 + ["0.5"] * 50))
     result = ghost(live, "loop", "set", "--modal-gains", str(gains))
     assert result.exit_code == 0, result.output
-    assert live.control("status")["modal_gains"] == {"n": 350, "min": 0.5, "max": 1.0, "mean": pytest.approx(
+    assert control(live, "status")["modal_gains"] == {"n": 350, "min": 0.5, "max": 1.0, "mean": pytest.approx(
         (300 + 25) / 350)}
     gains.write_text("1, 1, 1")  # fewer than the 350 controlled modes: refused, nothing applied
     result = ghost(live, "loop", "set", "--modal-gains", str(gains))
     assert result.exit_code == 1 and "modal_gains" in result.output, result.output
-    assert live.control("status")["modal_gains"]["n"] == 350
+    assert control(live, "status")["modal_gains"]["n"] == 350
     result = ghost(live, "loop", "set", "--modal-gains", "none")
-    assert result.exit_code == 0 and live.control("status")["modal_gains"] is None, result.output
+    assert result.exit_code == 0 and control(live, "status")["modal_gains"] is None, result.output
 
 
 def test_changing_the_loop_settings_does_not_stop_the_loop(live: BenchRun) -> None:
@@ -359,10 +371,10 @@ def test_changing_the_loop_settings_does_not_stop_the_loop(live: BenchRun) -> No
     four changes held the loop for 35-60 frames at 350 Hz.
     """
     ensure_closed(live)
-    before, t0 = live.control("status")["frames"], time.monotonic()
+    before, t0 = control(live, "status")["frames"], time.monotonic()
     for modes in (340, 350, 340, 350):
-        assert live.control("set", {"n_modes": modes})["n_modes"] == modes
-    after, t1 = live.control("status")["frames"], time.monotonic()
+        assert control(live, "set", {"n_modes": modes})["n_modes"] == modes
+    after, t1 = control(live, "status")["frames"], time.monotonic()
     rate = (after - before) / (t1 - t0)
     assert rate > 0.5 * live.cfg.loop.rate_hz, f"{rate:.0f} frames/s handled while the settings changed"
 
@@ -372,7 +384,7 @@ def test_bad_samples_are_rejected_and_never_reach_the_dm(live: BenchRun) -> None
     sub = bus.subscribe(live.session, live.topics.dm_state, lambda s, r: s is not None and states.append(s.array))
     wfs = bus.Publisher.declare(live.session, live.topics.wfs_frame, congestion=BLOCK)
     dm = bus.Publisher.declare(live.session, live.topics.dm_command, congestion=BLOCK)
-    before_rtc, before_dm = live.control("status")["rejected"], live.states(["dm"])["dm"]
+    before_rtc, before_dm = control(live, "status")["rejected"], live.states(["dm"])["dm"]
     try:
         assert wfs.wait_matched(5) and dm.wait_matched(5)
         frame_nan = np.full((36, 36), np.nan, np.float32)
@@ -383,13 +395,13 @@ def test_bad_samples_are_rejected_and_never_reach_the_dm(live: BenchRun) -> None
         dm.put(np.full(491, 0.5, np.float32), 10**9 + 3, 0, 0)       # wrong shape
         dm.put(np.full(492, 0.5, np.float64), 10**9 + 4, 0, 0)       # wrong dtype
         # open loop for this one: an RTC command arriving with it would supersede it in the DM's queue
-        live.control("open")
+        control(live, "open")
         time.sleep(0.2)
         far = live.states(["dm"])["dm"]["commands"]
         far[0], far[1] = 1.5, -0.2
         dm.put(np.asarray(far, np.float32), 10**9 + 5, 0, 0)         # two actuators out of range: clipped
         time.sleep(1.0)
-        after_rtc, after_dm = live.control("status")["rejected"], live.states(["dm"])["dm"]
+        after_rtc, after_dm = control(live, "status")["rejected"], live.states(["dm"])["dm"]
     finally:
         wfs.close()
         dm.close()
@@ -413,15 +425,15 @@ def test_a_killed_device_node_is_restarted_and_the_loop_resumes(live: BenchRun) 
     wfs = live.supervisor.nodes["wfs"]
     ensure_closed(live)
     time.sleep(0.5)
-    old_pid, frames0 = wfs.pid, live.control("status")["frames"]
+    old_pid, frames0 = wfs.pid, control(live, "status")["frames"]
     try:
         os.killpg(old_pid, signal.SIGKILL)
         assert wait_until(lambda: wfs.restarts == 1 and live.supervisor.is_alive("wfs"), 15.0)
         assert wfs.pid != old_pid
-        assert wait_until(lambda: live.control("status")["frames"] > frames0 + RATE_HZ, 10.0)
+        assert wait_until(lambda: control(live, "status")["frames"] > frames0 + RATE_HZ, 10.0)
         ensure_closed(live)  # the loop resumes: frames in, commands out
-        commands0 = live.control("status")["commands"]
-        assert wait_until(lambda: live.control("status")["commands"] > commands0 + RATE_HZ / 2, 5.0)
+        commands0 = control(live, "status")["commands"]
+        assert wait_until(lambda: control(live, "status")["commands"] > commands0 + RATE_HZ / 2, 5.0)
     finally:
         sub.close()
     assert any(e["event"] == "watchdog" for e in dm_events)  # commands stopped while closed -> safe flat
@@ -455,4 +467,4 @@ def test_calibration_over_the_bus_matches_the_in_process_one(live: BenchRun, tmp
     assert bus_cal.meta["source"] == "bus" and bus_cal.meta["measurements"] == 1025  # 1 + 2 x 512 pokes
     corr = np.corrcoef(bus_cal.zonal_im.ravel(), cached.zonal_im.ravel())[0, 1]
     assert corr > 0.98, corr  # the same sensor measured with other noise draws
-    assert live.control("status")["calibration"] == str(out)
+    assert control(live, "status")["calibration"] == str(out)

@@ -1,9 +1,9 @@
 """Science camera node: integrates the coronagraphic image, publishes it at a low rate.
 
 The science arm sees the WFS wavefront plus the NCPA (``OpticalPath.science_phase``,
-the sum the in-process bench uses): the node takes the newest SLM screen and DM state (pulled from one-slot
-ring channels when it integrates: no work per message) like the WFS node,
-integrates ``runtime.sci.integrate_hz`` wavefronts per second into the
+the sum the in-process bench uses): the node takes the newest SLM screen and
+DM state (pulled from one-slot ring channels when it integrates: no work per
+message) like the WFS node, integrates ``runtime.sci.integrate_hz`` wavefronts per second into the
 ``ScienceCamera`` core object and publishes the mean image (contrast,
 float32 (129, 129)) on ``<root>/sci/frame`` at ``runtime.sci.rate_hz``;
 frame = read-out counter, t_exposure = start of the exposure, t_readout =

@@ -76,7 +76,8 @@ class RtcNode:
         residual = shell.publisher(t.rtc_residual)
         telemetry = shell.publisher(t.rtc_telemetry, lossless=True)
         latency = shell.publisher(t.rtc_latency, lossless=True)
-        self._events = shell.publisher(t.rtc_events, lossless=True)
+        # events come from the frame path and the control verbs: neither waits on a slow subscriber
+        self._events = shell.outbox(t.rtc_events)
         self.path = FramePath(pipeline, frame_shape, ctx.rate_hz, self.settings, ctx.lockstep, command, residual,
                               self._event)
         self.control = ControlVerbs(self.path, self._event, shell.session, t, calibration, calibration_source,

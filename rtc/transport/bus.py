@@ -367,6 +367,41 @@ def serve_json(session: zenoh.Session, key: str, handler: Callable[[str, Any], A
     return session.declare_queryable(key, lambda query: worker.submit(query, handler))
 
 
+class JsonOutbox:
+    """JSON messages published in order by a thread of their own.
+
+    A lossless publisher blocks while a subscriber's transmission queue is
+    full (``CongestionControl.BLOCK``): a slow subscriber, a test process
+    or a recorder starved of CPU, would hold up whoever publishes. Through an
+    outbox the caller only queues the message; nothing it says is lost or
+    reordered.
+    """
+
+    def __init__(self, publisher: Publisher, name: str) -> None:
+        self._publisher = publisher
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def put_json(self, obj: Any) -> None:
+        self._queue.put((obj,))
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            try:
+                self._publisher.put_json(item[0])
+            except Exception:  # noqa: BLE001 - one bad message must not end the others
+                log.exception("could not publish %r", item[0])
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Publish what is queued, then stop."""
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+
+SLOW_QUERY_S = 1.0  # a worker's answer later than this is logged with where the time went
+
+
 class QueryWorker:
     """A thread that answers queries in the order they came, off Zenoh's receive threads.
 
@@ -380,22 +415,28 @@ class QueryWorker:
     """
 
     def __init__(self, name: str, priority: int = 0) -> None:
-        self._queue: queue.SimpleQueue[tuple[zenoh.Query, Callable[[str, Any], Any]] | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[tuple[zenoh.Query, Callable[[str, Any], Any], float] | None] = \
+            queue.SimpleQueue()
         self._priority = priority
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
     def submit(self, query: zenoh.Query, handler: Callable[[str, Any], Any]) -> None:
-        self._queue.put((query, handler))
+        self._queue.put((query, handler, time.monotonic()))
 
     def _run(self) -> None:
         sched.set_realtime(self._priority)
         while (item := self._queue.get()) is not None:
-            query, handler = item
+            query, handler, t_submit = item
+            key, t_start = str(query.key_expr), time.monotonic()
             try:
                 _answer(query, handler)
             finally:
                 query.drop()
+            t_end = time.monotonic()
+            if t_end - t_submit > SLOW_QUERY_S:  # the log says where the time went
+                log.warning("query on %s answered after %.2f s: %.2f s queued, %.2f s in the handler",
+                            key, t_end - t_submit, t_start - t_submit, t_end - t_start)
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Answer what is queued, then stop."""

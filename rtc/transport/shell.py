@@ -132,6 +132,12 @@ class Shell:
         self._handles.append(pub)
         return pub
 
+    def outbox(self, key: str) -> bus.JsonOutbox:
+        """A lossless JSON stream whose messages a thread of its own publishes (see ``bus.JsonOutbox``)."""
+        outbox = bus.JsonOutbox(self.publisher(key, lossless=True), f"outbox {key}")
+        self._handles.append(outbox)
+        return outbox
+
     def subscribe(self, key: str, callback: bus.SampleCallback, **kwargs: Any) -> bus.Subscription:
         sub = bus.subscribe(self.session, key, callback, **kwargs)
         self._handles.append(sub)
