@@ -153,22 +153,29 @@ def bench_measure(bench: OpticalBench, rng: np.random.Generator, t_s: float = 0.
     return measure
 
 
-def calibrate(cfg: BenchConfig, bench: OpticalBench, progress: Progress | None = None,
+def calibrate(cfg: BenchConfig, bench: OpticalBench | None = None, progress: Progress | None = None,
               use_cache: bool = True) -> Calibration:
-    """Two-step calibration with the SLM flat (cached per bench configuration)."""
+    """Two-step calibration with the SLM flat (cached per bench configuration).
+
+    ``bench`` is the in-process bench to measure it on; without one, a bench is built only if the
+    cache has no entry (a cached calibration needs the WFS camera alone: its valid pixels and the
+    reference).
+    """
     c = cfg.calibration
     m2c = dm_kl_m2c(cfg, use_cache)
-    reference = reference_signal(cfg, bench.wfs)
+    wfs = bench.wfs if bench is not None else wfs_camera(cfg)
+    reference = reference_signal(cfg, wfs)
 
     def make() -> dict[str, np.ndarray]:
-        bench.slm.flat = True
+        on = bench if bench is not None else build_bench(cfg)
+        on.slm.flat = True
         try:
             cal = two_step_calibration(
-                bench_measure(bench, np.random.default_rng([cfg.seed, 13])), bench.wfs.valid, bench.dm.flat, m2c, reference,
+                bench_measure(on, np.random.default_rng([cfg.seed, 13])), on.wfs.valid, on.dm.flat, m2c, reference,
                 amplitude=c.amplitude, n_modes=min(cfg.loop.n_modes, m2c.shape[1]), two_step=c.two_step,
                 null_gain=c.null_gain, null_iterations=c.null_iterations, rcond=c.rcond, progress=progress)
         finally:
-            bench.slm.flat = False
+            on.slm.flat = False
         return {"zonal_im": cal.zonal_im, "modal_im": cal.modal_im, "flat": cal.flat}
 
     params = {k: getattr(cfg, k).model_dump() for k in ("source", "wfs", "dm", "static", "calibration")}
@@ -179,7 +186,7 @@ def calibrate(cfg: BenchConfig, bench: OpticalBench, progress: Progress | None =
             "two_step": c.two_step, "n_modes_null": cfg.loop.n_modes, "seed": cfg.seed,
             "field_stop_lod": cfg.wfs.field_stop_lod if cfg.wfs.field_stop_lod is not None else "none",
             "dmag": cfg.source.dmag}
-    return Calibration(valid=bench.wfs.valid, reference=reference, m2c=m2c, meta=meta, **arrays)
+    return Calibration(valid=wfs.valid, reference=reference, m2c=m2c, meta=meta, **arrays)
 
 
 def calibration_for(cfg: BenchConfig, path: Path | None) -> tuple[Calibration, str]:
@@ -189,7 +196,7 @@ def calibration_for(cfg: BenchConfig, path: Path | None) -> tuple[Calibration, s
     """
     if path is not None:
         return load_calibration(path), str(path)
-    return calibrate(cfg, build_bench(cfg)), "cache"
+    return calibrate(cfg), "cache"
 
 
 def make_pipeline(cfg: BenchConfig, cal: Calibration, bias_adu: float | None = None) -> Pipeline:

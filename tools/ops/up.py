@@ -26,7 +26,7 @@ import zenoh
 from calibration.fits import load_calibration, save_calibration
 from rtc.transport import bus, keys
 
-from tools.assembly.build import build_bench, calibrate, residual_cube
+from tools.assembly.build import calibrate, residual_cube
 from tools.assembly.config import BenchConfig
 from tools.assembly.nodes import START_ORDER, STOP_ORDER
 from tools.ops.router import router_config
@@ -60,7 +60,7 @@ def prepare(cfg: BenchConfig, run_dir: Path, calibration: Path | None, progress:
     if calibration is not None:
         load_calibration(calibration)  # a missing or corrupt file is a clear error here
         return Path(calibration).resolve()
-    cal = calibrate(cfg, build_bench(cfg), progress)
+    cal = calibrate(cfg, progress=progress)
     return save_calibration(run_dir / "calibration.fits", cal)
 
 
