@@ -114,7 +114,8 @@ class OpticalBench:
                   rng: np.random.Generator | None = None) -> np.ndarray:
         """One WFS detector frame (uint16 ADU); noise from ``rng`` if given, else the bench's."""
         gen = (rng if rng is not None else self.rng) if noise else None
-        return self.wfs.expose(self.path.k_rad_per_nm * self.wfs_opd_nm(t_s, commands), gen)
+        return self.wfs.expose(self.path.wfs_phase(self.slm.opd_nm(t_s, self.exposure_s),
+                                                   self.dm.surface_nm(commands)), gen)
 
     def science_phase(self, t_s: float, commands: np.ndarray) -> np.ndarray:
         """Phase (rad) at the science camera."""

@@ -253,7 +253,7 @@ def test_a_slow_verb_on_a_worker_holds_up_no_other_query(sessions) -> None:
         order.append(request["n"])
         return {"n": request["n"], "thread": threading.current_thread().name}
 
-    worker = bus.QueryWorker("test-verbs")
+    worker = bus.SerialWorker("test-verbs")
     handles = [bus.serve_json(a, keys.rtc_control("set", root=root), slow, worker),
                bus.serve_json(a, keys.rtc_control("status", root=root), lambda k, r: {"loop": "open"})]
     replies: dict[int, object] = {}

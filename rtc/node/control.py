@@ -3,7 +3,7 @@
 Each verb validates its request and changes the loop as a whole or not at
 all; a refused request is answered with an error naming the reason. The
 node answers them on a worker thread of their own, in the order they came
-(``rtc.transport.bus.QueryWorker``): a slow verb never holds up Zenoh's
+(``rtc.transport.bus.SerialWorker``): a slow verb never holds up Zenoh's
 receive threads, nor the status queries that they answer at once. That
 thread runs ``SCHED_FIFO`` one below Zenoh's threads where permitted
 (``runtime.sched.bus_priority`` - 1): below the loop and the bus, above every

@@ -154,8 +154,7 @@ class FramePath:
                 self.latency.applied(sample.frame, sample.t_aux_ns)
 
     def reset(self) -> None:
-        """Counters and latency back to zero (reject counts are the queue's, cumulative)."""
-        with self.lock:
-            self.latency.reset()
-            self.counts = dict.fromkeys(self.counts, 0)
-            self.t0_ns = time.time_ns()
+        """Counters and latency back to zero (the caller holds :attr:`lock`; reject counts are cumulative)."""
+        self.latency.reset()
+        self.counts = dict.fromkeys(self.counts, 0)
+        self.t0_ns = time.time_ns()

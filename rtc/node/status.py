@@ -77,7 +77,7 @@ class Reporter:
         return {"loop": p.loop_state, "frame": p.last_frame, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
                 **p.counts, "rejected": self.frames.rejects.as_dict(), "overruns": dict(p.latency.overruns)}
 
-    def status(self, request: Any = None) -> dict[str, Any]:
+    def status(self) -> dict[str, Any]:
         """The whole state of the node: the loop, the law, rates, residuals, scheduling, latency."""
         p = self.path
         with p.lock:  # copies under the lock, percentiles after it

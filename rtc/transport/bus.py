@@ -352,19 +352,70 @@ def _answer(query: zenoh.Query, handler: Callable[[str, Any], Any]) -> None:
         query.reply_err(wire.encode_json({"error": f"{type(exc).__name__}: {exc}"}))
 
 
+def _answer_later(query: zenoh.Query, handler: Callable[[str, Any], Any], t_submit: float) -> None:
+    """``_answer`` on a worker's thread: then finalise the query (``Query.drop``: the reply is complete)."""
+    key, t_start = str(query.key_expr), time.monotonic()
+    try:
+        _answer(query, handler)
+    finally:
+        query.drop()
+    t_end = time.monotonic()
+    if t_end - t_submit > SLOW_QUERY_S:  # the log says where the time went
+        log.warning("query on %s answered after %.2f s: %.2f s queued, %.2f s in the handler",
+                    key, t_end - t_submit, t_start - t_submit, t_end - t_start)
+
+
 def serve_json(session: zenoh.Session, key: str, handler: Callable[[str, Any], Any],
-               worker: QueryWorker | None = None) -> Any:
+               worker: SerialWorker | None = None) -> Any:
     """Declare a queryable answering JSON with ``handler(query_key, request)``.
 
     ``request`` is the decoded JSON payload (``None`` if empty). A handler
     exception or an undecodable request is answered with ``reply_err`` holding
     ``{"error": ...}``. Without ``worker`` the handler runs on Zenoh's receive
-    thread (keep it short); with one, on the worker's thread. Returns the
-    zenoh ``Queryable`` (keep a reference).
+    thread (keep it short); with one, on the worker's thread, in the order the
+    queries came, so a slow handler holds up neither Zenoh's threads nor the
+    queryables answered on them. Returns the zenoh ``Queryable`` (keep a
+    reference).
     """
     if worker is None:
         return session.declare_queryable(key, lambda query: _answer(query, handler))
-    return session.declare_queryable(key, lambda query: worker.submit(query, handler))
+    return session.declare_queryable(
+        key, lambda query: worker.submit(_answer_later, query, handler, time.monotonic()))
+
+
+SLOW_QUERY_S = 1.0  # a worker's answer later than this is logged with where the time went
+
+
+class SerialWorker:
+    """Calls handed to it run one after the other, in order, on a thread of its own.
+
+    ``priority`` > 0 runs the thread ``SCHED_FIFO`` at that priority where
+    permitted (``rtc.transport.sched.set_realtime``). A call that raises is
+    logged; the next ones run.
+    """
+
+    def __init__(self, name: str, priority: int = 0) -> None:
+        self._queue: queue.SimpleQueue[tuple[Callable[..., Any], tuple[Any, ...]] | None] = queue.SimpleQueue()
+        self._priority = priority
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> None:
+        self._queue.put((fn, args))
+
+    def _run(self) -> None:
+        sched.set_realtime(self._priority)
+        while (item := self._queue.get()) is not None:
+            fn, args = item
+            try:
+                fn(*args)
+            except Exception:  # noqa: BLE001 - one failed call must not end the others
+                log.exception("%s: a queued call failed", self._thread.name)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Run what is queued, then stop."""
+        self._queue.put(None)
+        self._thread.join(timeout_s)
 
 
 class JsonOutbox:
@@ -379,69 +430,14 @@ class JsonOutbox:
 
     def __init__(self, publisher: Publisher, name: str) -> None:
         self._publisher = publisher
-        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
+        self._worker = SerialWorker(name)
 
     def put_json(self, obj: Any) -> None:
-        self._queue.put((obj,))
-
-    def _run(self) -> None:
-        while (item := self._queue.get()) is not None:
-            try:
-                self._publisher.put_json(item[0])
-            except Exception:  # noqa: BLE001 - one bad message must not end the others
-                log.exception("could not publish %r", item[0])
+        self._worker.submit(self._publisher.put_json, obj)
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Publish what is queued, then stop."""
-        self._queue.put(None)
-        self._thread.join(timeout_s)
-
-
-SLOW_QUERY_S = 1.0  # a worker's answer later than this is logged with where the time went
-
-
-class QueryWorker:
-    """A thread that answers queries in the order they came, off Zenoh's receive threads.
-
-    A queryable declared with a worker (``serve_json(..., worker=)``) only
-    queues the query; the worker calls the handler, replies and finalises the
-    query (``Query.drop``: the reply is complete then). So a slow handler holds
-    up neither Zenoh's threads nor the queryables answered on them.
-
-    ``priority`` > 0 runs the thread ``SCHED_FIFO`` at that priority where
-    permitted (``rtc.transport.sched.set_realtime``).
-    """
-
-    def __init__(self, name: str, priority: int = 0) -> None:
-        self._queue: queue.SimpleQueue[tuple[zenoh.Query, Callable[[str, Any], Any], float] | None] = \
-            queue.SimpleQueue()
-        self._priority = priority
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    def submit(self, query: zenoh.Query, handler: Callable[[str, Any], Any]) -> None:
-        self._queue.put((query, handler, time.monotonic()))
-
-    def _run(self) -> None:
-        sched.set_realtime(self._priority)
-        while (item := self._queue.get()) is not None:
-            query, handler, t_submit = item
-            key, t_start = str(query.key_expr), time.monotonic()
-            try:
-                _answer(query, handler)
-            finally:
-                query.drop()
-            t_end = time.monotonic()
-            if t_end - t_submit > SLOW_QUERY_S:  # the log says where the time went
-                log.warning("query on %s answered after %.2f s: %.2f s queued, %.2f s in the handler",
-                            key, t_end - t_submit, t_start - t_submit, t_end - t_start)
-
-    def close(self, timeout_s: float = 5.0) -> None:
-        """Answer what is queued, then stop."""
-        self._queue.put(None)
-        self._thread.join(timeout_s)
+        self._worker.close(timeout_s)
 
 
 class RemoteError(RuntimeError):

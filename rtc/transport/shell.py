@@ -162,13 +162,13 @@ class Shell:
         self._handles.append(sub)
         return sub
 
-    def worker(self, name: str, priority: int = 0) -> bus.QueryWorker:
-        """A thread that answers the queries given to it in order (see ``serve``); closed with the shell."""
-        worker = bus.QueryWorker(name, priority)
+    def worker(self, name: str, priority: int = 0) -> bus.SerialWorker:
+        """A thread that runs what it is given in order (e.g. ``serve``'s queries); closed with the shell."""
+        worker = bus.SerialWorker(name, priority)
         self._handles.append(worker)
         return worker
 
-    def serve(self, key: str, handler: Callable[[str, Any], Any], worker: bus.QueryWorker | None = None) -> None:
+    def serve(self, key: str, handler: Callable[[str, Any], Any], worker: bus.SerialWorker | None = None) -> None:
         """Answer JSON queries on ``key``: on Zenoh's receive thread, or on ``worker``'s."""
         self._handles.append(bus.serve_json(self.session, key, handler, worker))
 

@@ -14,13 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
+from calibration.fits import load_calibration
 from calibration.kl import make_kl_basis
 from calibration.reference import ReferenceKind, flat_intensity_reference, normalised
-from calibration.fits import load_calibration
 from calibration.two_step import Calibration, two_step_calibration
 from devices.bench import OpticalBench, OpticalPath, WavefrontSensorCamera
+from devices.dm import DeformableMirror
 from devices.config import Sensor, make_dm, make_science, make_wfs, valid_actuators
 from devices.first_stage import FirstStage, FirstStageConfig
+from devices.science import ScienceCamera
 from devices.optics import circular_pupil
 from devices.slm import SLMPlayer
 from devices.zernike import random_static_aberration
@@ -91,12 +93,12 @@ def wfs_camera(cfg: BenchConfig) -> WavefrontSensorCamera:
     return make_wfs(cfg.wfs, cfg.source, cfg.loop.rate_hz)
 
 
-def deformable_mirror(cfg: BenchConfig):
+def deformable_mirror(cfg: BenchConfig) -> DeformableMirror:
     """The BMC-492 on the propagation grid."""
     return make_dm(cfg.dm, cfg.wfs.n_pix_prop)
 
 
-def science_camera(cfg: BenchConfig):
+def science_camera(cfg: BenchConfig) -> ScienceCamera:
     """The coronagraphic science camera on the propagation grid."""
     return make_science(cfg.science, cfg.wfs.n_pix_prop)
 
@@ -118,8 +120,9 @@ def build_bench(cfg: BenchConfig, cube: np.ndarray | None = None) -> OpticalBenc
         cube = np.zeros((1, n, n), np.float32)
     if cube.shape[1:] != (n, n):
         raise ValueError(f"residual cube is {cube.shape[1:]}, the bench propagates at {n}x{n}")
-    return OpticalBench(slm=slm_player(cfg, cube), dm=deformable_mirror(cfg), wfs=wfs_camera(cfg), science=science_camera(cfg),
-                        path=optical_path(cfg), rng=wfs_noise(cfg), exposure_s=1.0 / cfg.loop.rate_hz)
+    return OpticalBench(slm=slm_player(cfg, cube), dm=deformable_mirror(cfg), wfs=wfs_camera(cfg),
+                        science=science_camera(cfg), path=optical_path(cfg), rng=wfs_noise(cfg),
+                        exposure_s=1.0 / cfg.loop.rate_hz)
 
 
 def reference_signal(cfg: BenchConfig, wfs: WavefrontSensorCamera) -> np.ndarray:
@@ -218,6 +221,6 @@ def bus_calibration_plan(cfg: BenchConfig) -> BusCalibrationPlan:
     wfs = wfs_camera(cfg)
     m2c = dm_kl_m2c(cfg)
     c = cfg.calibration
-    return BusCalibrationPlan(valid=wfs.valid, bias=deformable_mirror(cfg).flat, m2c=m2c, reference=reference_signal(cfg, wfs),
-                              amplitude=c.amplitude, n_modes=min(cfg.loop.n_modes, m2c.shape[1]),
+    return BusCalibrationPlan(valid=wfs.valid, bias=deformable_mirror(cfg).flat, m2c=m2c,
+                              reference=reference_signal(cfg, wfs), amplitude=c.amplitude, n_modes=min(cfg.loop.n_modes, m2c.shape[1]),
                               null_gain=c.null_gain, null_iterations=c.null_iterations, rcond=c.rcond)

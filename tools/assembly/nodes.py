@@ -19,13 +19,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 from calibration.fits import CalibrationFileError
-from rtc.transport.bus import NODE_RUNTIME
+from devices.config import make_wfs_optics
+from rtc.transport.bus import NODE_RUNTIME, BusConfig
+from rtc.transport.runtime import cube_frames, isolates_rtc, use_linear_camera
 from rtc.transport.sched import cpu_plan, pin_process, set_nice
 from rtc.transport.shell import Node, NodeContext, Shell, run_node
-
-from devices.config import make_wfs_optics
-from rtc.transport.bus import BusConfig
-from rtc.transport.runtime import cube_frames, isolates_rtc, use_linear_camera
 from tools.assembly import build
 from tools.assembly.config import BenchConfig, ConfigError
 from tools.assembly.toml_out import dumps
@@ -103,10 +101,12 @@ def _rtc(cfg: BenchConfig) -> Factory:
     def make(ctx: NodeContext, shell: Shell) -> Node:
         cal, source = build.calibration_for(cfg, ctx.calibration)
         bias = cfg.wfs.detector.bias_adu
-        rcond = cfg.calibration.rcond
+
+        def pipeline_for(c, loop):
+            return build.pipeline_for(c, loop, bias, cfg.calibration.rcond)
+
         return RtcNode(ctx, shell, calibration=cal, calibration_source=source,
-                       pipeline=build.make_pipeline(cfg, cal, bias),
-                       pipeline_for=lambda c, loop: build.pipeline_for(c, loop, bias, rcond),
+                       pipeline=pipeline_for(cal, cfg.loop), pipeline_for=pipeline_for,
                        plan=lambda: build.bus_calibration_plan(cfg),
                        frame_shape=make_wfs_optics(cfg.wfs).frame_shape, bias_adu=bias,
                        two_step=cfg.calibration.two_step)
