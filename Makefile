@@ -15,7 +15,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet -e .
 	touch $(STAMP)
 
-# plus the test-only dependencies (pytest, selenium)
+# plus the test-only dependencies (pytest, selenium, and pyZELDA and HCIPy for the optics cross-checks)
 $(TEST_STAMP): $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(TEST_STAMP)
