@@ -71,6 +71,15 @@ class DmConfig(_Frozen):
 
     coupling: float = Field(0.15, gt=0, lt=1)
     stroke_nm: float = Field(1500.0, gt=0)
+    edge_actuators: bool = Field(False, description="outer actuator centres on the pupil edge (pitch D/23) "
+                                 "instead of half a pitch inside it (D/24)")
+    scale: float = Field(1.0, gt=0.5, lt=2.0, description="actuator grid magnification on the pupil")
+    rotation_deg: float = Field(0.0, ge=-45, le=45, description="actuator grid rotation on the pupil")
+
+    @property
+    def pitch(self) -> float:
+        """Actuator pitch in units of D."""
+        return self.scale / (23.0 if self.edge_actuators else 24.0)
 
 
 class ScienceConfig(_Frozen):
@@ -80,8 +89,11 @@ class ScienceConfig(_Frozen):
     lyot_stop_fraction: float = Field(0.84, gt=0, le=1)
     px_per_lod: float = Field(3.22, gt=0)
     n_pix_image: int = Field(129, ge=16)
-    ncpa_rms_nm: float = Field(20.0, ge=0)
+    ncpa_rms_nm: float = Field(20.0, ge=0, description="NCPA RMS on the first ncpa_n_zernike Zernikes after "
+                               "piston (the paper's Fast & Furious estimate)")
     ncpa_n_zernike: int = Field(36, ge=1)
+    ncpa_psd_slope: float | None = Field(None, gt=0, le=5, description="NCPA above those Zernikes: a "
+                                         "power-law PSD f^-slope continuing them (None: none)")
 
 
 class StaticConfig(_Frozen):
@@ -115,7 +127,7 @@ def make_wfs(wfs: WfsConfig, source: SourceConfig, rate_hz: float) -> ZernikeWFS
 
 
 def make_dm(dm: DmConfig, n_pix: int) -> DeformableMirror:
-    return bmc492(n_pix, dm.coupling, dm.stroke_nm)
+    return bmc492(n_pix, dm.coupling, dm.stroke_nm, pitch=dm.pitch, rotation_deg=dm.rotation_deg)
 
 
 def make_science(sci: ScienceConfig, n_pix: int) -> ScienceCamera:

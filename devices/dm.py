@@ -48,6 +48,11 @@ class DeformableMirror:
         Surface stroke for a 0..1 command swing (1500 nm).
     bias : float
         Command of the flat (zero) surface.
+    pitch : float, optional
+        Actuator pitch in units of D (default 1 / n_side: the grid spans the pupil, its outer
+        actuators half a pitch inside the edge; 1 / (n_side - 1) puts them on the edge).
+    rotation_deg : float
+        Rotation of the actuator grid about the pupil centre (its influence functions turn with it).
     """
 
     def __init__(
@@ -57,6 +62,8 @@ class DeformableMirror:
         coupling: float = 0.15,
         stroke_nm: float = 1500.0,
         bias: float = 0.5,
+        pitch: float | None = None,
+        rotation_deg: float = 0.0,
     ) -> None:
         if not 0 < coupling < 1:
             raise ValueError(f"coupling must be in (0, 1), got {coupling}")
@@ -67,7 +74,8 @@ class DeformableMirror:
         self.stroke_nm = stroke_nm
         self.bias = bias
         self.n_act = int(self.layout.sum())
-        self.pitch = 1.0 / self.n_side  # in units of D
+        self.pitch = 1.0 / self.n_side if pitch is None else float(pitch)  # in units of D
+        self.rotation_deg = float(rotation_deg)
         a = (np.arange(self.n_side) - (self.n_side - 1) / 2) * self.pitch
         x = pupil_coordinates(n_pix)
         # Gaussian with IF(pitch) = coupling: exp(ln(c) (d/pitch)^2)
@@ -75,7 +83,19 @@ class DeformableMirror:
         self._g32 = self._g.astype(np.float32)
         self._g32_t = np.ascontiguousarray(self._g32.T)
         self._g_t = np.ascontiguousarray(self._g.T)
-        self.actuator_xy = np.stack(np.meshgrid(a, a), axis=-1)[self.layout]  # (n_act, 2) x,y in D
+        xy = np.stack(np.meshgrid(a, a), axis=-1)[self.layout]  # (n_act, 2) x,y in D
+        self._sparse = None
+        if self.rotation_deg:
+            t = np.deg2rad(self.rotation_deg)
+            xy = xy @ np.array([[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]])
+            # not separable on the pixel grid any more: a sparse influence matrix (IFs cut below 1e-7)
+            from scipy import sparse
+            px, py = np.meshgrid(x, x)
+            d2 = ((px.ravel()[:, None] - xy[None, :, 0]) ** 2 + (py.ravel()[:, None] - xy[None, :, 1]) ** 2)
+            inf = np.exp(np.log(coupling) * d2 / self.pitch**2)
+            inf[inf < 1e-7] = 0.0
+            self._sparse = sparse.csr_matrix(inf.astype(np.float32))
+        self.actuator_xy = xy
         self._grid = np.zeros((self.n_side, self.n_side), dtype=np.float32)
 
     @property
@@ -102,20 +122,28 @@ class DeformableMirror:
 
     def surface_nm(self, commands: np.ndarray) -> np.ndarray:
         """Surface height (nm, float32) on the (n_pix, n_pix) grid for normalised commands."""
+        c = (np.asarray(commands, dtype=np.float32) - np.float32(self.bias)) * np.float32(self.stroke_nm)
+        if self._sparse is not None:
+            return (self._sparse @ c).reshape(self.n_pix, self.n_pix)
         grid = self._grid
-        grid[self.layout] = (np.asarray(commands, dtype=np.float32) - np.float32(self.bias)) * np.float32(self.stroke_nm)
+        grid[self.layout] = c
         return self._g32 @ grid @ self._g32_t
 
     def influence_matrix(self, mask: np.ndarray | None = None) -> np.ndarray:
         """Influence functions (n_pix*n_pix or masked pixels, n_act), nm per unit command."""
-        rows, cols = np.nonzero(self.layout)
-        inf = np.einsum("pa,qa->pqa", self._g[:, rows], self._g[:, cols]) * self.stroke_nm
-        inf = inf.reshape(self.n_pix * self.n_pix, self.n_act)
+        if self._sparse is not None:
+            inf = self._sparse.toarray().astype(np.float64) * self.stroke_nm
+        else:
+            rows, cols = np.nonzero(self.layout)
+            inf = np.einsum("pa,qa->pqa", self._g[:, rows], self._g[:, cols]) * self.stroke_nm
+            inf = inf.reshape(self.n_pix * self.n_pix, self.n_act)
         if mask is not None:
             inf = inf[np.asarray(mask, dtype=bool).ravel()]
         return inf
 
 
-def bmc492(n_pix: int, coupling: float = 0.15, stroke_nm: float = 1500.0) -> DeformableMirror:
+def bmc492(n_pix: int, coupling: float = 0.15, stroke_nm: float = 1500.0, pitch: float | None = None,
+           rotation_deg: float = 0.0) -> DeformableMirror:
     """The GHOST Boston Micromachines 492-1.5 DM sampled with n_pix across the pupil."""
-    return DeformableMirror(bmc492_layout(), n_pix, coupling=coupling, stroke_nm=stroke_nm)
+    return DeformableMirror(bmc492_layout(), n_pix, coupling=coupling, stroke_nm=stroke_nm, pitch=pitch,
+                            rotation_deg=rotation_deg)

@@ -20,6 +20,14 @@ GHOST be driven at up to 400 Hz (paper Sect. 2.3) with each frame settled to
 attenuates the frame-to-frame alternation of the first stage's 1 kHz
 corrections (about 0.4x at 175 Hz for tau = 1 ms at 350 Hz) while leaving the
 slow turbulence untouched. ``response_time_s = 0`` gives an ideal SLM.
+
+Resampling. The cube is shown on many more SLM pixels than it has (about
+1152 across the pupil on GHOST); OOPAO's ``interpolate_cube`` resamples
+with bilinear interpolation (``order=1``). With ``n_pix`` different from the
+cube's sampling, each displayed screen is resampled bilinearly onto
+``n_pix`` pixels across the pupil (the bench's propagation grid): the
+interpolation's smoothing of the cube's highest frequencies is then modelled,
+and the optics that follow sample the smooth screen finely.
 """
 from __future__ import annotations
 
@@ -27,6 +35,19 @@ import numpy as np
 
 #: past frames kept when evaluating the relaxation (exp(-4 T / tau) ~ 1e-5 at 350 Hz, 1 ms)
 MEMORY_FRAMES = 4
+
+
+def bilinear_weights(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) bilinear interpolation weights between pixel-centred grids spanning the same width."""
+    u = (np.arange(n_out) + 0.5) * n_in / n_out - 0.5
+    i0 = np.clip(np.floor(u).astype(int), 0, n_in - 1)
+    i1 = np.clip(i0 + 1, 0, n_in - 1)
+    w = np.clip(u - np.floor(u), 0.0, 1.0)
+    w = np.where(u < 0, 0.0, w)
+    out = np.zeros((n_out, n_in))
+    np.add.at(out, (np.arange(n_out), i0), 1 - w)
+    np.add.at(out, (np.arange(n_out), i1), w)
+    return out
 
 
 class SLMPlayer:
@@ -40,9 +61,12 @@ class SLMPlayer:
         Replay rate (frames per bench second).
     response_time_s : float
         Liquid-crystal time constant tau (s); 0 for an ideal SLM.
+    n_pix : int, optional
+        Pixels across the pupil of the displayed screens (default: the cube's); bilinear resampling.
     """
 
-    def __init__(self, cube_opd_nm: np.ndarray, rate_hz: float = 350.0, response_time_s: float = 1.0e-3) -> None:
+    def __init__(self, cube_opd_nm: np.ndarray, rate_hz: float = 350.0, response_time_s: float = 1.0e-3,
+                 n_pix: int | None = None) -> None:
         if cube_opd_nm.ndim != 3 or len(cube_opd_nm) == 0:
             raise ValueError("cube must be (n_frames, n, n) with at least one frame")
         if rate_hz <= 0:
@@ -53,7 +77,17 @@ class SLMPlayer:
         self.rate_hz = rate_hz
         self.tau = response_time_s
         self.flat = False
-        self._zero = np.zeros(cube_opd_nm.shape[1:], dtype=cube_opd_nm.dtype)
+        n_in = cube_opd_nm.shape[-1]
+        self.n_pix = n_in if n_pix is None else int(n_pix)
+        self._w = None if self.n_pix == n_in else bilinear_weights(n_in, self.n_pix).astype(np.float32)
+        self._zero = np.zeros((self.n_pix, self.n_pix), dtype=cube_opd_nm.dtype)
+        self._zero_in = np.zeros(cube_opd_nm.shape[1:], dtype=cube_opd_nm.dtype)
+
+    def _shown(self, opd: np.ndarray) -> np.ndarray:
+        """A cube-sampled screen on the display's pixels."""
+        if self._w is None:
+            return opd
+        return (self._w @ opd.astype(np.float32) @ self._w.T).astype(self.cube.dtype)
 
     @property
     def n_frames(self) -> int:
@@ -72,12 +106,10 @@ class SLMPlayer:
         """The frame the SLM is commanded to show at bench time t."""
         if self.flat:
             return self._zero
-        return self.cube[self.frame_index(t_s)]
+        return self._shown(self.cube[self.frame_index(t_s)])
 
     def _frame(self, j: int) -> np.ndarray:
-        if self.flat:
-            return self._zero
-        return self.cube[j % self.n_frames] if j >= 0 else self._zero
+        return self.cube[j % self.n_frames] if j >= 0 else self._zero_in
 
     def opd_nm(self, t_s: float, exposure_s: float = 0.0) -> np.ndarray:
         """OPD (nm) displayed at bench time t, averaged over ``[t, t + exposure_s]``."""
@@ -85,6 +117,11 @@ class SLMPlayer:
             return self._zero
         if self.tau == 0:
             return self.commanded_nm(t_s)
+        if self._w is not None:  # the relaxation is linear: resample its result
+            return self._shown(self._relaxed(t_s, exposure_s))
+        return self._relaxed(t_s, exposure_s)
+
+    def _relaxed(self, t_s: float, exposure_s: float) -> np.ndarray:
         period = 1.0 / self.rate_hz
         j = int(np.floor(t_s * self.rate_hz + 1e-6))
         j_end = int(np.floor((t_s + exposure_s) * self.rate_hz - 1e-6)) if exposure_s > 0 else j

@@ -72,3 +72,31 @@ def random_static_aberration(
     opd[~mask] = 0.0
     rms = np.sqrt(np.mean(opd[mask] ** 2))
     return opd * (rms_nm / rms) if rms > 0 else opd
+
+
+def power_law_tail(n_pix: int, low_order_rms_nm: float, n_modes: int, slope: float, rng: np.random.Generator,
+                   first: int = 2, oversample: int = 4) -> np.ndarray:
+    """The part above Zernike ``first + n_modes - 1`` of a static OPD map (nm) with a power-law PSD.
+
+    A random screen with PSD proportional to f^-``slope`` (f in cycles per pupil, from 1/``oversample``
+    c/p to the grid's Nyquist frequency) is scaled so that its projection on Zernikes ``first ..
+    first+n_modes-1`` has ``low_order_rms_nm`` RMS over the pupil, and that projection is removed: what
+    remains is the mid- and high-frequency continuation of a low-order aberration of that size which a
+    modal measurement on those Zernikes (e.g. phase diversity) does not see.
+    """
+    m = n_pix * oversample
+    f = np.fft.fftfreq(m) * n_pix  # cycles per pupil
+    fr = np.hypot(f[:, None], f[None, :])
+    amp = np.zeros_like(fr)
+    amp[fr > 0] = fr[fr > 0] ** (-slope / 2)
+    noise = rng.normal(size=(m, m)) + 1j * rng.normal(size=(m, m))
+    screen = np.real(np.fft.ifft2(noise * amp))[:n_pix, :n_pix]
+    mask = zernike(1, n_pix) != 0
+    basis = np.stack([zernike(j, n_pix)[mask] for j in range(first, first + n_modes)], axis=1)
+    values = screen[mask] - screen[mask].mean()
+    coef, *_ = np.linalg.lstsq(basis, values, rcond=None)
+    low = basis @ coef
+    scale = low_order_rms_nm / np.sqrt(np.mean(low**2))
+    out = np.zeros((n_pix, n_pix))
+    out[mask] = (values - low) * scale
+    return out

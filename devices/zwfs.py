@@ -164,6 +164,23 @@ class ZernikeWFS:
         unit_dot = self._dot / (np.exp(1j * self.optics.phase_shift_rad) - 1)
         return np.real(self._mft_dot.backward(unit_dot * self._mft_dot.forward(e)))
 
+    def reconstruction_terms(self) -> dict[str, np.ndarray | float]:
+        """The terms of Eq. 1 on the camera's valid pixels, for a non-linear reconstructor.
+
+        ``clear``: the clear-pupil image (the field stop's filtered pupil wave P squared), ``b2``: b^2,
+        ``pb``: P b, each summed over the pixel's propagation pixels, in units of |P|^2;
+        ``flux``: the mean over valid pixels of the unaberrated ZWFS image in the same units;
+        ``theta``: the dot's phase shift. pyZELDA computes b the same way, from the pupil and the mask.
+        """
+        n = self.optics.n_pix_prop
+        p = np.real(self.field(np.zeros((n, n)), dot=False)).astype(np.float64)
+        b = self.diffracted_wave().astype(np.float64)
+        unaberrated = bin_image(self.intensity(np.zeros((n, n))), self.bin)
+        v = self.valid
+        return {"clear": bin_image(p * p, self.bin)[v], "b2": bin_image(b * b, self.bin)[v],
+                "pb": bin_image(p * b, self.bin)[v], "flux": float(unaberrated[v].mean()),
+                "theta": float(self.optics.phase_shift_rad)}
+
 
 def zwfs_intensity_eq1(P: np.ndarray, b: np.ndarray, phase: np.ndarray, theta: float) -> np.ndarray:
     """Paper Eq. 1: I_C = P^2 + 2b^2 (1 - cos t) + 2Pb [sin(phi) sin t - cos(phi) (1 - cos t)]."""

@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from rtc.controllers import DEFAULT_CONTROLLER, resolve
 from rtc.latency import LatencyBudget
+from rtc.reconstructors import ReconstructorKind
 from rtc.safety import SafetyConfig
 
 
@@ -28,6 +29,9 @@ class LoopConfig(BaseModel):
     rate_hz: float = Field(350.0, gt=0.0, le=10000.0, description="loop rate")
     controller: str = Field(DEFAULT_CONTROLLER, description="control law, 'module:Class': a subclass of "
                             "rtc.pipeline.Pipeline (see rtc/controllers.py)")
+    reconstructor: ReconstructorKind = Field(
+        ReconstructorKind.linear, description="ZWFS reconstruction before the MVM: linear (the paper's), arcsin "
+        "(exact inversion of Eq. 1) or second-order (N'Diaye et al. 2013); see rtc/reconstructors.py")
     safety: SafetyConfig = SafetyConfig()
 
     @field_validator("controller")
@@ -48,4 +52,4 @@ def describe_validation_error(exc: ValidationError, aliases: dict[str, str] | No
     return "; ".join(lines)
 
 
-__all__ = ["DEFAULT_CONTROLLER", "LatencyBudget", "LoopConfig", "SafetyConfig", "describe_validation_error"]
+__all__ = ["DEFAULT_CONTROLLER", "LatencyBudget", "LoopConfig", "ReconstructorKind", "SafetyConfig", "describe_validation_error"]

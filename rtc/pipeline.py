@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rtc.reconstructors import PixelPhase, ZwfsTerms, pixel_phase
 from rtc.safety import DivergenceDetector
 
 PRIME_ROWS = 41  # command-matrix rows per ``prime`` call: ~170 kB, a few microseconds
@@ -50,6 +51,7 @@ class Control:
     proj: np.ndarray  # (n_modes, n_act) pinv(M2C_N) / g
     weights: np.ndarray  # (n_modes,) RMS over actuators of each mode's command vector
     leak: np.float32
+    transform: PixelPhase | None = None  # the non-linear reconstructor's pixel transform (None: linear)
 
 
 @dataclass(frozen=True)
@@ -85,11 +87,13 @@ class Pipeline:
         Camera bias subtracted from frames.
     rcond : float
         Relative singular-value cut-off of the pseudo-inverse.
+    zwfs_terms : rtc.reconstructors.ZwfsTerms, optional
+        The sensor model's terms of Eq. 1, which a non-linear ``loop.reconstructor`` needs.
     """
 
     def __init__(self, valid: np.ndarray, reference: np.ndarray, modal_im: np.ndarray, m2c: np.ndarray,
                  flat: np.ndarray, config: LoopConfig, bias_adu: float = 0.0,
-                 rcond: float = 1e-4) -> None:
+                 rcond: float = 1e-4, zwfs_terms: ZwfsTerms | None = None) -> None:
         self._index = np.flatnonzero(np.asarray(valid, dtype=bool))
         if reference.shape != (self._index.size,):
             raise ValueError(f"reference has shape {reference.shape}, expected ({self._index.size},)")
@@ -116,7 +120,8 @@ class Pipeline:
         self._n_bias = self._n_valid * float(self.bias)
         # |u| below this cannot take any actuator out of 0..1: skip the clip test
         self._margin = float(np.min(np.minimum(self.flat, 1.0 - self.flat)))
-        self._inverted: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.zwfs_terms = zwfs_terms
+        self._inverted: tuple[tuple[int, str], np.ndarray, np.ndarray, np.ndarray] | None = None
         self._control = self._compile(config)
 
     @property
@@ -149,25 +154,33 @@ class Pipeline:
             g = g * np.asarray(config.modal_gains[:n], dtype=np.float64)
         if np.any(g <= 0):
             raise ValueError("modal_gains must make every controlled mode's gain > 0")
-        cm, m2c_n, m2c_pinv = self._inverses(n)
+        transform = pixel_phase(config.reconstructor, self.zwfs_terms)
+        cm, m2c_n, m2c_pinv = self._inverses(n, transform)
         cm_act = (m2c_n * g) @ cm
-        # folded into the MVM: y = k (CM v - bias CM 1) - CM ref, k = n / sum(v - bias)
+        if transform is None:
+            ref, bias_term = self.reference.astype(np.float64), cm_act.sum(axis=1) * float(self.bias)
+        else:  # the reference's phase; bias and normalisation are applied to the pixels before the transform
+            ref, bias_term = transform.apply(self.reference.astype(np.float32)).astype(np.float64), np.zeros(len(cm_act))
+        # linear: folded into the MVM, y = k (CM v - bias CM 1) - CM ref, k = n / sum(v - bias)
         return Control(config=config,
                        cm_act=np.ascontiguousarray(cm_act, dtype=np.float32),
-                       cm_bias=(cm_act.sum(axis=1) * float(self.bias)).astype(np.float32),
-                       cm_ref=(cm_act @ self.reference.astype(np.float64)).astype(np.float32),
+                       cm_bias=bias_term.astype(np.float32),
+                       cm_ref=(cm_act @ ref).astype(np.float32),
                        proj=np.ascontiguousarray(m2c_pinv / g[:, None], dtype=np.float32),
-                       weights=self._weights_all[:n], leak=np.float32(config.leak))
+                       weights=self._weights_all[:n], leak=np.float32(config.leak), transform=transform)
 
-    def _inverses(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """CM_N, M2C_N and pinv(M2C_N) for ``n`` modes; the last ``n``'s are kept.
+    def _inverses(self, n: int, transform: PixelPhase | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CM_N, M2C_N and pinv(M2C_N) for ``n`` modes and the reconstructor; the last ones are kept.
 
         The two pseudo-inverses are most of a change's cost, and a change of gain, modal gains or
-        leak keeps ``n``.
+        leak keeps them. A non-linear reconstructor's IM is the measured one in phase units: times
+        the transform's derivative at the reference, where the closed loop works.
         """
-        if self._inverted is None or self._inverted[0] != n:
+        key = (n, "linear" if transform is None else transform.kind.value)
+        if self._inverted is None or self._inverted[0] != key:
             m2c_n = self.m2c[:, :n].astype(np.float64)
-            self._inverted = (n, command_matrix(self.modal_im, n, self.rcond), m2c_n, np.linalg.pinv(m2c_n))
+            im = self.modal_im if transform is None else transform.derivative(self.reference)[:, None] * self.modal_im
+            self._inverted = (key, command_matrix(im, n, self.rcond), m2c_n, np.linalg.pinv(m2c_n))
         return self._inverted[1:]
 
     @property
@@ -224,6 +237,13 @@ class Pipeline:
         v = self._sig
         np.copyto(v, frame.ravel().take(self._index), casting="unsafe")
         y = self._y
+        if m.transform is not None:
+            k = np.float32(self._n_valid / (float(v.sum()) - self._n_bias))
+            v -= self.bias
+            v *= k
+            np.matmul(m.cm_act, m.transform.apply(v), out=y)
+            y -= m.cm_ref
+            return y
         np.matmul(m.cm_act, v, out=y)
         k = self._n_valid / (float(v.sum()) - self._n_bias)
         y -= m.cm_bias

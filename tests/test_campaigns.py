@@ -38,7 +38,10 @@ def values(name: str, pick) -> list:
 
 def test_the_paper_grids():
     assert values("wind", lambda c: c.turbulence.wind_ms) == [5, 10, 24, 34]
-    assert values("seeing", lambda c: c.turbulence.seeing_arcsec) == [0.5, 0.7, 1.0]
+    assert values("seeing", lambda c: (c.turbulence.seeing_arcsec, c.turbulence.wind_ms, c.loop.n_modes)) == [
+        (0.5, 10, 350), (0.7, 10, 350), (1.0, 10, 350), (1.0, 10, 300), (1.0, 34, 350), (1.0, 34, 250)]
+    assert values("reconstructor", lambda c: c.loop.reconstructor.value) == [
+        "linear", "arcsin", "second-order"] * 4
     assert values("flux", lambda c: (c.source.dmag, c.loop.gain)) == [
         (0, 0.8), (0.7, 0.8), (1.5, 0.8), (2.9, 0.8), (4.5, 0.8), (5.0, 0.8), (5.0, 0.15)]
     assert values("modes", lambda c: c.loop.n_modes) == [150, 200, 250, 300, 350, 380]

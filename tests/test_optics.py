@@ -215,3 +215,50 @@ def test_static_aberration_has_requested_rms():
     opd = random_static_aberration(72, 20.0, 36, np.random.default_rng(5))
     m = zernike(1, 72) != 0
     assert np.isclose(opd[m].std(), 20.0, rtol=1e-6)
+
+
+def test_slm_resamples_the_cube_bilinearly_onto_the_propagation_grid():
+    from devices.slm import SLMPlayer, bilinear_weights
+    w = bilinear_weights(72, 108)
+    assert np.allclose(w.sum(axis=1), 1.0)  # a constant stays constant
+    x = np.arange(72) + 0.5
+    u = (np.arange(108) + 0.5) * 72 / 108
+    inner = (u > 0.5) & (u < 71.5)
+    assert np.allclose((w @ x)[inner], u[inner])  # a ramp is reproduced exactly between the end pixels
+    cube = np.random.default_rng(0).normal(size=(3, 72, 72)).astype(np.float32)
+    fine = SLMPlayer(cube, 350.0, 1e-3, n_pix=108)
+    same = SLMPlayer(cube, 350.0, 1e-3)
+    t = 1.5 / 350
+    # the liquid crystal's relaxation is linear: resampling after it is resampling each frame
+    expected = (w @ same.opd_nm(t, 1 / 350).astype(np.float64) @ w.T)
+    assert fine.opd_nm(t, 1 / 350).shape == (108, 108)
+    assert np.allclose(fine.opd_nm(t, 1 / 350), expected, atol=1e-4)
+    assert np.allclose(fine.commanded_nm(t), w @ cube[1].astype(np.float64) @ w.T, atol=1e-4)
+
+
+def test_dm_grid_rotation_and_pitch():
+    from devices.config import DmConfig, make_dm
+    c = np.random.default_rng(1).uniform(0.45, 0.55, 492)
+    square, barely = make_dm(DmConfig(), 72), make_dm(DmConfig(rotation_deg=1e-9), 72)
+    # the sparse (rotated) influence functions agree with the separable ones
+    assert np.abs(square.surface_nm(c) - barely.surface_nm(c)).max() < 1e-3 * np.abs(square.surface_nm(c)).max()
+    turned = make_dm(DmConfig(rotation_deg=5.0, edge_actuators=True, scale=0.98), 72)
+    assert turned.pitch == pytest.approx(0.98 / 23)
+    corner = np.argmax(np.hypot(*square.actuator_xy.T))
+    angle = np.arctan2(*turned.actuator_xy[corner][::-1]) - np.arctan2(*square.actuator_xy[corner][::-1])
+    assert np.rad2deg(angle) == pytest.approx(5.0, abs=1e-6)  # counter-clockwise
+    assert np.allclose(turned.influence_matrix() @ (c - 0.5), turned.surface_nm(c).ravel(), rtol=1e-4, atol=1e-3)
+
+
+def test_ncpa_power_law_tail_has_no_low_orders_and_scales_with_them():
+    from devices.zernike import power_law_tail, zernike
+    mask = zernike(1, 72) != 0
+    t = power_law_tail(72, 20.0, 36, 3.0, np.random.default_rng(3))
+    basis = np.stack([zernike(j, 72)[mask] for j in range(2, 38)], axis=1)
+    coef = np.linalg.lstsq(basis, t[mask], rcond=None)[0]
+    assert np.sqrt(np.mean((basis @ coef) ** 2)) < 1e-9 * np.sqrt(np.mean(t[mask] ** 2))
+    assert np.all(t[~mask] == 0)
+    t2 = power_law_tail(72, 40.0, 36, 3.0, np.random.default_rng(3))
+    assert np.allclose(t2, 2 * t)
+    steeper = power_law_tail(72, 20.0, 36, 4.0, np.random.default_rng(3))
+    assert np.std(steeper[mask]) < np.std(t[mask])  # a steeper spectrum keeps less above the low orders

@@ -34,7 +34,7 @@ from rtc.pipeline import Pipeline
 from rtc.transport import bus, keys
 
 log = logging.getLogger(__name__)
-SETTABLE = ("gain", "leak", "n_modes", "modal_gains")
+SETTABLE = ("gain", "leak", "n_modes", "modal_gains", "reconstructor")
 PipelineFor = Callable[[Calibration, LoopConfig], Pipeline]
 
 
@@ -140,7 +140,7 @@ class ControlVerbs:
         config = control.config
         self._event("config_changed", frame=self.path.last_frame, **request)
         return {"gain": config.gain, "leak": config.leak, "n_modes": config.n_modes,
-                "modal_gains": describe_modal_gains(config)}
+                "modal_gains": describe_modal_gains(config), "reconstructor": config.reconstructor.value}
 
     def reset(self, request: dict) -> dict:
         with self.path.lock:

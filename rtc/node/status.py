@@ -84,7 +84,7 @@ class Reporter:
             c = p.pipeline.config
             stamps = p.latency.rows()[1]
             status = {**self.loop(), "modal_gains": describe_modal_gains(c), "controller": c.controller,
-                      "superseded": self.frames.superseded,
+                      "reconstructor": c.reconstructor.value, "superseded": self.frames.superseded,
                       "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
                       "frames_polled": self.frames.polled,
                       "rate_hz": rate_since(p.counts["frames"], p.t0_ns),

@@ -25,11 +25,12 @@ from devices.first_stage import FirstStage, FirstStageConfig
 from devices.science import ScienceCamera
 from devices.optics import circular_pupil
 from devices.slm import SLMPlayer
-from devices.zernike import random_static_aberration
+from devices.zernike import power_law_tail, random_static_aberration
 from rtc.config import LoopConfig
 from rtc.controllers import resolve as resolve_controller
 from rtc.node.calibration import BusCalibrationPlan
 from rtc.pipeline import Pipeline
+from rtc.reconstructors import ZwfsTerms
 
 from tools.assembly.cache import cached_arrays
 from tools.assembly.config import BenchConfig
@@ -85,6 +86,10 @@ def optical_path(cfg: BenchConfig) -> OpticalPath:
     srng = np.random.default_rng(cfg.static.seed)
     common = random_static_aberration(n, cfg.static.common_rms_nm, cfg.static.n_zernike, srng)
     ncpa = random_static_aberration(n, cfg.science.ncpa_rms_nm, cfg.science.ncpa_n_zernike, srng)
+    sci = cfg.science
+    if sci.ncpa_psd_slope is not None:  # its own generator: the low orders above stay the same draws
+        ncpa = ncpa + power_law_tail(n, sci.ncpa_rms_nm, sci.ncpa_n_zernike, sci.ncpa_psd_slope,
+                                     np.random.default_rng([cfg.static.seed, 3]))
     return OpticalPath(cfg.source.wavelength_nm, common, ncpa)
 
 
@@ -110,7 +115,7 @@ def wfs_noise(cfg: BenchConfig) -> np.random.Generator:
 
 def slm_player(cfg: BenchConfig, cube: np.ndarray) -> SLMPlayer:
     """The SLM replaying ``cube`` (nm) at its rate, with its liquid-crystal response."""
-    return SLMPlayer(cube, cfg.slm.rate_hz, cfg.slm.response_time_ms * 1e-3)
+    return SLMPlayer(cube, cfg.slm.rate_hz, cfg.slm.response_time_ms * 1e-3, n_pix=cfg.wfs.n_pix_prop)
 
 
 def build_bench(cfg: BenchConfig, cube: np.ndarray | None = None) -> OpticalBench:
@@ -118,8 +123,8 @@ def build_bench(cfg: BenchConfig, cube: np.ndarray | None = None) -> OpticalBenc
     n = cfg.wfs.n_pix_prop
     if cube is None:
         cube = np.zeros((1, n, n), np.float32)
-    if cube.shape[1:] != (n, n):
-        raise ValueError(f"residual cube is {cube.shape[1:]}, the bench propagates at {n}x{n}")
+    if cube.shape[1] != cube.shape[2]:
+        raise ValueError(f"residual cube frames are {cube.shape[1:]}, not square")
     return OpticalBench(slm=slm_player(cfg, cube), dm=deformable_mirror(cfg), wfs=wfs_camera(cfg),
                         science=science_camera(cfg), path=optical_path(cfg), rng=wfs_noise(cfg),
                         exposure_s=1.0 / cfg.loop.rate_hz)
@@ -202,18 +207,27 @@ def calibration_for(cfg: BenchConfig, path: Path | None) -> tuple[Calibration, s
     return calibrate(cfg), "cache"
 
 
+def zwfs_terms(cfg: BenchConfig) -> ZwfsTerms | None:
+    """The ZWFS model's terms of Eq. 1 that a non-linear ``loop.reconstructor`` reads (None for the PWFS)."""
+    if cfg.wfs.sensor is not Sensor.zwfs:
+        return None
+    return ZwfsTerms(**wfs_camera(cfg).reconstruction_terms())
+
+
 def make_pipeline(cfg: BenchConfig, cal: Calibration, bias_adu: float | None = None) -> Pipeline:
     """The RTC pipeline (``loop.controller``'s class) for a calibration and the loop configuration."""
     return pipeline_for(cal, cfg.loop, cfg.wfs.detector.bias_adu if bias_adu is None else bias_adu,
-                        cfg.calibration.rcond)
+                        cfg.calibration.rcond, zwfs_terms(cfg))
 
 
-def pipeline_for(cal: Calibration, loop: LoopConfig, bias_adu: float, rcond: float) -> Pipeline:
-    """The pipeline of ``loop.controller`` for ``cal`` with the loop settings ``loop``."""
+def pipeline_for(cal: Calibration, loop: LoopConfig, bias_adu: float, rcond: float,
+                 terms: ZwfsTerms | None = None) -> Pipeline:
+    """The pipeline of ``loop.controller`` for ``cal`` with the loop settings ``loop`` (and the sensor's terms)."""
     if loop.n_modes > cal.n_max_modes:
         raise ValueError(f"loop.n_modes={loop.n_modes} exceeds the {cal.n_max_modes} KL modes of the DM")
     controller = resolve_controller(loop.controller)
-    return controller(cal.valid, cal.reference, cal.modal_im, cal.m2c, cal.flat, loop, bias_adu, rcond)
+    return controller(cal.valid, cal.reference, cal.modal_im, cal.m2c, cal.flat, loop, bias_adu, rcond,
+                      zwfs_terms=terms)
 
 
 def bus_calibration_plan(cfg: BenchConfig) -> BusCalibrationPlan:

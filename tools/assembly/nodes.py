@@ -101,9 +101,10 @@ def _rtc(cfg: BenchConfig) -> Factory:
     def make(ctx: NodeContext, shell: Shell) -> Node:
         cal, source = build.calibration_for(cfg, ctx.calibration)
         bias = cfg.wfs.detector.bias_adu
+        terms = build.zwfs_terms(cfg)
 
         def pipeline_for(c, loop):
-            return build.pipeline_for(c, loop, bias, cfg.calibration.rcond)
+            return build.pipeline_for(c, loop, bias, cfg.calibration.rcond, terms)
 
         return RtcNode(ctx, shell, calibration=cal, calibration_source=source,
                        pipeline=pipeline_for(cal, cfg.loop), pipeline_for=pipeline_for,

@@ -17,6 +17,7 @@ from threadpoolctl import threadpool_limits
 
 from devices.config import Sensor
 from devices.first_stage import FirstStage
+from rtc.reconstructors import ReconstructorKind
 from rtc.transport import wire
 
 from tools.assembly.build import build_bench, calibrate, make_pipeline, residual_cube
@@ -90,6 +91,11 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
         pipe.react(sample.array)
 
     with threadpool_limits(limits=1):
+        # the critical path with each ZWFS reconstructor (loop.reconstructor)
+        for kind in ReconstructorKind:
+            rp = make_pipeline(cfg.with_changes(loop={"reconstructor": kind.value}), cal, bench.wfs.detector.bias_adu)
+            rp.close()
+            items[f"rtc_step_1thread_{kind.value}"] = time_us(lambda: rp.react(frame), repeats * 3)
         items["rtc_frame_path_1thread"] = time_us(frame_path, repeats * 3)
         items[f"rtc_frame_path_1thread_paced_{cfg.loop.rate_hz:g}Hz"] = time_us(
             frame_path, repeats, pause_s=1.0 / cfg.loop.rate_hz)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from enum import Enum
 from pathlib import Path
 from typing import Optional
@@ -14,6 +15,7 @@ from rich.table import Table
 
 from calibration.reference import ReferenceKind
 from devices.config import Sensor
+from rtc.reconstructors import ReconstructorKind
 
 from tools.experiments.campaigns import ALL, CAMPAIGNS, DEFAULT_SECONDS as DEFAULT_CAMPAIGN_SECONDS
 from tools.assembly.config import BenchConfig, ConfigError, describe_validation_error, load_config
@@ -38,6 +40,9 @@ class FieldStop(str, Enum):
     none = "none"
 
 
+DEFAULT_JOBS = max(1, min(2, os.cpu_count() or 1))
+
+
 def limit_threads(n: int) -> None:
     """BLAS threads per process (1 by default: on 2 cores, pools fighting cost 10-100x)."""
     from threadpoolctl import threadpool_limits
@@ -48,13 +53,15 @@ def limit_threads(n: int) -> None:
 OPTION_NAMES = {"turbulence.wind_ms": "--wind", "turbulence.seeing_arcsec": "--seeing", "source.dmag": "--dmag",
                 "loop.n_modes": "--modes", "loop.gain": "--gain", "loop.leak": "--leak", "loop.rate_hz": "--rate",
                 "wfs.field_stop_lod": "--field-stop", "wfs.sensor": "--sensor",
-                "calibration.reference": "--reference", "seed": "--seed", "loop.controller": "--controller"}
+                "calibration.reference": "--reference", "seed": "--seed", "loop.controller": "--controller",
+                "loop.reconstructor": "--reconstructor"}
 
 
 def bench_config(config: Optional[Path], wind: Optional[float], seeing: Optional[float], dmag: Optional[float],
                  modes: Optional[int], gain: Optional[float], leak: Optional[float],
                  field_stop: Optional[FieldStop], reference: Optional[ReferenceKind], sensor: Optional[Sensor],
-                 rate: Optional[float], seed: Optional[int], controller: Optional[str] = None) -> BenchConfig:
+                 rate: Optional[float], seed: Optional[int], controller: Optional[str] = None,
+                 reconstructor: Optional[ReconstructorKind] = None) -> BenchConfig:
     """Options on top of a configuration file on top of the defaults; errors name the option."""
     try:
         cfg = load_config(config)
@@ -77,6 +84,8 @@ def bench_config(config: Optional[Path], wind: Optional[float], seeing: Optional
         changes["loop"]["rate_hz"] = rate
     if controller is not None:
         changes["loop"]["controller"] = controller
+    if reconstructor is not None:
+        changes["loop"]["reconstructor"] = reconstructor
     if field_stop is not None:
         changes["wfs"]["field_stop_lod"] = None if field_stop is FieldStop.none else float(field_stop.value)
     if sensor is not None:
@@ -133,6 +142,8 @@ def experiment_median(
     rate: Optional[float] = typer.Option(None, help="loop rate [Hz] (default 350)"),
     controller: Optional[str] = typer.Option(None, help="control law, 'module:Class' (default the leaky "
                                              "integrator, rtc.pipeline:Pipeline; see rtc/controllers.py)"),
+    reconstructor: Optional[ReconstructorKind] = typer.Option(
+        None, help="ZWFS reconstruction before the MVM (default linear, the paper's; see rtc/reconstructors.py)"),
     threads: int = typer.Option(1, help="BLAS threads", min=1),
     no_cache: bool = typer.Option(False, "--no-cache", help="regenerate cubes and calibrations"),
     distributed: bool = typer.Option(False, "--distributed", help="run it over the distributed bench (a process "
@@ -150,7 +161,7 @@ def experiment_median(
     if no_cache and distributed:
         fail("--no-cache applies to the in-process run; the distributed bench uses the cache as ghost up does")
     cfg = bench_config(config, wind, seeing, dmag, modes, gain, leak, field_stop, reference, sensor, rate, seed,
-                       controller)
+                       controller, reconstructor)
     with progress_bar(console) as bar:
         try:
             if distributed:
@@ -225,7 +236,7 @@ def print_seed_summary(summary: list[dict]) -> None:
 def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[Path], out: Optional[Path],
                          seconds: float, settle: float, threads: int, verbose: bool,
                          seeds: list[int] | None = None, summary_out: Optional[Path] = None,
-                         distributed: bool = False, config: Optional[Path] = None) -> None:
+                         distributed: bool = False, config: Optional[Path] = None, jobs: int = 1) -> None:
     """Arguments -> one ``run_campaign`` call -> table and files."""
     from tools.experiments.campaigns import run_campaign
     from tools.experiments.rows import seed_summary, write_csv, write_json
@@ -240,7 +251,7 @@ def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[
         try:
             rows = run_campaign(name, seconds=seconds, progress=StageProgress(bar), out_dir=out, settle_s=settle,
                                 base=base, seeds=seeds, distributed=distributed,
-                                stop=stop_on_signals() if distributed else None)
+                                stop=stop_on_signals() if distributed or jobs > 1 else None, jobs=jobs)
         except ValueError as exc:
             fail(str(exc))
         except RuntimeError as exc:
@@ -280,9 +291,11 @@ def campaign_command(name: str, summary: str):
                                          "distributed bench (lockstep clock): the same numbers, slower"),
         config: Optional[Path] = typer.Option(None, help="TOML bench configuration the campaign's settings "
                                               "apply to (default: the paper's nominal bench)"),
+        jobs: int = typer.Option(DEFAULT_JOBS, "--jobs", "-j", min=1, help="in-process runs at once, a process "
+                                 "each (the same rows; default: the machine's cores, at most 2)"),
     ) -> None:
         run_campaign_command(name, json_out, csv_out, out, seconds, settle, threads, verbose,
-                             parse_seeds(seeds), summary_out, distributed, config)
+                             parse_seeds(seeds), summary_out, distributed, config, jobs)
 
     command.__doc__ = summary
     return command

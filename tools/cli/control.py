@@ -14,6 +14,8 @@ from typing import Optional
 import numpy as np
 import typer
 
+from rtc.reconstructors import ReconstructorKind
+
 from tools.cli.common import CONFIG, PORT, ROOT, ZENOH, ask, bench_config, client, console, fail, stop_on_signals
 
 loop_app = typer.Typer(help="Control the RTC loop over the bus.", no_args_is_help=True)
@@ -58,13 +60,17 @@ def loop_set(gain: Optional[float] = typer.Option(None, "--gain"), leak: Optiona
              modal_gains: Optional[str] = typer.Option(
                  None, "--modal-gains", help="FILE of per-mode gain factors (as many as the controlled modes or "
                  "more; .npy or numbers separated by spaces, commas or lines), or 'none' to drop them"),
+             reconstructor: Optional[ReconstructorKind] = typer.Option(
+                 None, "--reconstructor", help="ZWFS reconstruction before the MVM (rtc/reconstructors.py)"),
              port: Optional[int] = PORT, root: str = ROOT, zenoh_config: Optional[Path] = ZENOH) -> None:
-    """Change gain, leak, controlled modes and per-mode gains while running; out-of-range values are refused."""
+    """Change gain, leak, controlled modes, per-mode gains and the reconstructor while running; bad values are refused."""
     request: dict = {k: v for k, v in (("gain", gain), ("leak", leak), ("n_modes", modes)) if v is not None}
+    if reconstructor is not None:
+        request["reconstructor"] = reconstructor.value
     if modal_gains is not None:
         request["modal_gains"] = read_modal_gains(modal_gains)
     if not request:
-        fail("nothing to set: give --gain, --leak, --modes and/or --modal-gains")
+        fail("nothing to set: give --gain, --leak, --modes, --modal-gains and/or --reconstructor")
     with client(port, root, zenoh_config) as (s, t):
         print(json.dumps(ask(s, t.control("rtc", "set"), request)))
 

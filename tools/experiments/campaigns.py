@@ -22,7 +22,10 @@ Two campaigns need more than overrides:
 
 Runs are deterministic for a configuration and seed, so within one call a
 configuration that appears twice (the nominal point is in several
-campaigns) is run once and its result reused.
+campaigns) is run once and its result reused. With ``jobs`` > 1 the runs
+that do not wait on a gain scan are made first, ``jobs`` processes at a time
+(the rows come out the same, in the same order: each run is deterministic and
+single-threaded); a scan's chosen gain is then run in the calling process.
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ import dataclasses
 import json
 import logging
 import threading
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,12 +79,23 @@ def _sweep(section: str, key: str, values, label: Callable[[Any], str]) -> tuple
 
 
 _PWFS = {"wfs": {"sensor": "pwfs"}, "calibration": {"reference": "dm-flat"}}
+RECONSTRUCTORS = ("linear", "arcsin", "second-order")
+# where the paper's loop held and a model's may not (issue 16): the reconstructor campaign's conditions
+HARD_CASES: tuple[tuple[str, dict], ...] = (
+    ("34 m/s", {"turbulence": {"wind_ms": 34.0}}),
+    ("49 λ/D", {"wfs": {"field_stop_lod": 49.0}}),
+    ("1.0\", 300 modes", {"turbulence": {"seeing_arcsec": 1.0}, "loop": {"n_modes": 300}}),
+    ("1.0\", 34 m/s, 250 modes", {"turbulence": {"seeing_arcsec": 1.0, "wind_ms": 34.0}, "loop": {"n_modes": 250}}),
+)
 
 CAMPAIGNS: dict[str, Campaign] = {c.name: c for c in (
     Campaign("wind", "wind speed (seeing 0.7\")",
              _sweep("turbulence", "wind_ms", (5.0, 10.0, 24.0, 34.0), lambda v: f"{v:g} m/s")),
-    Campaign("seeing", "seeing (wind 10 m/s)",
-             _sweep("turbulence", "seeing_arcsec", (0.5, 0.7, 1.0), lambda v: f"{v:g}\"")),
+    Campaign("seeing", "seeing (wind 10 m/s), and the paper's remedies at 1.0\": fewer modes",
+             _sweep("turbulence", "seeing_arcsec", (0.5, 0.7, 1.0), lambda v: f"{v:g}\"")
+             + (Setting("1.0\", 300 modes", {"turbulence": {"seeing_arcsec": 1.0}, "loop": {"n_modes": 300}}),)
+             + tuple(Setting(f"1.0\", 34 m/s, {m} modes", {"turbulence": {"seeing_arcsec": 1.0, "wind_ms": 34.0},
+                                                          "loop": {"n_modes": m}}) for m in (350, 250))),
     Campaign("flux", "source flux (gain 0.8; and Δmag 5 at gain 0.15)",
              _sweep("source", "dmag", (0.0, 0.7, 1.5, 2.9, 4.5, 5.0), lambda v: f"Δmag {v:g}")
              + (Setting("Δmag 5, gain 0.15", {"source": {"dmag": 5.0}, "loop": {"gain": 0.15}}),)),
@@ -94,6 +109,9 @@ CAMPAIGNS: dict[str, Campaign] = {c.name: c for c in (
     Campaign("pwfs", "ZWFS vs modulated PWFS at Δmag 5, each at its best gain",
              (Setting("ZWFS", {"source": {"dmag": 5.0}}, scan_gains=PWFS_GAIN_GRID),
               Setting("PWFS", {"source": {"dmag": 5.0}, **_PWFS}, scan_gains=PWFS_GAIN_GRID))),
+    Campaign("reconstructor", "ZWFS reconstructor in the hard cases",
+             tuple(Setting(f"{label}, {rec}", {**changes, "loop": {**changes.get("loop", {}), "reconstructor": rec}})
+                   for label, changes in HARD_CASES for rec in RECONSTRUCTORS)),
     Campaign("speed", "loop rate at 34 m/s (SLM at 350 Hz)",
              tuple(Setting(f"loop {r:g} Hz", {"turbulence": {"wind_ms": 34.0}, "loop": {"rate_hz": r}})
                    for r in (350.0, 5000.0)),
@@ -138,6 +156,33 @@ class _Runner:
         self.done = 0
         self.memo: dict[tuple[str, float], ExperimentResult] = {}
 
+    def prefetch(self, planned: list[tuple[BenchConfig, float]], jobs: int) -> None:
+        """Run the planned configurations in ``jobs`` processes, into the memo (``run`` then finds them)."""
+        todo = {}
+        for cfg, phase_s in planned:
+            todo.setdefault((cfg.model_dump_json(), phase_s), (cfg, phase_s))
+        todo = {k: v for k, v in todo.items() if k not in self.memo}
+        if not todo:
+            return
+        pool = ProcessPoolExecutor(max_workers=jobs, initializer=_single_threaded)
+        pending = {pool.submit(_run_stripped, cfg, phase_s, self.settle_s): key for key, (cfg, phase_s) in todo.items()}
+        try:
+            while pending:
+                done, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                if self.stop is not None and self.stop.is_set():
+                    raise RuntimeError("interrupted")
+                for fut in done:
+                    self.memo[pending.pop(fut)] = fut.result()
+                    if self.progress is not None:
+                        self.progress("prepared runs", len(todo) - len(pending), len(todo))
+        except BaseException:
+            # stop the workers now rather than after their current run (shutdown alone waits for it)
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+
     def run(self, cfg: BenchConfig, phase_s: float) -> ExperimentResult:
         key = (cfg.model_dump_json(), phase_s)
         if key not in self.memo:
@@ -156,6 +201,31 @@ class _Runner:
         return self.memo[key]
 
 
+def _single_threaded() -> None:
+    """A worker's BLAS runs one thread (two pools fighting over 2 cores cost 10-100x)."""
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(limits=1)
+
+
+def _run_stripped(cfg: BenchConfig, phase_s: float, settle_s: float) -> ExperimentResult:
+    """One run in a worker process: its numbers and images, without the telemetry."""
+    return dataclasses.replace(run_experiment(cfg, seconds=phase_s, settle_s=settle_s), telemetry={})
+
+
+def _planned(campaigns: list[Campaign], seconds: float, base: BenchConfig) -> list[tuple[BenchConfig, float]]:
+    """Every run of the campaigns that does not wait on a gain scan (the scan points included)."""
+    out = []
+    for camp in campaigns:
+        phase_s = seconds * camp.phase_fraction
+        for setting in camp.settings:
+            cfg = setting.config(base)
+            if setting.scan_gains:
+                out += [(cfg.with_changes(loop={"gain": g}), phase_s * camp.scan_fraction) for g in setting.scan_gains]
+            else:
+                out.append((cfg, phase_s))
+    return out
+
+
 def _scan_gain(runner: _Runner, cfg: BenchConfig, gains: tuple[float, ...], phase_s: float
                ) -> tuple[float, list[dict]]:
     """The gain with the deepest closed-loop mean contrast at 5 lambda/D (broken loops never win)."""
@@ -171,7 +241,7 @@ def _scan_gain(runner: _Runner, cfg: BenchConfig, gains: tuple[float, ...], phas
 def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progress: Progress | None = None,
                  out_dir: str | Path | None = None, settle_s: float = 0.3,
                  base: BenchConfig | None = None, seeds: Sequence[int] | None = None,
-                 distributed: bool = False, stop: threading.Event | None = None) -> list[Row]:
+                 distributed: bool = False, stop: threading.Event | None = None, jobs: int = 1) -> list[Row]:
     """Run a campaign (or ``all``): one row per configuration, and its figures in ``out_dir``.
 
     Parameters
@@ -197,11 +267,16 @@ def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progres
         Run each configuration over the distributed lockstep bench
         (``tools.experiments.distributed``) instead of in one process: the same numbers, slower.
     stop : threading.Event, optional
-        With ``distributed``: setting it stops the running bench's nodes and raises
-        ``RuntimeError("interrupted")`` (the CLI sets it on SIGINT and SIGTERM).
+        Setting it stops the run and raises ``RuntimeError("interrupted")``; with ``distributed``
+        it stops the running bench's nodes (the CLI sets it on SIGINT and SIGTERM).
+    jobs : int
+        In-process runs made at once, each in a process of its own (see the module docstring);
+        ``distributed`` runs one bench at a time.
     """
     if seconds <= 0:
         raise ValueError(f"seconds must be > 0 (got {seconds})")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1 (got {jobs})")
     campaigns = expand(name)
     base = BenchConfig() if base is None else base
     seeds = [base.seed] if not seeds else list(seeds)
@@ -210,6 +285,9 @@ def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progres
     runner = _Runner(settle_s, count_runs(campaigns) * len(seeds), progress, distributed, stop)
     if progress is not None:
         progress("configurations", 0, runner.total)
+    if jobs > 1 and not distributed:
+        runner.prefetch([p for seed in seeds for p in _planned(campaigns, seconds, base.with_changes(seed=seed))],
+                        jobs)
     rows: list[Row] = []
     for seed in seeds:
         seed_out = out_dir

@@ -2,7 +2,7 @@
 
 A row has the configuration keys ``campaign, wind, seeing, dmag, modes,
 gain, leak, fieldstop, reference, sensor, rate_hz``, ``controller`` (the
-control law, ``loop.controller``), ``seed`` (of the
+control law, ``loop.controller``), ``reconstructor`` (``loop.reconstructor``), ``seed`` (of the
 turbulence and the noise), ``phase_s`` (bench
 seconds of each of the OL and CL phases of that run), and the result fields
 of ``ghost experiment median`` (``ExperimentResult.summary()``), with the
@@ -24,7 +24,7 @@ from tools.assembly.config import BenchConfig
 from tools.experiments.experiment import SEPARATIONS_LOD, ExperimentResult
 
 CONFIG_KEYS = ("campaign", "wind", "seeing", "dmag", "modes", "gain", "leak", "fieldstop", "reference", "sensor",
-               "rate_hz", "controller", "seed", "phase_s")
+               "rate_hz", "controller", "reconstructor", "seed", "phase_s")
 RESULT_KEYS = ("wfe_ol", "wfe_cl", "wfe_reduction", "per_mode_gain_min", "per_mode_gain_max", "contrast",
                "loop_broken", "seconds")
 CONTRAST_KEYS = ("ol", "ol_std", "cl", "cl_std", "gain")
@@ -54,6 +54,7 @@ class Row(TypedDict):
     sensor: str  # zwfs | pwfs
     rate_hz: float  # loop rate [Hz]
     controller: str  # the control law, "module:Class"
+    reconstructor: str  # linear | arcsin | second-order
     seed: int  # of the turbulence and the noise
     phase_s: float  # bench seconds of open loop and of closed loop
     wfe_ol: float  # mean residual WFE [V]
@@ -72,6 +73,7 @@ def config_fields(cfg: BenchConfig) -> dict:
             "modes": cfg.loop.n_modes, "gain": cfg.loop.gain, "leak": cfg.loop.leak,
             "fieldstop": cfg.wfs.field_stop_lod, "reference": cfg.calibration.reference.value,
             "sensor": cfg.wfs.sensor.value, "rate_hz": cfg.loop.rate_hz, "controller": cfg.loop.controller,
+            "reconstructor": cfg.loop.reconstructor.value,
             "seed": cfg.seed}
 
 
