@@ -59,7 +59,9 @@ class WfsConfig(_Frozen):
     field_stop_lod: float | None = Field(35.0, gt=2.0, le=70.0, description="field stop diameter, lambda/D")
     dot_diameter_lod: float = Field(1.05, gt=0)
     phase_shift_rad: float = Field(pi / 2, gt=0, lt=2 * pi)
-    n_pix_prop: int = Field(72, ge=36)
+    n_pix_prop: int = Field(108, ge=36, description="propagation grid, pixels across the pupil; the field's "
+                            "second harmonic of the cube's 36 c/p wraps to n - 72 c/p, outside a 35-63 lambda/D stop "
+                            "from 104 on (docs/model.md)")
     n_pix_cam: int = Field(36, ge=8)
     modulation_lod: float = Field(3.0, ge=0)
     n_modulation: int = Field(16, ge=1)
@@ -92,8 +94,8 @@ class ScienceConfig(_Frozen):
     ncpa_rms_nm: float = Field(20.0, ge=0, description="NCPA RMS on the first ncpa_n_zernike Zernikes after "
                                "piston (the paper's Fast & Furious estimate)")
     ncpa_n_zernike: int = Field(36, ge=1)
-    ncpa_psd_slope: float | None = Field(None, gt=0, le=5, description="NCPA above those Zernikes: a "
-                                         "power-law PSD f^-slope continuing them (None: none)")
+    ncpa_psd_slope: float | None = Field(3.0, gt=0, le=5, description="NCPA above those Zernikes: a "
+                                         "power-law PSD f^-slope continuing them (polished optics: 2-3; None: none)")
 
 
 class StaticConfig(_Frozen):

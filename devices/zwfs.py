@@ -11,9 +11,11 @@ at ``focal_sampling`` pixels per lambda/D (2 by default: the inverse transform
 is then periodic over 2 D, so the filtered field's ringing does not wrap onto
 the pupil), the dot term on a fine grid across the dot. Without a field stop
 the first term is E_A itself (exact). Propagation is done at ``n_pix_prop``
-pixels across the pupil (72 by default, enough to represent the 35 lambda/D
-stop, Nyquist 36 cycles/pupil) and the intensity is binned onto the
-``n_pix_cam`` = 36 pixel camera.
+pixels across the pupil and the intensity is binned onto the ``n_pix_cam`` =
+36 pixel camera. The bench's configuration propagates at 108 pixels: a grid
+of n pixels wraps the field's spectrum with a period of n cycles/pupil, and
+the second harmonic (72 c/p) of a 36 c/p screen must wrap to outside the
+field stop (docs/model.md, "Propagation sampling").
 """
 from __future__ import annotations
 

@@ -85,7 +85,7 @@ class SlmNode:
 
     def describe(self) -> dict[str, Any]:
         return {"rate_hz": self.player.rate_hz, "n_frames": self.n_frames,
-                "duration_s": self.player.duration_s, "shape": list(self.player.cube.shape[1:]),
+                "duration_s": self.player.duration_s, "shape": [self.player.n_pix, self.player.n_pix],
                 "clock": self.ctx.runtime.clock.value}
 
     def state(self) -> dict[str, Any]:
