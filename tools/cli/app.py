@@ -307,6 +307,39 @@ for _campaign in CAMPAIGNS.values():
 experiment_app.command(ALL)(campaign_command(ALL, "Every campaign of the paper, one after the other."))
 
 
+@experiment_app.command("capture")
+def experiment_capture(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write the curves to this JSON file"),
+    config: Optional[Path] = typer.Option(None, help="TOML bench configuration"),
+    wind: Optional[float] = typer.Option(None, help="first-stage wind speed [m/s] (default 10)"),
+    seeing: Optional[float] = typer.Option(None, help="seeing at 500 nm [arcsec] (default 0.7)"),
+    modes: Optional[int] = typer.Option(None, help="controlled KL modes (default 350)"),
+    field_stop: Optional[FieldStop] = typer.Option(None, help="field stop diameter [λ/D] (default 35)"),
+    seed: int = typer.Option(1, help="seed of the turbulence", min=0),
+    frames: int = typer.Option(8, help="open-loop frames of the cube (100 SLM frames apart)", min=1),
+) -> None:
+    """Capture range of each ZWFS reconstructor: reconstruction error against the residual's size."""
+    from tools.experiments.capture import capture_range
+
+    cfg = bench_config(config, wind, seeing, None, modes, None, None, field_stop, None, None, None, seed)
+    if cfg.wfs.sensor is not Sensor.zwfs:
+        fail("the reconstructors apply to the ZWFS")
+    with progress_bar(console) as bar:
+        curves = capture_range(cfg, n_frames=frames, progress=StageProgress(bar))
+    t = Table(title="reconstruction error (after the best scalar gain) against the input residual",
+              caption="capture range: the residual at which that error doubles from its smallest-residual value")
+    t.add_column("residual RMS [nm]", justify="right")
+    for c in curves:
+        t.add_column(c.reconstructor, justify="right")
+    for i, rms in enumerate(curves[0].rms_nm):
+        t.add_row(f"{rms:.0f}", *(f"{c.shape_error[i]:.3f}" for c in curves))
+    t.add_row("capture range [nm]", *("beyond" if c.capture_nm is None else f"{c.capture_nm:.0f}" for c in curves))
+    Console().print(t)
+    if json_out is not None:
+        json_out.write_text(json.dumps([c.as_dict() for c in curves], indent=1) + "\n")
+        console.print(f"wrote {json_out}")
+
+
 @bench_app.command("core")
 def bench_core(
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
