@@ -3,7 +3,9 @@
 The critical path, ``react`` (COSMIC's "last pixel to DM voltages"):
 
 1. valid-pixel extraction and bias subtraction,
-2. flux normalisation (mean over valid pixels = 1) and reference subtraction,
+2. flux normalisation (mean over valid pixels = 1) and reference subtraction
+   (with a non-linear ``loop.reconstructor``: the pixels turned into phases
+   first, ``rtc/reconstructors.py``),
 3. one MVM, ``y = M2C_N diag(g) CM_N s``, with CM_N the pseudo-inverse of
    the modal IM truncated to N modes (the gains folded in),
 4. leaky integrator on the DM offset from the flat, ``u <- leak u - y``,
@@ -231,7 +233,8 @@ class Pipeline:
 
         Same arithmetic as ``cm_act @ signal(frame)``, with the bias, the
         normalisation and the reference folded around the MVM so that only
-        the raw valid pixels are touched.
+        the raw valid pixels are touched; a non-linear reconstructor
+        normalises the pixels and turns them into phases before the MVM.
         """
         m = self._control
         v = self._sig
