@@ -83,8 +83,8 @@ class SLMPlayer:
         self._zero = np.zeros((self.n_pix, self.n_pix), dtype=cube_opd_nm.dtype)
         self._zero_in = np.zeros(cube_opd_nm.shape[1:], dtype=cube_opd_nm.dtype)
 
-    def _shown(self, opd: np.ndarray) -> np.ndarray:
-        """A cube-sampled screen on the display's pixels."""
+    def shown(self, opd: np.ndarray) -> np.ndarray:
+        """A cube-sampled screen (nm) as the SLM displays it, on its ``n_pix`` pixels."""
         if self._w is None:
             return opd
         return (self._w @ opd.astype(np.float32) @ self._w.T).astype(self.cube.dtype)
@@ -106,7 +106,7 @@ class SLMPlayer:
         """The frame the SLM is commanded to show at bench time t."""
         if self.flat:
             return self._zero
-        return self._shown(self.cube[self.frame_index(t_s)])
+        return self.shown(self.cube[self.frame_index(t_s)])
 
     def _frame(self, j: int) -> np.ndarray:
         return self.cube[j % self.n_frames] if j >= 0 else self._zero_in
@@ -118,7 +118,7 @@ class SLMPlayer:
         if self.tau == 0:
             return self.commanded_nm(t_s)
         if self._w is not None:  # the relaxation is linear: resample its result
-            return self._shown(self._relaxed(t_s, exposure_s))
+            return self.shown(self._relaxed(t_s, exposure_s))
         return self._relaxed(t_s, exposure_s)
 
     def _relaxed(self, t_s: float, exposure_s: float) -> np.ndarray:

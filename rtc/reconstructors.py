@@ -89,6 +89,10 @@ class PixelPhase:
             self._a = (terms.pb * (1 - np.cos(t))).astype(f32)
             self._q = (2 * terms.pb * np.sin(t)).astype(f32)
             self._c0 = (self._offset - 2 * terms.pb * (1 - np.cos(t))).astype(f32)
+            # per frame: phi = (sqrt(disc0 + 4 a I) - q) / (2 a)
+            self._four_a = (4 * self._a).astype(f32)
+            self._disc0 = (self._q.astype(np.float64) ** 2 - 4 * self._a * self._c0.astype(np.float64)).astype(f32)
+            self._inv_two_a = (1 / (2 * self._a.astype(np.float64))).astype(f32)
         self._x = np.empty(terms.clear.size, f32)
         self._out = np.empty(terms.clear.size, f32)
 
@@ -104,12 +108,12 @@ class PixelPhase:
             out += self._half
             return out
         # discriminant q^2 - 4 a c with c = c0 - I: q^2 - 4 a c0 + 4 a I
-        np.multiply(x, 4 * self._a, out=x)
-        x += self._q * self._q - 4 * self._a * self._c0
+        x *= self._four_a
+        x += self._disc0
         np.maximum(x, 0.0, out=x)
         np.sqrt(x, out=x)
         x -= self._q
-        np.divide(x, 2 * self._a, out=out)
+        np.multiply(x, self._inv_two_a, out=out)
         return out
 
     def derivative(self, s: np.ndarray) -> np.ndarray:

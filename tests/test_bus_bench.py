@@ -335,13 +335,17 @@ def test_loop_reset_from_the_cli_starts_a_new_measurement_window(live: BenchRun)
 
 def test_out_of_range_control_requests_are_refused_and_nothing_half_applied(live: BenchRun) -> None:
     for request, word in (({"gain": 5.0}, "gain"), ({"n_modes": 10**6}, "n_modes"), ({"leak": -1}, "leak"),
-                          ({"gain": 0.5, "n_modes": 10**6}, "n_modes"), ({"speed": 1}, "settable")):
+                          ({"gain": 0.5, "n_modes": 10**6}, "n_modes"), ({"speed": 1}, "settable"),
+                          ({"reconstructor": "cubic"}, "reconstructor")):
         with pytest.raises(bus.RemoteError, match=word):
             control(live, "set", request)
     status = control(live, "status")
     assert (status["gain"], status["leak"], status["n_modes"]) == (0.4, 0.99, 350)
-    assert control(live, "set", {"gain": 0.3}) == {"gain": 0.3, "leak": 0.99, "n_modes": 350, "modal_gains": None}
-    assert control(live, "set", {"gain": 0.4})["gain"] == 0.4
+    assert control(live, "set", {"gain": 0.3}) == {"gain": 0.3, "leak": 0.99, "n_modes": 350, "modal_gains": None,
+                                                   "reconstructor": "linear"}
+    assert control(live, "set", {"reconstructor": "arcsin"})["reconstructor"] == "arcsin"
+    assert control(live, "status")["reconstructor"] == "arcsin"
+    assert control(live, "set", {"gain": 0.4, "reconstructor": "linear"})["gain"] == 0.4
     ensure_closed(live)
     with pytest.raises(bus.RemoteError, match="driving the DM"):
         bus.query_json(live.session, live.topics.control("dm", "flat"), {})

@@ -40,8 +40,9 @@ def test_hadamard_im_equals_zonal_push_pull_im():
 
 def test_kl_modes_are_orthonormal_zero_mean_and_sorted(default_config):
     m2c = dm_kl_m2c(default_config)
-    dm = DeformableMirror(bmc492_layout(), 72)
-    pupil = circular_pupil(72) > 0
+    n = default_config.wfs.n_pix_prop  # the grid the basis is computed on
+    dm = DeformableMirror(bmc492_layout(), n)
+    pupil = circular_pupil(n) > 0
     modes = dm.influence_matrix(pupil) @ m2c
     gram = modes.T @ modes / pupil.sum()
     assert np.abs(gram - np.eye(m2c.shape[1])).max() < 1e-8

@@ -58,7 +58,7 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
     pipe = make_pipeline(cfg, cal, bench.wfs.detector.bias_adu)
     rng = np.random.default_rng(0)
     k = 2 * np.pi / cfg.source.wavelength_nm
-    phase = k * cube[10]
+    phase = k * bench.slm.shown(cube[10])
     commands = cal.flat + rng.normal(0, 0.002, cal.flat.size)
     pwfs_bench = build_bench(cfg.with_changes(wfs={"sensor": Sensor.pwfs}), cube)
     # RTC input: a frame at the calibrated flat with the SLM flat, so that integrating the

@@ -71,7 +71,7 @@ def capture_range(cfg: BenchConfig, reconstructors: Sequence[str] = tuple(k.valu
     modes_opd = -2.0 * bench.dm.influence_matrix(pupil) @ m2c
     weights = np.sqrt(np.mean(m2c**2, axis=0))
     project = np.linalg.pinv(modes_opd)
-    screens = [bench.slm._shown(cube[k * spacing]).astype(np.float64) for k in range(n_frames)]
+    screens = [bench.slm.shown(cube[k * spacing]).astype(np.float64) for k in range(n_frames)]
 
     def frame(opd: np.ndarray) -> np.ndarray:
         phase = bench.path.wfs_phase(opd, flat_surface)
