@@ -131,3 +131,15 @@ def test_a_reconstructor_is_a_live_setting(calibrated):
     assert np.all(np.isfinite(pipe.measure(frame)))
     with pytest.raises(ValueError):
         pipe.configure(reconstructor="cubic")
+
+
+def test_capture_range_error_grows_with_the_residual():
+    from tools.experiments.capture import capture_range
+    curves = capture_range(BenchConfig(), reconstructors=("linear", "arcsin"), scales=(0.05, 0.5, 2.0),
+                           n_frames=2, spacing=25)
+    for c in curves:
+        assert c.rms_nm[0] < c.rms_nm[1] < c.rms_nm[2]
+        assert c.shape_error[0] < c.shape_error[2]  # the sensor's non-linearity
+        assert c.shape_error[0] < 1.0  # a small residual is read, not noise
+        assert c.capture_nm is None or c.rms_nm[0] < c.capture_nm <= c.rms_nm[2]
+        assert c.us_per_frame > 0

@@ -54,6 +54,9 @@ def read_modal_gains(spec: str) -> list[float] | None:
     return values.tolist()
 
 
+SET_TIMEOUT_S = 20.0
+
+
 @loop_app.command("set")
 def loop_set(gain: Optional[float] = typer.Option(None, "--gain"), leak: Optional[float] = typer.Option(None, "--leak"),
              modes: Optional[int] = typer.Option(None, "--modes", help="controlled KL modes"),
@@ -72,7 +75,8 @@ def loop_set(gain: Optional[float] = typer.Option(None, "--gain"), leak: Optiona
     if not request:
         fail("nothing to set: give --gain, --leak, --modes, --modal-gains and/or --reconstructor")
     with client(port, root, zenoh_config) as (s, t):
-        print(json.dumps(ask(s, t.control("rtc", "set"), request)))
+        # a new number of modes or reconstructor compiles two pseudo-inverses: seconds on a loaded 2-core machine
+        print(json.dumps(ask(s, t.control("rtc", "set"), request, timeout_s=SET_TIMEOUT_S)))
 
 
 @loop_app.command("status")
