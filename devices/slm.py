@@ -22,8 +22,8 @@ corrections (about 0.4x at 175 Hz for tau = 1 ms at 350 Hz) while leaving the
 slow turbulence untouched. ``response_time_s = 0`` gives an ideal SLM.
 
 Resampling. The cube is shown on many more SLM pixels than it has (about
-1152 across the pupil on GHOST); OOPAO's ``interpolate_cube`` resamples
-with bilinear interpolation (``order=1``). With ``n_pix`` different from the
+1152 across the pupil on GHOST); OOPAO's resampler, ``interpolate_cube``, is
+bilinear by default (``order=1``). With ``n_pix`` different from the
 cube's sampling, each displayed screen is resampled bilinearly onto
 ``n_pix`` pixels across the pupil (the bench's propagation grid): the
 interpolation's smoothing of the cube's highest frequencies is then modelled,
