@@ -47,9 +47,11 @@ class DetectorConfig(_Frozen):
     bits: int = Field(12, ge=8, le=16)
     bias_adu: float = Field(100.0, ge=0)
     photon_noise: bool = True
+    diffusion_px: float = Field(0.0, ge=0, le=2, description="charge diffusion, Gaussian RMS width [pixels]")
 
     def build(self) -> Detector:
-        return Detector(self.read_noise_e, self.gain_e_per_adu, self.bits, self.bias_adu, self.photon_noise)
+        return Detector(self.read_noise_e, self.gain_e_per_adu, self.bits, self.bias_adu, self.photon_noise,
+                        self.diffusion_px)
 
 
 class WfsConfig(_Frozen):

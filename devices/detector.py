@@ -27,6 +27,9 @@ class Detector:
         Offset added before quantisation (so read noise is not clipped at 0).
     photon_noise : bool
         Draw Poisson photon noise.
+    diffusion_px : float
+        Charge diffusion between neighbouring pixels, as a Gaussian of this RMS width (pixels);
+        0: none.
     """
 
     read_noise_e: float = 2.0
@@ -34,6 +37,14 @@ class Detector:
     bits: int = 12
     bias_adu: float = 100.0
     photon_noise: bool = True
+    diffusion_px: float = 0.0
+
+    def diffuse(self, expected_e: np.ndarray) -> np.ndarray:
+        """The expected image after charge diffusion (charge kept; the image edge loses what leaves it)."""
+        if self.diffusion_px <= 0:
+            return expected_e
+        from scipy.ndimage import gaussian_filter
+        return gaussian_filter(np.asarray(expected_e, np.float64), self.diffusion_px, mode="constant")
 
     @property
     def full_scale_adu(self) -> int:

@@ -141,7 +141,7 @@ class ZernikeWFS:
 
     def expected(self, phase_rad: np.ndarray) -> np.ndarray:
         """Noiseless camera image in electrons per pixel (n_pix_cam square)."""
-        return bin_image(self.intensity(phase_rad), self.bin) * self._e_per_unit
+        return self.detector.diffuse(bin_image(self.intensity(phase_rad), self.bin) * self._e_per_unit)
 
     def clear_pupil_image(self) -> np.ndarray:
         """Noiseless camera image (electrons) of a flat wavefront with the dot out of the beam.
@@ -154,7 +154,7 @@ class ZernikeWFS:
         """
         n = self.optics.n_pix_prop
         f = self.field(np.zeros((n, n)), dot=False)
-        return bin_image((f.real**2 + f.imag**2).astype(np.float64), self.bin) * self._e_per_unit
+        return self.detector.diffuse(bin_image((f.real**2 + f.imag**2).astype(np.float64), self.bin) * self._e_per_unit)
 
     def expose(self, phase_rad: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         """One detector frame (uint16 ADU) for the incoming phase."""

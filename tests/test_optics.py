@@ -262,3 +262,14 @@ def test_ncpa_power_law_tail_has_no_low_orders_and_scales_with_them():
     assert np.allclose(t2, 2 * t)
     steeper = power_law_tail(72, 20.0, 36, 4.0, np.random.default_rng(3))
     assert np.std(steeper[mask]) < np.std(t[mask])  # a steeper spectrum keeps less above the low orders
+
+
+def test_charge_diffusion_keeps_the_charge_and_blurs():
+    from devices.detector import Detector
+    img = np.zeros((36, 36))
+    img[18, 18] = 1000.0
+    d = Detector(diffusion_px=0.4)
+    out = d.diffuse(img)
+    assert out.sum() == pytest.approx(1000.0, rel=1e-9)
+    assert out[18, 18] < 1000.0 and out[18, 19] > 0
+    assert Detector().diffuse(img) is img
