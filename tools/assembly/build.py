@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from calibration.fits import load_calibration
 from calibration.kl import make_kl_basis
@@ -172,7 +173,8 @@ def calibrate(cfg: BenchConfig, bench: OpticalBench | None = None, progress: Pro
     c = cfg.calibration
     m2c = dm_kl_m2c(cfg, use_cache)
     wfs = bench.wfs if bench is not None else wfs_camera(cfg)
-    reference = reference_signal(cfg, wfs)
+    with threadpool_limits(limits=1):  # what the cached entry is made from: the same whatever the caller's threads
+        reference = reference_signal(cfg, wfs)
 
     def make() -> dict[str, np.ndarray]:
         on = bench if bench is not None else build_bench(cfg)

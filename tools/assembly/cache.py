@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +44,8 @@ def cached_arrays(kind: str, params: dict, make: Callable[[], dict[str, np.ndarr
     read a half-written entry.
     """
     if not use_cache:
-        return make()
+        with threadpool_limits(limits=1):
+            return make()
     root = cache_dir()
     key = cache_key(kind, params)
     path = root / f"{key}.npz"
@@ -54,7 +56,11 @@ def cached_arrays(kind: str, params: dict, make: Callable[[], dict[str, np.ndarr
                 return {k: data[k] for k in data.files}
         except (OSError, ValueError) as exc:
             log.warning("cache entry %s unreadable (%s); rebuilding", path, exc)
-    arrays = make()
+    # one BLAS thread, whatever the caller's setting: an entry must not depend on it (a calibration's
+    # Poisson draws follow its expected images, and a summation order that moves one by 1e-16 can
+    # change which numbers a draw consumes, so two threads gave another, equally valid, calibration)
+    with threadpool_limits(limits=1):
+        arrays = make()
     root.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=root, suffix=".npz.tmp")
     with os.fdopen(fd, "wb") as fh:

@@ -321,6 +321,7 @@ def experiment_capture(
     """Capture range of each ZWFS reconstructor: reconstruction error against the residual's size."""
     from tools.experiments.capture import capture_range
 
+    limit_threads(1)
     cfg = bench_config(config, wind, seeing, None, modes, None, None, field_stop, None, None, None, seed)
     if cfg.wfs.sensor is not Sensor.zwfs:
         fail("the reconstructors apply to the ZWFS")

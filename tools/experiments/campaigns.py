@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import multiprocessing
 import threading
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from collections.abc import Callable, Mapping, Sequence
@@ -164,7 +165,9 @@ class _Runner:
         todo = {k: v for k, v in todo.items() if k not in self.memo}
         if not todo:
             return
-        pool = ProcessPoolExecutor(max_workers=jobs, initializer=_single_threaded)
+        # forkserver: workers do not inherit the caller's threads (a progress bar, BLAS) or their locks
+        pool = ProcessPoolExecutor(max_workers=jobs, initializer=_single_threaded,
+                                   mp_context=multiprocessing.get_context("forkserver"))
         pending = {pool.submit(_run_stripped, cfg, phase_s, self.settle_s): key for key, (cfg, phase_s) in todo.items()}
         try:
             while pending:
