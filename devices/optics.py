@@ -114,14 +114,16 @@ def bin_image(image: np.ndarray, factor: int) -> np.ndarray:
     return image[: n * factor, : n * factor].reshape(n, factor, n, factor).sum(axis=(1, 3))
 
 
-def rebin_phase(phase: np.ndarray, n_out: int) -> np.ndarray:
-    """Resample a phase map onto ``n_out`` pixels by block-averaging or bilinear zoom."""
-    n_in = phase.shape[-1]
-    if n_in == n_out:
-        return phase
-    if n_in % n_out == 0:
-        f = n_in // n_out
-        return phase.reshape(*phase.shape[:-2], n_out, f, n_out, f).mean(axis=(-3, -1))
-    from scipy.ndimage import zoom
+def bilinear_weights(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) bilinear interpolation weights between pixel-centred grids spanning the same width.
 
-    return zoom(phase, n_out / n_in, order=1)
+    A map resamples as ``W @ m @ W.T``; outside the outer pixel centres the edge value is held.
+    """
+    u = (np.arange(n_out) + 0.5) * n_in / n_out - 0.5
+    i0 = np.clip(np.floor(u).astype(int), 0, n_in - 1)
+    i1 = np.clip(i0 + 1, 0, n_in - 1)
+    w = np.where(u < 0, 0.0, np.clip(u - np.floor(u), 0.0, 1.0))
+    out = np.zeros((n_out, n_in))
+    np.add.at(out, (np.arange(n_out), i0), 1 - w)
+    np.add.at(out, (np.arange(n_out), i1), w)
+    return out

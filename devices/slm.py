@@ -33,21 +33,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from devices.optics import bilinear_weights
+
 #: past frames kept when evaluating the relaxation (exp(-4 T / tau) ~ 1e-5 at 350 Hz, 1 ms)
 MEMORY_FRAMES = 4
-
-
-def bilinear_weights(n_in: int, n_out: int) -> np.ndarray:
-    """(n_out, n_in) bilinear interpolation weights between pixel-centred grids spanning the same width."""
-    u = (np.arange(n_out) + 0.5) * n_in / n_out - 0.5
-    i0 = np.clip(np.floor(u).astype(int), 0, n_in - 1)
-    i1 = np.clip(i0 + 1, 0, n_in - 1)
-    w = np.clip(u - np.floor(u), 0.0, 1.0)
-    w = np.where(u < 0, 0.0, w)
-    out = np.zeros((n_out, n_in))
-    np.add.at(out, (np.arange(n_out), i0), 1 - w)
-    np.add.at(out, (np.arange(n_out), i1), w)
-    return out
 
 
 class SLMPlayer:

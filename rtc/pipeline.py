@@ -241,10 +241,8 @@ class Pipeline:
         np.copyto(v, frame.ravel().take(self._index), casting="unsafe")
         y = self._y
         if m.transform is not None:
-            k = np.float32(self._n_valid / (float(v.sum()) - self._n_bias))
             v -= self.bias
-            v *= k
-            np.matmul(m.cm_act, m.transform.apply(v), out=y)
+            np.matmul(m.cm_act, m.transform.apply(v, self._n_valid / float(v.sum())), out=y)
             y -= m.cm_ref
             return y
         np.matmul(m.cm_act, v, out=y)

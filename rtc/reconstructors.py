@@ -84,31 +84,36 @@ class PixelPhase:
         if kind is ReconstructorKind.arcsin:
             self._inv = (1.0 / (4 * terms.pb * np.sin(t / 2))).astype(f32)
             self._half = f32(t / 2)
+            # per frame: x = s flux inv - offset inv
+            self._gain = (terms.flux * self._inv.astype(np.float64)).astype(f32)
+            self._shift = (self._offset.astype(np.float64) * self._inv).astype(f32)
         else:
             # a phi^2 + q phi + c = 0, c = offset - 2 PB (1 - cos t) - I
             self._a = (terms.pb * (1 - np.cos(t))).astype(f32)
             self._q = (2 * terms.pb * np.sin(t)).astype(f32)
             self._c0 = (self._offset - 2 * terms.pb * (1 - np.cos(t))).astype(f32)
-            # per frame: phi = (sqrt(disc0 + 4 a I) - q) / (2 a)
-            self._four_a = (4 * self._a).astype(f32)
+            # per frame: phi = (sqrt(disc0 + 4 a flux s) - q) / (2 a)
+            self._gain = (4 * self._a.astype(np.float64) * terms.flux).astype(f32)
             self._disc0 = (self._q.astype(np.float64) ** 2 - 4 * self._a * self._c0.astype(np.float64)).astype(f32)
             self._inv_two_a = (1 / (2 * self._a.astype(np.float64))).astype(f32)
         self._x = np.empty(terms.clear.size, f32)
         self._out = np.empty(terms.clear.size, f32)
 
-    def apply(self, s: np.ndarray) -> np.ndarray:
-        """Phase [rad] of the valid pixels for the normalised intensity ``s`` (a view, reused)."""
+    def apply(self, s: np.ndarray, norm: float = 1.0) -> np.ndarray:
+        """Phase [rad] of the valid pixels for the intensity ``s`` whose mean ``norm`` scales to 1 (a view, reused).
+
+        ``norm`` lets the RTC hand over bias-subtracted pixels and their normalisation without scaling them first.
+        """
         x, out = self._x, self._out
-        np.multiply(s, self._scale, out=x)
+        np.multiply(s, np.float32(norm), out=x)
+        x *= self._gain
         if self.kind is ReconstructorKind.arcsin:
-            x -= self._offset
-            x *= self._inv
+            x -= self._shift
             np.clip(x, -1.0, 1.0, out=x)
             np.arcsin(x, out=out)
             out += self._half
             return out
         # discriminant q^2 - 4 a c with c = c0 - I: q^2 - 4 a c0 + 4 a I
-        x *= self._four_a
         x += self._disc0
         np.maximum(x, 0.0, out=x)
         np.sqrt(x, out=x)

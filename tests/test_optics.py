@@ -218,7 +218,8 @@ def test_static_aberration_has_requested_rms():
 
 
 def test_slm_resamples_the_cube_bilinearly_onto_the_propagation_grid():
-    from devices.slm import SLMPlayer, bilinear_weights
+    from devices.optics import bilinear_weights
+    from devices.slm import SLMPlayer
     w = bilinear_weights(72, 108)
     assert np.allclose(w.sum(axis=1), 1.0)  # a constant stays constant
     x = np.arange(72) + 0.5

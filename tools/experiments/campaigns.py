@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rtc.reconstructors import ReconstructorKind
+
 from tools.assembly.config import BenchConfig
 from tools.experiments.experiment import ExperimentResult, run_experiment
 from tools.experiments.rows import Row, make_row
@@ -80,7 +82,7 @@ def _sweep(section: str, key: str, values, label: Callable[[Any], str]) -> tuple
 
 
 _PWFS = {"wfs": {"sensor": "pwfs"}, "calibration": {"reference": "dm-flat"}}
-RECONSTRUCTORS = ("linear", "arcsin", "second-order")
+RECONSTRUCTORS = tuple(k.value for k in ReconstructorKind)
 # where the paper's loop held and a model's may not (issue 16): the reconstructor campaign's conditions
 HARD_CASES: tuple[tuple[str, dict], ...] = (
     ("34 m/s", {"turbulence": {"wind_ms": 34.0}}),
