@@ -15,11 +15,14 @@ the rest:
   i.e. the response of the calibration's operating point; photon and read
   noise are then drawn as for a physical frame.
 
-With ``gaussian_noise=True`` (the real-time default) photon noise is drawn
-as Gaussian with the Poisson variance (2 x 1296 standard normals per frame,
-several times cheaper than ``Generator.poisson``; drawn per frame, not in
-blocks, which stalled every block's first exposure); at the tens to thousands of photo-electrons per pixel of the
-bench the difference is a skewness of 1/sqrt(N) (0.1 at 100 e-). Lockstep runs keep the detector's exact model.
+With ``gaussian_noise=True`` (the real-time default) a frame is one compiled
+kernel (:func:`expose_gaussian`: the first-order term, then photon and read
+noise together as one Gaussian of variance ``E + read_noise^2``, one
+standard normal per pixel drawn by the camera's own ``Generator`` into a
+kept buffer, then the ADC), allocating nothing but the frame; at the tens
+to thousands of photo-electrons per pixel of the bench the difference from
+Poisson noise is a skewness of 1/sqrt(N) (0.1 at 100 e-). Lockstep runs
+keep the detector's exact model.
 
 What it gets wrong, knowingly: the sensor's response to DM changes is the
 one measured at the calibrated flat rather than at the current aberration
@@ -34,8 +37,44 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from devices.bench import WavefrontSensorCamera
+
+
+@njit(nogil=True, cache=True)
+def expose_gaussian(e0: np.ndarray, index: np.ndarray, im: np.ndarray, commands: np.ndarray, c0: np.ndarray,
+                    scale_e: float, z: np.ndarray, photon_noise: bool, read_noise_e: float,
+                    gain_e_per_adu: float, bias_adu: float, full_scale_adu: float, dc: np.ndarray,
+                    de: np.ndarray, out: np.ndarray) -> None:
+    """One frame (uint16 ADU into ``out``, flattened) of :meth:`LinearisedCamera.expose` with Gaussian noise.
+
+    ``E = e0``, plus ``scale_e * im @ (commands - c0)`` on the valid pixels ``index`` (sorted); then
+    ``E + sqrt(E + read_noise^2) z`` (``read_noise z`` without photon noise), ADU
+    ``rint(. / gain + bias)`` clipped to ``0..full_scale``; ``z`` holds one standard normal per
+    pixel. ``dc`` (n_act) and ``de`` (n_valid) are scratch.
+    """
+    for a in range(dc.size):
+        dc[a] = commands[a] - c0[a]
+    np.dot(im, dc, de)
+    sf = np.float32(scale_e)
+    rn2 = read_noise_e * read_noise_e
+    j = 0
+    for p in range(e0.size):
+        e = e0[p]
+        if j < index.size and index[j] == p:
+            e += sf * de[j]
+            j += 1
+        if e < 0.0:
+            e = 0.0
+        var = rn2 + e if photon_noise else rn2
+        noisy = e + np.sqrt(var) * z[p]
+        adu = np.rint(noisy / gain_e_per_adu + bias_adu)
+        if adu < 0.0:
+            adu = 0.0
+        elif adu > full_scale_adu:
+            adu = full_scale_adu
+        out[p] = np.uint16(adu)
 
 
 @dataclass(frozen=True)
@@ -66,6 +105,9 @@ class LinearisedCamera:
         if zonal_im.shape[0] != self._index.size:
             raise ValueError(f"zonal IM has {zonal_im.shape[0]} rows, the camera {self._index.size} valid pixels")
         self._im = np.ascontiguousarray(zonal_im, dtype=np.float32)
+        self._dc = np.empty(self._im.shape[1], np.float32)
+        self._de = np.empty(self._index.size, np.float32)
+        self._z = np.empty(int(np.prod(wfs.frame_shape)), np.float32)
 
     @property
     def n_act(self) -> int:
@@ -87,18 +129,13 @@ class LinearisedCamera:
 
     def expose(self, ref: LinearReference, commands: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
         """One detector frame (uint16 ADU)."""
-        expected = self.expected(ref, commands)
         if not self.gaussian_noise or rng is None:
-            return self.detector.read_out(expected, rng)
-        return self._gaussian_read_out(expected, rng)
-
-    def _gaussian_read_out(self, expected_e: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Detector read-out with Gaussian photon noise of the Poisson variance, then read noise."""
+            return self.detector.read_out(self.expected(ref, commands), rng)
         d = self.detector
-        z = rng.standard_normal((2,) + expected_e.shape)
-        e = np.maximum(expected_e, 0.0)
-        noisy = e + np.sqrt(e) * z[0] if d.photon_noise else e
-        if d.read_noise_e > 0:
-            noisy = noisy + d.read_noise_e * z[1]
-        adu = np.rint(noisy / d.gain_e_per_adu + d.bias_adu)
-        return np.clip(adu, 0, d.full_scale_adu).astype(np.uint16)
+        out = np.empty(ref.expected_e.shape, np.uint16)  # the frame goes to the bus: a new array
+        rng.standard_normal(dtype=np.float32, out=self._z)  # numpy's sampler: faster than numba's
+        expose_gaussian(ref.expected_e.reshape(-1), self._index, self._im, np.asarray(commands, np.float32),
+                        ref.commands, float(ref.scale_e), self._z, d.photon_noise, float(d.read_noise_e),
+                        float(d.gain_e_per_adu), float(d.bias_adu), float(d.full_scale_adu), self._dc, self._de,
+                        out.reshape(-1))
+        return out

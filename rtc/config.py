@@ -10,6 +10,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from rtc.controllers import DEFAULT_CONTROLLER, resolve
+from rtc.kernels import MatrixStorage
 from rtc.latency import LatencyBudget
 from rtc.reconstructors import ReconstructorKind
 from rtc.safety import SafetyConfig
@@ -32,6 +33,9 @@ class LoopConfig(BaseModel):
     reconstructor: ReconstructorKind = Field(
         ReconstructorKind.linear, description="ZWFS reconstruction before the MVM: linear (the paper's), arcsin "
         "(exact inversion of Eq. 1) or second-order (N'Diaye et al. 2013); see rtc/reconstructors.py")
+    matrix: MatrixStorage = Field(
+        MatrixStorage.float32, description="command matrix in the frame path: float32 (BLAS), or int8 rows with "
+        "float32 scales and float32 accumulation (a quarter of the memory traffic); see rtc/kernels.py")
     safety: SafetyConfig = SafetyConfig()
 
     @field_validator("controller")
@@ -52,4 +56,4 @@ def describe_validation_error(exc: ValidationError, aliases: dict[str, str] | No
     return "; ".join(lines)
 
 
-__all__ = ["DEFAULT_CONTROLLER", "LatencyBudget", "LoopConfig", "ReconstructorKind", "SafetyConfig", "describe_validation_error"]
+__all__ = ["DEFAULT_CONTROLLER", "LatencyBudget", "LoopConfig", "MatrixStorage", "ReconstructorKind", "SafetyConfig", "describe_validation_error"]

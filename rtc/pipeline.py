@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rtc import kernels
+from rtc.kernels import MatrixStorage
 from rtc.reconstructors import PixelPhase, ZwfsTerms, pixel_phase
 from rtc.safety import DivergenceDetector
 
@@ -54,6 +56,8 @@ class Control:
     weights: np.ndarray  # (n_modes,) RMS over actuators of each mode's command vector
     leak: np.float32
     transform: PixelPhase | None = None  # the non-linear reconstructor's pixel transform (None: linear)
+    matrix: np.ndarray | None = None  # what the frame path multiplies by: cm_act, or its int8 rows (loop.matrix)
+    scale: np.ndarray | None = None  # (n_act,) float32 row scales of an int8 ``matrix``
 
 
 @dataclass(frozen=True)
@@ -116,8 +120,11 @@ class Pipeline:
         self._commands = self.flat.copy()
         self._n_clipped = 0
         self._sig = np.zeros(self._index.size, dtype=np.float32)
-        self._primed = np.empty(self.flat.size, dtype=np.float32)
         self._prime_row = 0
+        self._out = (np.empty_like(self.flat), np.empty_like(self.flat))  # commands, two in turn (no allocation)
+        self._flip = 0
+        self.dark = False  # the last frame had no flux above the bias
+        self._own_law = type(self).integrate is Pipeline.integrate
         self._n_valid = float(self._index.size)
         self._n_bias = self._n_valid * float(self.bias)
         # |u| below this cannot take any actuator out of 0..1: skip the clip test
@@ -160,16 +167,23 @@ class Pipeline:
         cm, m2c_n, m2c_pinv = self._inverses(n, transform)
         cm_act = (m2c_n * g) @ cm
         if transform is None:
-            ref, bias_term = self.reference.astype(np.float64), cm_act.sum(axis=1) * float(self.bias)
+            ref = self.reference.astype(np.float64)
         else:  # the reference's phase; bias and normalisation are applied to the pixels before the transform
-            ref, bias_term = transform.apply(self.reference.astype(np.float32)).astype(np.float64), np.zeros(len(cm_act))
+            ref = transform.apply(self.reference.astype(np.float32)).astype(np.float64)
         # linear: folded into the MVM, y = k (CM v - bias CM 1) - CM ref, k = n / sum(v - bias)
+        cm32 = np.ascontiguousarray(cm_act, dtype=np.float32)
+        if config.matrix is MatrixStorage.int8:
+            matrix, scale = kernels.quantise_rows(cm32)
+            stored = matrix.astype(np.float64) * scale[:, None]  # bias and reference terms of the stored matrix
+        else:
+            matrix, scale, stored = cm32, None, cm_act
         return Control(config=config,
-                       cm_act=np.ascontiguousarray(cm_act, dtype=np.float32),
-                       cm_bias=bias_term.astype(np.float32),
-                       cm_ref=(cm_act @ ref).astype(np.float32),
+                       cm_act=cm32,
+                       cm_bias=(stored.sum(axis=1) * (float(self.bias) if transform is None else 0.0)).astype(np.float32),
+                       cm_ref=(stored @ ref).astype(np.float32),
                        proj=np.ascontiguousarray(m2c_pinv / g[:, None], dtype=np.float32),
-                       weights=self._weights_all[:n], leak=np.float32(config.leak), transform=transform)
+                       weights=self._weights_all[:n], leak=np.float32(config.leak), transform=transform,
+                       matrix=matrix, scale=scale)
 
     def _inverses(self, n: int, transform: PixelPhase | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """CM_N, M2C_N and pinv(M2C_N) for ``n`` modes and the reconstructor; the last ones are kept.
@@ -222,9 +236,32 @@ class Pipeline:
             self._commands = self.flat.copy()
 
     def react(self, frame: np.ndarray) -> np.ndarray:
-        """Critical path: frame -> new commands (unchanged in open loop). No telemetry."""
+        """Critical path: frame -> new commands (unchanged in open loop). No telemetry.
+
+        With this class's own law (the leaky integrator) and the linear reconstructor it is one
+        compiled kernel, ``rtc.kernels.react``; a law of its own (``integrate`` overridden) or a
+        non-linear reconstructor runs :meth:`measure` then :meth:`integrate`. A frame whose valid
+        pixels hold no flux above the bias changes nothing (:attr:`dark` is set).
+        """
+        m = self._control
+        if m.transform is None and self._own_law:
+            out = self._out[self._flip]
+            closed = self.closed
+            if m.scale is None:
+                n = kernels.react(frame.reshape(-1), self._index, self._sig, m.matrix, m.cm_bias, m.cm_ref,
+                                  self._n_valid, self._n_bias, self._y, self._u, m.leak, self.flat, out, closed)
+            else:
+                n = kernels.react_int8(frame.reshape(-1), self._index, self._sig, m.matrix, m.scale, m.cm_bias,
+                                       m.cm_ref, self._n_valid, self._n_bias, self._y, self._u, m.leak, self.flat,
+                                       out, closed)
+            self.dark = n < 0
+            if closed and n >= 0:
+                self._n_clipped = n
+                self._commands = out
+                self._flip ^= 1
+            return self._commands
         y = self.measure(frame)
-        if self.closed:
+        if self.closed and not self.dark:
             self._commands = self.integrate(y)
         return self._commands
 
@@ -235,21 +272,25 @@ class Pipeline:
         normalisation and the reference folded around the MVM so that only
         the raw valid pixels are touched; a non-linear reconstructor
         normalises the pixels and turns them into phases before the MVM.
+        A dark frame (no flux above the bias) leaves ``y`` as it was and sets :attr:`dark`.
         """
         m = self._control
-        v = self._sig
-        np.copyto(v, frame.ravel().take(self._index), casting="unsafe")
-        y = self._y
+        v, y = self._sig, self._y
+        s = kernels.gather(frame.reshape(-1), self._index, v) - self._n_bias
+        self.dark = not s > 0.0
+        if self.dark:
+            return y
         if m.transform is not None:
             v -= self.bias
-            np.matmul(m.cm_act, m.transform.apply(v, self._n_valid / float(v.sum())), out=y)
-            y -= m.cm_ref
-            return y
-        np.matmul(m.cm_act, v, out=y)
-        k = self._n_valid / (float(v.sum()) - self._n_bias)
-        y -= m.cm_bias
-        y *= k
-        y -= m.cm_ref
+            v = m.transform.apply(v, self._n_valid / s)
+            k = 1.0
+        else:
+            k = self._n_valid / s
+        if m.scale is None:
+            kernels.mvm(m.matrix, v, y)
+        else:
+            kernels.mvm_int8(m.matrix, m.scale, v, y)
+        kernels.finish(y, k, m.cm_bias, m.cm_ref, self._u, m.leak, self.flat, self._out[0], False)
         return y
 
     def integrate(self, y: np.ndarray) -> np.ndarray:
@@ -281,10 +322,10 @@ class Pipeline:
         a matrix evicted between two frames is about twice as slow
         (docs/performance.md).
         """
-        cm = self._control.cm_act
+        cm = self._control.matrix
         i = self._prime_row if self._prime_row < cm.shape[0] else 0
         j = i + PRIME_ROWS
-        np.matmul(cm[i:j], self._sig, out=self._primed[i:j])
+        kernels.touch(cm, i, j)
         self._prime_row = j
 
     def telemetry(self) -> tuple[np.ndarray, float]:
@@ -300,6 +341,9 @@ class Pipeline:
                               0, self.closed, "non-finite frame rejected; last command held")
         was_closed = self.closed
         commands = self.react(frame)
+        if self.dark:
+            return StepResult(commands, np.full(self.n_modes, np.nan, np.float32), float("nan"), 0, self.closed,
+                              "frame without flux above the bias rejected; last command held")
         return self.review(commands, was_closed)
 
     def review(self, commands: np.ndarray, was_closed: bool) -> StepResult:

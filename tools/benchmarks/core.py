@@ -17,6 +17,7 @@ from threadpoolctl import threadpool_limits
 
 from devices.config import Sensor
 from devices.first_stage import FirstStage
+from rtc import kernels
 from rtc.reconstructors import ReconstructorKind
 from rtc.transport import wire
 
@@ -96,9 +97,20 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
             rp = make_pipeline(cfg.with_changes(loop={"reconstructor": kind.value}), cal, bench.wfs.detector.bias_adu)
             rp.close()
             items[f"rtc_step_1thread_{kind.value}"] = time_us(lambda: rp.react(frame), repeats * 3)
+        # int8 storage of the command matrix (loop.matrix), and the reference kernel of the same shape:
+        # pyRTC's numba leaky integrator (BLAS MVM + leak), no pixel extraction, normalisation or clip
+        qp = make_pipeline(cfg.with_changes(loop={"matrix": "int8"}), cal, bench.wfs.detector.bias_adu)
+        qp.close()
+        items["rtc_step_1thread_int8"] = time_us(lambda: qp.react(frame), repeats * 3)
+        cm = pipe._control.cm_act
+        v, u, y = np.ones(cm.shape[1], np.float32), np.zeros(cm.shape[0], np.float32), np.zeros(cm.shape[0], np.float32)
+        items["bare_leaky_integrator_1thread"] = {
+            **time_us(lambda: kernels.bare_leaky_integrator(v, cm, u, y, 0.99), repeats * 3), "shape": shape}
         items["rtc_frame_path_1thread"] = time_us(frame_path, repeats * 3)
         items[f"rtc_frame_path_1thread_paced_{cfg.loop.rate_hz:g}Hz"] = time_us(
             frame_path, repeats, pause_s=1.0 / cfg.loop.rate_hz)
+    items["rtc_step_over_bare_kernel"] = (items["rtc_step_1thread"]["median_us"]
+                                         / items["bare_leaky_integrator_1thread"]["median_us"])
     pipe.open()
     pipe.close()
     loop = LockstepLoop(bench, pipe, cfg.loop.rate_hz)

@@ -9,9 +9,13 @@ loop rate, the frames handled and dropped against the nominal rate, budget
 overruns, the WFS camera mode, and each node's resident memory (VmRSS) at
 the start and the end of the measured window. Before the first rate, with
 no node running, a ``jitter_probe_s`` probe of the machine's own wake-up
-lateness (:mod:`tools.benchmarks.jitter`) goes into ``machine_jitter``: the floor
-under every figure, which on a virtual machine changes from host to host.
-Prints JSON.
+lateness (:mod:`tools.benchmarks.jitter`) goes into ``machine_jitter``, and the
+cold bare MVM and one local-link hop into ``floor`` (:mod:`tools.benchmarks.floor`):
+the floor under every figure, which on a virtual machine changes from host to
+host; each rate carries its figures as ``ratios`` to that floor. With
+``record`` each rate's run is recorded (the recorder runs, as in a user's run)
+and ``recording`` gives, per loop stream, the fraction of its frames the
+recording kept (``ghost info``'s table). Prints JSON.
 """
 from __future__ import annotations
 
@@ -20,10 +24,12 @@ import os
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from rtc.transport import bus
 
+from tools.benchmarks.floor import measure_floor, ratios
 from tools.benchmarks.jitter import measure_wakeups
 from tools.assembly.config import BenchConfig
 from tools.ops.up import BenchRun, Progress, UpOptions, rss_mb
@@ -51,12 +57,23 @@ def _loadavg() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
+def kept(summary: dict[str, Any]) -> dict[str, Any]:
+    """Per loop stream of a recording's summary: frames expected, kept, and the fraction kept."""
+    out = {}
+    for topic, entry in summary["topics"].items():
+        if "expected" in entry:
+            out[topic] = {"expected": entry["expected"], "missing": entry["missing"],
+                          "kept_fraction": 1.0 - entry["missing_fraction"]}
+    return out
+
+
 def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: float, stop: threading.Event,
-                 root: str, log: Log, progress: Progress | None = None) -> dict[str, Any]:
+                 root: str, log: Log, progress: Progress | None = None,
+                 record: Path | None = None) -> dict[str, Any]:
     """One rate: the bench up, loop closed, ``duration_s`` measured after ``warmup_s``."""
     gain = stable_gain(rate_hz, cfg.loop.gain)
     c = cfg.with_changes(loop={"rate_hz": rate_hz, "gain": gain}, runtime={"clock": "realtime"})
-    opts = UpOptions(c, duration_s=duration_s, loop="closed", root=root)
+    opts = UpOptions(c, duration_s=duration_s, loop="closed", root=root, record=record)
     with BenchRun(opts, log, progress) as run:
         camera = bus.query_json(run.session, run.topics.config("wfs"))["camera"]
         stop.wait(0.5)
@@ -78,6 +95,11 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         after, dt = run.states(), time.monotonic() - t0
         rss_end = {n: rss_mb(p) for n, p in pids.items()}
     expected = rate_hz * dt
+    recording = None
+    if record is not None:
+        from tools.replay.info import summarise_recording
+
+        recording = {"path": str(record), "streams": kept(summarise_recording(record))}
     skipped = after.get("wfs", {}).get("skipped", 0) - before.get("wfs", {}).get("skipped", 0)
     return {
         "rate_hz": rate_hz, "gain": gain, "window_s": dt, "camera": camera,
@@ -100,14 +122,19 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "wfe_cl": status["wfe_cl"], "latency": status["latency"],
         "rss_mb": {n: {"start": rss_start[n], "end": rss_end[n]} for n in pids},
         "loadavg": {"start": load_start, "end": _loadavg()}, "run_dir": str(run.run_dir),
+        "recording": recording,
     }
 
 
 def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.0, 5000.0),
                       duration_s: float = 10.0, warmup_s: float = 2.0, stop: threading.Event | None = None,
                       root: str = "ghostlat", log: Log = print, progress: Progress | None = None,
-                      jitter_probe_s: float = 3.0) -> dict[str, Any]:
-    """All rates, one after the other (see module docstring); ``jitter_probe_s`` 0 skips the probe."""
+                      jitter_probe_s: float = 3.0, record_dir: Path | None = None,
+                      floor: bool = True) -> dict[str, Any]:
+    """All rates, one after the other (see module docstring); ``jitter_probe_s`` 0 skips the probe.
+
+    ``record_dir``: record each rate to ``latency-<rate>Hz.mcap`` there. ``floor``: measure the floor.
+    """
     stop = stop or threading.Event()
     out: dict[str, Any] = {"clock": "realtime (wall clock)", "duration_s": duration_s, "warmup_s": warmup_s,
                            "cpus": os.cpu_count(), "budget_us": cfg.runtime.rtc.budget.model_dump(), "rates": {}}
@@ -116,10 +143,16 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
         out["machine_jitter"] = measure_wakeups(jitter_probe_s, rt_priority=cfg.runtime.sched.rt_priority,
                                                 loop_rate_hz=cfg.loop.rate_hz,
                                                 cpu_latency_us=cfg.runtime.sched.cpu_latency_us)
+    if floor:
+        log("floor: the bare MVM on a cold cache, one local-link hop")
+        out["floor"] = measure_floor()
     for rate in rates:
         if stop.is_set():
             break
         log(f"latency bench at {rate:g} Hz")
-        out["rates"][f"{rate:g}"] = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}",
-                                                  log, progress)
+        record = None if record_dir is None else Path(record_dir) / f"latency-{rate:g}Hz.mcap"
+        r = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}", log, progress, record)
+        if floor:
+            r["ratios"] = ratios(r, out["floor"])
+        out["rates"][f"{rate:g}"] = r
     return out

@@ -100,15 +100,22 @@ def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="
                   rates: list[float] = typer.Option([350.0, 1000.0, 5000.0], "--rate", help="loop rates [Hz]"),
                   duration: float = typer.Option(10.0, "--duration", min=1.0, help="measured seconds per rate"),
                   warmup: float = typer.Option(2.0, "--warmup", min=0.0, help="closed-loop seconds first"),
-                  config: Optional[Path] = CONFIG, port: Optional[int] = PORT) -> None:
+                  config: Optional[Path] = CONFIG, port: Optional[int] = PORT,
+                  record: Optional[Path] = typer.Option(
+                      None, "--record", help="record every rate's run as latency-<rate>Hz.mcap in this directory "
+                      "and report the fraction of each loop stream kept"),
+                  floor: bool = typer.Option(True, help="measure the floor (cold bare MVM, local-link hop) and "
+                                             "report every rate as ratios to it")) -> None:
     """The bench in real time at 350 Hz, 1 kHz and 5 kHz: latency per stage, rate, drops, memory."""
     from tools.benchmarks.latency import run_latency_bench
 
     cfg = bench_config(config, port=port)
+    if record is not None:
+        record.mkdir(parents=True, exist_ok=True)
     stop = stop_on_signals()
     with progress_bar(console, transient=True) as bar:
         out = run_latency_bench(cfg, tuple(rates), duration, warmup, stop, log=console.log,
-                                progress=StageProgress(bar))
+                                progress=StageProgress(bar), record_dir=record, floor=floor)
     print_latency_bench(out)
     text = json.dumps(out, indent=2)
     print(text)

@@ -93,12 +93,28 @@ def print_latency_bench(result: dict[str, Any]) -> None:
                   f"wake-up late p50 {j['p50_us']:.0f} us, "
                   f"p99.9 {j['p999_us']:.0f} us, max {j['max_us']:.0f} us, "
                   f"{j['late_over_loop_period_per_s']:.1f}/s later than a {j['loop_rate_hz']:g} Hz period")
+    f = result.get("floor")
+    if f:
+        m, h = f["cold_mvm"], f["link_hop"]
+        out.print(f"floor: bare MVM + leak on a cold cache p50 {m['p50_us']:.0f} / p99 {m['p99_us']:.0f} us, "
+                  f"one local-link hop p50 {h['p50_us']:.0f} / p99 {h['p99_us']:.0f} us")
     for rate, r in result["rates"].items():
         out.print(latency_table(r["latency"], f"{rate} Hz: {r['achieved_rate_hz']:.0f} Hz achieved, "
                                               f"{100 * r['handled_fraction']:.2f} % handled, camera {r['camera']}"))
         rss = ", ".join(f"{n} {v['start']:.0f}->{v['end']:.0f}" for n, v in r["rss_mb"].items()
                         if v["start"] is not None and v["end"] is not None)
         out.print(f"RSS [MB]: {rss}")
+        q = r.get("ratios")
+        if q:
+            out.print("over the floor: compute p50 {0} p99 {1}; frame -> DM p50 {2} p99 {3}".format(
+                *(f"{v:.1f}x" if v is not None else "-" for v in (
+                    q["compute_p50_over_cold_mvm"], q["compute_p99_over_cold_mvm"],
+                    q["frame_to_dm_p50_over_chain_floor"], q["frame_to_dm_p99_over_chain_floor"]))))
+        rec = r.get("recording")
+        if rec:
+            low = min((v["kept_fraction"] for v in rec["streams"].values()), default=None)
+            kept = ", ".join(f"{t.split('/', 1)[-1]} {100 * v['kept_fraction']:.2f} %" for t, v in rec["streams"].items())
+            out.print(f"recorded ({rec['path']}): {kept}" + ("" if low is None else f"; lowest {100 * low:.2f} %"))
         frames, commands = r.get("rtc_frames_via"), r.get("dm_commands_via")
         if frames and commands:
             out.print(f"by local link / by Zenoh since the nodes started: frames {frames['link']} / "

@@ -1,0 +1,177 @@
+"""The RTC's compiled frame path: one call from the raw WFS frame to clipped DM commands.
+
+``react`` fuses what ``Pipeline.react`` does for the linear reconstructor
+(valid pixels -> flux normalisation and bias -> MVM -> reference ->
+leaky integrator -> flat + offset, clipped) into one Numba kernel that
+allocates nothing and releases the GIL, so that a WFS frame costs one
+pass over its pixels and one over the command matrix. The same kernel runs
+in the RTC node and in the in-process lockstep loop, so both runtimes keep
+agreeing frame for frame.
+
+The command matrix is stored one of two ways (``loop.matrix``):
+
+* ``float32``: the MVM is ``np.dot``, i.e. BLAS sgemv, as pyRTC's
+  leaky-integrator kernel does;
+* ``int8``: each row quantised to int8 with its own float32 scale
+  (``max |row| / 127``), accumulated in float32. A quarter of the bytes per
+  frame (0.5 MB instead of 2 MB for the default bench), so the matrix can
+  stay in a 512 kB L2 cache; the quantisation error is measured in
+  docs/performance.md.
+
+No I/O and no Python objects inside the kernels; numba's on-disk cache
+(``cache=True``) keeps the compiled code between processes.
+"""
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+from numba import njit
+
+INT8_MAX = 127.0
+
+
+class MatrixStorage(str, Enum):
+    """How the frame path stores the command matrix (``loop.matrix``)."""
+
+    float32 = "float32"
+    int8 = "int8"
+
+
+def quantise_rows(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``matrix`` as int8 rows and their float32 scales: ``matrix[r] ~= q[r] * scale[r]``."""
+    m = np.asarray(matrix, dtype=np.float64)
+    peak = np.abs(m).max(axis=1)
+    scale = np.where(peak > 0, peak / INT8_MAX, 1.0)
+    q = np.clip(np.rint(m / scale[:, None]), -INT8_MAX, INT8_MAX).astype(np.int8)
+    return np.ascontiguousarray(q), scale.astype(np.float32)
+
+
+@njit(nogil=True, cache=True)
+def gather(frame: np.ndarray, index: np.ndarray, out: np.ndarray) -> float:
+    """``out[i] = frame[index[i]]`` (float32); returns their sum (float64)."""
+    s = 0.0
+    for i in range(index.size):
+        x = np.float32(frame[index[i]])
+        out[i] = x
+        s += x
+    return s
+
+
+@njit(nogil=True, cache=True, fastmath=True)
+def mvm_int8(q: np.ndarray, scale: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
+    """``y = diag(scale) q v``, int8 ``q`` widened to float32 and accumulated in float32.
+
+    Four rows per pass over ``v`` (each element of ``v`` loaded once for four rows): as fast as BLAS
+    sgemv on the float32 matrix when both are in cache, with a quarter of the bytes.
+    """
+    n_rows, n_cols = q.shape
+    r = 0
+    while r + 4 <= n_rows:
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        a3 = np.float32(0.0)
+        for j in range(n_cols):
+            x = v[j]
+            a0 += np.float32(q[r, j]) * x
+            a1 += np.float32(q[r + 1, j]) * x
+            a2 += np.float32(q[r + 2, j]) * x
+            a3 += np.float32(q[r + 3, j]) * x
+        y[r] = a0 * scale[r]
+        y[r + 1] = a1 * scale[r + 1]
+        y[r + 2] = a2 * scale[r + 2]
+        y[r + 3] = a3 * scale[r + 3]
+        r += 4
+    while r < n_rows:
+        acc = np.float32(0.0)
+        for j in range(n_cols):
+            acc += np.float32(q[r, j]) * v[j]
+        y[r] = acc * scale[r]
+        r += 1
+
+
+@njit(nogil=True, cache=True)
+def mvm(matrix: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
+    """``y = M v`` for a float32 ``M`` (BLAS sgemv through ``np.dot``)."""
+    np.dot(matrix, v, y)
+
+
+@njit(nogil=True, cache=True)
+def touch(matrix: np.ndarray, start: int, stop: int) -> float:
+    """Read rows ``start:stop`` of ``matrix`` (keeps them in the CPU's caches); returns their sum."""
+    acc = 0.0
+    for r in range(start, min(stop, matrix.shape[0])):
+        for j in range(matrix.shape[1]):
+            acc += matrix[r, j]
+    return acc
+
+
+@njit(nogil=True, cache=True)
+def finish(y: np.ndarray, k: float, cm_bias: np.ndarray, cm_ref: np.ndarray, u: np.ndarray, leak: float,
+           flat: np.ndarray, out: np.ndarray, closed: bool) -> int:
+    """``y <- k (y - cm_bias) - cm_ref``; closed loop: ``u <- leak u - y``, ``out = clip(flat + u, 0, 1)``.
+
+    Returns the number of actuators clipped (0 in open loop, where ``u`` and ``out`` are untouched).
+    """
+    kf = np.float32(k)
+    lk = np.float32(leak)
+    n_clipped = 0
+    for r in range(y.size):
+        yr = (y[r] - cm_bias[r]) * kf - cm_ref[r]
+        y[r] = yr
+        if closed:
+            ur = lk * u[r] - yr
+            u[r] = ur
+            c = flat[r] + ur
+            if c < 0.0:
+                c = np.float32(0.0)
+                n_clipped += 1
+            elif c > 1.0:
+                c = np.float32(1.0)
+                n_clipped += 1
+            out[r] = c
+    return n_clipped
+
+
+@njit(nogil=True, cache=True)
+def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, matrix: np.ndarray,
+          cm_bias: np.ndarray, cm_ref: np.ndarray, n_valid: float, n_bias: float, y: np.ndarray,
+          u: np.ndarray, leak: float, flat: np.ndarray, out: np.ndarray, closed: bool) -> int:
+    """The linear frame path with a float32 matrix, raw frame (flattened, uint16 or float32) to ``out``.
+
+    ``y = k (M v - M bias 1) - M ref`` with ``k = n_valid / sum(v - bias)`` (the flux normalisation
+    folded around the MVM, as ``Pipeline.measure`` documents); then :func:`finish`. Returns the
+    number of actuators clipped, or -1 if the frame's valid pixels hold no flux above the bias
+    (nothing is changed then).
+    """
+    s = gather(frame, index, v) - n_bias
+    if not s > 0.0:
+        return -1
+    np.dot(matrix, v, y)
+    return finish(y, n_valid / s, cm_bias, cm_ref, u, leak, flat, out, closed)
+
+
+@njit(nogil=True, cache=True)
+def react_int8(frame: np.ndarray, index: np.ndarray, v: np.ndarray, q: np.ndarray, scale: np.ndarray,
+               cm_bias: np.ndarray, cm_ref: np.ndarray, n_valid: float, n_bias: float, y: np.ndarray,
+               u: np.ndarray, leak: float, flat: np.ndarray, out: np.ndarray, closed: bool) -> int:
+    """:func:`react` with the matrix stored as int8 rows ``q`` and their scales."""
+    s = gather(frame, index, v) - n_bias
+    if not s > 0.0:
+        return -1
+    mvm_int8(q, scale, v, y)
+    return finish(y, n_valid / s, cm_bias, cm_ref, u, leak, flat, out, closed)
+
+
+@njit(nogil=True, cache=True, fastmath=True)
+def bare_leaky_integrator(v: np.ndarray, matrix: np.ndarray, u: np.ndarray, y: np.ndarray, leak: float) -> None:
+    """The reference kernel ``ghost bench core`` compares against: pyRTC's leaky integrator, same shape.
+
+    ``y = M v`` (``np.dot``, BLAS) then ``u <- leak u - y``: no pixel extraction, normalisation,
+    reference or clipping.
+    """
+    np.dot(matrix, v, y)
+    lk = np.float32(leak)
+    for r in range(y.size):
+        u[r] = lk * u[r] - y[r]
