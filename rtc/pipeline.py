@@ -34,7 +34,7 @@ from rtc.kernels import MatrixStorage
 from rtc.reconstructors import PixelPhase, ZwfsTerms, pixel_phase
 from rtc.safety import DivergenceDetector
 
-PRIME_ROWS = 41  # command-matrix rows per ``prime`` call: ~170 kB, a few microseconds
+PRIME_ROWS = 41  # command-matrix rows per ``prime`` call without a rehearsal: ~170 kB, a few microseconds
 
 
 def command_matrix(modal_im: np.ndarray, n_modes: int, rcond: float = 1e-4) -> np.ndarray:
@@ -125,6 +125,8 @@ class Pipeline:
         self._flip = 0
         self.dark = False  # the last frame had no flux above the bias
         self._own_law = type(self).integrate is Pipeline.integrate
+        self._last_frame: np.ndarray | None = None  # what ``prime`` rehearses on
+        self._dry = (np.empty_like(self._y), np.empty_like(self._sig), np.empty_like(self.flat))
         self._n_valid = float(self._index.size)
         self._n_bias = self._n_valid * float(self.bias)
         # |u| below this cannot take any actuator out of 0..1: skip the clip test
@@ -245,13 +247,14 @@ class Pipeline:
         """
         m = self._control
         if m.transform is None and self._own_law:
+            self._last_frame = frame = frame.reshape(-1)
             out = self._out[self._flip]
             closed = self.closed
             if m.scale is None:
-                n = kernels.react(frame.reshape(-1), self._index, self._sig, m.matrix, m.cm_bias, m.cm_ref,
+                n = kernels.react(frame, self._index, self._sig, m.matrix, m.cm_bias, m.cm_ref,
                                   self._n_valid, self._n_bias, self._y, self._u, m.leak, self.flat, out, closed)
             else:
-                n = kernels.react_int8(frame.reshape(-1), self._index, self._sig, m.matrix, m.scale, m.cm_bias,
+                n = kernels.react_int8(frame, self._index, self._sig, m.matrix, m.scale, m.cm_bias,
                                        m.cm_ref, self._n_valid, self._n_bias, self._y, self._u, m.leak, self.flat,
                                        out, closed)
             self.dark = n < 0
@@ -315,14 +318,26 @@ class Pipeline:
         return commands
 
     def prime(self) -> None:
-        """Read the next block of the command matrix (no state changes).
+        """Rehearse the frame path on the last frame, or read the next block of the matrix (no state changes).
 
-        Called over and over while the RTC busy-waits for a frame, it keeps
-        the matrix in the CPU's caches, where ``react`` finds it: an MVM on
-        a matrix evicted between two frames is about twice as slow
-        (docs/performance.md).
+        Called over and over while the RTC busy-waits for a frame. Code and data not used for a frame
+        period run several times slower on this kind of machine (they leave the caches), and keeping the
+        matrix alone hot left the rest cold (docs/performance.md): so the compiled linear path runs whole
+        on the last frame, in open loop, into scratch buffers; another law or reconstructor has the
+        matrix read, a block of rows per call.
         """
-        cm = self._control.matrix
+        m = self._control
+        last = self._last_frame
+        if last is not None and m.transform is None and self._own_law:
+            y, v, out = self._dry
+            if m.scale is None:
+                kernels.react(last, self._index, v, m.matrix, m.cm_bias, m.cm_ref, self._n_valid, self._n_bias,
+                              y, self._u, m.leak, self.flat, out, False)
+            else:
+                kernels.react_int8(last, self._index, v, m.matrix, m.scale, m.cm_bias, m.cm_ref, self._n_valid,
+                                   self._n_bias, y, self._u, m.leak, self.flat, out, False)
+            return
+        cm = m.matrix
         i = self._prime_row if self._prime_row < cm.shape[0] else 0
         j = i + PRIME_ROWS
         kernels.touch(cm, i, j)

@@ -169,3 +169,19 @@ def test_linear_camera_kernel_noise_has_the_poisson_and_read_variance():
     assert np.abs(stack.mean(0) - expected).max() < 5 * np.sqrt((expected.max() + 9.0) / n)
     var = stack.var(0)
     assert np.abs(var / (expected + 9.0 + 1 / 12) - 1).max() < 0.15  # + the ADC's 1/12
+
+
+def test_prime_rehearses_without_changing_any_state():
+    """``prime`` (the RTC's busy-wait) runs the kernel on the last frame into scratch: nothing moves."""
+    pipe, valid, ref = bench_like()
+    pipe.close()
+    fs = frames(valid, ref, 100.0, 2, np.random.default_rng(15))
+    pipe.react(fs[0])
+    state = [a.copy() for a in (pipe.offset, pipe.commands, pipe._y, pipe._sig)]
+    for _ in range(5):
+        pipe.prime()
+    assert all(np.array_equal(a, b) for a, b in zip(state, (pipe.offset, pipe.commands, pipe._y, pipe._sig)))
+    twin, _, _ = bench_like()
+    twin.close()
+    twin.react(fs[0])
+    np.testing.assert_array_equal(pipe.react(fs[1]), twin.react(fs[1]))
