@@ -40,23 +40,19 @@ import numpy as np
 from numba import njit
 
 from devices.bench import WavefrontSensorCamera
+from devices.kernels import mvm_int8, quantise_rows
 
 
 @njit(nogil=True, cache=True)
-def expose_gaussian(e0: np.ndarray, index: np.ndarray, im: np.ndarray, commands: np.ndarray, c0: np.ndarray,
-                    scale_e: float, z: np.ndarray, photon_noise: bool, read_noise_e: float,
-                    gain_e_per_adu: float, bias_adu: float, full_scale_adu: float, dc: np.ndarray,
-                    de: np.ndarray, out: np.ndarray) -> None:
+def expose_gaussian(e0: np.ndarray, index: np.ndarray, de: np.ndarray, scale_e: float, z: np.ndarray,
+                    photon_noise: bool, read_noise_e: float, gain_e_per_adu: float, bias_adu: float,
+                    full_scale_adu: float, out: np.ndarray) -> None:
     """One frame (uint16 ADU into ``out``, flattened) of :meth:`LinearisedCamera.expose` with Gaussian noise.
 
-    ``E = e0``, plus ``scale_e * im @ (commands - c0)`` on the valid pixels ``index`` (sorted); then
+    ``E = e0``, plus ``scale_e * de`` on the valid pixels ``index`` (sorted; ``de = IM @ dc``); then
     ``E + sqrt(E + read_noise^2) z`` (``read_noise z`` without photon noise), ADU
-    ``rint(. / gain + bias)`` clipped to ``0..full_scale``; ``z`` holds one standard normal per
-    pixel. ``dc`` (n_act) and ``de`` (n_valid) are scratch.
+    ``rint(. / gain + bias)`` clipped to ``0..full_scale``; ``z`` holds one standard normal per pixel.
     """
-    for a in range(dc.size):
-        dc[a] = commands[a] - c0[a]
-    np.dot(im, dc, de)
     sf = np.float32(scale_e)
     rn2 = read_noise_e * read_noise_e
     j = 0
@@ -75,6 +71,21 @@ def expose_gaussian(e0: np.ndarray, index: np.ndarray, im: np.ndarray, commands:
         elif adu > full_scale_adu:
             adu = full_scale_adu
         out[p] = np.uint16(adu)
+
+
+@njit(nogil=True, cache=True)
+def _response_f32(im: np.ndarray, commands: np.ndarray, c0: np.ndarray, dc: np.ndarray, de: np.ndarray) -> None:
+    for a in range(dc.size):
+        dc[a] = commands[a] - c0[a]
+    np.dot(im, dc, de)
+
+
+@njit(nogil=True, cache=True)
+def _response_int8(q: np.ndarray, scale: np.ndarray, commands: np.ndarray, c0: np.ndarray, dc: np.ndarray,
+                   de: np.ndarray) -> None:
+    for a in range(dc.size):
+        dc[a] = commands[a] - c0[a]
+    mvm_int8(q, scale, dc, de)
 
 
 @dataclass(frozen=True)
@@ -97,7 +108,8 @@ class LinearisedCamera:
         Zonal interaction matrix, normalised signal per unit command.
     """
 
-    def __init__(self, wfs: WavefrontSensorCamera, zonal_im: np.ndarray, gaussian_noise: bool = False) -> None:
+    def __init__(self, wfs: WavefrontSensorCamera, zonal_im: np.ndarray, gaussian_noise: bool = False,
+                 int8: bool = False) -> None:
         self.wfs = wfs
         self.detector = wfs.detector  # type: ignore[attr-defined]
         self.gaussian_noise = gaussian_noise
@@ -105,6 +117,8 @@ class LinearisedCamera:
         if zonal_im.shape[0] != self._index.size:
             raise ValueError(f"zonal IM has {zonal_im.shape[0]} rows, the camera {self._index.size} valid pixels")
         self._im = np.ascontiguousarray(zonal_im, dtype=np.float32)
+        # the real-time frame path's copy of the IM: int8 rows and their scales (a quarter of the bytes per frame)
+        self._q = quantise_rows(self._im) if int8 else None
         self._dc = np.empty(self._im.shape[1], np.float32)
         self._de = np.empty(self._index.size, np.float32)
         self._z = np.empty(int(np.prod(wfs.frame_shape)), np.float32)
@@ -134,8 +148,12 @@ class LinearisedCamera:
         d = self.detector
         out = np.empty(ref.expected_e.shape, np.uint16)  # the frame goes to the bus: a new array
         rng.standard_normal(dtype=np.float32, out=self._z)  # numpy's sampler: faster than numba's
-        expose_gaussian(ref.expected_e.reshape(-1), self._index, self._im, np.asarray(commands, np.float32),
-                        ref.commands, float(ref.scale_e), self._z, d.photon_noise, float(d.read_noise_e),
-                        float(d.gain_e_per_adu), float(d.bias_adu), float(d.full_scale_adu), self._dc, self._de,
-                        out.reshape(-1))
+        c = np.asarray(commands, np.float32)
+        if self._q is None:
+            _response_f32(self._im, c, ref.commands, self._dc, self._de)
+        else:
+            _response_int8(self._q[0], self._q[1], c, ref.commands, self._dc, self._de)
+        expose_gaussian(ref.expected_e.reshape(-1), self._index, self._de, float(ref.scale_e), self._z,
+                        d.photon_noise, float(d.read_noise_e), float(d.gain_e_per_adu), float(d.bias_adu),
+                        float(d.full_scale_adu), out.reshape(-1))
         return out

@@ -28,7 +28,7 @@ from enum import Enum
 import numpy as np
 from numba import njit
 
-INT8_MAX = 127.0
+from devices.kernels import mvm_int8, quantise_rows  # noqa: F401 - part of this module's interface
 
 
 class MatrixStorage(str, Enum):
@@ -36,15 +36,6 @@ class MatrixStorage(str, Enum):
 
     float32 = "float32"
     int8 = "int8"
-
-
-def quantise_rows(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``matrix`` as int8 rows and their float32 scales: ``matrix[r] ~= q[r] * scale[r]``."""
-    m = np.asarray(matrix, dtype=np.float64)
-    peak = np.abs(m).max(axis=1)
-    scale = np.where(peak > 0, peak / INT8_MAX, 1.0)
-    q = np.clip(np.rint(m / scale[:, None]), -INT8_MAX, INT8_MAX).astype(np.int8)
-    return np.ascontiguousarray(q), scale.astype(np.float32)
 
 
 @njit(nogil=True, cache=True)
@@ -56,39 +47,6 @@ def gather(frame: np.ndarray, index: np.ndarray, out: np.ndarray) -> float:
         out[i] = x
         s += x
     return s
-
-
-@njit(nogil=True, cache=True, fastmath=True)
-def mvm_int8(q: np.ndarray, scale: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
-    """``y = diag(scale) q v``, int8 ``q`` widened to float32 and accumulated in float32.
-
-    Four rows per pass over ``v`` (each element of ``v`` loaded once for four rows): as fast as BLAS
-    sgemv on the float32 matrix when both are in cache, with a quarter of the bytes.
-    """
-    n_rows, n_cols = q.shape
-    r = 0
-    while r + 4 <= n_rows:
-        a0 = np.float32(0.0)
-        a1 = np.float32(0.0)
-        a2 = np.float32(0.0)
-        a3 = np.float32(0.0)
-        for j in range(n_cols):
-            x = v[j]
-            a0 += np.float32(q[r, j]) * x
-            a1 += np.float32(q[r + 1, j]) * x
-            a2 += np.float32(q[r + 2, j]) * x
-            a3 += np.float32(q[r + 3, j]) * x
-        y[r] = a0 * scale[r]
-        y[r + 1] = a1 * scale[r + 1]
-        y[r + 2] = a2 * scale[r + 2]
-        y[r + 3] = a3 * scale[r + 3]
-        r += 4
-    while r < n_rows:
-        acc = np.float32(0.0)
-        for j in range(n_cols):
-            acc += np.float32(q[r, j]) * v[j]
-        y[r] = acc * scale[r]
-        r += 1
 
 
 @njit(nogil=True, cache=True)

@@ -80,7 +80,8 @@ def _wfs(cfg: BenchConfig) -> Factory:
         linear = None
         if use_linear_camera(cfg.runtime):
             cal, _ = build.calibration_for(cfg, ctx.calibration)
-            linear = LinearisedCamera(camera, cal.zonal_im, gaussian_noise=not ctx.lockstep)
+            linear = LinearisedCamera(camera, cal.zonal_im, gaussian_noise=not ctx.lockstep,
+                                      int8=cfg.runtime.wfs.linear_int8)
         return WfsNode(ctx, shell, camera=camera, dm=build.deformable_mirror(cfg), path=build.optical_path(cfg),
                        rng=build.wfs_noise(cfg), linear=linear, sensor=cfg.wfs.sensor.value)
     return make
