@@ -40,7 +40,7 @@ import numpy as np
 from numba import njit
 
 from devices.bench import WavefrontSensorCamera
-from devices.kernels import mvm_int8, quantise_rows
+from devices.kernels import mvm_f32, mvm_int8, quantise_rows
 
 
 @njit(nogil=True, cache=True)
@@ -77,7 +77,7 @@ def expose_gaussian(e0: np.ndarray, index: np.ndarray, de: np.ndarray, scale_e: 
 def _response_f32(im: np.ndarray, commands: np.ndarray, c0: np.ndarray, dc: np.ndarray, de: np.ndarray) -> None:
     for a in range(dc.size):
         dc[a] = commands[a] - c0[a]
-    np.dot(im, dc, de)
+    mvm_f32(im, dc, de)
 
 
 @njit(nogil=True, cache=True)

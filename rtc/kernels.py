@@ -10,8 +10,9 @@ agreeing frame for frame.
 
 The command matrix is stored one of two ways (``loop.matrix``):
 
-* ``float32``: the MVM is ``np.dot``, i.e. BLAS sgemv, as pyRTC's
-  leaky-integrator kernel does;
+* ``float32``: the MVM is a float32 loop four rows at a time
+  (``devices.kernels.mvm_f32``: as fast as BLAS sgemv here, and it brings
+  no second BLAS and no BLAS threads into the process);
 * ``int8``: each row quantised to int8 with its own float32 scale
   (``max |row| / 127``), accumulated in float32. A quarter of the bytes per
   frame (0.5 MB instead of 2 MB for the default bench), so the matrix can
@@ -28,7 +29,7 @@ from enum import Enum
 import numpy as np
 from numba import njit
 
-from devices.kernels import mvm_int8, quantise_rows  # noqa: F401 - part of this module's interface
+from devices.kernels import REASSOCIATE, mvm_f32, mvm_int8, quantise_rows  # noqa: F401 - part of this module's interface
 
 
 class MatrixStorage(str, Enum):
@@ -50,12 +51,6 @@ def gather(frame: np.ndarray, index: np.ndarray, out: np.ndarray) -> float:
 
 
 @njit(nogil=True, cache=True)
-def mvm(matrix: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
-    """``y = M v`` for a float32 ``M`` (BLAS sgemv through ``np.dot``)."""
-    np.dot(matrix, v, y)
-
-
-@njit(nogil=True, cache=True)
 def touch(matrix: np.ndarray, start: int, stop: int) -> float:
     """Read rows ``start:stop`` of ``matrix`` (keeps them in the CPU's caches); returns their sum."""
     acc = 0.0
@@ -74,21 +69,20 @@ def finish(y: np.ndarray, k: float, cm_bias: np.ndarray, cm_ref: np.ndarray, u: 
     """
     kf = np.float32(k)
     lk = np.float32(leak)
+    zero, one = np.float32(0.0), np.float32(1.0)
+    if not closed:
+        for r in range(y.size):
+            y[r] = (y[r] - cm_bias[r]) * kf - cm_ref[r]
+        return 0
     n_clipped = 0
-    for r in range(y.size):
+    for r in range(y.size):  # branch-free, so that it vectorises
         yr = (y[r] - cm_bias[r]) * kf - cm_ref[r]
         y[r] = yr
-        if closed:
-            ur = lk * u[r] - yr
-            u[r] = ur
-            c = flat[r] + ur
-            if c < 0.0:
-                c = np.float32(0.0)
-                n_clipped += 1
-            elif c > 1.0:
-                c = np.float32(1.0)
-                n_clipped += 1
-            out[r] = c
+        ur = lk * u[r] - yr
+        u[r] = ur
+        c = flat[r] + ur
+        n_clipped += (c < zero) | (c > one)
+        out[r] = min(max(c, zero), one)
     return n_clipped
 
 
@@ -106,7 +100,7 @@ def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, matrix: np.ndarra
     s = gather(frame, index, v) - n_bias
     if not s > 0.0:
         return -1
-    np.dot(matrix, v, y)
+    mvm_f32(matrix, v, y)
     return finish(y, n_valid / s, cm_bias, cm_ref, u, leak, flat, out, closed)
 
 
@@ -122,7 +116,7 @@ def react_int8(frame: np.ndarray, index: np.ndarray, v: np.ndarray, q: np.ndarra
     return finish(y, n_valid / s, cm_bias, cm_ref, u, leak, flat, out, closed)
 
 
-@njit(nogil=True, cache=True, fastmath=True)
+@njit(nogil=True, cache=True, fastmath=REASSOCIATE)
 def bare_leaky_integrator(v: np.ndarray, matrix: np.ndarray, u: np.ndarray, y: np.ndarray, leak: float) -> None:
     """The reference kernel ``ghost bench core`` compares against: pyRTC's leaky integrator, same shape.
 

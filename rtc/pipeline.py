@@ -290,7 +290,7 @@ class Pipeline:
         else:
             k = self._n_valid / s
         if m.scale is None:
-            kernels.mvm(m.matrix, v, y)
+            kernels.mvm_f32(m.matrix, v, y)
         else:
             kernels.mvm_int8(m.matrix, m.scale, v, y)
         kernels.finish(y, k, m.cm_bias, m.cm_ref, self._u, m.leak, self.flat, self._out[0], False)
