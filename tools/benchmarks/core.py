@@ -104,6 +104,8 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
         items["rtc_step_1thread_int8"] = time_us(lambda: qp.react(frame), repeats * 3)
         cm = pipe._control.cm_act
         v, u, y = np.ones(cm.shape[1], np.float32), np.zeros(cm.shape[0], np.float32), np.zeros(cm.shape[0], np.float32)
+        kernels.bare_leaky_integrator(v, cm, u, y, 0.99)  # loads SciPy's BLAS (numba's np.dot): one thread too
+        threadpool_limits(limits=1)
         items["bare_leaky_integrator_1thread"] = {
             **time_us(lambda: kernels.bare_leaky_integrator(v, cm, u, y, 0.99), repeats * 3), "shape": shape}
         items["rtc_frame_path_1thread"] = time_us(frame_path, repeats * 3)

@@ -361,6 +361,28 @@ def bench_core(
         json_out.write_text(text + "\n")
 
 
+@bench_app.command("transport")
+def bench_transport(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+    rate: float = typer.Option(5000.0, "--rate", min=10.0, max=20000.0, help="messages per second"),
+    seconds: float = typer.Option(3.0, "--seconds", min=0.5, help="length of each probe"),
+    port: int = typer.Option(7990, "--port", min=1024, max=65000, help="first loopback port of the probes"),
+) -> None:
+    """CPU microseconds per message on each side: Zenoh (callback, ring, nobody listening) and the local link."""
+    from tools.benchmarks.transport import run_transport_bench
+
+    console.print(f"one 2.6 kB message {rate:g} times a second, {seconds:g} s per transport")
+    out = run_transport_bench(rate, seconds, port)
+    for kind, r in out["kinds"].items():
+        recv = r.get("receiver_cpu_us_per_msg")
+        console.print(f"{kind:15s} sender {r['sender_cpu_us_per_msg']:6.1f} us"
+                      + ("" if recv is None else f"   receiver {recv:6.1f} us ({r['received']} of {r['messages']})"))
+    text = json.dumps(out, indent=2)
+    print(text)
+    if json_out is not None:
+        json_out.write_text(text + "\n")
+
+
 @bench_app.command("jitter")
 def bench_jitter(
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
