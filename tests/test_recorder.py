@@ -104,7 +104,8 @@ def test_record_and_read_back_is_lossless(sessions, tmp_path: Path) -> None:
     assert info[keys.key("sci", "frame", root=root)].schema == "foxglove.RawImage"
     assert info[keys.key("dm", "command", root=root)].schema == "ghost.Array"
     assert info[events_key].schema == "ghost.Json"
-    assert rec.metadata() == {"bench": {"loop_rate_hz": "350", "gain": "0.8"}}
+    assert rec.metadata() == {"bench": {"loop_rate_hz": "350", "gain": "0.8"},  # and what the recorder lost
+                              "recorder": {"dropped_json": "{}", "rejected_json": '{"bad_header": 1}'}}
     assert rec.attachments() == {"cm.fits": fits}
     assert not rec.truncated
     for key, arrays in streams.items():
@@ -223,3 +224,35 @@ def test_sigkilled_recorder_leaves_a_readable_file(sessions, tmp_path: Path) -> 
     assert all(m.array.shape == (36, 36) and np.all(m.array == m.frame) for m in messages)
     assert rec.truncated
     assert rec.metadata() == {"bench": {"run": "kill-test"}}
+
+
+def test_a_recorder_that_falls_behind_drops_and_counts_instead_of_growing(sessions, tmp_path: Path) -> None:
+    """The queue is bounded: a stalled writer makes the receivers drop the newest and count them per key."""
+    a, b, _ = sessions
+    key = keys.key("dm", "command", root=unique_root())
+    gate = threading.Event()
+
+    class SlowWriter(RecordingWriter):
+        def write(self, *args, **kwargs):
+            gate.wait(10.0)
+            return super().write(*args, **kwargs)
+
+    path = tmp_path / "behind.mcap"
+    recorder = Recorder(SlowWriter(path), flush_interval_s=0.2, max_queued=10)
+    recorder.start(b, [key])
+    pub = bus.Publisher.declare(a, key, congestion=BLOCK)
+    try:
+        assert pub.wait_matched(5.0)
+        for frame in range(60):
+            pub.put(np.full(492, frame, np.float32), frame, 0, 0)
+        assert wait_until(lambda: sum(recorder.dropped.values()) + recorder._queue.qsize() >= 59, 5.0)
+        assert recorder._queue.qsize() <= 11  # the bound (+ the one the writer holds)
+    finally:
+        gate.set()
+        pub.close()
+        recorder.close()
+    dropped = recorder.stats()["dropped"]
+    written = len(list(open_recording(path).messages()))
+    assert dropped[key] > 0 and written + dropped[key] == 60
+    meta = open_recording(path).metadata()["recorder"]
+    assert json.loads(meta["dropped_json"]) == {key: dropped[key]}

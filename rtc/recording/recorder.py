@@ -10,10 +10,18 @@ callback on zenoh's thread, a busy recorder stalled its links and the
 publishers dropped samples for it). The writer thread also owns every file
 operation (metadata and attachments are queued too) and ends the current
 chunk every ``flush_interval_s``, which bounds what a SIGKILL can lose.
+
+The queue is bounded (``max_queued`` messages): a writer that cannot keep up
+(at 5 kHz on two cores it could not: docs/performance.md) makes the
+receivers drop and count the newest messages instead of growing the
+process's memory without limit, 0.7 GB a minute at 5 kHz before the bound.
+Drops are counted per key (``stats()["dropped"]``), logged, and written with
+the other counts into the recording's ``recorder`` metadata at close.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
@@ -58,8 +66,12 @@ class Recorder:
         Longest time a received message waits before its chunk reaches the OS.
     """
 
-    def __init__(self, writer: RecordingWriter, *, flush_interval_s: float = 1.0, capacity: int = 16384) -> None:
+    def __init__(self, writer: RecordingWriter, *, flush_interval_s: float = 1.0, capacity: int = 16384,
+                 max_queued: int = 100_000) -> None:
         self.writer = writer
+        self.max_queued = max_queued
+        self.dropped: dict[str, int] = {}
+        self._last_drop_log = 0.0
         self.capacity = capacity
         self.flush_interval_s = flush_interval_s
         self.rejects = wire.RejectCounter()
@@ -96,9 +108,21 @@ class Recorder:
             if self._stopping and bus.is_wake(zs):
                 return  # the wake-up of close(): everything before it in the channel is queued
             if zs.kind == zenoh.SampleKind.PUT:
+                if self._queue.qsize() >= self.max_queued:
+                    self._drop(str(zs.key_expr))
+                    continue
                 att = zs.attachment
                 self._queue.put((_SAMPLE, str(zs.key_expr), zs.payload.to_bytes(),
                                  None if att is None else att.to_bytes(), t_recv))
+
+    def _drop(self, key: str) -> None:
+        """A message the full queue cannot take: counted per key, logged at most every 5 s."""
+        self.dropped[key] = self.dropped.get(key, 0) + 1
+        now = time.monotonic()
+        if now - self._last_drop_log > 5.0:
+            self._last_drop_log = now
+            log.warning("recorder behind by %d messages: dropping (so far %s)", self.max_queued,
+                        dict(sorted(self.dropped.items())))
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Queue a named ``{str: str}`` map for the file (bench configuration...)."""
@@ -166,8 +190,8 @@ class Recorder:
 
     def stats(self) -> dict[str, Any]:
         """Counts of received, written and rejected messages, and the queue depth."""
-        return {"received": self.received, "written": self.written,
-                "queued": self._queue.qsize(), "rejected": self.rejects.as_dict()}
+        return {"received": self.received, "written": self.written, "queued": self._queue.qsize(),
+                "dropped": dict(sorted(self.dropped.items())), "rejected": self.rejects.as_dict()}
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Stop subscribing, write what is queued, finalise the file."""
@@ -182,6 +206,8 @@ class Recorder:
         self._subscribers.clear()
         self._closed = True
         if self._thread is not None:
+            self._queue.put((_METADATA, "recorder", {"dropped_json": json.dumps(dict(sorted(self.dropped.items()))),
+                                                      "rejected_json": json.dumps(self.rejects.as_dict())}))
             self._queue.put((_STOP,))
             self._thread.join(timeout_s)
             if self._thread.is_alive():

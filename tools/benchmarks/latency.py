@@ -67,6 +67,17 @@ def kept(summary: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _ask(run: BenchRun, verb: str, tries: int = 3, timeout_s: float = 10.0) -> Any:
+    """A control query to the RTC, asked again when a loaded machine leaves it unanswered."""
+    for attempt in range(tries):
+        try:
+            return run.control(verb, timeout_s=timeout_s)
+        except (TimeoutError, bus.RemoteError):
+            if attempt == tries - 1:
+                raise
+    raise AssertionError("unreachable")
+
+
 def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: float, stop: threading.Event,
                  root: str, log: Log, progress: Progress | None = None,
                  record: Path | None = None) -> dict[str, Any]:
@@ -78,12 +89,12 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         camera = bus.query_json(run.session, run.topics.config("wfs"))["camera"]
         stop.wait(0.5)
         run.want_closed = True
-        run.control("close")
+        _ask(run, "close")
         stop.wait(warmup_s)
-        opened_in_warmup = run.control("status")["loop"] != "closed"
+        opened_in_warmup = _ask(run, "status")["loop"] != "closed"
         if opened_in_warmup:  # it diverged (reported below); measure the closed loop anyway
-            run.control("close")
-        run.control("reset")
+            _ask(run, "close")
+        _ask(run, "reset")
         pids = run.pids()
         # states first: a node's first reply to the supervisor's session grows its RSS once (~10 MB
         # for the DM, zenoh's buffers for that link), which is not the run's memory behaviour
@@ -91,7 +102,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         rss_start = {n: rss_mb(p) for n, p in pids.items()}
         load_start = _loadavg()
         stop.wait(duration_s)
-        status = run.control("status")
+        status = _ask(run, "status")
         after, dt = run.states(), time.monotonic() - t0
         rss_end = {n: rss_mb(p) for n, p in pids.items()}
     expected = rate_hz * dt
@@ -151,7 +162,12 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
             break
         log(f"latency bench at {rate:g} Hz")
         record = None if record_dir is None else Path(record_dir) / f"latency-{rate:g}Hz.mcap"
-        r = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}", log, progress, record)
+        try:
+            r = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}", log, progress, record)
+        except (TimeoutError, bus.RemoteError) as exc:  # the RTC did not answer: say so, go on with the next rate
+            log(f"{rate:g} Hz: no measurement, the RTC did not answer its control queries ({exc})")
+            out["rates"][f"{rate:g}"] = {"rate_hz": rate, "error": str(exc)}
+            continue
         if floor:
             r["ratios"] = ratios(r, out["floor"])
         out["rates"][f"{rate:g}"] = r

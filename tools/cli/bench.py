@@ -121,6 +121,8 @@ def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="
     print(text)
     if json_out is not None:
         json_out.write_text(text + "\n")
+    if any("error" in r for r in out["rates"].values()):
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:

@@ -75,6 +75,12 @@ def print_info(report: dict[str, Any]) -> None:
             n = s["not_applied"]
             out.print(f"{name}: {n} command{'s' if n > 1 else ''} not applied (not missed): a newer one came "
                       "first, and the DM applies the newest")
+    lost = report.get("recorder") or {}
+    if lost.get("dropped"):
+        out.print("[yellow]the recorder fell behind and dropped: " + ", ".join(
+            f"{k} {n}" for k, n in lost["dropped"].items()) + "[/yellow]")
+    if lost.get("rejected"):
+        out.print("the recorder refused malformed messages: " + ", ".join(f"{k} {n}" for k, n in lost["rejected"].items()))
     r = report["residual"]
     if r.get("wfe_ol") is not None or r.get("wfe_cl") is not None:
         fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731
@@ -99,6 +105,9 @@ def print_latency_bench(result: dict[str, Any]) -> None:
         out.print(f"floor: bare MVM + leak on a cold cache p50 {m['p50_us']:.0f} / p99 {m['p99_us']:.0f} us, "
                   f"one local-link hop p50 {h['p50_us']:.0f} / p99 {h['p99_us']:.0f} us")
     for rate, r in result["rates"].items():
+        if "error" in r:
+            out.print(f"[red]{rate} Hz: not measured: {r['error']}[/red]")
+            continue
         out.print(latency_table(r["latency"], f"{rate} Hz: {r['achieved_rate_hz']:.0f} Hz achieved, "
                                               f"{100 * r['handled_fraction']:.2f} % handled, camera {r['camera']}"))
         rss = ", ".join(f"{n} {v['start']:.0f}->{v['end']:.0f}" for n, v in r["rss_mb"].items()

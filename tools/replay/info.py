@@ -124,7 +124,11 @@ def summarise_recording(path: str | Path, settle_s: float = 0.3) -> dict[str, An
         entry["not_applied"] = skipped
         entry["missing"] -= skipped
         entry["missing_fraction"] = entry["missing"] / entry["expected"]
-    return {"path": str(path), "truncated": rec.truncated, "topics": table,
+    rec_meta = metadata.get("recorder", {})
+    recorder = None
+    if rec_meta:  # what the recorder itself dropped (behind) or refused (malformed), written at its close
+        recorder = {k.removesuffix("_json"): json.loads(v) for k, v in rec_meta.items() if k.endswith("_json")}
+    return {"path": str(path), "truncated": rec.truncated, "topics": table, "recorder": recorder,
             "metadata": sorted(metadata), "attachments": sorted(rec.attachments()),
             "config": json.loads(bench["config_json"]) if "config_json" in bench else None,
             "residual": _split_residual(residuals, events, int(round(settle_s * rate))),

@@ -1,0 +1,92 @@
+"""Compiled numeric kernels shared by the device models and the RTC (no I/O, no state).
+
+The per-frame matrix-vector products of the bench (the WFS camera's linear
+model, the RTC's command matrix) stream a 492 x 1018 float32 matrix, 2 MB,
+on every frame; stored as int8 rows with a float32 scale each it is 0.5 MB,
+which stays in a 512 kB-per-core L2 far better (docs/performance.md).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+INT8_MAX = 127.0
+# the only fast-math licence the sums need: reordering (SIMD); NaN and infinity keep their meaning
+REASSOCIATE = {"reassoc", "contract"}
+
+
+def quantise_rows(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``matrix`` as int8 rows and their float32 scales: ``matrix[r] ~= q[r] * scale[r]``."""
+    m = np.asarray(matrix, dtype=np.float64)
+    peak = np.abs(m).max(axis=1)
+    scale = np.where(peak > 0, peak / INT8_MAX, 1.0)
+    q = np.clip(np.rint(m / scale[:, None]), -INT8_MAX, INT8_MAX).astype(np.int8)
+    return np.ascontiguousarray(q), scale.astype(np.float32)
+
+
+@njit(nogil=True, cache=True, fastmath=REASSOCIATE)
+def mvm_int8(q: np.ndarray, scale: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
+    """``y = diag(scale) q v``, int8 ``q`` widened to float32 and accumulated in float32.
+
+    Four rows per pass over ``v`` (each element of ``v`` loaded once for four rows): as fast as BLAS
+    sgemv on the float32 matrix when both are in cache, with a quarter of the bytes.
+    """
+    n_rows, n_cols = q.shape
+    r = 0
+    while r + 4 <= n_rows:
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        a3 = np.float32(0.0)
+        for j in range(n_cols):
+            x = v[j]
+            a0 += np.float32(q[r, j]) * x
+            a1 += np.float32(q[r + 1, j]) * x
+            a2 += np.float32(q[r + 2, j]) * x
+            a3 += np.float32(q[r + 3, j]) * x
+        y[r] = a0 * scale[r]
+        y[r + 1] = a1 * scale[r + 1]
+        y[r + 2] = a2 * scale[r + 2]
+        y[r + 3] = a3 * scale[r + 3]
+        r += 4
+    while r < n_rows:
+        acc = np.float32(0.0)
+        for j in range(n_cols):
+            acc += np.float32(q[r, j]) * v[j]
+        y[r] = acc * scale[r]
+        r += 1
+
+
+@njit(nogil=True, cache=True, fastmath=REASSOCIATE)
+def mvm_f32(m: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
+    """``y = m v`` for a float32 ``m``, accumulated in float32, four rows per pass over ``v``.
+
+    Not BLAS: ``np.dot`` in a numba kernel calls SciPy's own OpenBLAS, whose threads (two unless
+    ``OPENBLAS_NUM_THREADS`` says otherwise; threadpoolctl does not see a library loaded after it)
+    spin after each call and took the CPU from NumPy's: the in-process loop step went from 1.4 to
+    8 ms. This loop is single-threaded by construction and as fast as sgemv at this size.
+    """
+    n_rows, n_cols = m.shape
+    r = 0
+    while r + 4 <= n_rows:
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        a3 = np.float32(0.0)
+        for j in range(n_cols):
+            x = v[j]
+            a0 += m[r, j] * x
+            a1 += m[r + 1, j] * x
+            a2 += m[r + 2, j] * x
+            a3 += m[r + 3, j] * x
+        y[r] = a0
+        y[r + 1] = a1
+        y[r + 2] = a2
+        y[r + 3] = a3
+        r += 4
+    while r < n_rows:
+        acc = np.float32(0.0)
+        for j in range(n_cols):
+            acc += m[r, j] * v[j]
+        y[r] = acc
+        r += 1
