@@ -40,7 +40,7 @@ import numpy as np
 from numba import njit
 
 from devices.bench import WavefrontSensorCamera
-from devices.kernels import mvm_f32, mvm_int8, quantise_rows
+from calibration.matrices import mvm_f32, mvm_int8, quantise_rows
 
 
 @njit(nogil=True, cache=True)

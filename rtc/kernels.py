@@ -11,7 +11,7 @@ agreeing frame for frame.
 The command matrix is stored one of two ways (``loop.matrix``):
 
 * ``float32``: the MVM is a float32 loop four rows at a time
-  (``devices.kernels.mvm_f32``: as fast as BLAS sgemv here, and it brings
+  (``calibration.matrices.mvm_f32``: as fast as BLAS sgemv here, and it brings
   no second BLAS and no BLAS threads into the process);
 * ``int8``: each row quantised to int8 with its own float32 scale
   (``max |row| / 127``), accumulated in float32. A quarter of the bytes per
@@ -29,7 +29,7 @@ from enum import Enum
 import numpy as np
 from numba import njit
 
-from devices.kernels import REASSOCIATE, mvm_f32, mvm_int8, quantise_rows  # noqa: F401 - part of this module's interface
+from calibration.matrices import REASSOCIATE, mvm_f32, mvm_int8, quantise_rows  # noqa: F401 - part of this module's interface
 
 
 class MatrixStorage(str, Enum):

@@ -11,8 +11,9 @@ publishers dropped samples for it). The writer thread also owns every file
 operation (metadata and attachments are queued too) and ends the current
 chunk every ``flush_interval_s``, which bounds what a SIGKILL can lose.
 
-The queue is bounded (``max_queued`` messages): a writer that cannot keep up
-(at 5 kHz on two cores it could not: docs/performance.md) makes the
+The queue is bounded (``max_queued`` messages, about 2 s of every stream
+at 5 kHz): a writer that cannot keep up (at 5 kHz on two cores it could
+not: docs/performance.md) makes the
 receivers drop and count the newest messages instead of growing the
 process's memory without limit, 0.7 GB a minute at 5 kHz before the bound.
 Drops are counted per key (``stats()["dropped"]``), logged, and written with
@@ -67,7 +68,7 @@ class Recorder:
     """
 
     def __init__(self, writer: RecordingWriter, *, flush_interval_s: float = 1.0, capacity: int = 16384,
-                 max_queued: int = 100_000) -> None:
+                 max_queued: int = 50_000) -> None:
         self.writer = writer
         self.max_queued = max_queued
         self.dropped: dict[str, int] = {}

@@ -89,7 +89,7 @@ class DmNodeConfig(_Frozen):
 class WfsNodeConfig(_Frozen):
     camera: CameraMode = Field(CameraMode.auto, description="auto: physical in lockstep, linear in real time")
     linear_int8: bool = Field(False, description="the linear camera's interaction matrix as int8 rows with float32 "
-                              "scales (a quarter of the memory traffic per frame; devices/kernels.py)")
+                              "scales (a quarter of the memory traffic per frame; calibration/matrices.py)")
 
 
 MAX_SCI_RATE_HZ = 100.0  # science read-outs per second, at most
