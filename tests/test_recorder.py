@@ -256,3 +256,36 @@ def test_a_recorder_that_falls_behind_drops_and_counts_instead_of_growing(sessio
     assert dropped[key] > 0 and written + dropped[key] == 60
     meta = open_recording(path).metadata()["recorder"]
     assert json.loads(meta["dropped_json"]) == {key: dropped[key]}
+
+
+def test_a_recorder_behind_still_keeps_every_json_message(sessions, tmp_path: Path) -> None:
+    """Events and telemetry are few and carry what happened: only stream samples are dropped."""
+    a, b, _ = sessions
+    root = unique_root()
+    frames_key, events_key = keys.key("wfs", "frame", root=root), keys.key("rtc", "events", root=root)
+    gate = threading.Event()
+
+    class SlowWriter(RecordingWriter):
+        def write(self, *args, **kwargs):
+            gate.wait(10.0)
+            return super().write(*args, **kwargs)
+
+    path = tmp_path / "events.mcap"
+    recorder = Recorder(SlowWriter(path), flush_interval_s=0.2, max_queued=5)
+    recorder.start(b, [keys.everything(root)])
+    frames = bus.Publisher.declare(a, frames_key, congestion=BLOCK)
+    events = bus.Publisher.declare(a, events_key, congestion=BLOCK)
+    try:
+        assert frames.wait_matched(5.0) and events.wait_matched(5.0)
+        for k in range(30):
+            frames.put(np.full((4, 4), k, np.uint16), k, 0, 0)
+            events.put_json({"event": "e", "k": k})
+        assert wait_until(lambda: sum(recorder.dropped.values()) + recorder._queue.qsize() >= 59, 5.0)
+    finally:
+        gate.set()
+        frames.close()
+        events.close()
+        recorder.close()
+    kept = [m for m in open_recording(path).messages() if m.topic == events_key]
+    assert [m.data["k"] for m in kept] == list(range(30))
+    assert recorder.stats()["dropped"] == {frames_key: recorder.dropped[frames_key]} and recorder.dropped[frames_key] > 0

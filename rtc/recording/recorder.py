@@ -14,7 +14,8 @@ chunk every ``flush_interval_s``, which bounds what a SIGKILL can lose.
 The queue is bounded (``max_queued`` messages, about 2 s of every stream
 at 5 kHz): a writer that cannot keep up (at 5 kHz on two cores it could
 not: docs/performance.md) makes the
-receivers drop and count the newest messages instead of growing the
+receivers drop and count the newest stream samples (JSON messages, the
+events and telemetry, are always queued) instead of growing the
 process's memory without limit, 0.7 GB a minute at 5 kHz before the bound.
 Drops are counted per key (``stats()["dropped"]``), logged, and written with
 the other counts into the recording's ``recorder`` metadata at close.
@@ -109,10 +110,10 @@ class Recorder:
             if self._stopping and bus.is_wake(zs):
                 return  # the wake-up of close(): everything before it in the channel is queued
             if zs.kind == zenoh.SampleKind.PUT:
-                if self._queue.qsize() >= self.max_queued:
-                    self._drop(str(zs.key_expr))
-                    continue
                 att = zs.attachment
+                if att is not None and self._queue.qsize() >= self.max_queued:
+                    self._drop(str(zs.key_expr))  # a stream's sample; JSON (events, telemetry) is always kept
+                    continue
                 self._queue.put((_SAMPLE, str(zs.key_expr), zs.payload.to_bytes(),
                                  None if att is None else att.to_bytes(), t_recv))
 
