@@ -229,3 +229,19 @@ def test_linear_camera_is_exact_at_its_reference_and_close_nearby(static_bench, 
 
 def test_wire_reasons_cover_what_the_nodes_count() -> None:
     assert {"shape_mismatch", "dtype_mismatch", "nonfinite", "bad_header"} <= {r.value for r in wire.Reason}
+
+
+def test_ghost_up_warns_when_the_gain_cannot_hold_the_real_time_delay() -> None:
+    """At 5 kHz the real-time bench's delay spans several frames: gain 0.8 opens the loop, and ghost up says so."""
+    from tools.cli import bench as cli_bench
+
+    def said(cfg: BenchConfig) -> str:
+        with cli_bench.console.capture() as cap:
+            cli_bench.warn_unstable_gain(cfg, True)
+        return cap.get()
+
+    fast = BenchConfig().with_changes(loop={"rate_hz": 5000.0}, runtime={"clock": "realtime"})
+    assert "will likely open" in said(fast)
+    assert said(fast.with_changes(loop={"gain": 0.05})) == ""
+    assert said(BenchConfig().with_changes(runtime={"clock": "realtime"})) == ""  # 350 Hz, the paper's 0.8
+    assert said(fast.with_changes(runtime={"clock": "lockstep"})) == ""  # one frame of delay, by construction

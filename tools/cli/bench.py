@@ -13,7 +13,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import typer
 
@@ -23,6 +23,22 @@ from tools.cli.common import (CONFIG, PORT, ROOT, ZENOH, LoopMode, bench_config,
                          stop_on_signals)
 from tools.cli.control import calibrate, dm_app, loop_app, router
 from rtc.transport.runtime import Clock
+
+
+def warn_unstable_gain(cfg: Any, closing: bool) -> None:
+    """Say so when a real-time loop's gain is above what its expected loop delay allows (it will open)."""
+    from tools.benchmarks.latency import stable_gain
+
+    rate, gain = cfg.loop.rate_hz, cfg.loop.gain
+    if not closing or cfg.runtime.clock.value != "realtime":
+        return
+    # an integrator is stable below 2 sin(pi / (4d - 2)) for a d-frame delay; frame -> DM p99 was ~1 ms here
+    limit = 2 * stable_gain(rate, 10.0, chain_s=1e-3)
+    if rate > 350.0 and gain > limit:
+        console.print(f"[yellow]warning: loop gain {gain:g} at {rate:g} Hz is above {limit:.2f}, the stability "
+                      f"limit of an integrator with the real-time bench's loop delay at this rate (frame -> DM "
+                      f"up to ~1 ms on a 2-core machine): the loop will likely open itself. Set [loop] gain "
+                      f"(ghost bench latency uses {stable_gain(rate, gain):.2f}).[/yellow]")
 
 
 def up(config: Optional[Path] = CONFIG,
@@ -43,6 +59,7 @@ def up(config: Optional[Path] = CONFIG,
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
     cfg = bench_config(config, rate, clock, port)
+    warn_unstable_gain(cfg, loop.value == "closed")
     stop = stop_on_signals()
     opts = UpOptions(cfg, duration_s=duration, loop=loop.value, record=record, root=root, run_dir=run_dir,
                      calibration=calibration)
