@@ -28,3 +28,35 @@ def test_transport_probe_counts_every_message_on_the_link_and_on_zenoh():
         out = transport.measure(kind, rate_hz=500.0, seconds=0.4, port=port)
         assert out["messages"] == 200 and out["received"] >= 195, (kind, out)
         assert out["sender_cpu_us_per_msg"] > 0 and out["receiver_cpu_us_per_msg"] > 0
+
+
+def test_the_attached_monitor_serves_its_page_to_a_browser_and_leaves_nothing_running(tmp_path):
+    """``ghost bench latency --monitor``'s load: a ghost monitor process and headless Chromium; both gone after."""
+    import os
+    import urllib.request
+
+    import pytest
+
+    from rtc.transport import bus
+    from tools.benchmarks import monitor_load
+
+    if not monitor_load.CHROMIUM.is_file():
+        pytest.skip("Debian's chromium is needed (deploy/install-test-deps.sh)")
+    port = bus.free_loopback_port()
+    hub = bus.open_session(bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        with monitor_load.attached_monitor(port, "probe", tmp_path) as info:
+            with urllib.request.urlopen(info["page"], timeout=5.0) as reply:
+                assert reply.status == 200 and b"<html" in reply.read().lower()
+            pids = (info["monitor_pid"], info["browser_pid"])
+            for pid in pids:
+                os.kill(pid, 0)  # alive
+    finally:
+        hub.close()
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+            alive = open(f"/proc/{pid}/stat").read().split()[2] != "Z"
+        except (ProcessLookupError, FileNotFoundError):
+            alive = False
+        assert not alive, pid

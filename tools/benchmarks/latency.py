@@ -15,10 +15,13 @@ the floor under every figure, which on a virtual machine changes from host to
 host; each rate carries its figures as ``ratios`` to that floor. With
 ``record`` each rate's run is recorded (the recorder runs, as in a user's run)
 and ``recording`` gives, per loop stream, the fraction of its frames the
-recording kept (``ghost info``'s table). Prints JSON.
+recording kept (``ghost info``'s table). With ``monitor`` a ``ghost monitor``
+and headless Chromium on its page run beside each rate, and the DM's
+watchdog trips are counted (``dm_watchdog_trips``). Prints JSON.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
@@ -31,6 +34,7 @@ from rtc.transport import bus
 
 from tools.benchmarks.floor import measure_floor, ratios
 from tools.benchmarks.jitter import measure_wakeups
+from tools.benchmarks.monitor_load import attached_monitor
 from tools.assembly.config import BenchConfig
 from tools.ops.up import BenchRun, Progress, UpOptions, rss_mb
 
@@ -80,13 +84,20 @@ def _ask(run: BenchRun, verb: str, tries: int = 3, timeout_s: float = 10.0) -> A
 
 def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: float, stop: threading.Event,
                  root: str, log: Log, progress: Progress | None = None,
-                 record: Path | None = None) -> dict[str, Any]:
-    """One rate: the bench up, loop closed, ``duration_s`` measured after ``warmup_s``."""
+                 record: Path | None = None, monitor: bool = False) -> dict[str, Any]:
+    """One rate: the bench up, loop closed, ``duration_s`` measured after ``warmup_s``.
+
+    ``monitor``: ``ghost monitor`` and headless Chromium on its page run through the warm-up and
+    the measured window (:mod:`tools.benchmarks.monitor_load`).
+    """
     gain = stable_gain(rate_hz, cfg.loop.gain)
     c = cfg.with_changes(loop={"rate_hz": rate_hz, "gain": gain}, runtime={"clock": "realtime"})
     opts = UpOptions(c, duration_s=duration_s, loop="closed", root=root, record=record)
-    with BenchRun(opts, log, progress) as run:
+    with BenchRun(opts, log, progress) as run, contextlib.ExitStack() as attached:
         camera = bus.query_json(run.session, run.topics.config("wfs"))["camera"]
+        monitor_info = None
+        if monitor:
+            monitor_info = attached.enter_context(attached_monitor(c.runtime.bus.port, root, run.run_dir / "logs"))
         stop.wait(0.5)
         run.want_closed = True
         _ask(run, "close")
@@ -134,6 +145,8 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "rss_mb": {n: {"start": rss_start[n], "end": rss_end[n]} for n in pids},
         "loadavg": {"start": load_start, "end": _loadavg()}, "run_dir": str(run.run_dir),
         "recording": recording,
+        "monitor": monitor_info,
+        "dm_watchdog_trips": after.get("dm", {}).get("watchdog", 0) - before.get("dm", {}).get("watchdog", 0),
     }
 
 
@@ -141,10 +154,11 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
                       duration_s: float = 10.0, warmup_s: float = 2.0, stop: threading.Event | None = None,
                       root: str = "ghostlat", log: Log = print, progress: Progress | None = None,
                       jitter_probe_s: float = 3.0, record_dir: Path | None = None,
-                      floor: bool = True) -> dict[str, Any]:
+                      floor: bool = True, monitor: bool = False) -> dict[str, Any]:
     """All rates, one after the other (see module docstring); ``jitter_probe_s`` 0 skips the probe.
 
     ``record_dir``: record each rate to ``latency-<rate>Hz.mcap`` there. ``floor``: measure the floor.
+    ``monitor``: the live monitor and a browser attached during each rate.
     """
     stop = stop or threading.Event()
     out: dict[str, Any] = {"clock": "realtime (wall clock)", "duration_s": duration_s, "warmup_s": warmup_s,
@@ -163,7 +177,8 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
         log(f"latency bench at {rate:g} Hz")
         record = None if record_dir is None else Path(record_dir) / f"latency-{rate:g}Hz.mcap"
         try:
-            r = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}", log, progress, record)
+            r = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}", log, progress, record,
+                             monitor)
         except (TimeoutError, bus.RemoteError) as exc:  # the RTC did not answer: say so, go on with the next rate
             log(f"{rate:g} Hz: no measurement, the RTC did not answer its control queries ({exc})")
             out["rates"][f"{rate:g}"] = {"rate_hz": rate, "error": str(exc)}

@@ -122,7 +122,9 @@ def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="
                       None, "--record", help="record every rate's run as latency-<rate>Hz.mcap in this directory "
                       "and report the fraction of each loop stream kept"),
                   floor: bool = typer.Option(True, help="measure the floor (cold bare MVM, local-link hop) and "
-                                             "report every rate as ratios to it")) -> None:
+                                             "report every rate as ratios to it"),
+                  monitor: bool = typer.Option(False, "--monitor", help="run ghost monitor and headless Chromium on "
+                                               "its page beside each rate (a user watching the bench)")) -> None:
     """The bench in real time at 350 Hz, 1 kHz and 5 kHz: latency per stage, rate, drops, memory."""
     from tools.benchmarks.latency import run_latency_bench
 
@@ -132,7 +134,7 @@ def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="
     stop = stop_on_signals()
     with progress_bar(console, transient=True) as bar:
         out = run_latency_bench(cfg, tuple(rates), duration, warmup, stop, log=console.log,
-                                progress=StageProgress(bar), record_dir=record, floor=floor)
+                                progress=StageProgress(bar), record_dir=record, floor=floor, monitor=monitor)
     print_latency_bench(out)
     text = json.dumps(out, indent=2)
     print(text)

@@ -113,6 +113,9 @@ def print_latency_bench(result: dict[str, Any]) -> None:
         rss = ", ".join(f"{n} {v['start']:.0f}->{v['end']:.0f}" for n, v in r["rss_mb"].items()
                         if v["start"] is not None and v["end"] is not None)
         out.print(f"RSS [MB]: {rss}")
+        if r.get("monitor"):
+            out.print(f"monitor and browser attached ({r['monitor']['page']}): DM watchdog trips "
+                      f"{r.get('dm_watchdog_trips', 0)}")
         q = r.get("ratios")
         if q:
             out.print("over the floor: compute p50 {0} p99 {1}; frame -> DM p50 {2} p99 {3}".format(
