@@ -226,19 +226,26 @@ def test_sigkilled_recorder_leaves_a_readable_file(sessions, tmp_path: Path) -> 
     assert rec.metadata() == {"bench": {"run": "kill-test"}}
 
 
+class GatedWriter(RecordingWriter):
+    """A writer that writes nothing until ``gate`` is set: a recorder falling behind."""
+
+    def __init__(self, path: Path, gate: threading.Event) -> None:
+        super().__init__(path)
+        self.gate = gate
+
+    def write(self, *args, **kwargs):
+        self.gate.wait(10.0)
+        return super().write(*args, **kwargs)
+
+
 def test_a_recorder_that_falls_behind_drops_and_counts_instead_of_growing(sessions, tmp_path: Path) -> None:
     """The queue is bounded: a stalled writer makes the receivers drop the newest and count them per key."""
     a, b, _ = sessions
     key = keys.key("dm", "command", root=unique_root())
     gate = threading.Event()
 
-    class SlowWriter(RecordingWriter):
-        def write(self, *args, **kwargs):
-            gate.wait(10.0)
-            return super().write(*args, **kwargs)
-
     path = tmp_path / "behind.mcap"
-    recorder = Recorder(SlowWriter(path), flush_interval_s=0.2, max_queued=10)
+    recorder = Recorder(GatedWriter(path, gate), flush_interval_s=0.2, max_queued=10)
     recorder.start(b, [key])
     pub = bus.Publisher.declare(a, key, congestion=BLOCK)
     try:
@@ -265,13 +272,8 @@ def test_a_recorder_behind_still_keeps_every_json_message(sessions, tmp_path: Pa
     frames_key, events_key = keys.key("wfs", "frame", root=root), keys.key("rtc", "events", root=root)
     gate = threading.Event()
 
-    class SlowWriter(RecordingWriter):
-        def write(self, *args, **kwargs):
-            gate.wait(10.0)
-            return super().write(*args, **kwargs)
-
     path = tmp_path / "events.mcap"
-    recorder = Recorder(SlowWriter(path), flush_interval_s=0.2, max_queued=5)
+    recorder = Recorder(GatedWriter(path, gate), flush_interval_s=0.2, max_queued=5)
     recorder.start(b, [keys.everything(root)])
     frames = bus.Publisher.declare(a, frames_key, congestion=BLOCK)
     events = bus.Publisher.declare(a, events_key, congestion=BLOCK)
