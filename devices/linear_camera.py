@@ -39,8 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from devices.bench import WavefrontSensorCamera
 from calibration.matrices import mvm_f32, mvm_int8, quantise_rows
+from devices.bench import WavefrontSensorCamera
 
 
 @njit(nogil=True, cache=True)

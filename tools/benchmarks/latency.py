@@ -34,7 +34,7 @@ from rtc.transport import bus
 
 from tools.benchmarks.floor import measure_floor, ratios
 from tools.benchmarks.jitter import measure_wakeups
-from tools.benchmarks.monitor_load import attached_monitor
+from tools.benchmarks.monitor_load import MonitorUnavailable, attached_monitor
 from tools.assembly.config import BenchConfig
 from tools.ops.up import BenchRun, Progress, UpOptions, rss_mb
 
@@ -181,6 +181,10 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
                              monitor)
         except (TimeoutError, bus.RemoteError) as exc:  # the RTC did not answer: say so, go on with the next rate
             log(f"{rate:g} Hz: no measurement, the RTC did not answer its control queries ({exc})")
+            out["rates"][f"{rate:g}"] = {"rate_hz": rate, "error": str(exc)}
+            continue
+        except MonitorUnavailable as exc:
+            log(f"{rate:g} Hz: no measurement, the monitor could not be attached ({exc})")
             out["rates"][f"{rate:g}"] = {"rate_hz": rate, "error": str(exc)}
             continue
         if floor:

@@ -129,6 +129,12 @@ def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="
     from tools.benchmarks.latency import run_latency_bench
 
     cfg = bench_config(config, port=port)
+    if monitor:
+        from tools.benchmarks.monitor_load import CHROMIUM
+
+        if not CHROMIUM.is_file():
+            fail(f"--monitor needs headless Chromium at {CHROMIUM}: apt-get install chromium "
+                 "(deploy/install-test-deps.sh does it)", code=2)
     if record is not None:
         record.mkdir(parents=True, exist_ok=True)
     stop = stop_on_signals()
