@@ -40,6 +40,22 @@ def time_us(fn: Callable[[], object], repeats: int, pause_s: float = 0.0) -> dic
             "n": repeats}
 
 
+def interleaved_ratio(fn: Callable[[], object], ref: Callable[[], object], repeats: int,
+                      rounds: int = 7) -> dict[str, float]:
+    """``fn``'s median time over ``ref``'s, each round timing both back to back; the median of the rounds.
+
+    The host's speed drifts by tens of percent within minutes, so two medians taken minutes apart
+    compare the host as much as the code; alternating rounds cancel that drift.
+    """
+    per_round = []
+    for _ in range(rounds):
+        a = time_us(fn, repeats)["median_us"]
+        b = time_us(ref, repeats)["median_us"]
+        per_round.append(a / b)
+    return {"median": float(np.median(per_round)), "min": float(np.min(per_round)),
+            "max": float(np.max(per_round)), "rounds": rounds}
+
+
 def machine() -> dict[str, object]:
     import os
 
@@ -111,8 +127,10 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
         items["rtc_frame_path_1thread"] = time_us(frame_path, repeats * 3)
         items[f"rtc_frame_path_1thread_paced_{cfg.loop.rate_hz:g}Hz"] = time_us(
             frame_path, repeats, pause_s=1.0 / cfg.loop.rate_hz)
-    items["rtc_step_over_bare_kernel"] = (items["rtc_step_1thread"]["median_us"]
-                                         / items["bare_leaky_integrator_1thread"]["median_us"])
+        # the ratio the issue asks for, robust to the host's drift: both kernels in alternating rounds
+        bare = lambda: kernels.bare_leaky_integrator(v, cm, u, y, 0.99)  # noqa: E731
+        items["rtc_step_over_bare_kernel"] = interleaved_ratio(lambda: pipe.react(frame), bare, repeats)
+        items["rtc_step_int8_over_bare_kernel"] = interleaved_ratio(lambda: qp.react(frame), bare, repeats)
     pipe.open()
     pipe.close()
     loop = LockstepLoop(bench, pipe, cfg.loop.rate_hz)
