@@ -250,13 +250,7 @@ class Pipeline:
             self._last_frame = frame = frame.reshape(-1)
             out = self._out[self._flip]
             closed = self.closed
-            if m.scale is None:
-                n = kernels.react(frame, self._index, self._sig, m.matrix, m.cm_bias, m.cm_ref,
-                                  self._n_valid, self._n_bias, self._y, self._u, m.leak, self.flat, out, closed)
-            else:
-                n = kernels.react_int8(frame, self._index, self._sig, m.matrix, m.scale, m.cm_bias,
-                                       m.cm_ref, self._n_valid, self._n_bias, self._y, self._u, m.leak, self.flat,
-                                       out, closed)
+            n = self._kernel(m, frame, self._sig, self._y, out, closed)
             self.dark = n < 0
             if closed and n >= 0:
                 self._n_clipped = n
@@ -267,6 +261,15 @@ class Pipeline:
         if self.closed and not self.dark:
             self._commands = self.integrate(y)
         return self._commands
+
+    def _kernel(self, m: Control, frame: np.ndarray, v: np.ndarray, y: np.ndarray, out: np.ndarray,
+                closed: bool) -> int:
+        """The compiled linear frame path for ``m``'s matrix storage (``rtc.kernels``); its return value."""
+        if m.scale is None:
+            return kernels.react(frame, self._index, v, m.matrix, m.cm_bias, m.cm_ref, self._n_valid, self._n_bias,
+                                 y, self._u, m.leak, self.flat, out, closed)
+        return kernels.react_int8(frame, self._index, v, m.matrix, m.scale, m.cm_bias, m.cm_ref, self._n_valid,
+                                  self._n_bias, y, self._u, m.leak, self.flat, out, closed)
 
     def measure(self, frame: np.ndarray) -> np.ndarray:
         """This frame's correction in actuator space, ``y = M2C_N diag(g) CM_N s`` (a view, reused).
@@ -330,12 +333,7 @@ class Pipeline:
         last = self._last_frame
         if last is not None and m.transform is None and self._own_law:
             y, v, out = self._dry
-            if m.scale is None:
-                kernels.react(last, self._index, v, m.matrix, m.cm_bias, m.cm_ref, self._n_valid, self._n_bias,
-                              y, self._u, m.leak, self.flat, out, False)
-            else:
-                kernels.react_int8(last, self._index, v, m.matrix, m.scale, m.cm_bias, m.cm_ref, self._n_valid,
-                                   self._n_bias, y, self._u, m.leak, self.flat, out, False)
+            self._kernel(m, last, v, y, out, False)
             return
         cm = m.matrix
         i = self._prime_row if self._prime_row < cm.shape[0] else 0

@@ -34,6 +34,7 @@ from rtc.recording.storage import open_recording
 from tools.replay.replay import ReplayOptions, run_replay
 from tools.experiments.report import FIGURES
 from tools.ops.up import BenchRun, UpOptions
+from tools.benchmarks.monitor_load import CHROME_FLAGS, CHROMIUM
 from waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,14 +45,11 @@ GAIN = 0.3  # stable with the 3-4 frame delays of a loaded 2-core machine
 # the live file ended before the closed loop (docs/performance.md). These tests are about the monitor,
 # status and report plumbing; at 100 Hz the recorder keeps up (0.35 s behind, measured the same way).
 RATE_HZ = 100.0
-CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
 # The bench's real-time threads, Chromium and the monitor fill both cores of a 2-core machine: there
 # the RTC's control thread (an ordinary one) has waited over 5 s for a CPU. These tests are about
 # what a request does, not how fast the answer comes.
 CONTROL_TIMEOUT_S = 20.0
-CHROME_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                "--disable-dev-shm-usage", "--window-size=1300,1100")
 
 
 

@@ -23,7 +23,7 @@ from typing import Any
 from rtc.transport import bus
 
 CHROMIUM = Path("/usr/bin/chromium")
-# the flags the page test uses: no network beyond loopback, no sandbox (root), no GPU
+# no network beyond loopback, no sandbox (root), no GPU; the monitor's page test uses them too
 CHROME_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
                 "--disable-dev-shm-usage", "--window-size=1300,1100")

@@ -36,23 +36,15 @@ def _cpu_s() -> float:
     return t.user + t.system
 
 
-def _endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
 def _session(port: int, listen: bool):
-    import zenoh
+    """A peer session listening on ``port``, or connecting to it (``GHOST_BENCH_LOWLATENCY``: low latency)."""
+    from rtc.transport import bus
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if os.environ.get("GHOST_BENCH_LOWLATENCY"):
-        conf.insert_json5("transport/unicast/lowlatency", "true")
-        conf.insert_json5("transport/unicast/qos/enabled", "false")
-    conf.insert_json5("listen/endpoints", f'["{_endpoint(port)}"]' if listen else "[]")
-    if not listen:
-        conf.insert_json5("connect/endpoints", f'["{_endpoint(port)}"]')
-    return zenoh.open(conf)
+    endpoint = [f"tcp/127.0.0.1:{port}"]
+    lowlatency = bool(os.environ.get("GHOST_BENCH_LOWLATENCY"))
+    config = (bus.BusConfig(listen=endpoint, lowlatency=lowlatency) if listen
+              else bus.BusConfig(listen=[], connect=endpoint, lowlatency=lowlatency))
+    return bus.open_session(config)
 
 
 def _receiver(kind: str, port: int, key: str, address: bytes, ready, done, result) -> None:
