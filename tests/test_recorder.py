@@ -291,3 +291,26 @@ def test_a_recorder_behind_still_keeps_every_json_message(sessions, tmp_path: Pa
     kept = [m for m in open_recording(path).messages() if m.topic == events_key]
     assert [m.data["k"] for m in kept] == list(range(30))
     assert recorder.stats()["dropped"] == {frames_key: recorder.dropped[frames_key]} and recorder.dropped[frames_key] > 0
+
+
+def test_a_batch_is_recorded_as_its_samples_each_stamped_as_if_alone(sessions, tmp_path: Path) -> None:
+    a, b, _ = sessions
+    key = keys.key("wfs", "frame", root=unique_root())
+    recorder = Recorder(RecordingWriter(tmp_path / "batch.mcap"), flush_interval_s=0.2)
+    recorder.start(b, [key])
+    pub = bus.Publisher.declare(a, key, congestion=BLOCK)
+    try:
+        assert pub.wait_matched(5.0)
+        for first in (0, 10):
+            pub.put_encoded(*wire.encode_batch([wire.encode(np.full((3, 3), f, np.uint16), f, 0, 0, 1000 * f)
+                                                for f in range(first, first + 10)]))
+        assert wait_until(lambda: recorder.received == 20, 5.0)
+    finally:
+        pub.close()
+        recorder.close()
+    messages = list(open_recording(tmp_path / "batch.mcap").messages())
+    assert [m.frame for m in messages] == list(range(20))
+    assert all(np.array_equal(m.data, np.full((3, 3), m.frame, np.uint16)) for m in messages)
+    gaps = np.diff([m.log_time_ns for m in messages[:10]])
+    assert np.all(gaps == 1000)  # spread as they were published, ending at the batch's receive time
+    assert recorder.stats()["written"] == 20

@@ -12,6 +12,7 @@ import pytest
 import zenoh
 
 from rtc.transport import bus, keys, wire
+from waiting import wait_until
 
 DTYPES = ["float32", "float64", "uint16", "uint32", "int32", "uint8", "complex64"]
 
@@ -283,3 +284,62 @@ def test_a_slow_verb_on_a_worker_holds_up_no_other_query(sessions) -> None:
         for h in handles:
             h.undeclare()
         worker.close()
+
+
+def test_a_batch_splits_into_its_samples_and_a_single_sample_is_a_batch_of_one() -> None:
+    parts = [wire.encode(np.full((2, 3), f, np.float32), f, 10 + f, 20 + f, 30 + f) for f in range(3)]
+    parts.append(wire.encode(np.arange(5, dtype=np.uint16), 3, 0, 0, 33))  # the headers say each size
+    payload, att = wire.encode_batch(parts)
+    samples = wire.decode_all(payload, att)
+    assert [s.frame for s in samples] == [0, 1, 2, 3]
+    assert [s.t_publish_ns for s in samples] == [30, 31, 32, 33]
+    assert np.array_equal(samples[2].array, np.full((2, 3), 2, np.float32))
+    assert np.array_equal(samples[3].array, np.arange(5, dtype=np.uint16))
+    one = wire.split(*parts[0])
+    assert len(one) == 1 and one[0][1] == parts[0][1]
+    with pytest.raises(wire.WireError) as err:
+        wire.split(payload[:-2], att)  # the headers need more bytes than came
+    assert err.value.reason is wire.Reason.BAD_SIZE
+    with pytest.raises(wire.WireError) as err:
+        wire.split(payload, att + b"x")
+    assert err.value.reason is wire.Reason.BAD_HEADER
+    with pytest.raises(wire.WireError) as err:
+        wire.split(payload, att[:64] + b"BAD!" + att[68:])
+    assert err.value.reason is wire.Reason.BAD_MAGIC
+
+
+def test_batched_zenoh_copies_reach_every_kind_of_subscriber_in_order(sessions) -> None:
+    """A linked publisher's Zenoh copies go in batches of its window; a quiet stream's last ones are flushed."""
+    from rtc.transport import local_link
+    from rtc.transport.inputs import LatestSample
+
+    a, b = sessions
+    key = keys.key("wfs", "frame", root=unique_root())
+    addr = local_link.link_address(1, key)
+    receiver = local_link.LinkReceiver(addr, timeout_s=1.0)  # the link's consumer: it delivers
+    got: list[int] = []
+    sub = bus.subscribe(b, key, lambda s, r: s is not None and got.append(s.frame))
+    latest = LatestSample(b, key)
+    pub = bus.Publisher.declare(a, key, congestion=zenoh.CongestionControl.BLOCK,
+                                link=local_link.LinkSender(addr), batch_ns=50_000_000)
+    flusher = bus.BatchFlusher(period_s=0.01)
+    flusher.add(pub.batch)
+    try:
+        assert pub.wait_matched(5.0)
+        for f in range(30):
+            pub.put(np.full(4, f, np.uint16), f, 0, 0)
+            assert receiver.recv() is not None  # (a full receive queue would refuse the next datagrams)
+        assert wait_until(lambda: len(got) == 30, 5.0), got  # the last ones by the flusher
+        assert got == list(range(30))
+        assert pub.batch.samples == 30 and pub.batch.messages < 30
+        assert latest.latest().frame == 29  # of a batch, the newest sample
+        assert pub.link.sent == 30
+        receiver.close()  # the link no longer delivers: a sample goes at once
+        pub.put(np.full(4, 30, np.uint16), 30, 0, 0)
+        assert wait_until(lambda: got[-1] == 30, 2.0)
+    finally:
+        flusher.close()
+        pub.close()
+        sub.close()
+        latest.close()
+    assert sub.rejects.total == 0

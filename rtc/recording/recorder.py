@@ -43,7 +43,7 @@ _SAMPLE, _METADATA, _ATTACHMENT, _STOP = range(4)
 
 
 def classify(key: str, payload: bytes, attachment: bytes | None) -> wire.Sample | Any:
-    """Decode one bus message: a wire array if it has a GHST header, else JSON.
+    """Decode one bus message of one sample: a wire array if it has a GHST header, else JSON.
 
     Raises
     ------
@@ -55,6 +55,26 @@ def classify(key: str, payload: bytes, attachment: bytes | None) -> wire.Sample 
     if attachment is not None:
         raise wire.WireError(wire.Reason.BAD_MAGIC, f"attachment {attachment[:4]!r} on {key}")
     return wire.decode_json(payload)
+
+
+def samples_of(attachment: bytes | None) -> int:
+    """How many samples a bus message carries (a batch's headers, ``rtc.transport.wire.split``)."""
+    return max(1, len(attachment) // wire.HEADER_SIZE) if attachment is not None else 1
+
+
+def unbatch(key: str, payload: bytes, attachment: bytes | None, t_recv_ns: int) -> list[tuple[Any, int]]:
+    """Each value of a bus message (:func:`classify`) with its ``log_time``.
+
+    A batch arrived at once; its samples are stamped as if each had come
+    alone: the batch's receive time less how much earlier than the batch's
+    last sample it was published. One malformed sample rejects the whole
+    message (``rtc.transport.wire.WireError``), before any of it is written.
+    """
+    if attachment is None or len(attachment) <= wire.HEADER_SIZE:
+        return [(classify(key, payload, attachment), t_recv_ns)]
+    samples = [classify(key, p, a) for p, a in wire.split(payload, attachment)]
+    t_last = samples[-1].t_publish_ns
+    return [(sample, t_recv_ns - max(0, t_last - sample.t_publish_ns)) for sample in samples]
 
 
 class Recorder:
@@ -111,15 +131,16 @@ class Recorder:
                 return  # the wake-up of close(): everything before it in the channel is queued
             if zs.kind == zenoh.SampleKind.PUT:
                 att = zs.attachment
+                att = None if att is None else att.to_bytes()
                 if att is not None and self._queue.qsize() >= self.max_queued:
-                    self._drop(str(zs.key_expr))  # a stream's sample; JSON (events, telemetry) is always kept
+                    # a stream's sample or batch; JSON (events, telemetry) is always kept
+                    self._drop(str(zs.key_expr), samples_of(att))
                     continue
-                self._queue.put((_SAMPLE, str(zs.key_expr), zs.payload.to_bytes(),
-                                 None if att is None else att.to_bytes(), t_recv))
+                self._queue.put((_SAMPLE, str(zs.key_expr), zs.payload.to_bytes(), att, t_recv))
 
-    def _drop(self, key: str) -> None:
-        """A message the full queue cannot take: counted per key, logged at most every 5 s."""
-        self.dropped[key] = self.dropped.get(key, 0) + 1
+    def _drop(self, key: str, n: int = 1) -> None:
+        """A message of ``n`` samples the full queue cannot take: counted per key, logged at most every 5 s."""
+        self.dropped[key] = self.dropped.get(key, 0) + n
         now = time.monotonic()
         if now - self._last_drop_log > 5.0:
             self._last_drop_log = now
@@ -175,10 +196,12 @@ class Recorder:
             self.writer.add_attachment(item[1], item[2], item[3], item[4])
             return False
         _, key, payload, attachment, t_recv = item
-        self.received += 1
+        self.received += samples_of(attachment)
         try:
-            value = classify(key, payload, attachment)
-            self.writer.write(key, value, t_recv)
+            values = unbatch(key, payload, attachment, t_recv)
+            for value, log_time in values:
+                self.writer.write(key, value, log_time)
+                self.written += 1
         except wire.WireError as exc:
             self.rejects.count(exc.reason)
             log.debug("not recorded (%s): %s", key, exc)
@@ -187,7 +210,6 @@ class Recorder:
             self.rejects.count(wire.Reason.BAD_JSON)
             log.debug("not recorded (%s): %s", key, exc)
             return False
-        self.written += 1
         return True
 
     def stats(self) -> dict[str, Any]:

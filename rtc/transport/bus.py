@@ -12,6 +12,14 @@ priority has a 2-batch transmit queue and DROP waits 1 ms before dropping, so
 a burst into a receiver that is not draining (e.g. one holding the GIL) loses
 samples; streams that must not lose messages (events, tests) use
 ``CongestionControl.BLOCK``.
+
+Batches: where a stream's samples also go by the local link, the link
+carries the loop and Zenoh's copy only serves the other subscribers
+(recorder, monitor, science camera, status). Above a rate, those copies go
+as batches (:class:`Batch`, ``runtime.bus.batch_us``): several samples in
+one message (``rtc.transport.wire.split``), so the per-message cost of
+Zenoh in the publisher and in every subscriber is paid once per batch
+instead of once per frame. Every receiver here reads batches.
 """
 
 from __future__ import annotations
@@ -163,18 +171,90 @@ def free_loopback_port() -> int:
         return int(sock.getsockname()[1])
 
 
+class Batch:
+    """The Zenoh copies of a linked stream's samples, published together.
+
+    :meth:`add` keeps a sample; the sample that comes ``window_ns`` or more
+    after the oldest kept one publishes them all as one message. A stream
+    that stops leaves its last samples to :meth:`flush` (``older_than_ns``:
+    only if the oldest has waited that long), which a :class:`BatchFlusher`
+    calls. Both may run on different threads; the batch stays in order.
+    """
+
+    def __init__(self, publisher: zenoh.Publisher, window_ns: int) -> None:
+        self._pub = publisher
+        self.window_ns = window_ns
+        self._items: list[tuple[bytes, bytes]] = []
+        self._t_first = 0
+        self._lock = threading.Lock()
+        self.messages = 0  # batches published
+        self.samples = 0  # samples in them
+
+    def add(self, payload: bytes, attachment: bytes, t_ns: int) -> None:
+        with self._lock:
+            if not self._items:
+                self._t_first = t_ns
+            self._items.append((payload, attachment))
+            if t_ns - self._t_first >= self.window_ns:
+                self._publish()
+
+    def flush(self, older_than_ns: int = 0) -> None:
+        with self._lock:
+            if self._items and time.time_ns() - self._t_first >= older_than_ns:
+                self._publish()
+
+    def _publish(self) -> None:
+        payload, attachment = wire.encode_batch(self._items)
+        self.samples += len(self._items)
+        self.messages += 1
+        self._items = []
+        self._pub.put(payload, attachment=attachment)
+
+
+class BatchFlusher:
+    """A thread that flushes batches whose stream went quiet (every ``period_s``, those older than their window)."""
+
+    def __init__(self, period_s: float = 0.02) -> None:
+        self._batches: list[Batch] = []
+        self._stop = threading.Event()
+        self._period_s = period_s
+        self._thread: threading.Thread | None = None
+
+    def add(self, batch: Batch) -> None:
+        self._batches.append(batch)
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="batch-flusher", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._period_s):
+            for batch in list(self._batches):
+                try:
+                    batch.flush(batch.window_ns)
+                except Exception:  # noqa: BLE001 - a closed publisher must not end the others' flushing
+                    log.debug("batch flush failed", exc_info=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+
+
 class Publisher:
     """Publisher of wire-encoded arrays and JSON messages on one key.
 
     Create it with :meth:`declare`; the constructor only wraps. With a
     ``link`` (:class:`rtc.transport.local_link.LinkSender`) :meth:`put` sends each
     sample as a datagram to the key's consumer on this host first, then
-    publishes it on Zenoh as always.
+    publishes it on Zenoh as always: at once, or, with a ``batch_ns`` window
+    and a sample the link delivered, in a :class:`Batch` (a sample the link
+    could not deliver goes at once, after the batch kept so far).
     """
 
-    def __init__(self, publisher: zenoh.Publisher, link: LinkSender | None = None) -> None:
+    def __init__(self, publisher: zenoh.Publisher, link: LinkSender | None = None, batch_ns: int = 0) -> None:
         self._pub = publisher
         self.link = link
+        self.batch = Batch(publisher, batch_ns) if link is not None and batch_ns > 0 else None
         self._matched = threading.Event()
         self._listener: Any = None
 
@@ -188,12 +268,13 @@ class Publisher:
         congestion: zenoh.CongestionControl = zenoh.CongestionControl.DROP,
         express: bool = True,
         link: LinkSender | None = None,
+        batch_ns: int = 0,
     ) -> Publisher:
         """Declare a publisher with low-latency defaults (see module docstring)."""
         pub = session.declare_publisher(
             key, priority=priority, congestion_control=congestion, express=express
         )
-        return cls(pub, link)
+        return cls(pub, link, batch_ns)
 
     @property
     def key(self) -> str:
@@ -206,8 +287,11 @@ class Publisher:
         t_publish_ns = time.time_ns()
         payload, attachment = wire.encode(array, frame, t_exposure_ns, t_readout_ns,
                                           t_publish_ns, t_aux_ns)
-        if self.link is not None:
-            self.link.send(attachment, payload)
+        if self.link is not None and self.link.send(attachment, payload) and self.batch is not None:
+            self.batch.add(payload, attachment, t_publish_ns)
+            return t_publish_ns
+        if self.batch is not None:
+            self.batch.flush()  # the stream stays in order
         self._pub.put(payload, attachment=attachment)
         return t_publish_ns
 
@@ -231,7 +315,9 @@ class Publisher:
         return self._matched.wait(timeout_s)
 
     def close(self) -> None:
-        """Undeclare the publisher."""
+        """Publish what is batched, undeclare the publisher."""
+        if self.batch is not None:
+            self.batch.flush()
         if self._listener is not None:
             self._listener.undeclare()
         self._pub.undeclare()
@@ -281,17 +367,26 @@ def subscribe(
         if zs.kind != zenoh.SampleKind.PUT:
             return
         att = zs.attachment
+        key_expr = str(zs.key_expr)
         try:
-            sample = wire.decode(zs.payload.to_bytes(), None if att is None else att.to_bytes(),
-                                 expect, str(zs.key_expr))
-            if reject_nonfinite and wire.has_nonfinite(sample.array):
-                raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
+            parts = wire.split(zs.payload.to_bytes(), None if att is None else att.to_bytes())
         except wire.WireError as exc:
-            counter.count(exc.reason)
-            log.debug("rejected sample on %s: %s", zs.key_expr, exc)
-            _call(callback, counter, None, exc.reason)
-            return
-        _call(callback, counter, sample, None)
+            parts = []
+            reject(exc, key_expr)
+        for payload, attachment in parts:
+            try:
+                sample = wire.decode(payload, attachment, expect, key_expr)
+                if reject_nonfinite and wire.has_nonfinite(sample.array):
+                    raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
+            except wire.WireError as exc:
+                reject(exc, key_expr)
+                continue
+            _call(callback, counter, sample, None)
+
+    def reject(exc: wire.WireError, key_expr: str) -> None:
+        counter.count(exc.reason)
+        log.debug("rejected sample on %s: %s", key_expr, exc)
+        _call(callback, counter, None, exc.reason)
 
     return Subscription(session.declare_subscriber(key, on_sample), counter)
 

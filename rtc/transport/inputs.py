@@ -45,9 +45,9 @@ class LatestSample:
         zs = self._sub.try_recv()
         if zs is not None and zs.kind == zenoh.SampleKind.PUT:
             att = zs.attachment
-            try:
-                sample = wire.decode(zs.payload.to_bytes(), None if att is None else att.to_bytes(), self._expect,
-                                     str(zs.key_expr))
+            try:  # of a batch, the newest sample is the last
+                payload, att = wire.split(zs.payload.to_bytes(), None if att is None else att.to_bytes())[-1]
+                sample = wire.decode(payload, att, self._expect, str(zs.key_expr))
                 if wire.has_nonfinite(sample.array):
                     raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
                 self.sample = sample
@@ -211,29 +211,36 @@ class SampleQueue:
             sched.set_realtime(self._realtime)
         self.policy = sched.policy()
 
-    def _from_bus(self, zs: zenoh.Sample) -> wire.Sample | None:
-        """A Zenoh sample decoded and checked, unless the link brought it, or a newer one, first.
+    def _from_bus(self, zs: zenoh.Sample) -> list[wire.Sample]:
+        """A Zenoh message's samples decoded and checked, but those the link brought, or a newer one, first.
 
         Every sample the link did not bring is checked (rejects counted), even one found stale.
         """
         if zs.kind != zenoh.SampleKind.PUT or bus.is_wake(zs):
-            return None
+            return []
         att = zs.attachment
-        att = None if att is None else att.to_bytes()
-        if not self._claims.claim(att):
-            return None  # the link brought this one
-        sample = self._decode(zs.payload.to_bytes(), att, str(zs.key_expr))
-        if sample is not None and sample.t_publish_ns < self._link_t_publish:
-            self.superseded += 1  # its datagram was dropped (a full receive queue) and a newer one came
-            return None
-        return sample
+        try:
+            parts = wire.split(zs.payload.to_bytes(), None if att is None else att.to_bytes())
+        except wire.WireError as exc:
+            self.rejects.count(exc.reason)
+            return []
+        samples = []
+        for payload, header in parts:
+            if not self._claims.claim(header):
+                continue  # the link brought this one
+            sample = self._decode(payload, header, str(zs.key_expr))
+            if sample is not None and sample.t_publish_ns < self._link_t_publish:
+                self.superseded += 1  # its datagram was dropped (a full receive queue) and a newer one came
+                continue
+            if sample is not None:
+                samples.append(sample)
+        return samples
 
     def _take_bus(self, zs: zenoh.Sample | None, t_zs: int) -> bool:
         """Handle the newest good one of the Zenoh samples from ``zs`` on (under the lock); True if any."""
         newest, t_receive, good = None, 0, 0
         while zs is not None:
-            sample = self._from_bus(zs)
-            if sample is not None:
+            for sample in self._from_bus(zs):
                 good += 1
                 newest, t_receive = sample, t_zs
             zs = self._sub.try_recv()

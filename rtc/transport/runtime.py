@@ -64,6 +64,12 @@ class BusSection(_Frozen):
     faster (docs/performance.md), but with zenoh 1.10 a peer joining through the hub then often
     fails to link to some of the other peers (gossip auto-connect), so
     queries and streams between them are lost: off by default.
+
+    ``batch_us``: where the link carries a stream, Zenoh's copy only feeds
+    the other subscribers (recorder, monitor, science camera); at rates
+    whose period is at most half this window those copies go as batches
+    (``rtc.transport.bus.Batch``), one Zenoh message per window instead of
+    one per frame.
     """
 
     port: int = Field(7447, ge=1024, le=65535, description="TCP port on 127.0.0.1 of the bench hub")
@@ -71,6 +77,9 @@ class BusSection(_Frozen):
     lowlatency: bool = Field(False, description="zenoh low-latency transport (QoS off); same on every node")
     local_link: bool = Field(True, description="real time: WFS frames and DM commands also go as Unix "
                                                "datagrams between nodes on one host (rtc.transport.local_link)")
+    batch_us: int = Field(2000, ge=0, le=100_000,
+                          description="real time: the Zenoh copies of the linked streams go in batches of this "
+                                      "window where it holds two frames or more (0: every sample at once)")
 
 
 class RtcNodeConfig(_Frozen):

@@ -111,6 +111,7 @@ class Shell:
         self.bus_sched = "other"  # what zenoh's threads run at (set by run_node)
         self.cpu_latency = "system default"  # the CPU wake-up latency limit held (set by run_node)
         self._handles: list[Any] = []
+        self._flusher: bus.BatchFlusher | None = None
 
     @property
     def links(self) -> bool:
@@ -128,9 +129,22 @@ class Shell:
         block = lossless or self.ctx.lockstep
         sender = local_link.LinkSender(self._link_address(key)) if link and self.links else None
         pub = bus.Publisher.declare(self.session, key, congestion=zenoh.CongestionControl.BLOCK if block
-                                    else zenoh.CongestionControl.DROP, link=sender)
+                                    else zenoh.CongestionControl.DROP, link=sender,
+                                    batch_ns=self.batch_ns if sender is not None else 0)
         self._handles.append(pub)
+        if pub.batch is not None:
+            if self._flusher is None:
+                self._flusher = bus.BatchFlusher()
+                self._handles.insert(0, self._flusher)  # closed last: after every publisher flushed
+            self._flusher.add(pub.batch)
         return pub
+
+    @property
+    def batch_ns(self) -> int:
+        """The batch window of linked streams' Zenoh copies: ``runtime.bus.batch_us`` where it holds two
+        frames or more, else 0 (``rtc.transport.bus.Batch``)."""
+        window_ns = self.ctx.runtime.bus.batch_us * 1000
+        return window_ns if window_ns >= 2e9 / self.ctx.rate_hz else 0
 
     def outbox(self, key: str) -> bus.JsonOutbox:
         """A lossless JSON stream whose messages a thread of its own publishes (see ``bus.JsonOutbox``)."""
@@ -179,6 +193,7 @@ class Shell:
             except Exception:  # noqa: BLE001 - closing must go on
                 log.debug("undeclare failed", exc_info=True)
         self._handles.clear()
+        self._flusher = None
 
 
 def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,

@@ -23,6 +23,12 @@ malformed with a :class:`WireError` naming the reason.
   t_aux     i64    spare stamp (e.g. RTC compute end), ns, 0 if unused
   ========  =====  ==============================================
 
+A *batch* carries several samples of one stream in one message: the
+attachment is their headers one after the other (a multiple of 64 bytes),
+the payload their payloads in the same order (:func:`encode_batch`,
+:func:`split`). A message of one sample is the one-sample batch, so every
+receiver reads both the same way (:func:`decode_all`).
+
 Control, configuration, state and event messages are JSON
 (:func:`encode_json` / :func:`decode_json`) and carry no attachment.
 """
@@ -249,6 +255,53 @@ def decode(
             raise WireError(Reason.SHAPE_MISMATCH, f"got {shape}, expected {want_shape}")
     array = np.frombuffer(payload, dtype=dt).reshape(shape)
     return Sample(array, frame, t_exp, t_read, t_pub, t_aux, key)
+
+
+def encode_batch(items: list[tuple[bytes, bytes]]) -> tuple[bytes, bytes]:
+    """One message of the encoded samples ``items`` (``(payload, attachment)`` pairs of one stream, in order)."""
+    return b"".join(p for p, _ in items), b"".join(a for _, a in items)
+
+
+def split(payload: bytes | bytearray | memoryview, attachment: bytes | None
+          ) -> list[tuple[memoryview | bytes | bytearray, bytes | None]]:
+    """The ``(payload, attachment)`` of each sample of a message (one sample, or a batch).
+
+    A one-sample message comes back as it is (:func:`decode` checks it). A batch's
+    headers must each name a wire dtype and at most 4 dimensions, and their
+    payload sizes add up to the payload's: otherwise the whole batch is rejected.
+
+    Raises
+    ------
+    WireError
+        ``BAD_HEADER``, ``BAD_MAGIC``, ``BAD_DTYPE`` or ``BAD_SIZE`` for a malformed batch.
+    """
+    if attachment is None or len(attachment) <= HEADER_SIZE:
+        return [(payload, attachment)]
+    if len(attachment) % HEADER_SIZE:
+        raise WireError(Reason.BAD_HEADER, f"batch header of {len(attachment)} bytes, not a multiple of {HEADER_SIZE}")
+    view = memoryview(payload)
+    parts: list[tuple[memoryview | bytes | bytearray, bytes | None]] = []
+    offset = 0
+    for h in range(0, len(attachment), HEADER_SIZE):
+        header = attachment[h:h + HEADER_SIZE]
+        magic, _version, code, ndim, *rest = _HEADER.unpack(header)
+        if magic != MAGIC:
+            raise WireError(Reason.BAD_MAGIC, f"magic {magic!r} in a batch")
+        if code not in CODE_DTYPES or ndim > MAX_NDIM:
+            raise WireError(Reason.BAD_DTYPE if code not in CODE_DTYPES else Reason.BAD_HEADER,
+                            f"dtype code {code}, ndim {ndim} in a batch")
+        size = math.prod(rest[:ndim]) * CODE_DTYPES[code].itemsize
+        parts.append((view[offset:offset + size], header))
+        offset += size
+    if offset != len(view):
+        raise WireError(Reason.BAD_SIZE, f"batch payload {len(view)} B, its headers need {offset} B")
+    return parts
+
+
+def decode_all(payload: bytes | bytearray | memoryview, attachment: bytes | None,
+               expect: tuple[npt.DTypeLike, tuple[int, ...]] | None = None, key: str = "") -> list[Sample]:
+    """Every sample of a message (:func:`split`, then :func:`decode`); one bad sample rejects the message."""
+    return [decode(p, a, expect, key) for p, a in split(payload, attachment)]
 
 
 def identity(attachment: bytes | None) -> tuple[int, int] | None:
