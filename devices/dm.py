@@ -11,8 +11,29 @@ no dense (pixels x actuators) product on the hot path.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from devices.optics import pupil_coordinates
+
+
+@njit(nogil=True, cache=True)
+def apply_to_grid(commands: np.ndarray, index: np.ndarray, applied: np.ndarray, grid: np.ndarray) -> int:
+    """The DM driver's apply in one pass: ``commands`` clipped to 0..1 into ``applied`` and onto the
+    flattened map ``grid`` at the actuators' cells ``index`` (the rest of ``grid`` is left as it is);
+    returns how many actuators were clipped. A NaN command is clipped to 0 (the driver's inputs are
+    checked before; this only keeps the mirror's range)."""
+    clipped = 0
+    for a in range(commands.size):
+        c = commands[a]
+        if c > 1.0:
+            c = 1.0
+            clipped += 1
+        elif not c >= 0.0:
+            c = 0.0
+            clipped += 1
+        applied[a] = c
+        grid[index[a]] = c
+    return clipped
 
 
 def bmc492_layout(n_side: int = 24, corner: int = 6) -> np.ndarray:

@@ -185,3 +185,18 @@ def test_prime_rehearses_without_changing_any_state():
     twin.close()
     twin.react(fs[0])
     np.testing.assert_array_equal(pipe.react(fs[1]), twin.react(fs[1]))
+
+
+def test_the_dm_apply_clips_counts_and_maps_in_one_pass():
+    from devices.dm import DeformableMirror, apply_to_grid, bmc492_layout
+
+    dm = DeformableMirror(bmc492_layout(), n_pix=48)
+    commands = np.random.default_rng(3).uniform(-0.2, 1.2, dm.n_act).astype(np.float32)
+    commands[7] = np.nan
+    grid = np.full(dm.layout.size, -1.0, np.float32)
+    applied = np.empty(dm.n_act, np.float32)
+    n = apply_to_grid(commands, np.flatnonzero(dm.layout), applied, grid)
+    expected = np.clip(np.nan_to_num(commands, nan=0.0), 0.0, 1.0)
+    assert np.array_equal(applied, expected)
+    assert n == int(np.count_nonzero((commands < 0) | (commands > 1))) + 1  # the NaN too
+    assert np.array_equal(grid.reshape(dm.layout.shape), np.where(dm.layout, dm.to_grid(expected), -1.0))

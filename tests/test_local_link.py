@@ -206,3 +206,35 @@ def test_the_dm_busy_waits_only_where_its_window_can_catch_a_command() -> None:
     assert poll_lead_ns(400, int(1e9 / 1400)) > 0 and poll_lead_ns(400, int(1e9 / 1600)) == 0
     assert poll_lead_ns(2000, 200_000) == 0  # 5 kHz: 60 us would catch nothing
     assert poll_lead_ns(0, int(1e9 / 350)) == 0
+
+
+def test_a_pulled_link_gives_the_newest_sample_of_either_path_and_checks_each(sessions) -> None:
+    """The WFS camera's DM state: taken by its own thread at each exposure, no thread of its own."""
+    from rtc.transport.inputs import PulledLink
+
+    a, b = sessions
+    key = keys.key("dm", "state", root=f"t{uuid.uuid4().hex[:10]}")
+    addr = local_link.link_address(1, key)
+    pulled = PulledLink(b, key, addr, expect=("<f4", (3,)), reject_nonfinite=True)
+    linked = bus.Publisher.declare(a, key, congestion=zenoh.CongestionControl.BLOCK,
+                                   link=local_link.LinkSender(addr))
+    plain = bus.Publisher.declare(a, key, congestion=zenoh.CongestionControl.BLOCK)
+    try:
+        assert pulled.linked and linked.wait_matched(5.0)
+        assert pulled.latest() is None
+        for f in range(3):
+            linked.put(np.full(3, f, np.float32), f, 0, 0)
+        assert pulled.latest().frame == 2  # the datagrams are there at once
+        assert pulled.via_link == 3 and pulled.superseded == 2
+        time.sleep(0.2)  # their Zenoh copies come, and are dropped unread
+        assert pulled.latest().frame == 2 and pulled.via_bus == 0
+        plain.put(np.full(3, np.nan, np.float32), 3, 0, 0)
+        plain.put(np.zeros(4, np.float32), 4, 0, 0)
+        last = plain.put(np.full(3, 5, np.float32), 5, 0, 0)  # only Zenoh carries it
+        assert wait_until(lambda: pulled.latest().frame == 5, 2.0)
+        assert pulled.latest().t_publish_ns == last and pulled.via_bus == 1
+        assert pulled.rejects.as_dict() == {"nonfinite": 1, "shape_mismatch": 1}
+    finally:
+        linked.close()
+        plain.close()
+        pulled.close()

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from devices.dm import DeformableMirror
+from devices.dm import DeformableMirror, apply_to_grid
 from rtc.transport import bus, inputs, sched, wire
 from rtc.transport.inputs import Poll
 from rtc.transport.runtime import SafeState
@@ -90,6 +90,9 @@ class DmNode:
         self.loop_closed = False
         self._last_command_ns = 0
         self._lock = threading.Lock()
+        self._cells = np.flatnonzero(self.dm.layout)  # the actuators' cells of the published map
+        self._grid_2d = np.zeros(self.dm.layout.shape, np.float32)  # the map (0 where no actuator)
+        self._grid = self._grid_2d.reshape(-1)
         t = shell.topics
         self._state = shell.publisher(t.dm_state, link=True)  # the WFS camera takes the link
         self._events = shell.publisher(t.dm_events, lossless=True)
@@ -106,14 +109,16 @@ class DmNode:
     def _poll(self) -> Poll | None:
         """Busy-wait for commands (``runtime.sched.dm_poll_us``) in real time, on a local link.
 
-        Each idle turn decodes the last command again and clips the current one, so that the real
+        Each idle turn decodes the last command again and applies the current one to scratch buffers, so that the real
         command finds its code and data in the CPU's caches (docs/performance.md).
         """
         period_ns = int(1e9 / self.ctx.rate_hz)
         lead_ns = poll_lead_ns(self.ctx.runtime.sched.dm_poll_us, period_ns)
         if self.ctx.lockstep or not self.shell.links or lead_ns == 0:
             return None
-        return Poll(period_ns, lead_ns, lambda: self.dm.clip(self.commands), rehearse_every=1)
+        dry_applied, dry_grid = np.empty(self.dm.n_act, np.float32), np.zeros_like(self._grid)
+        return Poll(period_ns, lead_ns, lambda: apply_to_grid(self.commands, self._cells, dry_applied, dry_grid),
+                    rehearse_every=1)
 
     def _loop_state_from_rtc(self) -> None:
         try:
@@ -122,14 +127,18 @@ class DmNode:
         except (TimeoutError, bus.RemoteError, AttributeError):
             self.loop_closed = False
 
-    def apply(self, commands: np.ndarray, frame: int, t_command_ns: int, t_receive_ns: int) -> None:
-        """Hold ``commands`` (already validated) and publish the applied state."""
+    def apply(self, commands: np.ndarray, frame: int, t_command_ns: int, t_receive_ns: int) -> int:
+        """Hold ``commands`` (validated, clipped here to the mirror's range), publish the applied state;
+        returns how many actuators were clipped (``devices.dm.apply_to_grid``, one compiled pass)."""
+        applied = np.empty(self.dm.n_act, np.float32)  # held: the state query reads it
         with self._lock:
-            self.commands = commands
+            n_clipped = apply_to_grid(np.asarray(commands, np.float32), self._cells, applied, self._grid)
+            self.commands = applied
             self.frame = frame
             t_applied = time.time_ns()
-            self._state.put(self.dm.to_grid(commands, 0.0), frame, t_command_ns, t_receive_ns, t_applied)
+            self._state.put(self._grid_2d, frame, t_command_ns, t_receive_ns, t_applied)
             self.counts["applied"] += 1
+        return n_clipped
 
     def apply_local(self, commands: np.ndarray) -> None:
         """Apply a state the RTC did not command (start, control, watchdog): a DM-local frame."""
@@ -140,11 +149,10 @@ class DmNode:
         """The newest good command (rejected ones were counted by the queue; the last good one holds)."""
         self.counts["received"] += 1
         self._last_command_ns = t_receive
-        clipped, n_clipped = self.dm.clip(sample.array)
+        n_clipped = self.apply(sample.array, sample.frame, sample.t_publish_ns, t_receive)
         if n_clipped:
             self.counts["clipped_commands"] += 1
             self.counts["clipped_actuators"] += n_clipped
-        self.apply(clipped.astype(np.float32, copy=False), sample.frame, sample.t_publish_ns, t_receive)
 
     def _on_rtc_event(self, msg: bus.JsonMessage | None, reason: Any) -> None:
         if msg is None or not isinstance(msg.value, dict):

@@ -2,8 +2,9 @@
 
 On each exposure the node combines the latest SLM screen (``<root>/slm/phase``)
 with the DM surface of the latest applied state (``<root>/dm/state``; in real
-time by the local link too, on a thread at the loop's priority: light meets
-the mirror at once, while through Zenoh the state came late) through
+time the exposure thread takes the newest state as each exposure starts, from
+the local link, ``rtc.transport.inputs.PulledLink``: light meets the mirror
+at once, while through Zenoh the state came late; no thread wakes per state) through
 ``OpticalPath.wfs_phase``, the sum the in-process bench uses, and calls the
 WFS camera core object (ZWFS or PWFS) with the noise generator of the
 in-process bench (``tools.assembly.build.wfs_noise``). The composition root
@@ -41,6 +42,7 @@ from devices.dm import DeformableMirror
 from devices.linear_camera import LinearisedCamera, LinearReference
 from devices.nodes.dm_state import dm_state_now
 from rtc.transport import sched, wire
+from rtc.transport.inputs import PulledLink
 from rtc.transport.shell import NodeContext, Pacer, Shell, rate_since
 
 log = logging.getLogger(__name__)
@@ -82,6 +84,7 @@ class WfsNode:
         self._cond = threading.Condition()
         self._slm: tuple[int, np.ndarray] = (-1, np.zeros((n, n), np.float32))
         self._dm: tuple[int, np.ndarray] = dm_state_now(shell, self.dm.flat)
+        self._dm_sample: wire.Sample | None = None
         self._surface: tuple[np.ndarray, np.ndarray] | None = None
         self._ref: LinearReference | None = None
         self._ref_lock = threading.Lock()
@@ -99,11 +102,11 @@ class WfsNode:
         shell.subscribe(t.slm_phase, self._on_slm, expect=("<f4", (n, n)), reject_nonfinite=True)
         side = self.dm.n_side
         dm_expect = ("<f4", (side, side))
-        if shell.links:  # the DM's state by the local link, on a loop thread: part of the loop delay
-            shell.queue(t.dm_state, lambda s, _t: self._on_dm(s, None), expect=dm_expect, reject_nonfinite=True,
-                        realtime=ctx.runtime.sched.rt_priority, link=True)
-        else:  # lockstep waits for the very state a tick names: every one, in order
+        self._dm_in: PulledLink | None = None
+        if ctx.lockstep:  # lockstep waits for the very state a tick names: every one, in order
             shell.subscribe(t.dm_state, self._on_dm, expect=dm_expect, reject_nonfinite=True)
+        else:  # the state as each exposure starts: by the local link, read by the exposure thread itself
+            self._dm_in = shell.pulled(t.dm_state, expect=dm_expect, reject_nonfinite=True)
         if ctx.lockstep:
             shell.subscribe_json(t.clock_tick, lambda m, r: m is not None and self._ticks.put(m.value))
 
@@ -143,6 +146,11 @@ class WfsNode:
     def expose(self, k: int) -> None:
         """Expose frame k with the current SLM screen and DM state, publish it."""
         t_exposure = time.time_ns()
+        if self._dm_in is not None:
+            state = self._dm_in.latest()
+            if state is not None and state is not self._dm_sample:
+                self._dm_sample = state
+                self._on_dm(state, None)
         _, opd = self._slm
         dm_frame, commands = self._dm
         if self.linear is None:
@@ -203,7 +211,10 @@ class WfsNode:
         return {"published": self.published, "rate_hz": rate_since(self.published, self.t0_ns),
                 "skipped": self._pacer.skipped, "references": self.references,
                 "slm_frame": self._slm[0], "dm_frame": self._dm[0], "exposure_sched": self.policy,
-                "bus_sched": self.shell.bus_sched}
+                "bus_sched": self.shell.bus_sched,
+                **({"dm_states_via": {"link": self._dm_in.via_link, "zenoh": self._dm_in.via_bus,
+                                      "superseded": self._dm_in.superseded,
+                                      "rejected": self._dm_in.rejects.total}} if self._dm_in is not None else {})}
 
     def close(self) -> None:
         pass

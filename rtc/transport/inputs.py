@@ -60,6 +60,87 @@ class LatestSample:
         self._sub.undeclare()
 
 
+class PulledLink:
+    """The newest sample of a linked stream, taken by the consumer's own thread when it needs it.
+
+    For a node that needs a fast stream's newest sample at moments of its
+    own (the WFS camera needs the DM's state as each exposure starts): no
+    thread wakes per sample. :meth:`latest` reads every datagram the key's
+    local link queued since the last call, then Zenoh's copies (a ring of
+    ``capacity`` messages; those the link brought are dropped after reading
+    their header, :class:`rtc.transport.local_link.Claims`), so samples only
+    Zenoh carries (a producer on another host, or no link here) arrive too.
+    Every sample is decoded and checked (rejects counted); the newest good
+    one by publish stamp is kept, and the older good ones count as ``superseded``.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, link: bytes | None, *,
+                 expect: tuple[Any, tuple[int, ...]] | None = None, reject_nonfinite: bool = False,
+                 capacity: int = 64) -> None:
+        self.key = key
+        self._expect, self._nonfinite = expect, reject_nonfinite
+        self.rejects = wire.RejectCounter()
+        self.sample: wire.Sample | None = None
+        self.superseded = self.via_link = self.via_bus = 0
+        self._claims = local_link.Claims()
+        self._link: local_link.LinkReceiver | None = None
+        if link is not None:
+            try:
+                self._link = local_link.LinkReceiver(link)
+            except local_link.LinkBusy as exc:
+                log.warning("%s: %s comes by Zenoh only", exc, key)
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+
+    @property
+    def linked(self) -> bool:
+        return self._link is not None
+
+    def _take(self, payload: bytes | memoryview, attachment: bytes | None) -> bool:
+        if not self._claims.claim(attachment):
+            return False
+        try:
+            sample = wire.decode(payload, attachment, self._expect, self.key)
+            if self._nonfinite and wire.has_nonfinite(sample.array):
+                raise wire.WireError(wire.Reason.NONFINITE, "NaN or Inf in array")
+        except wire.WireError as exc:
+            self.rejects.count(exc.reason)
+            return False
+        if self.sample is not None and sample.t_publish_ns <= self.sample.t_publish_ns:
+            self.superseded += 1  # older than the one kept (its datagram was dropped, a full queue)
+            return False
+        self.sample = sample
+        return True
+
+    def latest(self) -> wire.Sample | None:
+        """The newest good sample so far (None before the first)."""
+        newer = 0
+        if self._link is not None:
+            while (datagram := self._link.try_recv()) is not None:
+                if datagram and self._take(*local_link.split(datagram)):
+                    self.via_link += 1
+                    newer += 1
+        while (zs := self._sub.try_recv()) is not None:
+            if zs.kind != zenoh.SampleKind.PUT:
+                continue
+            att = zs.attachment
+            try:
+                parts = wire.split(zs.payload.to_bytes(), None if att is None else att.to_bytes())
+            except wire.WireError as exc:
+                self.rejects.count(exc.reason)
+                continue
+            for payload, header in parts:
+                if self._take(payload, header):
+                    self.via_bus += 1
+                    newer += 1
+        self.superseded += max(0, newer - 1)
+        return self.sample
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        if self._link is not None:
+            self._link.close()
+
+
 Check = Callable[[wire.Sample], "wire.Reason | None"]
 
 

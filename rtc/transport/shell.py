@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import zenoh
 
 from rtc.transport import bus, keys, local_link, sched, wire
-from rtc.transport.inputs import LatestSample, SampleQueue
+from rtc.transport.inputs import LatestSample, PulledLink, SampleQueue
 from rtc.transport.runtime import Clock, RuntimeConfig
 
 log = logging.getLogger(__name__)
@@ -170,6 +170,12 @@ class Shell:
         q = SampleQueue(self.session, key, handle, link=address, **kwargs)
         self._handles.append(q)
         return q
+
+    def pulled(self, key: str, **kwargs: Any) -> PulledLink:
+        """A :class:`PulledLink` of ``key`` (its local link too where :attr:`links`)."""
+        sub = PulledLink(self.session, key, self._link_address(key) if self.links else None, **kwargs)
+        self._handles.append(sub)
+        return sub
 
     def latest(self, key: str, expect: tuple[Any, tuple[int, ...]] | None = None) -> LatestSample:
         sub = LatestSample(self.session, key, expect)
