@@ -15,7 +15,7 @@ samples; streams that must not lose messages (events, tests) use
 
 Batches: where a stream's samples also go by the local link, the link
 carries the loop and Zenoh's copy only serves the other subscribers
-(recorder, monitor, science camera, status). Above a rate, those copies go
+(recorder, monitor, science camera, status). With a window set (off by default), those copies go
 as batches (:class:`Batch`, ``runtime.bus.batch_us``): several samples in
 one message (``rtc.transport.wire.split``), so the per-message cost of
 Zenoh in the publisher and in every subscriber is paid once per batch
@@ -175,17 +175,20 @@ class Batch:
     """The Zenoh copies of a linked stream's samples, published together.
 
     :meth:`add` keeps a sample; the sample that comes ``window_ns`` or more
-    after the oldest kept one publishes them all as one message. A stream
-    that stops leaves its last samples to :meth:`flush` (``older_than_ns``:
-    only if the oldest has waited that long), which a :class:`BatchFlusher`
-    calls. Both may run on different threads; the batch stays in order.
+    after the oldest kept one publishes them all as one message, on the
+    caller's thread. A stream that goes quiet leaves its last samples to
+    :meth:`flush` (``quiet_ns``: only if nothing was added for that long),
+    which a :class:`BatchFlusher` calls. The lock only guards the list: no
+    thread publishes while holding it, so a low-priority flusher never holds
+    up the loop thread that adds (priority inversion), and the flusher only
+    takes a batch no sample has joined for a window, so the two never race.
     """
 
     def __init__(self, publisher: zenoh.Publisher, window_ns: int) -> None:
         self._pub = publisher
         self.window_ns = window_ns
         self._items: list[tuple[bytes, bytes]] = []
-        self._t_first = 0
+        self._t_first = self._t_last = 0
         self._lock = threading.Lock()
         self.messages = 0  # batches published
         self.samples = 0  # samples in them
@@ -194,25 +197,31 @@ class Batch:
         with self._lock:
             if not self._items:
                 self._t_first = t_ns
+            self._t_last = t_ns
             self._items.append((payload, attachment))
-            if t_ns - self._t_first >= self.window_ns:
-                self._publish()
+            items = self._take() if t_ns - self._t_first >= self.window_ns else None
+        if items:
+            self._publish(items)
 
-    def flush(self, older_than_ns: int = 0) -> None:
+    def flush(self, quiet_ns: int = 0) -> None:
         with self._lock:
-            if self._items and time.time_ns() - self._t_first >= older_than_ns:
-                self._publish()
+            items = self._take() if self._items and time.time_ns() - self._t_last >= quiet_ns else None
+        if items:
+            self._publish(items)
 
-    def _publish(self) -> None:
-        payload, attachment = wire.encode_batch(self._items)
-        self.samples += len(self._items)
+    def _take(self) -> list[tuple[bytes, bytes]]:
+        items, self._items = self._items, []
+        self.samples += len(items)
         self.messages += 1
-        self._items = []
+        return items
+
+    def _publish(self, items: list[tuple[bytes, bytes]]) -> None:
+        payload, attachment = wire.encode_batch(items)
         self._pub.put(payload, attachment=attachment)
 
 
 class BatchFlusher:
-    """A thread that flushes batches whose stream went quiet (every ``period_s``, those older than their window)."""
+    """A thread that flushes batches whose stream went quiet (every ``period_s``, those no sample joined for a window)."""
 
     def __init__(self, period_s: float = 0.02) -> None:
         self._batches: list[Batch] = []

@@ -69,7 +69,10 @@ class BusSection(_Frozen):
     the other subscribers (recorder, monitor, science camera); at rates
     whose period is at most half this window those copies go as batches
     (``rtc.transport.bus.Batch``), one Zenoh message per window instead of
-    one per frame.
+    one per frame. Off by default: at 1 kHz with the recorder running, 2 ms
+    batches let the recorder keep 69-87 % of each loop stream instead of
+    16-30 %, but the RTC then stalled for 0.4-1.4 s every ~2 s and the DM's
+    watchdog tripped (docs/performance.md, "Batched Zenoh copies").
     """
 
     port: int = Field(7447, ge=1024, le=65535, description="TCP port on 127.0.0.1 of the bench hub")
@@ -77,9 +80,10 @@ class BusSection(_Frozen):
     lowlatency: bool = Field(False, description="zenoh low-latency transport (QoS off); same on every node")
     local_link: bool = Field(True, description="real time: WFS frames and DM commands also go as Unix "
                                                "datagrams between nodes on one host (rtc.transport.local_link)")
-    batch_us: int = Field(2000, ge=0, le=100_000,
+    batch_us: int = Field(0, ge=0, le=100_000,
                           description="real time: the Zenoh copies of the linked streams go in batches of this "
-                                      "window where it holds two frames or more (0: every sample at once)")
+                                      "window where it holds two frames or more (0, the default: every sample "
+                                      "at once; see docs/performance.md before turning it on)")
 
 
 class RtcNodeConfig(_Frozen):
