@@ -14,6 +14,9 @@ latency chain.
 
 Everything the control verbs and the status change or read is here too, and
 they take :attr:`FramePath.lock` for it: held only for short, bounded work.
+No Zenoh thread ever waits for that lock (the frame thread publishes while
+holding it): the DM states take :attr:`FramePath.latency_lock`, and the
+status queryable runs on a worker of its own.
 """
 from __future__ import annotations
 
@@ -67,6 +70,11 @@ class FramePath:
         self.residual_every = max(1, int(round(rate_hz / settings.residual_max_hz)))
         self.counts = {"frames": 0, "commands": 0, "stale": 0, "missed": 0, "divergences": 0}
         self.lock = threading.RLock()
+        # the latency log's own lock, for the DM states that close its chains on Zenoh's receive thread:
+        # that thread must never wait for the frame lock, which the frame thread holds while it publishes
+        # on Zenoh (a publication that can need Zenoh's thread: with a slow subscriber the two held each
+        # other up for 0.3-1.1 s, docs/performance.md)
+        self.latency_lock = threading.Lock()
         self.last_frame = -1
         self.last_divergence: dict[str, Any] | None = None  # frame and reason of the last self-opening
         self.measure: BusMeasure | None = None  # set while a calibration takes the frames
@@ -125,8 +133,9 @@ class FramePath:
                     result = self.pipeline.review(commands, was_closed)
                     if result.event:
                         self.send(result.commands, sample, time.time_ns())
-            self.latency.record(f, sample.t_exposure_ns, sample.t_readout_ns, sample.t_publish_ns, t_receive,
-                                t_done, t_command)
+            with self.latency_lock:
+                self.latency.record(f, sample.t_exposure_ns, sample.t_readout_ns, sample.t_publish_ns, t_receive,
+                                    t_done, t_command)
             self.counts["frames"] += 1
             if not reviewed:
                 return
@@ -150,11 +159,12 @@ class FramePath:
     def on_dm_state(self, sample: wire.Sample | None, reason: Any) -> None:
         """A DM state: the applied stamp of a loop command closes its latency chain."""
         if sample is not None and is_loop_frame(sample.frame):
-            with self.lock:
+            with self.latency_lock:  # not the frame lock: this runs on Zenoh's thread (see ``latency_lock``)
                 self.latency.applied(sample.frame, sample.t_aux_ns)
 
     def reset(self) -> None:
         """Counters and latency back to zero (the caller holds :attr:`lock`; reject counts are cumulative)."""
-        self.latency.reset()
+        with self.latency_lock:
+            self.latency.reset()
         self.counts = dict.fromkeys(self.counts, 0)
         self.t0_ns = time.time_ns()

@@ -95,7 +95,9 @@ class RtcNode:
         for verb, handler in self.control.verbs.items():
             shell.serve(t.control("rtc", verb), lambda _k, req, h=handler: h(req if req is not None else {}),
                         worker=worker)
-        shell.serve(t.control("rtc", "status"), lambda _k, _req: self.reporter.status())
+        # the status takes the frame lock: answered on a thread of its own, never on Zenoh's (frame_path)
+        shell.serve(t.control("rtc", "status"), lambda _k, _req: self.reporter.status(),
+                    worker=shell.worker("rtc-status", priority=max(0, ctx.runtime.sched.bus_priority - 1)))
 
     def _poll(self) -> Poll | None:
         """Busy-wait for frames (``runtime.sched.rtc_poll_us``) only in real time, on a CPU of its own."""

@@ -15,7 +15,7 @@ samples; streams that must not lose messages (events, tests) use
 
 Batches: where a stream's samples also go by the local link, the link
 carries the loop and Zenoh's copy only serves the other subscribers
-(recorder, monitor, science camera, status). With a window set (off by default), those copies go
+(recorder, monitor, science camera, status). From 1 kHz (a 2 ms window), those copies go
 as batches (:class:`Batch`, ``runtime.bus.batch_us``): several samples in
 one message (``rtc.transport.wire.split``), so the per-message cost of
 Zenoh in the publisher and in every subscriber is paid once per batch

@@ -69,10 +69,7 @@ class BusSection(_Frozen):
     the other subscribers (recorder, monitor, science camera); at rates
     whose period is at most half this window those copies go as batches
     (``rtc.transport.bus.Batch``), one Zenoh message per window instead of
-    one per frame. Off by default: at 1 kHz with the recorder running, 2 ms
-    batches let the recorder keep 69-87 % of each loop stream instead of
-    16-30 %, but the RTC then stalled for 0.4-1.4 s every ~2 s and the DM's
-    watchdog tripped (docs/performance.md, "Batched Zenoh copies").
+    one per frame (docs/performance.md, "Batched Zenoh copies").
     """
 
     port: int = Field(7447, ge=1024, le=65535, description="TCP port on 127.0.0.1 of the bench hub")
@@ -80,10 +77,9 @@ class BusSection(_Frozen):
     lowlatency: bool = Field(False, description="zenoh low-latency transport (QoS off); same on every node")
     local_link: bool = Field(True, description="real time: WFS frames and DM commands also go as Unix "
                                                "datagrams between nodes on one host (rtc.transport.local_link)")
-    batch_us: int = Field(0, ge=0, le=100_000,
+    batch_us: int = Field(2000, ge=0, le=100_000,
                           description="real time: the Zenoh copies of the linked streams go in batches of this "
-                                      "window where it holds two frames or more (0, the default: every sample "
-                                      "at once; see docs/performance.md before turning it on)")
+                                      "window where it holds two frames or more (0: every sample at once)")
 
 
 class RtcNodeConfig(_Frozen):
@@ -181,6 +177,13 @@ class SchedConfig(_Frozen):
     at once (on a virtual machine a halt hands the core back to the host), as
     ``cyclictest`` and real-time tuning profiles do, at the cost of idle CPUs
     running hot while the bench is up.
+
+    With ``recorder_idle`` the recorder runs ``SCHED_IDLE`` on every CPU,
+    the RTC's included: it takes only CPU time no other thread of the
+    machine wants, so it never delays a loop thread, and it uses the idle
+    time of the RTC's CPU, where an isolated RTC leaves most of it (at
+    1 kHz with batches, 97 % of each loop stream kept instead of 18-29 %;
+    docs/performance.md).
     """
 
     rt_priority: int = Field(10, ge=0, le=99, description="SCHED_FIFO priority of the loop threads; 0 = off")
@@ -202,6 +205,8 @@ class SchedConfig(_Frozen):
                                         "1.5 kHz: the DM shares its CPU); 0 = block")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
     background_nice: int = Field(10, ge=0, le=19, description="nice of the recorder and sci processes")
+    recorder_idle: bool = Field(True, description="the recorder runs SCHED_IDLE on every CPU, the RTC's "
+                                                  "included: only on CPU time no other thread wants")
 
 
 class RuntimeConfig(_Frozen):

@@ -35,6 +35,19 @@ def set_nice(nice: int) -> bool:
         return False
 
 
+def set_idle() -> bool:
+    """``SCHED_IDLE`` for the calling thread (and the threads it starts later): it runs only on CPU time
+    no other thread wants; False if refused or not on Linux. Needs no privilege."""
+    if not hasattr(os, "SCHED_IDLE"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return True
+    except OSError as exc:
+        _warn_once("SCHED_IDLE", exc)
+        return False
+
+
 def set_realtime(priority: int) -> bool:
     """``SCHED_FIFO`` at ``priority`` for the calling thread (0: leave it alone); False if refused."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):

@@ -231,8 +231,11 @@ def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, s
     try:
         node = factory(ctx, shell)
         gc.freeze()  # and so does the node (no collection here: its queues already run)
-        shell.serve(ctx.topics.config(node.name), lambda _k, _r: node.describe())
-        shell.serve(ctx.topics.state(node.name), lambda _k, _r: node.state())
+        # on a thread of the node's, not Zenoh's: a node's state may wait for a lock its loop thread holds
+        # while that thread publishes (rtc.node.frame_path)
+        queries = shell.worker(f"{node.name}-queries")
+        shell.serve(ctx.topics.config(node.name), lambda _k, _r: node.describe(), worker=queries)
+        shell.serve(ctx.topics.state(node.name), lambda _k, _r: node.state(), worker=queries)
         token = bus.announce(session, node.name, ctx.root)
         log.info("node %s up", node.name)
         node.run(stop)

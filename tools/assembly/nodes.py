@@ -22,7 +22,7 @@ from calibration.fits import CalibrationFileError
 from devices.config import make_wfs_optics
 from rtc.transport.bus import NODE_RUNTIME, BusConfig
 from rtc.transport.runtime import cube_frames, isolates_rtc, use_linear_camera
-from rtc.transport.sched import cpu_plan, pin_process, set_nice
+from rtc.transport.sched import cpu_plan, pin_process, set_idle, set_nice
 from rtc.transport.shell import Node, NodeContext, Shell, run_node
 from tools.assembly import build
 from tools.assembly.config import BenchConfig, ConfigError
@@ -142,10 +142,14 @@ def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -
     os.environ.setdefault("ZENOH_RUNTIME", NODE_RUNTIME)  # read when the session opens; the user's wins
     sched = cfg.runtime.sched
     cpus = cpu_plan(name, isolates_rtc(sched, cfg.loop.rate_hz), sched.rtc_cpu)
+    if name == "recorder" and sched.recorder_idle:
+        cpus = None  # every CPU, the RTC's too, at SCHED_IDLE (set below)
     if cpus is not None:
         pin_process(cpus)  # before the session opens: zenoh's threads inherit it
     if name in CRITICAL_NODES:
         set_nice(sched.critical_nice)  # before the session opens: zenoh's threads inherit it
+    elif name == "recorder" and sched.recorder_idle:
+        set_idle()
     elif name in BACKGROUND_NODES:
         set_nice(sched.background_nice)
     # zenoh delivers samples on its own threads, which need the GIL: with the default 5 ms switch
