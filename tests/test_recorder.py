@@ -40,14 +40,20 @@ def sessions():
     a.close()
 
 
+def recording(publisher_session: zenoh.Session, recorder_session: zenoh.Session, key: str,
+              path: Path) -> tuple[Recorder, bus.Publisher]:
+    """A recorder of ``key`` to ``path``, and a lossless publisher on it that the recorder matches."""
+    recorder = Recorder(RecordingWriter(path), flush_interval_s=0.2)
+    recorder.start(recorder_session, [key])
+    pub = bus.Publisher.declare(publisher_session, key, congestion=BLOCK)
+    assert pub.wait_matched(5.0)
+    return recorder, pub
+
+
 def test_a_recorder_of_one_concrete_key_keeps_every_message_and_stops_at_once(sessions, tmp_path: Path) -> None:
     a, b, _ = sessions
-    key = keys.key("dm", "command", root=unique_root())
-    recorder = Recorder(RecordingWriter(tmp_path / "one.mcap"), flush_interval_s=0.2)
-    recorder.start(b, [key])
-    pub = bus.Publisher.declare(a, key, congestion=BLOCK)
+    recorder, pub = recording(a, b, keys.key("dm", "command", root=unique_root()), tmp_path / "one.mcap")
     try:
-        assert pub.wait_matched(5.0)
         for frame in range(50):
             pub.put(np.full(492, frame, np.float32), frame, 0, 0)
         assert wait_until(lambda: recorder.received == 50, 5.0)
@@ -265,6 +271,30 @@ def test_a_recorder_that_falls_behind_drops_and_counts_instead_of_growing(sessio
     assert json.loads(meta["dropped_json"]) == {key: dropped[key]}
 
 
+def test_the_bound_counts_a_batch_as_its_samples(sessions, tmp_path: Path) -> None:
+    a, b, _ = sessions
+    key = keys.key("wfs", "frame", root=unique_root())
+    gate = threading.Event()
+    path = tmp_path / "batches.mcap"
+    recorder = Recorder(GatedWriter(path, gate), flush_interval_s=0.2, max_queued=10)
+    recorder.start(b, [key])
+    pub = bus.Publisher.declare(a, key, congestion=BLOCK)
+    try:
+        assert pub.wait_matched(5.0)
+        for first in range(0, 60, 5):  # 12 batches of 5 samples
+            pub.put_encoded(*wire.encode_batch([wire.encode(np.full(4, f, np.uint16), f, 0, 0, f + 1)
+                                                for f in range(first, first + 5)]))
+        assert wait_until(lambda: sum(recorder.dropped.values()) + recorder.stats()["queued"] >= 55, 5.0)
+        assert recorder.stats()["queued"] <= 15  # the bound in samples (+ the batch the writer holds)
+    finally:
+        gate.set()
+        pub.close()
+        recorder.close()
+    dropped = recorder.stats()["dropped"][key]
+    written = [m.frame for m in open_recording(path).messages()]
+    assert dropped % 5 == 0 and len(written) + dropped == 60 and written == sorted(written)
+
+
 def test_a_recorder_behind_still_keeps_every_json_message(sessions, tmp_path: Path) -> None:
     """Events and telemetry are few and carry what happened: only stream samples are dropped."""
     a, b, _ = sessions
@@ -295,12 +325,8 @@ def test_a_recorder_behind_still_keeps_every_json_message(sessions, tmp_path: Pa
 
 def test_a_batch_is_recorded_as_its_samples_each_stamped_as_if_alone(sessions, tmp_path: Path) -> None:
     a, b, _ = sessions
-    key = keys.key("wfs", "frame", root=unique_root())
-    recorder = Recorder(RecordingWriter(tmp_path / "batch.mcap"), flush_interval_s=0.2)
-    recorder.start(b, [key])
-    pub = bus.Publisher.declare(a, key, congestion=BLOCK)
+    recorder, pub = recording(a, b, keys.key("wfs", "frame", root=unique_root()), tmp_path / "batch.mcap")
     try:
-        assert pub.wait_matched(5.0)
         for first in (0, 10):
             pub.put_encoded(*wire.encode_batch([wire.encode(np.full((3, 3), f, np.uint16), f, 0, 0, 1000 * f)
                                                 for f in range(first, first + 10)]))

@@ -11,10 +11,10 @@ publishers dropped samples for it). The writer thread also owns every file
 operation (metadata and attachments are queued too) and ends the current
 chunk every ``flush_interval_s``, which bounds what a SIGKILL can lose.
 
-The queue is bounded (``max_queued`` messages, about 2 s of every stream
-at 5 kHz): a writer that cannot keep up (at 5 kHz on two cores it could
-not: docs/performance.md) makes the
-receivers drop and count the newest stream samples (JSON messages, the
+The queue is bounded (``max_queued`` samples, a batch counting as its
+samples, about 2 s of every stream at 5 kHz, and what is queued at a stop
+is written within seconds): a writer that cannot keep up (at 5 kHz on two
+cores it could not: docs/performance.md) makes the receivers drop and count the newest stream samples (JSON messages, the
 events and telemetry, are always queued) instead of growing the
 process's memory without limit, 0.7 GB a minute at 5 kHz before the bound.
 Drops are counted per key (``stats()["dropped"]``), logged, and written with
@@ -92,6 +92,8 @@ class Recorder:
                  max_queued: int = 50_000) -> None:
         self.writer = writer
         self.max_queued = max_queued
+        self._queued = 0  # samples in the queue (receivers add, the writer subtracts)
+        self._count_lock = threading.Lock()
         self.dropped: dict[str, int] = {}
         self._last_drop_log = 0.0
         self.capacity = capacity
@@ -132,10 +134,13 @@ class Recorder:
             if zs.kind == zenoh.SampleKind.PUT:
                 att = zs.attachment
                 att = None if att is None else att.to_bytes()
-                if att is not None and self._queue.qsize() >= self.max_queued:
+                n = samples_of(att)
+                if att is not None and self._queued >= self.max_queued:
                     # a stream's sample or batch; JSON (events, telemetry) is always kept
-                    self._drop(str(zs.key_expr), samples_of(att))
+                    self._drop(str(zs.key_expr), n)
                     continue
+                with self._count_lock:
+                    self._queued += n
                 self._queue.put((_SAMPLE, str(zs.key_expr), zs.payload.to_bytes(), att, t_recv))
 
     def _drop(self, key: str, n: int = 1) -> None:
@@ -144,7 +149,7 @@ class Recorder:
         now = time.monotonic()
         if now - self._last_drop_log > 5.0:
             self._last_drop_log = now
-            log.warning("recorder behind by %d messages: dropping (so far %s)", self.max_queued,
+            log.warning("recorder behind by %d samples: dropping (so far %s)", self.max_queued,
                         dict(sorted(self.dropped.items())))
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -196,7 +201,10 @@ class Recorder:
             self.writer.add_attachment(item[1], item[2], item[3], item[4])
             return False
         _, key, payload, attachment, t_recv = item
-        self.received += samples_of(attachment)
+        n = samples_of(attachment)
+        with self._count_lock:
+            self._queued -= n
+        self.received += n
         try:
             values = unbatch(key, payload, attachment, t_recv)
             for value, log_time in values:
@@ -214,7 +222,7 @@ class Recorder:
 
     def stats(self) -> dict[str, Any]:
         """Counts of received, written and rejected messages, and the queue depth."""
-        return {"received": self.received, "written": self.written, "queued": self._queue.qsize(),
+        return {"received": self.received, "written": self.written, "queued": self._queued,
                 "dropped": dict(sorted(self.dropped.items())), "rejected": self.rejects.as_dict()}
 
     def close(self, timeout_s: float = 30.0) -> None:
