@@ -18,10 +18,11 @@ the rest:
 With ``gaussian_noise=True`` (the real-time default) a frame is one compiled
 kernel (:func:`expose_gaussian`: the first-order term, then photon and read
 noise together as one Gaussian of variance ``E + read_noise^2``, one
-standard normal per pixel drawn by the camera's own ``Generator`` into a
-kept buffer, then the ADC), allocating nothing but the frame; at the tens
-to thousands of photo-electrons per pixel of the bench the difference from
-Poisson noise is a skewness of 1/sqrt(N) (0.1 at 100 e-). Lockstep runs
+standard normal per pixel, drawn by the camera's own ``Generator``
+:data:`NORMAL_BLOCK` frames at a time into a kept block, then the ADC),
+allocating nothing but the frame; at the tens to thousands of
+photo-electrons per pixel of the bench the difference from Poisson noise
+is a skewness of 1/sqrt(N) (0.1 at 100 e-). Lockstep runs
 keep the detector's exact model.
 
 What it gets wrong, knowingly: the sensor's response to DM changes is the
@@ -41,6 +42,9 @@ from numba import njit
 
 from calibration.matrices import mvm_f32, mvm_int8, quantise_rows
 from devices.bench import WavefrontSensorCamera
+
+
+NORMAL_BLOCK = 64  # frames of standard normals drawn at once
 
 
 @njit(nogil=True, cache=True)
@@ -109,7 +113,7 @@ class LinearisedCamera:
     """
 
     def __init__(self, wfs: WavefrontSensorCamera, zonal_im: np.ndarray, gaussian_noise: bool = False,
-                 int8: bool = False) -> None:
+                 int8: bool = False, normal_block: int = NORMAL_BLOCK) -> None:
         self.wfs = wfs
         self.detector = wfs.detector  # type: ignore[attr-defined]
         self.gaussian_noise = gaussian_noise
@@ -121,7 +125,11 @@ class LinearisedCamera:
         self._q = quantise_rows(self._im) if int8 else None
         self._dc = np.empty(self._im.shape[1], np.float32)
         self._de = np.empty(self._index.size, np.float32)
-        self._z = np.empty(int(np.prod(wfs.frame_shape)), np.float32)
+        # standard normals for ``normal_block`` frames at a time: one call of numpy's sampler per block
+        # instead of one per frame (the same stream: the generator is consumed in the same order)
+        self._z_block = np.empty((normal_block, int(np.prod(wfs.frame_shape))), np.float32)
+        self._z_next = normal_block
+        self._z_rng: np.random.Generator | None = None
 
     @property
     def n_act(self) -> int:
@@ -147,13 +155,17 @@ class LinearisedCamera:
             return self.detector.read_out(self.expected(ref, commands), rng)
         d = self.detector
         out = np.empty(ref.expected_e.shape, np.uint16)  # the frame goes to the bus: a new array
-        rng.standard_normal(dtype=np.float32, out=self._z)  # numpy's sampler: faster than numba's
+        if self._z_next == len(self._z_block) or rng is not self._z_rng:  # a new block, of this generator
+            rng.standard_normal(dtype=np.float32, out=self._z_block)  # numpy's sampler: faster than numba's
+            self._z_next, self._z_rng = 0, rng
+        z = self._z_block[self._z_next]
+        self._z_next += 1
         c = np.asarray(commands, np.float32)
         if self._q is None:
             _response_f32(self._im, c, ref.commands, self._dc, self._de)
         else:
             _response_int8(self._q[0], self._q[1], c, ref.commands, self._dc, self._de)
-        expose_gaussian(ref.expected_e.reshape(-1), self._index, self._de, float(ref.scale_e), self._z,
+        expose_gaussian(ref.expected_e.reshape(-1), self._index, self._de, float(ref.scale_e), z,
                         d.photon_noise, float(d.read_noise_e), float(d.gain_e_per_adu), float(d.bias_adu),
                         float(d.full_scale_adu), out.reshape(-1))
         return out

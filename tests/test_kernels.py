@@ -145,7 +145,7 @@ def test_bare_reference_kernel_is_a_leaky_integrator():
 
 def test_linear_camera_kernel_noise_has_the_poisson_and_read_variance():
     """The compiled linear camera: the mean is the first-order image, the variance E + read noise^2."""
-    from devices.linear_camera import LinearisedCamera, LinearReference
+    from devices.linear_camera import NORMAL_BLOCK, LinearisedCamera, LinearReference
 
     class Camera:  # the WavefrontSensorCamera surface the linear camera uses
         def __init__(self):
@@ -169,6 +169,12 @@ def test_linear_camera_kernel_noise_has_the_poisson_and_read_variance():
     assert np.abs(stack.mean(0) - expected).max() < 5 * np.sqrt((expected.max() + 9.0) / n)
     var = stack.var(0)
     assert np.abs(var / (expected + 9.0 + 1 / 12) - 1).max() < 0.15  # + the ADC's 1/12
+    # the normals are drawn NORMAL_BLOCK frames at a time: the very stream of one frame's worth per frame
+    # (and a block is of the generator it was drawn from: another one starts a new block)
+    one_by_one = LinearisedCamera(cam, im, gaussian_noise=True, normal_block=1)
+    rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
+    for _ in range(NORMAL_BLOCK + 3):
+        assert np.array_equal(lin.expose(ref, c, rng_a), one_by_one.expose(ref, c, rng_b))
 
 
 def test_prime_rehearses_without_changing_any_state():
