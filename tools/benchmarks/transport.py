@@ -32,8 +32,9 @@ HEADER_BYTES = 64
 
 
 def _cpu_s() -> float:
-    t = os.times()
-    return t.user + t.system
+    """CPU seconds of this process, every thread (``CLOCK_PROCESS_CPUTIME_ID``: ns resolution; ``os.times``
+    counts 10 ms ticks, which a short probe's few milliseconds rounded to 0)."""
+    return time.process_time()
 
 
 def _session(port: int, listen: bool):
