@@ -14,8 +14,9 @@ chunk every ``flush_interval_s``, which bounds what a SIGKILL can lose.
 The queue is bounded (``max_queued`` samples, a batch counting as its
 samples, about 2 s of every stream at 5 kHz, and what is queued at a stop
 is written within seconds): a writer that cannot keep up (at 5 kHz on two
-cores it could not: docs/performance.md) makes the receivers drop and count the newest stream samples (JSON messages, the
-events and telemetry, are always queued) instead of growing the
+cores it could not: docs/performance.md) makes the receivers drop and
+count the newest stream samples (JSON messages, the events and telemetry,
+are always queued) instead of growing the
 process's memory without limit, 0.7 GB a minute at 5 kHz before the bound.
 Drops are counted per key (``stats()["dropped"]``), logged, and written with
 the other counts into the recording's ``recorder`` metadata at close.

@@ -181,7 +181,9 @@ class Batch:
     which a :class:`BatchFlusher` calls. The lock only guards the list: no
     thread publishes while holding it, so a low-priority flusher never holds
     up the loop thread that adds (priority inversion), and the flusher only
-    takes a batch no sample has joined for a window, so the two never race.
+    takes a batch no sample has joined for a window. (A flusher preempted for
+    a whole window between taking a batch and publishing it would publish it
+    after the next one; every receiver goes by the samples' stamps.)
     """
 
     def __init__(self, publisher: zenoh.Publisher, window_ns: int) -> None:
