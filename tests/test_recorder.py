@@ -41,9 +41,11 @@ def sessions():
 
 
 def recording(publisher_session: zenoh.Session, recorder_session: zenoh.Session, key: str,
-              path: Path) -> tuple[Recorder, bus.Publisher]:
-    """A recorder of ``key`` to ``path``, and a lossless publisher on it that the recorder matches."""
-    recorder = Recorder(RecordingWriter(path), flush_interval_s=0.2)
+              writer: Path | RecordingWriter, max_queued: int = 50_000) -> tuple[Recorder, bus.Publisher]:
+    """A recorder of ``key`` (to a path, or through a given writer), and a lossless publisher on it that
+    the recorder matches."""
+    writer = RecordingWriter(writer) if isinstance(writer, Path) else writer
+    recorder = Recorder(writer, flush_interval_s=0.2, max_queued=max_queued)
     recorder.start(recorder_session, [key])
     pub = bus.Publisher.declare(publisher_session, key, congestion=BLOCK)
     assert pub.wait_matched(5.0)
@@ -244,55 +246,33 @@ class GatedWriter(RecordingWriter):
         return super().write(*args, **kwargs)
 
 
-def test_a_recorder_that_falls_behind_drops_and_counts_instead_of_growing(sessions, tmp_path: Path) -> None:
-    """The queue is bounded: a stalled writer makes the receivers drop the newest and count them per key."""
+@pytest.mark.parametrize("batch", [1, 5])
+def test_a_recorder_that_falls_behind_drops_and_counts_instead_of_growing(sessions, tmp_path: Path,
+                                                                          batch: int) -> None:
+    """The queue is bounded in samples (a batch counts as its samples): a stalled writer makes the
+    receivers drop the newest and count them per key."""
     a, b, _ = sessions
     key = keys.key("dm", "command", root=unique_root())
     gate = threading.Event()
 
     path = tmp_path / "behind.mcap"
-    recorder = Recorder(GatedWriter(path, gate), flush_interval_s=0.2, max_queued=10)
-    recorder.start(b, [key])
-    pub = bus.Publisher.declare(a, key, congestion=BLOCK)
+    recorder, pub = recording(a, b, key, GatedWriter(path, gate), max_queued=10)
     try:
-        assert pub.wait_matched(5.0)
-        for frame in range(60):
-            pub.put(np.full(492, frame, np.float32), frame, 0, 0)
-        assert wait_until(lambda: sum(recorder.dropped.values()) + recorder._queue.qsize() >= 59, 5.0)
-        assert recorder._queue.qsize() <= 11  # the bound (+ the one the writer holds)
+        for first in range(0, 60, batch):
+            pub.put_encoded(*wire.encode_batch([wire.encode(np.full(492, f, np.float32), f, 0, 0, f + 1)
+                                                for f in range(first, first + batch)]))
+        assert wait_until(lambda: sum(recorder.dropped.values()) + recorder.stats()["queued"] >= 60 - batch, 5.0)
+        assert recorder.stats()["queued"] <= 10 + batch  # the bound (+ the message the writer holds)
     finally:
         gate.set()
         pub.close()
         recorder.close()
     dropped = recorder.stats()["dropped"]
-    written = len(list(open_recording(path).messages()))
-    assert dropped[key] > 0 and written + dropped[key] == 60
+    frames = [m.frame for m in open_recording(path).messages()]
+    assert dropped[key] > 0 and dropped[key] % batch == 0 and len(frames) + dropped[key] == 60
+    assert frames == sorted(frames)
     meta = open_recording(path).metadata()["recorder"]
     assert json.loads(meta["dropped_json"]) == {key: dropped[key]}
-
-
-def test_the_bound_counts_a_batch_as_its_samples(sessions, tmp_path: Path) -> None:
-    a, b, _ = sessions
-    key = keys.key("wfs", "frame", root=unique_root())
-    gate = threading.Event()
-    path = tmp_path / "batches.mcap"
-    recorder = Recorder(GatedWriter(path, gate), flush_interval_s=0.2, max_queued=10)
-    recorder.start(b, [key])
-    pub = bus.Publisher.declare(a, key, congestion=BLOCK)
-    try:
-        assert pub.wait_matched(5.0)
-        for first in range(0, 60, 5):  # 12 batches of 5 samples
-            pub.put_encoded(*wire.encode_batch([wire.encode(np.full(4, f, np.uint16), f, 0, 0, f + 1)
-                                                for f in range(first, first + 5)]))
-        assert wait_until(lambda: sum(recorder.dropped.values()) + recorder.stats()["queued"] >= 55, 5.0)
-        assert recorder.stats()["queued"] <= 15  # the bound in samples (+ the batch the writer holds)
-    finally:
-        gate.set()
-        pub.close()
-        recorder.close()
-    dropped = recorder.stats()["dropped"][key]
-    written = [m.frame for m in open_recording(path).messages()]
-    assert dropped % 5 == 0 and len(written) + dropped == 60 and written == sorted(written)
 
 
 def test_a_recorder_behind_still_keeps_every_json_message(sessions, tmp_path: Path) -> None:
