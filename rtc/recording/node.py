@@ -17,6 +17,7 @@ from typing import Any
 from rtc.recording.storage import RecordingWriter
 
 from rtc.recording.recorder import Recorder
+from rtc.transport import sched
 from rtc.transport.shell import NodeContext, Shell, rate_since
 
 
@@ -60,6 +61,7 @@ class RecorderNode:
         if ctx.calibration is not None:
             self.recorder.add_attachment("calibration.fits", ctx.calibration.read_bytes(), "application/fits")
         self.t0_ns = time.time_ns()
+        self.policy = sched.policy()  # "idle" with runtime.sched.recorder_idle
 
     def run(self, stop: threading.Event) -> None:
         stop.wait()
@@ -69,7 +71,8 @@ class RecorderNode:
 
     def state(self) -> dict[str, Any]:
         stats = self.recorder.stats()
-        return {**stats, "path": str(self.path), "rate_hz": rate_since(stats["received"], self.t0_ns)}
+        return {**stats, "path": str(self.path), "rate_hz": rate_since(stats["received"], self.t0_ns),
+                "sched": self.policy, "cpus": sorted(sched.affinity())}
 
     def close(self) -> None:
         self.recorder.close()

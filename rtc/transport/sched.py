@@ -79,6 +79,8 @@ def policy() -> str:
     pol = os.sched_getscheduler(0)
     if pol == getattr(os, "SCHED_FIFO", -1):
         return f"fifo:{os.sched_getparam(0).sched_priority}"
+    if pol == getattr(os, "SCHED_IDLE", -1):
+        return "idle"
     return f"other:nice {os.getpriority(os.PRIO_PROCESS, 0)}"
 
 
