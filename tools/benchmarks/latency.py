@@ -41,20 +41,27 @@ from tools.ops.up import BenchRun, Progress, UpOptions, rss_mb
 Log = Callable[[str], None]
 
 
+def integrator_limit(rate_hz: float, chain_s: float) -> float:
+    """The gain above which an integrator with a loop delay of ``chain_s`` at ``rate_hz`` is unstable.
+
+    An integrator with a d-frame loop delay is stable for g < 2 sin(pi / (4 d - 2))
+    (2, 1, 0.62, 0.45 ... for d = 1, 2, 3, 4), with d = 1 + ceil(chain_s x rate).
+    """
+    d = 1 + math.ceil(chain_s * rate_hz)
+    return 2 * math.sin(math.pi / (4 * d - 2))
+
+
 def stable_gain(rate_hz: float, gain: float, chain_s: float = 3e-3) -> float:
     """The configured gain, or less above 350 Hz where the loop delay spans several frames.
 
-    An integrator with a d-frame loop delay is stable for g < 2 sin(pi / (4 d - 2))
-    (2, 1, 0.62, 0.45 ... for d = 1, 2, 3, 4). Taking 3 ms for the camera
-    model, bus, RTC and DM chain with its tail on a shared machine, d = 1 +
-    ceil(3 ms x rate); above 350 Hz the benchmark takes half that limit so
-    that the loop stays closed and the whole chain is measured: it measures
-    time, not correction.
+    Taking 3 ms for the camera model, bus, RTC and DM chain with its tail on a
+    shared machine, above 350 Hz the benchmark takes half of
+    :func:`integrator_limit` so that the loop stays closed and the whole chain
+    is measured: it measures time, not correction.
     """
     if rate_hz <= 350.0:
         return gain
-    d = 1 + math.ceil(chain_s * rate_hz)
-    return min(gain, math.sin(math.pi / (4 * d - 2)))
+    return min(gain, integrator_limit(rate_hz, chain_s) / 2)
 
 
 def _loadavg() -> list[float]:
@@ -73,13 +80,10 @@ def kept(summary: dict[str, Any]) -> dict[str, Any]:
 
 def _ask(run: BenchRun, verb: str, tries: int = 3, timeout_s: float = 10.0) -> Any:
     """A control query to the RTC, asked again when a loaded machine leaves it unanswered."""
-    for attempt in range(tries):
-        try:
+    for _ in range(tries - 1):
+        with contextlib.suppress(TimeoutError, bus.RemoteError):
             return run.control(verb, timeout_s=timeout_s)
-        except (TimeoutError, bus.RemoteError):
-            if attempt == tries - 1:
-                raise
-    raise AssertionError("unreachable")
+    return run.control(verb, timeout_s=timeout_s)
 
 
 def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: float, stop: threading.Event,
@@ -179,12 +183,10 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
         try:
             r = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}", log, progress, record,
                              monitor)
-        except (TimeoutError, bus.RemoteError) as exc:  # the RTC did not answer: say so, go on with the next rate
-            log(f"{rate:g} Hz: no measurement, the RTC did not answer its control queries ({exc})")
-            out["rates"][f"{rate:g}"] = {"rate_hz": rate, "error": str(exc)}
-            continue
-        except MonitorUnavailable as exc:
-            log(f"{rate:g} Hz: no measurement, the monitor could not be attached ({exc})")
+        except (TimeoutError, bus.RemoteError, MonitorUnavailable) as exc:  # say so, go on with the next rate
+            what = ("the monitor could not be attached" if isinstance(exc, MonitorUnavailable)
+                    else "the RTC did not answer its control queries")
+            log(f"{rate:g} Hz: no measurement, {what} ({exc})")
             out["rates"][f"{rate:g}"] = {"rate_hz": rate, "error": str(exc)}
             continue
         if floor:

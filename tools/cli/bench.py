@@ -13,7 +13,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import typer
 
@@ -22,19 +22,19 @@ from tools.cli.progress import StageProgress, progress_bar
 from tools.cli.common import (CONFIG, PORT, ROOT, ZENOH, LoopMode, bench_config, bus_config, console, fail,
                          stop_on_signals)
 from tools.cli.control import calibrate, dm_app, loop_app, router
+from tools.assembly.config import BenchConfig
 from rtc.transport.runtime import Clock
 
 
-def warn_unstable_gain(cfg: Any, closing: bool) -> None:
+def warn_unstable_gain(cfg: BenchConfig, closing: bool) -> None:
     """Say so when a real-time loop's gain is above what its expected loop delay allows (it will open)."""
-    from tools.benchmarks.latency import stable_gain
+    from tools.benchmarks.latency import integrator_limit, stable_gain
 
     rate, gain = cfg.loop.rate_hz, cfg.loop.gain
-    if not closing or cfg.runtime.clock.value != "realtime":
+    if not closing or cfg.runtime.clock is not Clock.realtime or rate <= 350.0:
         return
-    # an integrator is stable below 2 sin(pi / (4d - 2)) for a d-frame delay; frame -> DM p99 was ~1 ms here
-    limit = 2 * stable_gain(rate, 10.0, chain_s=1e-3)
-    if rate > 350.0 and gain > limit:
+    limit = integrator_limit(rate, chain_s=1e-3)  # frame -> DM p99 of the real-time bench on 2 cores
+    if gain > limit:
         console.print(f"[yellow]warning: loop gain {gain:g} at {rate:g} Hz is above {limit:.2f}, the stability "
                       f"limit of an integrator with the real-time bench's loop delay at this rate (frame -> DM "
                       f"up to ~1 ms on a 2-core machine): the loop will likely open itself. Set [loop] gain "
