@@ -39,8 +39,11 @@ actuators; at 0.7" and 10 m/s the residual is ~80 nm RMS, of which ~77 nm is
 the fitting error of 800 KL modes of a Gaussian-IF DM (the KL truncation
 alone predicts 79 nm on this grid) and ~20 nm servo lag; the servo part
 reaches ~75 nm at 34 m/s. Turbulence beyond the grid's Nyquist frequency
-(36 cycles/pupil, 0.11 m pixels) is absent: ~14 nm RMS at 0.7", which a
-continuous pupil would add in quadrature to the fitting error.
+(36 cycles/pupil, 0.11 m pixels) is absent: ~31 nm RMS at 0.7" (the von
+Karman integral outside the grid's +-36 c/p square), which a continuous
+pupil would add in quadrature to the fitting error. How much of the
+residual above the first-stage DM's 20 c/p the cube holds decides whether
+the hard loops hold (docs/model.md, "The first stage's sampling").
 """
 from __future__ import annotations
 
