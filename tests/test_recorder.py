@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import signal
@@ -142,6 +143,44 @@ def test_raw_image_messages_follow_the_foxglove_schema(tmp_path: Path) -> None:
     assert msg["timestamp"] == {"sec": 1_500_000_000, "nsec": 1}
     assert (msg["width"], msg["height"], msg["encoding"], msg["step"]) == (4, 3, "mono16", 8)
     assert msg["frame_id"] == "ghost/sci/frame" and msg["ghost"]["frame"] == 9
+
+
+def test_each_message_is_the_json_of_its_own_stamps_whatever_the_topic_dtype_or_layout(tmp_path: Path) -> None:
+    # the writer formats a per-topic template; every message must still be exactly its own object
+    path = tmp_path / "templates.mcap"
+    writer = RecordingWriter(path, compression="none")
+    writer.open()
+    rng = np.random.default_rng(3)
+    topic = 'odd/"name"%d'
+    values = [rng.integers(0, 4000, (3, 4)).astype(np.uint16),
+              rng.integers(0, 4000, (2, 5)).astype(np.uint16),                  # same topic, new shape
+              np.asfortranarray(rng.normal(size=(3, 2)).astype(np.float32)),    # not C-ordered
+              np.arange(6, dtype=">i4"),                                      # big-endian on the wire as <i4
+              rng.normal(size=7).astype(np.float32)]
+    stamps = [(k, 1_700_000_000_000_000_000 + 17 * k, 5 + k, 6 + k, k % 2) for k in range(len(values))]
+    for k, (value, stamp) in enumerate(zip(values, stamps, strict=True)):
+        writer.write(topic, wire.Sample(value, *stamp), 100 + 2 * k)
+        writer.write(topic, wire.Sample(value, *stamp), 101 + 2 * k)          # the template, reused
+    writer.close()
+    with open(path, "rb") as f:
+        messages = [m for _, _, m in make_reader(f).iter_messages()]
+    for k, (value, (frame, t_exp, t_read, t_pub, t_aux)) in enumerate(zip(values, stamps, strict=True)):
+        ghost = {"frame": frame, "t_exposure_ns": t_exp, "t_readout_ns": t_read, "t_publish_ns": t_pub,
+                 "t_aux_ns": t_aux, "dtype": value.dtype.name, "shape": list(value.shape)}
+        data = base64.b64encode(np.ascontiguousarray(value, dtype=value.dtype.newbyteorder("<")).tobytes()).decode()
+        if value.ndim == 2:
+            encoding = {np.uint16: "mono16", np.float32: "32FC1"}[value.dtype.type]
+            expected = {"data": data, "timestamp": {"sec": t_exp // 10**9, "nsec": t_exp % 10**9},
+                        "frame_id": topic, "width": value.shape[1], "height": value.shape[0],
+                        "encoding": encoding, "step": value.itemsize * value.shape[1], "ghost": ghost}
+        else:
+            expected = {**ghost, "data": data}
+        for message in messages[2 * k:2 * k + 2]:
+            assert json.loads(message.data) == expected
+    read = [m.array for m in open_recording(path).messages()]
+    for value, a, b in zip(values, read[::2], read[1::2], strict=True):
+        np.testing.assert_array_equal(a, value)
+        np.testing.assert_array_equal(b, value)
 
 
 def test_non_image_arrays_are_exact(tmp_path: Path) -> None:

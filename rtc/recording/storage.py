@@ -98,6 +98,29 @@ def kind_of(value: Any) -> TopicKind:
     return "json"
 
 
+def _array_template(topic: str, sample: wire.Sample, kind: TopicKind) -> tuple[np.dtype, bytes, bool]:
+    """The JSON after the base64 data of one topic's arrays, with ``%d`` where the stamps go.
+
+    Built once per topic, dtype and shape with ``json.dumps`` (the same bytes as dumping the
+    whole object), so writing a message is one ``%`` format and no JSON encoding.
+    """
+    marks = [f"@@{i}@@" for i in range(7)]
+    stamps = {**_stamps(sample), "frame": marks[2], "t_exposure_ns": marks[3], "t_readout_ns": marks[4],
+              "t_publish_ns": marks[5], "t_aux_ns": marks[6]}
+    if kind == "array":
+        fields: dict[str, Any] = stamps
+    else:
+        height, width = sample.shape
+        fields = {"timestamp": {"sec": marks[0], "nsec": marks[1]},
+                  "frame_id": topic, "width": width, "height": height,
+                  "encoding": IMAGE_ENCODINGS[sample.dtype],
+                  "step": width * sample.dtype.itemsize, "ghost": stamps}
+    text = json.dumps(fields).replace("%", "%%")
+    for mark in marks:
+        text = text.replace(f'"{mark}"', "%d")
+    return wire.wire_dtype(sample.dtype), b'",' + text[1:].encode(), kind == "image"
+
+
 class RecordingWriter:
     """Write a recording (rosbag2-like: ``open``, ``create_topic``, ``write``, ``close``).
 
@@ -121,6 +144,7 @@ class RecordingWriter:
         self._mcap: Writer | None = None
         self._schemas: dict[TopicKind, int] = {}
         self._channels: dict[tuple[str, TopicKind], int] = {}
+        self._templates: dict[tuple[str, TopicKind, np.dtype, tuple[int, ...]], tuple[np.dtype, bytes, bool]] = {}
 
     def open(self) -> None:
         """Create the file and write the MCAP header."""
@@ -168,21 +192,22 @@ class RecordingWriter:
         self._writer().add_message(channel, log_time=log_time_ns, data=data,
                                    publish_time=max(publish, 0), sequence=sequence % 2**32)
 
-    @staticmethod
-    def _encode_array(topic: str, sample: wire.Sample, kind: TopicKind) -> bytes:
-        raw = np.asarray(sample.array, dtype=wire.wire_dtype(sample.dtype), order="C").tobytes()
-        if kind == "array":
-            fields: dict[str, Any] = _stamps(sample)
-        else:
-            height, width = sample.shape
-            stamp = max(sample.t_exposure_ns or sample.t_publish_ns, 0)
-            fields = {"timestamp": {"sec": stamp // 10**9, "nsec": stamp % 10**9},
-                      "frame_id": topic, "width": width, "height": height,
-                      "encoding": IMAGE_ENCODINGS[sample.dtype],
-                      "step": width * sample.dtype.itemsize, "ghost": _stamps(sample)}
+    def _encode_array(self, topic: str, sample: wire.Sample, kind: TopicKind) -> bytes:
+        key = (topic, kind, sample.array.dtype, sample.array.shape)
+        template = self._templates.get(key)
+        if template is None:
+            template = self._templates[key] = _array_template(topic, sample, kind)
+        dtype, suffix, has_timestamp = template
+        array = sample.array
+        if array.dtype != dtype or not array.flags.c_contiguous:
+            array = np.ascontiguousarray(array, dtype=dtype)
         # base64 needs no JSON escaping: splice it in rather than let json scan it
-        b64 = binascii.b2a_base64(raw, newline=False)
-        return _DATA_PREFIX + b64 + b'",' + json.dumps(fields).encode()[1:]
+        b64 = binascii.b2a_base64(array.data, newline=False)
+        stamps = (sample.frame, sample.t_exposure_ns, sample.t_readout_ns, sample.t_publish_ns, sample.t_aux_ns)
+        if has_timestamp:
+            stamp = max(sample.t_exposure_ns or sample.t_publish_ns, 0)
+            stamps = (stamp // 10**9, stamp % 10**9, *stamps)
+        return b"".join((_DATA_PREFIX, b64, suffix % stamps))
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Store a named string-to-string map (bench configuration, versions)."""
