@@ -32,7 +32,7 @@ LAYERS = (
 NODE_PACKAGES = ("devices.nodes", "rtc.node", "rtc.recording")
 # what the pure layers (physics, calibration, the law) never import: they do no I/O and keep no time
 PURE_LAYER_MAX = 2
-NOT_IN_PURE = ("zenoh", "mcap", "threading", "time", "socket", "subprocess")
+NOT_IN_PURE = ("zenoh", "mcap", "foxglove", "threading", "time", "socket", "subprocess")
 
 
 def module_name(path: Path) -> str:

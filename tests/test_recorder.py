@@ -183,6 +183,37 @@ def test_each_message_is_the_json_of_its_own_stamps_whatever_the_topic_dtype_or_
         np.testing.assert_array_equal(b, value)
 
 
+def test_recordings_of_the_python_mcap_writer_still_read(tmp_path: Path) -> None:
+    # up to 2026-12-17 ghost wrote with the mcap package: publish_time = t_publish_ns, sequence = frame
+    from mcap.writer import Writer
+
+    from rtc.recording.storage import SCHEMAS
+    path = tmp_path / "old.mcap"
+    image = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    with open(path, "wb") as stream:
+        old = Writer(stream)
+        old.start(profile="", library="ghost-recorder")
+        ids = {kind: old.register_schema(name, "jsonschema", json.dumps(schema).encode())
+               for kind, (name, schema) in SCHEMAS.items()}
+        img = old.register_channel("ghost/wfs/frame", "json", ids["image"], {"ghost.kind": "image"})
+        ev = old.register_channel("ghost/rtc/events", "json", ids["json"], {"ghost.kind": "json"})
+        ghost = {"frame": 5, "t_exposure_ns": 10, "t_readout_ns": 11, "t_publish_ns": 12, "t_aux_ns": 0,
+                 "dtype": "uint16", "shape": [3, 4]}
+        body = {"data": base64.b64encode(image.tobytes()).decode(), "timestamp": {"sec": 0, "nsec": 10},
+                "frame_id": "ghost/wfs/frame", "width": 4, "height": 3, "encoding": "mono16", "step": 8,
+                "ghost": ghost}
+        old.add_message(img, log_time=20, data=json.dumps(body).encode(), publish_time=12, sequence=5)
+        old.add_message(ev, log_time=30, data=b'{"event": "loop_closed"}', publish_time=30, sequence=0)
+        old.add_metadata("bench", {"a": "b"})
+        old.finish()
+    rec = open_recording(path)
+    frame, event = rec.messages()
+    np.testing.assert_array_equal(frame.array, image)
+    assert (frame.frame, frame.t_exposure_ns, frame.publish_time_ns, frame.log_time_ns) == (5, 10, 12, 20)
+    assert event.data == {"event": "loop_closed"} and event.publish_time_ns == 30
+    assert rec.metadata() == {"bench": {"a": "b"}}
+
+
 def test_non_image_arrays_are_exact(tmp_path: Path) -> None:
     path = tmp_path / "arrays.mcap"
     writer = RecordingWriter(path)

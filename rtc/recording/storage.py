@@ -9,8 +9,10 @@ Storage layout (MCAP, JSON message encoding, one topic per key expression):
   little-endian C-order bytes); lossless for every wire dtype;
 * JSON messages -> ``ghost.Json`` (the value itself).
 
-``log_time`` is the receive time and ``publish_time`` the source's
-``t_publish_ns``; the MCAP ``sequence`` is the frame counter modulo 2**32.
+``log_time`` is the receive time (and MCAP's ``publish_time`` the same,
+as the Foxglove SDK writes it; up to 2026-12-17 it was the source's
+``t_publish_ns`` and ``sequence`` the frame counter): the source's stamps
+are in each message, where the reader takes them from, for old files too.
 Configuration and calibration products go in metadata and attachments. The
 reader streams the file record by record and stops cleanly at the first
 incomplete record, so a file whose writer was killed reads back up to its
@@ -28,14 +30,15 @@ import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, Literal
+from typing import Any, Literal
 
+import foxglove
 import numpy as np
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 
 from rtc.transport import wire
 
@@ -78,13 +81,6 @@ def _truncation_errors() -> tuple[type[BaseException], ...]:
 _TRUNCATION_ERRORS = _truncation_errors()
 
 
-def _best_compression() -> CompressionType:
-    for module, kind in (("zstandard", CompressionType.ZSTD), ("lz4", CompressionType.LZ4)):
-        if importlib.util.find_spec(module):
-            return kind
-    return CompressionType.NONE
-
-
 def _stamps(sample: wire.Sample) -> dict[str, Any]:
     return {"frame": sample.frame, "t_exposure_ns": sample.t_exposure_ns,
             "t_readout_ns": sample.t_readout_ns, "t_publish_ns": sample.t_publish_ns,
@@ -124,73 +120,70 @@ def _array_template(topic: str, sample: wire.Sample, kind: TopicKind) -> tuple[n
 class RecordingWriter:
     """Write a recording (rosbag2-like: ``open``, ``create_topic``, ``write``, ``close``).
 
+    The MCAP writer is the Foxglove SDK's (Rust: chunking, compression and
+    indexes off the Python path); this class only encodes the messages.
+
     Parameters
     ----------
     path : str or Path
-        Output file (``.mcap``).
+        Output file (``.mcap``), replaced if it exists.
     chunk_size : int, optional
         Uncompressed chunk size in bytes; a chunk is the unit that survives a crash.
     compression : {"auto", "zstd", "lz4", "none"}, optional
-        Chunk compression; ``auto`` takes zstd, else lz4, else none.
+        Chunk compression; ``auto`` is zstd.
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 512 * 1024,
                  compression: str = "auto") -> None:
         self.path = Path(path)
         self.chunk_size = chunk_size
-        self.compression = (_best_compression() if compression == "auto"
-                            else CompressionType[compression.upper()])
-        self._stream: BinaryIO | None = None
-        self._mcap: Writer | None = None
-        self._schemas: dict[TopicKind, int] = {}
-        self._channels: dict[tuple[str, TopicKind], int] = {}
+        kinds = {"auto": "zstd", "zstd": "zstd", "lz4": "lz4", "none": "none"}
+        if compression.lower() not in kinds:
+            raise ValueError(f"compression {compression!r}: expected one of {sorted(kinds)}")
+        self.compression = kinds[compression.lower()]
+        self._context: foxglove.Context | None = None
+        self._mcap: foxglove.mcap.MCAPWriter | None = None
+        self._channels: dict[tuple[str, TopicKind], foxglove.Channel] = {}
         self._templates: dict[tuple[str, TopicKind, np.dtype, tuple[int, ...]], tuple[np.dtype, bytes, bool]] = {}
 
     def open(self) -> None:
         """Create the file and write the MCAP header."""
-        self._stream = open(self.path, "wb")
-        self._mcap = Writer(self._stream, chunk_size=self.chunk_size, compression=self.compression)
-        self._mcap.start(profile="", library="ghost-recorder")
-        log.info("recording to %s (%s, chunks of %d B)", self.path, self.compression.name, self.chunk_size)
+        compression = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}[self.compression]
+        # compression_threads=0: compress on the writing thread (the recorder's, at its priority)
+        options = MCAPWriteOptions(compression=compression, chunk_size=self.chunk_size, profile="",
+                                   compression_threads=0)
+        self._context = foxglove.Context()
+        self._mcap = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._context,
+                                        writer_options=options)
+        log.info("recording to %s (%s, chunks of %d B)", self.path, self.compression, self.chunk_size)
 
-    def _writer(self) -> Writer:
+    def _writer(self) -> foxglove.mcap.MCAPWriter:
         if self._mcap is None:
             raise RuntimeError(f"recording {self.path} is not open")
         return self._mcap
 
-    def create_topic(self, name: str, kind: TopicKind) -> int:
-        """Register topic ``name`` for values of ``kind``; return its channel id."""
-        writer = self._writer()
-        if (name, kind) in self._channels:
-            return self._channels[(name, kind)]
-        if kind not in self._schemas:
+    def create_topic(self, name: str, kind: TopicKind) -> foxglove.Channel:
+        """Register topic ``name`` for values of ``kind``; return its channel."""
+        channel = self._channels.get((name, kind))
+        if channel is None:
+            self._writer()
             schema_name, schema = SCHEMAS[kind]
-            self._schemas[kind] = writer.register_schema(schema_name, "jsonschema",
-                                                         json.dumps(schema).encode())
-        channel = writer.register_channel(name, "json", self._schemas[kind], {"ghost.kind": kind})
-        self._channels[(name, kind)] = channel
+            channel = foxglove.Channel(
+                name, schema=foxglove.Schema(name=schema_name, encoding="jsonschema",
+                                             data=json.dumps(schema).encode()),
+                message_encoding="json", context=self._context, metadata={"ghost.kind": kind})
+            self._channels[(name, kind)] = channel
         return channel
 
-    def write(self, topic: str, value: wire.Sample | Any, log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
-        """Write one array sample or JSON value.
+    def write(self, topic: str, value: wire.Sample | Any, log_time_ns: int) -> None:
+        """Write one array sample or JSON value, received at ``log_time_ns``.
 
-        ``publish_time_ns`` defaults to the sample's ``t_publish_ns`` (arrays),
-        a ``t_publish_ns`` field (JSON objects), else ``log_time_ns``.
+        MCAP's ``publish_time`` is the log time; the source's own stamps are
+        in the message (an array's ``t_publish_ns``, or a JSON object's).
         """
-        kind = kind_of(value)
-        channel = self.create_topic(topic, kind)
-        if isinstance(value, wire.Sample):
-            data, publish, sequence = self._encode_array(topic, value, kind), value.t_publish_ns, value.frame
-        else:
-            data = wire.encode_json(value)
-            stamp = value.get("t_publish_ns") if isinstance(value, dict) else None
-            publish = stamp if isinstance(stamp, int) else log_time_ns
-            frame = value.get("frame") if isinstance(value, dict) else None
-            sequence = frame if isinstance(frame, int) else 0
-        publish = publish_time_ns if publish_time_ns is not None else publish
-        self._writer().add_message(channel, log_time=log_time_ns, data=data,
-                                   publish_time=max(publish, 0), sequence=sequence % 2**32)
+        channel = self._channels.get((topic, kind := kind_of(value))) or self.create_topic(topic, kind)
+        data = self._encode_array(topic, value, kind) if kind != "json" else wire.encode_json(value)
+        channel.log(data, log_time=log_time_ns)
 
     def _encode_array(self, topic: str, sample: wire.Sample, kind: TopicKind) -> bytes:
         key = (topic, kind, sample.array.dtype, sample.array.shape)
@@ -213,14 +206,14 @@ class RecordingWriter:
         """Store a named string-to-string map (bench configuration, versions)."""
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
             raise TypeError(f"metadata {name!r} must map str to str")
-        self._writer().add_metadata(name, dict(data))
+        self._writer().write_metadata(name, dict(data))
         self.flush()
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
                        log_time_ns: int = 0) -> None:
         """Store a named file (e.g. a calibration product as FITS bytes)."""
-        self._writer().add_attachment(create_time=log_time_ns, log_time=log_time_ns, name=name,
-                                      media_type=media_type, data=bytes(data))
+        self._writer().attach(log_time=log_time_ns, create_time=log_time_ns, name=name,
+                              media_type=media_type, data=bytes(data))
         self.flush()
 
     def flush(self) -> None:
@@ -231,10 +224,11 @@ class RecordingWriter:
         """Write the summary and close the file."""
         if self._mcap is None:
             return
-        self._mcap.finish()
-        if self._stream is not None:
-            self._stream.close()
-        self._mcap, self._stream = None, None
+        for channel in self._channels.values():
+            channel.close()
+        self._channels.clear()
+        self._mcap.close()
+        self._mcap, self._context = None, None
         log.info("recording %s closed", self.path)
 
 
@@ -255,7 +249,9 @@ class Message:
     """One recorded message, decoded.
 
     ``data`` is a numpy array (image and array topics) or the JSON value;
-    the stamps are ``None`` for JSON messages.
+    the stamps are ``None`` for JSON messages. ``publish_time_ns`` is the
+    source's publish stamp (an array's ``t_publish_ns``, a JSON object's
+    ``t_publish_ns`` field), else MCAP's ``publish_time``.
     """
 
     topic: str
@@ -381,11 +377,14 @@ class Recording:
         kind = _KIND_OF_SCHEMA.get(schema, "json")
         obj = _loads_with_data(rec.data) if kind != "json" else json.loads(rec.data)
         if kind == "json":
-            return Message(topic, rec.log_time, rec.publish_time, schema, obj)
+            stamp = obj.get("t_publish_ns") if isinstance(obj, dict) else None
+            publish = stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else rec.publish_time
+            return Message(topic, rec.log_time, publish, schema, obj)
         array, meta = _decode_array(obj, kind)
         stamps = {k: meta.get(k) for k in ("frame", "t_exposure_ns", "t_readout_ns",
                                             "t_publish_ns", "t_aux_ns")}
-        return Message(topic, rec.log_time, rec.publish_time, schema, array, **stamps)
+        publish = stamps["t_publish_ns"] if isinstance(stamps["t_publish_ns"], int) else rec.publish_time
+        return Message(topic, rec.log_time, publish, schema, array, **stamps)
 
 
 def open_recording(path: str | Path) -> Recording:
