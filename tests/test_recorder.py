@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 
 from rtc.transport import bus, keys, wire
 from rtc.recording.recorder import Recorder
-from rtc.recording.storage import RecordingWriter, open_recording
+from rtc.recording.storage import RecordingWriter, open_recording, software
 from waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -114,7 +114,8 @@ def test_record_and_read_back_is_lossless(sessions, tmp_path: Path) -> None:
     assert info[keys.key("dm", "command", root=root)].schema == "ghost.Array"
     assert info[events_key].schema == "ghost.Json"
     assert rec.metadata() == {"bench": {"loop_rate_hz": "350", "gain": "0.8"},  # and what the recorder lost
-                              "recorder": {"dropped_json": "{}", "rejected_json": '{"bad_header": 1}'}}
+                              "recorder": {"dropped_json": "{}", "rejected_json": '{"bad_header": 1}'},
+                              "software": software()}
     assert rec.attachments() == {"cm.fits": fits}
     assert not rec.truncated
     for key, arrays in streams.items():
@@ -214,6 +215,31 @@ def test_recordings_of_the_python_mcap_writer_still_read(tmp_path: Path) -> None
     assert rec.metadata() == {"bench": {"a": "b"}}
 
 
+def test_json_objects_have_an_object_schema_and_recordings_name_their_software(tmp_path: Path) -> None:
+    # Foxglove reads a JSON schema only if it says "type": "object"; other JSON values get their own
+    path = tmp_path / "json.mcap"
+    writer = RecordingWriter(path, compression="none")
+    writer.open()
+    writer.write("ghost/rtc/events", {"event": "loop_closed", "t_publish_ns": 5}, 10)
+    writer.write("ghost/x/list", [1, 2.5, "three"], 11)
+    writer.close()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        schemas = {s.name: json.loads(s.data) for s in reader.get_summary().schemas.values()}
+    assert schemas["ghost.Json"]["type"] == "object"
+    assert "type" not in schemas["ghost.JsonValue"]
+    rec = open_recording(path)
+    event, value = rec.messages()
+    assert (event.data, event.publish_time_ns, value.data) == ({"event": "loop_closed", "t_publish_ns": 5}, 5,
+                                                                [1, 2.5, "three"])
+    software = rec.metadata()["software"]
+    git = subprocess.run(["git", "-C", str(Path(__file__).parent), "rev-parse", "HEAD"], capture_output=True,
+                         text=True)
+    assert software["package"] == "ghost-bench" and software["version"] not in ("", "unknown")
+    assert software["commit"] == (git.stdout.strip() if git.returncode == 0 else "unknown")
+    assert software["dirty"] in (("true", "false") if git.returncode == 0 else ("unknown",))
+
+
 def test_non_image_arrays_are_exact(tmp_path: Path) -> None:
     path = tmp_path / "arrays.mcap"
     writer = RecordingWriter(path)
@@ -251,7 +277,7 @@ def test_truncated_file_reads_up_to_last_flushed_chunk(tmp_path: Path) -> None:
         frames = [m.frame for m in rec.messages()]
         assert frames[:50] == list(range(50)) and rec.truncated
         assert all(np.all(m.array == m.frame) for m in rec.messages())
-        assert rec.metadata() == {"bench": {"k": "v"}}
+        assert rec.metadata() == {"bench": {"k": "v"}, "software": software()}
 
 
 RECORDER_SCRIPT = """
@@ -301,7 +327,7 @@ def test_sigkilled_recorder_leaves_a_readable_file(sessions, tmp_path: Path) -> 
     assert frames[:40] == list(range(40)) and frames == sorted(set(frames))
     assert all(m.array.shape == (36, 36) and np.all(m.array == m.frame) for m in messages)
     assert rec.truncated
-    assert rec.metadata() == {"bench": {"run": "kill-test"}}
+    assert rec.metadata() == {"bench": {"run": "kill-test"}, "software": software()}
 
 
 class GatedWriter(RecordingWriter):

@@ -7,7 +7,11 @@ Storage layout (MCAP, JSON message encoding, one topic per key expression):
   ``ghost`` object holds dtype, shape, frame counter and every stamp;
 * any other array -> ``ghost.Array`` (dtype, shape, frame, stamps, base64
   little-endian C-order bytes); lossless for every wire dtype;
-* JSON messages -> ``ghost.Json`` (the value itself).
+* JSON objects -> ``ghost.Json`` (the object itself, schema ``"type": "object"``);
+  any other JSON value -> ``ghost.JsonValue``.
+
+Every recording carries a ``software`` metadata record: package version,
+git commit and whether the checkout had uncommitted changes (:func:`software`).
 
 ``log_time`` is the receive time (and MCAP's ``publish_time`` the same,
 as the Foxglove SDK writes it; up to 2026-12-17 it was the source's
@@ -27,8 +31,11 @@ import importlib.util
 import json
 import logging
 import struct
+import subprocess
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from functools import cache
+from importlib import metadata as package_metadata
 from pathlib import Path
 from typing import Any, Literal
 
@@ -44,7 +51,7 @@ from rtc.transport import wire
 
 log = logging.getLogger(__name__)
 
-TopicKind = Literal["image", "array", "json"]
+TopicKind = Literal["image", "array", "json", "value"]
 IMAGE_ENCODINGS = {np.dtype("<f4"): "32FC1", np.dtype("<u2"): "mono16", np.dtype("u1"): "mono8"}
 _ENCODING_DTYPES = {"32FC1": "<f4", "mono16": "<u2", "16UC1": "<u2", "mono8": "u1", "8UC1": "u1"}
 _STAMPS = {"frame": {"type": "integer"}, "t_exposure_ns": {"type": "integer"},
@@ -62,8 +69,11 @@ SCHEMAS: dict[TopicKind, tuple[str, dict[str, Any]]] = {
             "ghost": {"type": "object", "properties": _STAMPS}}}),
     "array": ("ghost.Array", {"title": "ghost.Array", "type": "object",
                               "properties": {**_STAMPS, "data": _B64}}),
-    "json": ("ghost.Json", {"title": "ghost.Json"}),
+    # JSON objects (events, telemetry, latency, ticks): Foxglove reads a schema only of "type": "object"
+    "json": ("ghost.Json", {"title": "ghost.Json", "type": "object"}),
+    "value": ("ghost.JsonValue", {"title": "ghost.JsonValue"}),  # any other JSON value
 }
+_JSON_KINDS = ("json", "value")
 _KIND_OF_SCHEMA = {name: kind for kind, (name, _) in SCHEMAS.items()}
 _DATA_PREFIX = b'{"data":"'
 
@@ -81,6 +91,31 @@ def _truncation_errors() -> tuple[type[BaseException], ...]:
 _TRUNCATION_ERRORS = _truncation_errors()
 
 
+@cache
+def software() -> dict[str, str]:
+    """The software that writes a recording: the package's version and, from a git checkout, its commit.
+
+    ``commit`` and ``dirty`` (uncommitted changes to tracked files) are ``"unknown"`` outside a
+    checkout or without git.
+    """
+    try:
+        version = package_metadata.version("ghost-bench")
+    except package_metadata.PackageNotFoundError:
+        version = "unknown"
+    root = Path(__file__).resolve().parents[2]
+    commit = dirty = "unknown"
+    try:
+        git = ["git", "-C", str(root)]
+        commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                                check=True).stdout.strip()
+        status = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout
+        dirty = "true" if status.strip() else "false"
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"package": "ghost-bench", "version": version, "commit": commit, "dirty": dirty}
+
+
 def _stamps(sample: wire.Sample) -> dict[str, Any]:
     return {"frame": sample.frame, "t_exposure_ns": sample.t_exposure_ns,
             "t_readout_ns": sample.t_readout_ns, "t_publish_ns": sample.t_publish_ns,
@@ -88,10 +123,10 @@ def _stamps(sample: wire.Sample) -> dict[str, Any]:
 
 
 def kind_of(value: Any) -> TopicKind:
-    """Storage kind of a value: ``image`` for displayable 2-D arrays, else array/json."""
+    """Storage kind of a value: ``image`` for displayable 2-D arrays, else array, json (an object) or value."""
     if isinstance(value, wire.Sample):
         return "image" if value.array.ndim == 2 and value.dtype in IMAGE_ENCODINGS else "array"
-    return "json"
+    return "json" if isinstance(value, dict) else "value"
 
 
 def _array_template(topic: str, sample: wire.Sample, kind: TopicKind) -> tuple[np.dtype, bytes, bool]:
@@ -155,6 +190,7 @@ class RecordingWriter:
         self._context = foxglove.Context()
         self._mcap = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._context,
                                         writer_options=options)
+        self._mcap.write_metadata("software", software())
         log.info("recording to %s (%s, chunks of %d B)", self.path, self.compression, self.chunk_size)
 
     def _writer(self) -> foxglove.mcap.MCAPWriter:
@@ -182,7 +218,7 @@ class RecordingWriter:
         in the message (an array's ``t_publish_ns``, or a JSON object's).
         """
         channel = self._channels.get((topic, kind := kind_of(value))) or self.create_topic(topic, kind)
-        data = self._encode_array(topic, value, kind) if kind != "json" else wire.encode_json(value)
+        data = wire.encode_json(value) if kind in _JSON_KINDS else self._encode_array(topic, value, kind)
         channel.log(data, log_time=log_time_ns)
 
     def _encode_array(self, topic: str, sample: wire.Sample, kind: TopicKind) -> bytes:
@@ -375,8 +411,8 @@ class Recording:
     @staticmethod
     def _decode(topic: str, schema: str, rec: McapMessage) -> Message:
         kind = _KIND_OF_SCHEMA.get(schema, "json")
-        obj = _loads_with_data(rec.data) if kind != "json" else json.loads(rec.data)
-        if kind == "json":
+        obj = json.loads(rec.data) if kind in _JSON_KINDS else _loads_with_data(rec.data)
+        if kind in _JSON_KINDS:
             stamp = obj.get("t_publish_ns") if isinstance(obj, dict) else None
             publish = stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else rec.publish_time
             return Message(topic, rec.log_time, publish, schema, obj)

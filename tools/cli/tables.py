@@ -89,6 +89,10 @@ def print_info(report: dict[str, Any]) -> None:
                   f"closed loop {fmt(r['wfe_cl'])} ({r['n_cl']} frames){red}")
     out.print(f"metadata: {', '.join(report['metadata']) or '-'}   attachments: "
               f"{', '.join(report['attachments']) or '-'}")
+    sw = report.get("software")
+    out.print("written by " + (f"{sw.get('package')} {sw.get('version')}, commit {sw.get('commit')}"
+                               + (" (with uncommitted changes)" if sw.get("dirty") == "true" else "")
+                               if sw else "a ghost older than 2026-12-17 (no software record)"))
 
 
 def print_latency_bench(result: dict[str, Any]) -> None:

@@ -130,6 +130,7 @@ def summarise_recording(path: str | Path, settle_s: float = 0.3) -> dict[str, An
         recorder = {k.removesuffix("_json"): json.loads(v) for k, v in rec_meta.items() if k.endswith("_json")}
     return {"path": str(path), "truncated": rec.truncated, "topics": table, "recorder": recorder,
             "metadata": sorted(metadata), "attachments": sorted(rec.attachments()),
+            "software": metadata.get("software"),
             "config": json.loads(bench["config_json"]) if "config_json" in bench else None,
             "residual": _split_residual(residuals, events, int(round(settle_s * rate))),
             "events": [e.get("event") for e in events]}
