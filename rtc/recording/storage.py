@@ -165,14 +165,17 @@ class RecordingWriter:
     chunk_size : int, optional
         Uncompressed chunk size in bytes; a chunk is the unit that survives a crash.
     compression : {"auto", "zstd", "lz4", "none"}, optional
-        Chunk compression; ``auto`` is zstd.
+        Chunk compression; ``auto`` is lz4, the cheaper one: every recording
+        is written live, and the recorder at 1 kHz kept 73-91 % of the loop
+        streams with lz4 against 51-77 % with zstd, for files 1.6x larger
+        (docs/performance.md).
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 512 * 1024,
                  compression: str = "auto") -> None:
         self.path = Path(path)
         self.chunk_size = chunk_size
-        kinds = {"auto": "zstd", "zstd": "zstd", "lz4": "lz4", "none": "none"}
+        kinds = {"auto": "lz4", "zstd": "zstd", "lz4": "lz4", "none": "none"}
         if compression.lower() not in kinds:
             raise ValueError(f"compression {compression!r}: expected one of {sorted(kinds)}")
         self.compression = kinds[compression.lower()]
