@@ -73,7 +73,7 @@ class FramePath:
         # the latency log's own lock, for the DM states that close its chains on Zenoh's receive thread:
         # that thread must never wait for the frame lock, which the frame thread holds while it publishes
         # on Zenoh (a publication that can need Zenoh's thread: with a slow subscriber the two held each
-        # other up for 0.3-1.1 s, docs/performance.md)
+        # other up, docs/performance.md)
         self.latency_lock = threading.Lock()
         self.last_frame = -1
         self.last_divergence: dict[str, Any] | None = None  # frame and reason of the last self-opening

@@ -17,7 +17,7 @@ is written within seconds): a writer that cannot keep up (at 5 kHz on two
 cores it could not: docs/performance.md) makes the receivers drop and
 count the newest stream samples (JSON messages, the events and telemetry,
 are always queued) instead of growing the
-process's memory without limit, 0.7 GB a minute at 5 kHz before the bound.
+process's memory without limit (as it did at 5 kHz before the bound; docs/performance.md).
 Drops are counted per key (``stats()["dropped"]``), logged, and written with
 the other counts into the recording's ``recorder`` metadata at close.
 """

@@ -165,10 +165,9 @@ class RecordingWriter:
     chunk_size : int, optional
         Uncompressed chunk size in bytes; a chunk is the unit that survives a crash.
     compression : {"auto", "zstd", "lz4", "none"}, optional
-        Chunk compression; ``auto`` is lz4, the cheaper one: every recording
-        is written live, and the recorder at 1 kHz kept 73-91 % of the loop
-        streams with lz4 against 51-77 % with zstd, for files 1.6x larger
-        (docs/performance.md).
+        Chunk compression; ``auto`` is lz4, the cheaper one, because every
+        recording is written live (docs/performance.md, "The recorder's cost
+        per sample").
     """
 
     def __init__(self, path: str | Path, *, chunk_size: int = 512 * 1024,
@@ -220,9 +219,9 @@ class RecordingWriter:
         MCAP's ``publish_time`` is the log time; the source's own stamps are
         in the message (an array's ``t_publish_ns``, or a JSON object's).
         """
-        channel = self._channels.get((topic, kind := kind_of(value))) or self.create_topic(topic, kind)
+        kind = kind_of(value)
         data = wire.encode_json(value) if kind in _JSON_KINDS else self._encode_array(topic, value, kind)
-        channel.log(data, log_time=log_time_ns)
+        self.create_topic(topic, kind).log(data, log_time=log_time_ns)
 
     def _encode_array(self, topic: str, sample: wire.Sample, kind: TopicKind) -> bytes:
         key = (topic, kind, sample.array.dtype, sample.array.shape)
@@ -417,7 +416,7 @@ class Recording:
         obj = json.loads(rec.data) if kind in _JSON_KINDS else _loads_with_data(rec.data)
         if kind in _JSON_KINDS:
             stamp = obj.get("t_publish_ns") if isinstance(obj, dict) else None
-            publish = stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else rec.publish_time
+            publish = stamp if isinstance(stamp, int) else rec.publish_time
             return Message(topic, rec.log_time, publish, schema, obj)
         array, meta = _decode_array(obj, kind)
         stamps = {k: meta.get(k) for k in ("frame", "t_exposure_ns", "t_readout_ns",

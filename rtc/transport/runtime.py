@@ -181,9 +181,8 @@ class SchedConfig(_Frozen):
     With ``recorder_idle`` the recorder runs ``SCHED_IDLE`` on every CPU,
     the RTC's included: it takes only CPU time no other thread of the
     machine wants, so it never delays a loop thread, and it uses the idle
-    time of the RTC's CPU, where an isolated RTC leaves most of it (at
-    1 kHz with batches, 97 % of each loop stream kept instead of 18-29 %;
-    docs/performance.md).
+    time of the RTC's CPU, where an isolated RTC leaves most of it
+    (docs/performance.md).
     """
 
     rt_priority: int = Field(10, ge=0, le=99, description="SCHED_FIFO priority of the loop threads; 0 = off")
