@@ -10,6 +10,7 @@ process started here is stopped here.
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -245,6 +246,106 @@ def test_ghost_report_on_a_recording_of_the_bench(live: BenchRun, tmp_path: Path
     assert "residual WFE" in summary and "contrast at 5 λ/D" in summary
     if "opened itself during the closed loop: no" in summary:  # a loop starved of CPU may break: then CL is nan
         assert "nan" not in summary.lower()
+
+
+def flushed_messages(path: Path):
+    """(schema, channel, message) records of an MCAP file, up to its last complete record (a live copy)."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas, channels = {}, {}
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    channel = channels[record.channel_id]
+                    yield schemas[channel.schema_id], channel, record
+        except (McapError, EOFError, ValueError, RuntimeError):
+            return
+
+
+def foxglove_accepts(schema: dict, where: str = "schema") -> None:
+    """The accept rules of Foxglove's and Lichtblick's JSON-schema parser (``parseJsonSchema.ts`` of
+    ``packages/mcap-support``), in Python: an object with ``properties`` whose fields are booleans,
+    strings, numbers, objects, or arrays of those; anything else makes the channel fail to load."""
+    assert schema.get("type") == "object", f"{where}: not an object schema"
+    assert isinstance(schema.get("properties"), dict), f"{where}: no properties"
+    for name, field in schema["properties"].items():
+        kind = field.get("type")
+        if kind == "object":
+            foxglove_accepts(field, f"{where}.{name}")
+        elif kind == "array":
+            item = field["items"]
+            assert item.get("type") in ("boolean", "string", "number", "integer", "object"), f"{where}.{name}[]"
+            assert "contentEncoding" not in item, f"{where}.{name}[]"
+            if item["type"] == "object":
+                foxglove_accepts(item, f"{where}.{name}[]")
+        else:
+            assert kind in ("boolean", "string", "number", "integer"), f"{where}.{name}: {kind!r}"
+
+
+def test_every_channel_of_a_bench_recording_decodes_with_foxglove_s_schemas(live: BenchRun, tmp_path: Path) -> None:
+    import jsonschema
+    import numpy as np
+    from google.protobuf import descriptor_pb2, message_factory
+    import foxglove.messages
+    from devices.dm import bmc492_layout
+
+    path = closed_loop_recording(live, tmp_path / "run.mcap", closed_s=1.5)
+    stock = {name: message_factory.GetMessages(descriptor_pb2.FileDescriptorSet.FromString(
+        getattr(foxglove.messages, name).get_schema().data).file)[f"foxglove.{name}"] for name in ("RawImage", "Grid")}
+    classes: dict[int, type] = {}
+    decoded: dict[str, list] = {}
+    for schema, channel, message in flushed_messages(path):
+        if schema.encoding == "protobuf":
+            if schema.id not in classes:
+                files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
+                classes[schema.id] = message_factory.GetMessages(files)[schema.name]
+                assert schema.name == "ghost.Table" or channel.metadata["ghost.units"], channel.topic
+            m = classes[schema.id].FromString(message.data)
+            if schema.name in ("foxglove.RawImage", "foxglove.Grid"):  # what Foxglove itself decodes
+                m = stock[schema.name.removeprefix("foxglove.")].FromString(message.data)
+            decoded.setdefault(channel.topic, []).append(m)
+        else:
+            assert (schema.encoding, channel.message_encoding) == ("jsonschema", "json")
+            body = json.loads(schema.data)
+            foxglove_accepts(body, channel.topic)
+            value = json.loads(message.data)
+            jsonschema.validate(value, body)
+            decoded.setdefault(channel.topic, []).append(value)
+    root = live.opts.root
+    assert {f"{root}/{k}" for k in ("wfs/frame", "dm/command", "dm/state", "slm/phase", "sci/frame", "rtc/residual",
+                                    "rtc/telemetry", "rtc/latency")} <= set(decoded)
+    ours = {}
+    for m in open_recording(path).messages():
+        ours.setdefault(m.topic, []).append(m)
+    for image, mine in zip(decoded[f"{root}/wfs/frame"], ours[f"{root}/wfs/frame"], strict=True):
+        assert (image.encoding, image.height, image.width) == ("mono16", *mine.array.shape)
+        np.testing.assert_array_equal(np.frombuffer(image.data, "<u2").reshape(mine.array.shape), mine.array)
+    commands = {m.frame: m.array for m in ours[f"{root}/dm/command"]}
+    layout, compared = bmc492_layout(), 0
+    for grid, mine in zip(decoded[f"{root}/dm/state"], ours[f"{root}/dm/state"], strict=True):
+        values = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count)
+        assert grid.fields[0].name == "command" and values.shape == layout.shape
+        if mine.frame in commands:  # a state the RTC commanded: the command on the actuators' cells
+            expected = np.zeros(layout.shape, np.float32)
+            expected[layout] = np.clip(commands[mine.frame], 0.0, 1.0)
+            np.testing.assert_array_equal(values, expected)
+            compared += 1
+    assert compared > 20
+    for grid in decoded[f"{root}/sci/frame"]:
+        cells = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count, 2)
+        np.testing.assert_allclose(cells[..., 1], np.log10(np.maximum(cells[..., 0], 1e-10)), rtol=1e-5)
+    for table, mine in zip(decoded[f"{root}/rtc/latency"], ours[f"{root}/rtc/latency"], strict=True):
+        rows = np.array(table.values, np.int64).reshape(-1, len(table.columns))
+        assert rows.tolist() == mine.data["rows"] and rows[:, 1].min() > 2**53  # nanoseconds, exact
+    for command in decoded[f"{root}/dm/command"]:
+        assert len(command.values_f32) == 492  # plottable numbers, not bytes
 
 
 def test_a_replayed_bench_recording_shows_in_the_monitor(live: BenchRun, tmp_path: Path) -> None:

@@ -109,8 +109,8 @@ def test_record_and_read_back_is_lossless(sessions, tmp_path: Path) -> None:
     rec = open_recording(path)
     info = {t.name: t for t in rec.topics()}
     assert {k: t.count for k, t in info.items()} == {**{k: len(v) for k, v in streams.items()}, events_key: 1}
-    assert info[keys.key("wfs", "frame", root=root)].schema == "foxglove.RawImage"
-    assert info[keys.key("sci", "frame", root=root)].schema == "foxglove.RawImage"
+    assert info[keys.key("wfs", "frame", root=root)].schema == "foxglove.Grid"  # float32 here
+    assert info[keys.key("sci", "frame", root=root)].schema == "foxglove.RawImage"  # uint16 here
     assert info[keys.key("dm", "command", root=root)].schema == "ghost.Array"
     assert info[events_key].schema == "ghost.Json"
     assert rec.metadata() == {"bench": {"loop_rate_hz": "350", "gain": "0.8"},  # and what the recorder lost
@@ -130,25 +130,58 @@ def test_record_and_read_back_is_lossless(sessions, tmp_path: Path) -> None:
     assert event.data == {"event": "loop_closed", "frame": 2, "gain": 0.8}
 
 
-def test_raw_image_messages_follow_the_foxglove_schema(tmp_path: Path) -> None:
-    writer = RecordingWriter(tmp_path / "img.mcap", compression="none")
+def stock(name: str):
+    """The message class of a Foxglove schema as the Foxglove SDK ships it (no ghost field)."""
+    import foxglove.messages
+    from google.protobuf import descriptor_pb2, message_factory
+    fds = descriptor_pb2.FileDescriptorSet.FromString(getattr(foxglove.messages, name).get_schema().data)
+    return message_factory.GetMessages(fds.file)[f"foxglove.{name}"]
+
+
+def file_classes(path: Path) -> list[tuple[str, str, object, bytes]]:
+    """(topic, schema name, message class built from the file's own schema, message bytes) of every message."""
+    from google.protobuf import descriptor_pb2, message_factory
+    out = []
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
+            classes = message_factory.GetMessages(descriptor_pb2.FileDescriptorSet.FromString(schema.data).file)
+            out.append((channel.topic, schema.name, classes[schema.name], message.data))
+    return out
+
+
+def test_images_and_grids_decode_with_foxglove_s_own_descriptors(tmp_path: Path) -> None:
+    path = tmp_path / "img.mcap"
+    writer = RecordingWriter(path, compression="none")
     writer.open()
-    image = np.arange(12, dtype=np.uint16).reshape(3, 4)
-    writer.write("ghost/sci/frame", wire.Sample(image, 9, 1_500_000_000_000_000_001, 2, 3), 4)
+    wfs = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    sci = np.array([[1e-5, 2e-3, 0.0], [0.5, 1.0, -1e-7]], np.float32)
+    writer.write("ghost/wfs/frame", wire.Sample(wfs, 9, 1_500_000_000_000_000_001, 2, 3), 4)
+    writer.write("ghost/sci/frame", wire.Sample(sci, 10, 1_500_000_000_000_000_002, 2, 3), 5)
     writer.close()
-    with open(tmp_path / "img.mcap", "rb") as f:
-        schema, channel, message = next(make_reader(f).iter_messages())
-    assert (schema.name, schema.encoding) == ("foxglove.RawImage", "jsonschema")
-    assert channel.message_encoding == "json"
-    msg = json.loads(message.data)
-    assert msg["timestamp"] == {"sec": 1_500_000_000, "nsec": 1}
-    assert (msg["width"], msg["height"], msg["encoding"], msg["step"]) == (4, 3, "mono16", 8)
-    assert msg["frame_id"] == "ghost/sci/frame" and msg["ghost"]["frame"] == 9
+    (_, _, _, image), (_, _, _, grid) = file_classes(path)
+    m = stock("RawImage").FromString(image)  # ghost's field is an unknown field to the stock descriptor
+    assert (m.timestamp.seconds, m.timestamp.nanos) == (1_500_000_000, 1)
+    assert (m.width, m.height, m.encoding, m.step, m.frame_id) == (4, 3, "mono16", 8, "ghost/wfs/frame")
+    np.testing.assert_array_equal(np.frombuffer(m.data, "<u2").reshape(3, 4), wfs)
+    g = stock("Grid").FromString(grid)
+    assert [(f.name, f.offset, f.type) for f in g.fields] == [("contrast", 0, 7), ("log10_contrast", 4, 7)]
+    assert (g.column_count, g.cell_stride, g.row_stride, g.pose.orientation.w) == (3, 8, 24, 1.0)
+    cells = np.frombuffer(g.data, "<f4").reshape(2, 3, 2)
+    np.testing.assert_array_equal(cells[..., 0], sci)
+    np.testing.assert_allclose(cells[..., 1], np.log10(np.maximum(sci, 1e-10)), rtol=1e-6)
+    with open(path, "rb") as f:
+        metadata = {c.topic: c.metadata for c in make_reader(f).get_summary().channels.values()}
+    assert metadata["ghost/sci/frame"] == {"ghost.kind": "array", "ghost.dtype": "float32", "ghost.shape": "2x3",
+                                           "ghost.quantity": "contrast",
+                                           "ghost.units": "contrast (fraction of the unocculted peak)"}
+    assert metadata["ghost/wfs/frame"]["ghost.units"] == "ADU"
 
 
-def test_each_message_is_the_json_of_its_own_stamps_whatever_the_topic_dtype_or_layout(tmp_path: Path) -> None:
-    # the writer formats a per-topic template; every message must still be exactly its own object
-    path = tmp_path / "templates.mcap"
+def test_each_message_is_what_protobuf_serialises_for_its_own_fields(tmp_path: Path) -> None:
+    # the writer splices pieces the library serialised once per topic; the result must parse to exactly
+    # the message the library builds from the sample, for every topic, dtype and layout
+    path = tmp_path / "pieces.mcap"
     writer = RecordingWriter(path, compression="none")
     writer.open()
     rng = np.random.default_rng(3)
@@ -157,46 +190,85 @@ def test_each_message_is_the_json_of_its_own_stamps_whatever_the_topic_dtype_or_
               rng.integers(0, 4000, (2, 5)).astype(np.uint16),                  # same topic, new shape
               np.asfortranarray(rng.normal(size=(3, 2)).astype(np.float32)),    # not C-ordered
               np.arange(6, dtype=">i4"),                                      # big-endian on the wire as <i4
-              rng.normal(size=7).astype(np.float32)]
-    stamps = [(k, 1_700_000_000_000_000_000 + 17 * k, 5 + k, 6 + k, k % 2) for k in range(len(values))]
+              rng.normal(size=7).astype(np.float32),
+              rng.normal(size=(2, 2)),                                        # float64 2-D: an Array
+              np.array([1 + 2j, np.nan], np.complex64)]                      # raw bytes
+    stamps = [(k, 1_700_000_000_000_000_000 + 17 * k, 5 + k, 2**62 + k, k % 2) for k in range(len(values))]
     for k, (value, stamp) in enumerate(zip(values, stamps, strict=True)):
         writer.write(topic, wire.Sample(value, *stamp), 100 + 2 * k)
-        writer.write(topic, wire.Sample(value, *stamp), 101 + 2 * k)          # the template, reused
+        writer.write(topic, wire.Sample(value, *stamp), 101 + 2 * k)          # the pieces, reused
     writer.close()
-    with open(path, "rb") as f:
-        messages = [m for _, _, m in make_reader(f).iter_messages()]
+    messages = file_classes(path)
     for k, (value, (frame, t_exp, t_read, t_pub, t_aux)) in enumerate(zip(values, stamps, strict=True)):
-        ghost = {"frame": frame, "t_exposure_ns": t_exp, "t_readout_ns": t_read, "t_publish_ns": t_pub,
-                 "t_aux_ns": t_aux, "dtype": value.dtype.name, "shape": list(value.shape)}
-        data = base64.b64encode(np.ascontiguousarray(value, dtype=value.dtype.newbyteorder("<")).tobytes()).decode()
-        if value.ndim == 2:
-            encoding = {np.uint16: "mono16", np.float32: "32FC1"}[value.dtype.type]
-            expected = {"data": data, "timestamp": {"sec": t_exp // 10**9, "nsec": t_exp % 10**9},
-                        "frame_id": topic, "width": value.shape[1], "height": value.shape[0],
-                        "encoding": encoding, "step": value.itemsize * value.shape[1], "ghost": ghost}
-        else:
-            expected = {**ghost, "data": data}
-        for message in messages[2 * k:2 * k + 2]:
-            assert json.loads(message.data) == expected
+        little = np.ascontiguousarray(value, dtype=value.dtype.newbyteorder("<"))
+        for _, schema, cls, data in messages[2 * k:2 * k + 2]:
+            expected = cls()
+            info = expected.ghost
+            info.frame, info.t_exposure_ns, info.t_readout_ns, info.t_publish_ns, info.t_aux_ns = \
+                frame, t_exp, t_read, t_pub, t_aux
+            info.dtype, info.shape[:] = little.dtype.name, value.shape
+            if schema == "ghost.Array":
+                field = {"f": "values_f32" if value.dtype.itemsize == 4 else "values_f64", "i": "values_i32"}
+                if value.dtype.kind in field:
+                    getattr(expected, field[value.dtype.kind]).extend(little.ravel().tolist())
+                else:
+                    expected.data = little.tobytes()
+            else:
+                expected.timestamp.seconds, expected.timestamp.nanos = divmod(t_exp, 10**9)
+                expected.frame_id = topic
+                if schema == "foxglove.RawImage":
+                    expected.height, expected.width = value.shape
+                    expected.encoding, expected.step = "mono16", 2 * value.shape[1]
+                else:
+                    expected.column_count, expected.cell_stride, expected.row_stride = \
+                        value.shape[1], 4, 4 * value.shape[1]
+                    expected.fields.add(name="value", offset=0, type=7)
+                    expected.pose.orientation.w = 1.0
+                    expected.cell_size.x = expected.cell_size.y = 1.0 / max(value.shape)
+                expected.data = little.tobytes()
+            assert cls.FromString(data) == expected, (k, schema)
     read = [m.array for m in open_recording(path).messages()]
     for value, a, b in zip(values, read[::2], read[1::2], strict=True):
+        assert a.dtype == value.dtype.newbyteorder("<") and a.shape == value.shape
         np.testing.assert_array_equal(a, value)
         np.testing.assert_array_equal(b, value)
 
 
-def test_recordings_of_the_python_mcap_writer_still_read(tmp_path: Path) -> None:
-    # up to 2026-12-17 ghost wrote with the mcap package: publish_time = t_publish_ns, sequence = frame
+def test_latency_tables_keep_their_nanoseconds_in_protobuf(tmp_path: Path) -> None:
+    path = tmp_path / "table.mcap"
+    writer = RecordingWriter(path, compression="none")
+    writer.open()
+    table = {"columns": ["frame", "exposure"], "rows": [[1, 2**60 + 1], [2, 2**60 + 3]], "t_publish_ns": 2**60 + 5}
+    writer.write("ghost/rtc/latency", table, 7)
+    writer.write("ghost/rtc/latency", {"columns": ["frame"], "rows": [], "t_publish_ns": 9}, 8)
+    writer.write("ghost/rtc/latency", {"columns": ["frame"], "rows": [[1.5]]}, 9)  # not integers: JSON
+    writer.close()
+    rec = open_recording(path)
+    assert {t.schema for t in rec.topics()} == {"ghost.Json,ghost.Table"} and rec.topics()[0].is_json
+    first, empty, floats = rec.messages()
+    assert (first.data, first.publish_time_ns, first.schema) == (table, 2**60 + 5, "ghost.Table")
+    assert empty.data == {"columns": ["frame"], "rows": [], "t_publish_ns": 9}
+    assert (floats.data, floats.schema) == ({"columns": ["frame"], "rows": [[1.5]]}, "ghost.Json")
+
+
+def test_recordings_of_the_json_layout_still_read(tmp_path: Path) -> None:
+    # up to 2026-12-17 arrays were JSON with base64 data; the oldest files (the mcap package's writer) also
+    # had publish_time = t_publish_ns and sequence = frame
     from mcap.writer import Writer
 
-    from rtc.recording.storage import SCHEMAS
+    legacy = {"image": ("foxglove.RawImage", {"title": "foxglove.RawImage", "type": "object"}),
+              "array": ("ghost.Array", {"title": "ghost.Array", "type": "object"}),
+              "json": ("ghost.Json", {"title": "ghost.Json"})}
     path = tmp_path / "old.mcap"
     image = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    residual = np.linspace(0, 1, 5, dtype=np.float32)
     with open(path, "wb") as stream:
         old = Writer(stream)
         old.start(profile="", library="ghost-recorder")
         ids = {kind: old.register_schema(name, "jsonschema", json.dumps(schema).encode())
-               for kind, (name, schema) in SCHEMAS.items()}
+               for kind, (name, schema) in legacy.items()}
         img = old.register_channel("ghost/wfs/frame", "json", ids["image"], {"ghost.kind": "image"})
+        arr = old.register_channel("ghost/rtc/residual", "json", ids["array"], {"ghost.kind": "array"})
         ev = old.register_channel("ghost/rtc/events", "json", ids["json"], {"ghost.kind": "json"})
         ghost = {"frame": 5, "t_exposure_ns": 10, "t_readout_ns": 11, "t_publish_ns": 12, "t_aux_ns": 0,
                  "dtype": "uint16", "shape": [3, 4]}
@@ -204,13 +276,18 @@ def test_recordings_of_the_python_mcap_writer_still_read(tmp_path: Path) -> None
                 "frame_id": "ghost/wfs/frame", "width": 4, "height": 3, "encoding": "mono16", "step": 8,
                 "ghost": ghost}
         old.add_message(img, log_time=20, data=json.dumps(body).encode(), publish_time=12, sequence=5)
+        flat = {"data": base64.b64encode(residual.tobytes()).decode(), **ghost, "frame": 6, "dtype": "float32",
+                "shape": [5]}
+        old.add_message(arr, log_time=25, data=json.dumps(flat).encode(), publish_time=25, sequence=0)
         old.add_message(ev, log_time=30, data=b'{"event": "loop_closed"}', publish_time=30, sequence=0)
         old.add_metadata("bench", {"a": "b"})
         old.finish()
     rec = open_recording(path)
-    frame, event = rec.messages()
+    frame, res, event = rec.messages()
     np.testing.assert_array_equal(frame.array, image)
+    np.testing.assert_array_equal(res.array, residual)
     assert (frame.frame, frame.t_exposure_ns, frame.publish_time_ns, frame.log_time_ns) == (5, 10, 12, 20)
+    assert (res.frame, res.publish_time_ns) == (6, 12)
     assert event.data == {"event": "loop_closed"} and event.publish_time_ns == 30
     assert rec.metadata() == {"bench": {"a": "b"}}
 
@@ -226,7 +303,8 @@ def test_json_objects_have_an_object_schema_and_recordings_name_their_software(t
     with open(path, "rb") as f:
         reader = make_reader(f)
         schemas = {s.name: json.loads(s.data) for s in reader.get_summary().schemas.values()}
-    assert schemas["ghost.Json"]["type"] == "object"
+    assert schemas["ghost.Json"] == {"title": "ghost.Json", "type": "object", "properties": {
+        "event": {"type": "string"}, "t_publish_ns": {"type": "number"}}}  # typed from the first message
     assert "type" not in schemas["ghost.JsonValue"]
     rec = open_recording(path)
     event, value = rec.messages()

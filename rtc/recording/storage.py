@@ -1,32 +1,39 @@
 """Recordings: one writer and one reader, so that no other code touches MCAP.
 
-Storage layout (MCAP, JSON message encoding, one topic per key expression):
+Storage layout (MCAP, one topic per key expression; schemas in
+:mod:`rtc.recording.schemas`):
 
-* 2-D float32 / uint16 / uint8 arrays -> ``foxglove.RawImage`` (``32FC1``,
-  ``mono16``, ``mono8``), which Foxglove and Lichtblick display; the extra
-  ``ghost`` object holds dtype, shape, frame counter and every stamp;
-* any other array -> ``ghost.Array`` (dtype, shape, frame, stamps, base64
-  little-endian C-order bytes); lossless for every wire dtype;
-* JSON objects -> ``ghost.Json`` (the object itself, schema ``"type": "object"``);
-  any other JSON value -> ``ghost.JsonValue``.
+* array samples -> protobuf: ``foxglove.RawImage`` (WFS frames),
+  ``foxglove.Grid`` (SLM phase, DM map, science image, with units and, for
+  the science image, log10 contrast) or ``ghost.Array`` (1-D and other
+  arrays, as plottable packed numbers); each message holds the frame counter,
+  every stamp, dtype and shape (the ``ghost`` field); lossless for every wire
+  dtype;
+* tables of integers (the RTC's latency stamps) -> protobuf ``ghost.Table``,
+  so nanosecond stamps stay exact in a browser;
+* JSON objects -> ``ghost.Json``, JSON encoding, with a JSON schema typed
+  from the topic's first message; any other JSON value -> ``ghost.JsonValue``.
 
+Channel metadata names each array topic's dtype, shape, quantity and units.
 Every recording carries a ``software`` metadata record: package version,
 git commit and whether the checkout had uncommitted changes (:func:`software`).
 
 ``log_time`` is the receive time (and MCAP's ``publish_time`` the same,
-as the Foxglove SDK writes it; up to 2026-12-17 it was the source's
-``t_publish_ns`` and ``sequence`` the frame counter): the source's stamps
-are in each message, where the reader takes them from, for old files too.
-Configuration and calibration products go in metadata and attachments. The
-reader streams the file record by record and stops cleanly at the first
-incomplete record, so a file whose writer was killed reads back up to its
-last flushed chunk.
+as the Foxglove SDK writes it): the source's stamps are in each message,
+where the reader takes them from. Configuration and calibration products go
+in metadata and attachments. The reader streams the file record by record
+and stops cleanly at the first incomplete record, so a file whose writer was
+killed reads back up to its last flushed chunk.
+
+Older recordings still read: those of 2026-12-17 and before stored arrays as
+JSON with base64 data (``foxglove.RawImage`` 32FC1 / mono16 and
+``ghost.Array`` JSON schemas), the oldest with ``publish_time`` =
+t_publish and ``sequence`` = the frame counter.
 """
 
 from __future__ import annotations
 
 import base64
-import binascii
 import importlib.util
 import json
 import logging
@@ -47,34 +54,18 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 
+from rtc.recording import schemas
 from rtc.transport import wire
 
 log = logging.getLogger(__name__)
 
-TopicKind = Literal["image", "array", "json", "value"]
-IMAGE_ENCODINGS = {np.dtype("<f4"): "32FC1", np.dtype("<u2"): "mono16", np.dtype("u1"): "mono8"}
-_ENCODING_DTYPES = {"32FC1": "<f4", "mono16": "<u2", "16UC1": "<u2", "mono8": "u1", "8UC1": "u1"}
-_STAMPS = {"frame": {"type": "integer"}, "t_exposure_ns": {"type": "integer"},
-           "t_readout_ns": {"type": "integer"}, "t_publish_ns": {"type": "integer"},
-           "t_aux_ns": {"type": "integer"}, "dtype": {"type": "string"},
-           "shape": {"type": "array", "items": {"type": "integer"}}}
-_B64 = {"type": "string", "contentEncoding": "base64"}
-_INT = {"type": "integer", "minimum": 0}
-SCHEMAS: dict[TopicKind, tuple[str, dict[str, Any]]] = {
-    "image": ("foxglove.RawImage", {
-        "title": "foxglove.RawImage", "type": "object", "properties": {
-            "timestamp": {"type": "object", "properties": {"sec": _INT, "nsec": _INT}},
-            "frame_id": {"type": "string"}, "width": _INT, "height": _INT,
-            "encoding": {"type": "string"}, "step": _INT, "data": _B64,
-            "ghost": {"type": "object", "properties": _STAMPS}}}),
-    "array": ("ghost.Array", {"title": "ghost.Array", "type": "object",
-                              "properties": {**_STAMPS, "data": _B64}}),
-    # JSON objects (events, telemetry, latency, ticks): Foxglove reads a schema only of "type": "object"
-    "json": ("ghost.Json", {"title": "ghost.Json", "type": "object"}),
-    "value": ("ghost.JsonValue", {"title": "ghost.JsonValue"}),  # any other JSON value
-}
-_JSON_KINDS = ("json", "value")
-_KIND_OF_SCHEMA = {name: kind for kind, (name, _) in SCHEMAS.items()}
+TopicKind = Literal["array", "table", "json", "value"]
+JSON_SCHEMAS = ("ghost.Json", "ghost.JsonValue", "ghost.Table")  # topics whose values are JSON
+_VALUE_SCHEMA = {"title": "ghost.JsonValue"}  # any JSON value that is not an object
+
+# the layout of recordings up to 2026-12-17 (JSON, base64 data), which the reader still reads
+_LEGACY_KINDS = {"foxglove.RawImage": "image", "ghost.Array": "array", "ghost.Json": "json",
+                 "ghost.JsonValue": "value"}
 _DATA_PREFIX = b'{"data":"'
 
 
@@ -116,40 +107,13 @@ def software() -> dict[str, str]:
     return {"package": "ghost-bench", "version": version, "commit": commit, "dirty": dirty}
 
 
-def _stamps(sample: wire.Sample) -> dict[str, Any]:
-    return {"frame": sample.frame, "t_exposure_ns": sample.t_exposure_ns,
-            "t_readout_ns": sample.t_readout_ns, "t_publish_ns": sample.t_publish_ns,
-            "t_aux_ns": sample.t_aux_ns, "dtype": sample.dtype.name, "shape": list(sample.shape)}
-
-
 def kind_of(value: Any) -> TopicKind:
-    """Storage kind of a value: ``image`` for displayable 2-D arrays, else array, json (an object) or value."""
+    """Storage kind of a value: an array sample, a table of integers, a JSON object or another JSON value."""
     if isinstance(value, wire.Sample):
-        return "image" if value.array.ndim == 2 and value.dtype in IMAGE_ENCODINGS else "array"
+        return "array"
+    if schemas.table_of(value):
+        return "table"
     return "json" if isinstance(value, dict) else "value"
-
-
-def _array_template(topic: str, sample: wire.Sample, kind: TopicKind) -> tuple[np.dtype, bytes, bool]:
-    """The JSON after the base64 data of one topic's arrays, with ``%d`` where the stamps go.
-
-    Built once per topic, dtype and shape with ``json.dumps`` (the same bytes as dumping the
-    whole object), so writing a message is one ``%`` format and no JSON encoding.
-    """
-    marks = [f"@@{i}@@" for i in range(7)]
-    stamps = {**_stamps(sample), "frame": marks[2], "t_exposure_ns": marks[3], "t_readout_ns": marks[4],
-              "t_publish_ns": marks[5], "t_aux_ns": marks[6]}
-    if kind == "array":
-        fields: dict[str, Any] = stamps
-    else:
-        height, width = sample.shape
-        fields = {"timestamp": {"sec": marks[0], "nsec": marks[1]},
-                  "frame_id": topic, "width": width, "height": height,
-                  "encoding": IMAGE_ENCODINGS[sample.dtype],
-                  "step": width * sample.dtype.itemsize, "ghost": stamps}
-    text = json.dumps(fields).replace("%", "%%")
-    for mark in marks:
-        text = text.replace(f'"{mark}"', "%d")
-    return wire.wire_dtype(sample.dtype), b'",' + text[1:].encode(), kind == "image"
 
 
 class RecordingWriter:
@@ -180,8 +144,8 @@ class RecordingWriter:
         self.compression = kinds[compression.lower()]
         self._context: foxglove.Context | None = None
         self._mcap: foxglove.mcap.MCAPWriter | None = None
-        self._channels: dict[tuple[str, TopicKind], foxglove.Channel] = {}
-        self._templates: dict[tuple[str, TopicKind, np.dtype, tuple[int, ...]], tuple[np.dtype, bytes, bool]] = {}
+        self._channels: dict[tuple[str, str], foxglove.Channel] = {}
+        self._arrays: dict[tuple[str, np.dtype, tuple[int, ...]], tuple[schemas.ArrayEncoder, foxglove.Channel]] = {}
 
     def open(self) -> None:
         """Create the file and write the MCAP header."""
@@ -200,18 +164,41 @@ class RecordingWriter:
             raise RuntimeError(f"recording {self.path} is not open")
         return self._mcap
 
-    def create_topic(self, name: str, kind: TopicKind) -> foxglove.Channel:
-        """Register topic ``name`` for values of ``kind``; return its channel."""
-        channel = self._channels.get((name, kind))
+    def create_topic(self, name: str, value: wire.Sample | Any) -> foxglove.Channel:
+        """The channel of topic ``name`` for values like ``value`` (created, with its schema, at the first)."""
+        if isinstance(value, wire.Sample):
+            return self._array_topic(name, value)[1]
+        kind = kind_of(value)
+        schema_name = {"table": "ghost.Table", "json": "ghost.Json", "value": "ghost.JsonValue"}[kind]
+        channel = self._channels.get((name, schema_name))
         if channel is None:
-            self._writer()
-            schema_name, schema = SCHEMAS[kind]
-            channel = foxglove.Channel(
-                name, schema=foxglove.Schema(name=schema_name, encoding="jsonschema",
-                                             data=json.dumps(schema).encode()),
-                message_encoding="json", context=self._context, metadata={"ghost.kind": kind})
-            self._channels[(name, kind)] = channel
+            if kind == "table":
+                channel = self._channel(name, schema_name, "protobuf", schemas.file_descriptor_set(schema_name),
+                                        {"ghost.kind": kind})
+            else:
+                schema = schemas.json_schema(value) if kind == "json" else _VALUE_SCHEMA
+                channel = self._channel(name, schema_name, "json", json.dumps(schema).encode(), {"ghost.kind": kind})
         return channel
+
+    def _channel(self, name: str, schema_name: str, encoding: str, schema: bytes,
+                 metadata: dict[str, str]) -> foxglove.Channel:
+        self._writer()
+        channel = foxglove.Channel(
+            name, schema=foxglove.Schema(name=schema_name, encoding="protobuf" if encoding == "protobuf"
+                                         else "jsonschema", data=schema),
+            message_encoding=encoding, context=self._context, metadata=metadata)
+        self._channels[(name, schema_name)] = channel
+        return channel
+
+    def _array_topic(self, topic: str, sample: wire.Sample) -> tuple[schemas.ArrayEncoder, foxglove.Channel]:
+        key = (topic, sample.array.dtype, sample.array.shape)
+        entry = self._arrays.get(key)
+        if entry is None:
+            encoder = schemas.ArrayEncoder(topic, sample)
+            channel = self._channels.get((topic, encoder.schema)) or self._channel(
+                topic, encoder.schema, "protobuf", schemas.file_descriptor_set(encoder.schema), encoder.metadata())
+            entry = self._arrays[key] = (encoder, channel)
+        return entry
 
     def write(self, topic: str, value: wire.Sample | Any, log_time_ns: int) -> None:
         """Write one array sample or JSON value, received at ``log_time_ns``.
@@ -219,26 +206,12 @@ class RecordingWriter:
         MCAP's ``publish_time`` is the log time; the source's own stamps are
         in the message (an array's ``t_publish_ns``, or a JSON object's).
         """
-        kind = kind_of(value)
-        data = wire.encode_json(value) if kind in _JSON_KINDS else self._encode_array(topic, value, kind)
-        self.create_topic(topic, kind).log(data, log_time=log_time_ns)
-
-    def _encode_array(self, topic: str, sample: wire.Sample, kind: TopicKind) -> bytes:
-        key = (topic, kind, sample.array.dtype, sample.array.shape)
-        template = self._templates.get(key)
-        if template is None:
-            template = self._templates[key] = _array_template(topic, sample, kind)
-        dtype, suffix, has_timestamp = template
-        array = sample.array
-        if array.dtype != dtype or not array.flags.c_contiguous:
-            array = np.ascontiguousarray(array, dtype=dtype)
-        # base64 needs no JSON escaping: splice it in rather than let json scan it
-        b64 = binascii.b2a_base64(array.data, newline=False)
-        stamps = (sample.frame, sample.t_exposure_ns, sample.t_readout_ns, sample.t_publish_ns, sample.t_aux_ns)
-        if has_timestamp:
-            stamp = max(sample.t_exposure_ns or sample.t_publish_ns, 0)
-            stamps = (stamp // 10**9, stamp % 10**9, *stamps)
-        return b"".join((_DATA_PREFIX, b64, suffix % stamps))
+        if isinstance(value, wire.Sample):
+            encoder, channel = self._array_topic(topic, value)
+            channel.log(encoder.encode(value), log_time=log_time_ns)
+            return
+        data = schemas.encode_table(value) if kind_of(value) == "table" else wire.encode_json(value)
+        self.create_topic(topic, value).log(data, log_time=log_time_ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Store a named string-to-string map (bench configuration, versions)."""
@@ -265,6 +238,7 @@ class RecordingWriter:
         for channel in self._channels.values():
             channel.close()
         self._channels.clear()
+        self._arrays.clear()
         self._mcap.close()
         self._mcap, self._context = None, None
         log.info("recording %s closed", self.path)
@@ -280,6 +254,11 @@ class TopicInfo:
     last_ns: int
     rate_hz: float
     schema: str
+
+    @property
+    def is_json(self) -> bool:
+        """Whether the topic's values are JSON (events, telemetry, latency tables), not arrays."""
+        return any(name in JSON_SCHEMAS for name in self.schema.split(","))
 
 
 @dataclass(frozen=True, eq=False)
@@ -319,16 +298,44 @@ def _loads_with_data(data: bytes) -> dict[str, Any]:
     return obj
 
 
-def _decode_array(obj: dict[str, Any], kind: TopicKind) -> tuple[np.ndarray, dict[str, Any]]:
+def _decode_legacy_array(obj: dict[str, Any], kind: str) -> tuple[np.ndarray, dict[str, Any]]:
     raw = bytearray(base64.b64decode(obj["data"]))
     meta = obj.get("ghost", {}) if kind == "image" else obj
     if "dtype" in meta:
         dtype, shape = wire.wire_dtype(meta["dtype"]), tuple(meta["shape"])
         return np.frombuffer(raw, dtype=dtype).reshape(shape), meta
-    dtype = np.dtype(_ENCODING_DTYPES[obj["encoding"]])  # a RawImage from another writer
+    dtype = np.dtype(schemas.ENCODING_DTYPES[obj["encoding"]])  # a RawImage from another writer
     height, width, step = obj["height"], obj["width"], obj["step"]
     rows = np.frombuffer(raw, dtype=np.uint8).reshape(height, step)[:, : width * dtype.itemsize]
     return np.ascontiguousarray(rows).view(dtype).reshape(height, width), meta
+
+
+_STAMP_NAMES = ("frame", "t_exposure_ns", "t_readout_ns", "t_publish_ns", "t_aux_ns")
+
+
+def _decode_protobuf_array(schema: str, m: Any) -> tuple[np.ndarray, dict[str, Any]]:
+    """The array and stamps of a RawImage, Grid or ghost.Array message (ours, or a RawImage/Grid of others)."""
+    info = m.ghost if m.HasField("ghost") else None
+    stamps: dict[str, Any] = {k: getattr(info, k) for k in _STAMP_NAMES} if info is not None else {}
+    dtype = wire.wire_dtype(info.dtype) if info is not None and info.dtype else None
+    shape = tuple(info.shape) if info is not None else None
+    if schema == "ghost.Array":
+        field = schemas.ARRAY_FIELDS.get(dtype)
+        flat = np.array(getattr(m, field), dtype=dtype) if field else np.frombuffer(m.data, dtype=dtype).copy()
+        return flat.reshape(shape), stamps
+    if schema == "foxglove.RawImage":
+        dtype = dtype or np.dtype(schemas.ENCODING_DTYPES[m.encoding])
+        rows = np.frombuffer(m.data, dtype=np.uint8).reshape(m.height, m.step)[:, : m.width * dtype.itemsize]
+        array = np.ascontiguousarray(rows).view(dtype).reshape(m.height, m.width)
+    else:  # foxglove.Grid: the first field is the value
+        field = m.fields[0]
+        dtype = dtype or schemas.GRID_DTYPES[field.type]
+        rows = len(m.data) // m.row_stride if m.row_stride else 0
+        array = np.ndarray((rows, m.column_count), dtype=dtype, buffer=m.data, offset=field.offset,
+                           strides=(m.row_stride, m.cell_stride)).copy()
+    if not stamps:  # a message from another writer: its header stamp is the exposure
+        stamps = {"t_exposure_ns": m.timestamp.seconds * 10**9 + m.timestamp.nanos}
+    return (array.reshape(shape) if shape else array), stamps
 
 
 class Recording:
@@ -356,16 +363,16 @@ class Recording:
         if self._index is None:
             stats: dict[str, list[Any]] = {}
             channels: dict[int, str] = {}
-            schemas: dict[int, str] = {}
+            schema_names: dict[int, str] = {}
             metadata: dict[str, dict[str, str]] = {}
             attachments: dict[str, bytes] = {}
             for rec in self._records():
                 if isinstance(rec, Schema):
-                    schemas[rec.id] = rec.name
+                    schema_names[rec.id] = rec.name
                 elif isinstance(rec, Channel):
                     channels[rec.id] = rec.topic
                     entry = stats.setdefault(rec.topic, [0, None, None, set()])
-                    entry[3].add(schemas.get(rec.schema_id, ""))
+                    entry[3].add(schema_names.get(rec.schema_id, ""))
                 elif isinstance(rec, McapMessage) and rec.channel_id in channels:
                     entry = stats[channels[rec.channel_id]]
                     entry[0] += 1
@@ -398,31 +405,39 @@ class Recording:
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[Message]:
         """Yield messages in file (receive) order, optionally only from ``topics``."""
         wanted = None if topics is None else set(topics)
-        schemas: dict[int, str] = {}
-        channels: dict[int, tuple[str, str]] = {}
+        schema_records: dict[int, Schema] = {}
+        channels: dict[int, tuple[str, Schema | None, str]] = {}
         for rec in self._records():
             if isinstance(rec, Schema):
-                schemas[rec.id] = rec.name
+                schema_records[rec.id] = rec
             elif isinstance(rec, Channel):
-                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+                channels[rec.id] = (rec.topic, schema_records.get(rec.schema_id), rec.message_encoding)
             elif isinstance(rec, McapMessage) and rec.channel_id in channels:
-                topic, schema = channels[rec.channel_id]
+                topic, schema, encoding = channels[rec.channel_id]
                 if wanted is None or topic in wanted:
-                    yield self._decode(topic, schema, rec)
+                    yield self._decode(topic, schema, encoding, rec)
 
     @staticmethod
-    def _decode(topic: str, schema: str, rec: McapMessage) -> Message:
-        kind = _KIND_OF_SCHEMA.get(schema, "json")
-        obj = json.loads(rec.data) if kind in _JSON_KINDS else _loads_with_data(rec.data)
-        if kind in _JSON_KINDS:
-            stamp = obj.get("t_publish_ns") if isinstance(obj, dict) else None
-            publish = stamp if isinstance(stamp, int) else rec.publish_time
-            return Message(topic, rec.log_time, publish, schema, obj)
-        array, meta = _decode_array(obj, kind)
-        stamps = {k: meta.get(k) for k in ("frame", "t_exposure_ns", "t_readout_ns",
-                                            "t_publish_ns", "t_aux_ns")}
-        publish = stamps["t_publish_ns"] if isinstance(stamps["t_publish_ns"], int) else rec.publish_time
-        return Message(topic, rec.log_time, publish, schema, array, **stamps)
+    def _decode(topic: str, schema: Schema | None, encoding: str, rec: McapMessage) -> Message:
+        name = schema.name if schema is not None else ""
+        if encoding == "protobuf" and schema is not None:
+            m = schemas.message_class(name, schema.data).FromString(rec.data)
+            if name == "ghost.Table":
+                table = schemas.decode_table(m)
+                return Message(topic, rec.log_time, table.get("t_publish_ns", rec.publish_time), name, table)
+            array, stamps = _decode_protobuf_array(name, m)
+        else:
+            kind = _LEGACY_KINDS.get(name, "json")
+            if kind in ("json", "value"):
+                obj = json.loads(rec.data)
+                stamp = obj.get("t_publish_ns") if isinstance(obj, dict) else None
+                publish = stamp if isinstance(stamp, int) else rec.publish_time
+                return Message(topic, rec.log_time, publish, name, obj)
+            array, meta = _decode_legacy_array(_loads_with_data(rec.data), kind)
+            stamps = {k: meta.get(k) for k in _STAMP_NAMES}
+        publish = stamps.get("t_publish_ns")
+        return Message(topic, rec.log_time, publish if isinstance(publish, int) else rec.publish_time, name, array,
+                       **{k: stamps.get(k) for k in _STAMP_NAMES})
 
 
 def open_recording(path: str | Path) -> Recording:

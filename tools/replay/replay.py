@@ -184,7 +184,7 @@ class Replayer:
         self.stats = ReplayStats(sent={t.name: 0 for t in self.topics})
         self._publishers: dict[str, bus.Publisher] = {}
         for t in self.topics:
-            lossless = options.lossless or "ghost.Json" in t.schema
+            lossless = options.lossless or t.is_json
             congestion = zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
             self._publishers[t.name] = bus.Publisher.declare(session, rename(t.name, self.root, options.root),
                                                              congestion=congestion)
