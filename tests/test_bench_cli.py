@@ -86,7 +86,7 @@ def test_up_refuses_a_missing_calibration_before_starting_anything(cli, tmp_path
 
 def test_control_verbs_say_when_no_bench_answers(cli) -> None:
     result = run_cli(cli, "loop", "status", "--port", str(bus.free_loopback_port()), "--root", "tnobody")
-    assert result.exit_code == 2 and "is the bench up" in result.output, result.output
+    assert result.exit_code == 3 and "is the bench up" in result.output, result.output  # 3: no bench answered
 
 
 def test_router_routes_between_clients(tmp_path: Path) -> None:
@@ -118,7 +118,7 @@ def test_router_routes_between_clients(tmp_path: Path) -> None:
             s.close()
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
-        assert proc.wait(15) == 0
+        assert proc.wait(15) == 130  # interrupted, as every verb
 
 
 def test_deploy_bench_toml_is_the_default_bench() -> None:
@@ -140,7 +140,7 @@ def test_deploy_router_config_is_loopback() -> None:
     assert json.loads(conf.get_json("mode")) == "router"
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     units = (DEPLOY / "ghost-node@.service").read_text() + (DEPLOY / "ghost-router.service").read_text()
-    assert "ghost node %i" in units and "ghost router" in units
+    assert "ghost node run %i" in units and "ghost router" in units
 
 
 def test_toml_writer_round_trips_the_configuration() -> None:

@@ -328,6 +328,7 @@ def test_every_channel_of_a_bench_recording_decodes_with_foxglove_s_schemas(live
         assert (image.encoding, image.height, image.width) == ("mono16", *mine.array.shape)
         np.testing.assert_array_equal(np.frombuffer(image.data, "<u2").reshape(mine.array.shape), mine.array)
     commands = {m.frame: m.array for m in ours[f"{root}/dm/command"]}
+    assert len(commands) == len(ours[f"{root}/dm/command"])  # one command per frame counter, the loop-open hold too
     layout, compared = bmc492_layout(), 0
     for grid, mine in zip(decoded[f"{root}/dm/state"], ours[f"{root}/dm/state"], strict=True):
         values = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count)
@@ -382,7 +383,7 @@ def test_a_replayed_bench_recording_shows_in_the_monitor(live: BenchRun, tmp_pat
 def test_ghost_monitor_serves_the_page_and_stops_on_sigterm() -> None:
     """The CLI verb as a process (no bench needed: it keeps trying to reach the hub)."""
     web, hub = bus.free_loopback_port(), bus.free_loopback_port()
-    argv = [sys.executable, "-m", "tools.cli.monitor", "monitor", "--port", str(web), "--bus-port", str(hub),
+    argv = [sys.executable, "-m", "tools.cli.monitor", "monitor", "--http-port", str(web), "--port", str(hub),
             "--root", f"m{uuid.uuid4().hex[:8]}"]
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
@@ -398,7 +399,7 @@ def test_ghost_monitor_serves_the_page_and_stops_on_sigterm() -> None:
         with urllib.request.urlopen(f"http://127.0.0.1:{web}/api/state", timeout=5) as reply:
             assert reply.headers["Content-Type"] == "application/json"
         os.killpg(proc.pid, signal.SIGTERM)
-        assert proc.wait(15) == 0
+        assert proc.wait(15) == 130  # interrupted, as every verb
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -406,3 +407,110 @@ def test_ghost_monitor_serves_the_page_and_stops_on_sigterm() -> None:
     refused = subprocess.run([sys.executable, "-m", "tools.cli.monitor", "monitor", "--host", "0.0.0.0"], cwd=REPO,
                              capture_output=True, text=True, timeout=60)
     assert refused.returncode == 2 and "--allow-remote" in refused.stderr
+
+
+def ghost_cli(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tools.cli.app", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "COLUMNS": "200"})
+
+
+def test_topic_list_hz_node_info_record_and_cat_on_the_running_bench(live: BenchRun, tmp_path: Path) -> None:
+    from rtc.transport import keys
+    from tools.ops.introspect import stream_keys
+
+    where = ["--port", str(live.cfg.runtime.bus.port), "--root", live.opts.root]
+    listed = ghost_cli("topic", "list", "--window", "1.5", "--json", "-", *where)
+    assert listed.returncode == 0, listed.stderr
+    rows = {(r["key"], r["what"]): r for r in json.loads(listed.stdout)}
+    topics = keys.Topics(live.opts.root)
+    assert {k for k, what in rows if what == "stream"} >= set(stream_keys(topics))  # every key of the wire table
+    assert rows[(topics.wfs_frame, "stream")]["kind"] == "array uint16 36x36"
+    assert (topics.control("rtc", "open"), "queryable") in rows and (topics.alive("rtc"), "liveliness") in rows
+    assert rows[(topics.dm_command, "stream")]["node"] == "rtc"
+
+    hz = ghost_cli("topic", "hz", "wfs/frame", "--duration", "4", "--json", "-", *where)
+    assert hz.returncode == 0, hz.stderr
+    rate = json.loads(hz.stdout[hz.stdout.index("{"):])  # after the once-a-second lines
+    assert rate["key"] == topics.wfs_frame and abs(rate["rate_hz"] - RATE_HZ) < 0.1 * RATE_HZ, rate
+
+    info = ghost_cli("node", "info", "rtc", "--json", "-", *where)
+    assert info.returncode == 0, info.stderr
+    node = json.loads(info.stdout)
+    assert node["alive"] and topics.control("rtc", "set") in node["config"]["serves"] and "loop" in node["state"]
+
+    path = tmp_path / "joined.mcap"
+    record = ghost_cli("record", str(path), "--duration", "2", "-t", "wfs/frame", "-t", "rtc/telemetry", *where)
+    assert record.returncode == 0, record.stderr
+    summary = ghost_cli("info", str(path), "--json", "-")
+    assert summary.returncode == 0, summary.stderr
+    counted = json.loads(summary.stdout)["topics"]
+    assert set(counted) == {topics.wfs_frame, topics.rtc_telemetry} and counted[topics.wfs_frame]["count"] > 100
+    cat = ghost_cli("cat", str(path), "-t", topics.wfs_frame, "-n", "3")
+    lines = [json.loads(line) for line in cat.stdout.splitlines()]
+    assert len(lines) == 3 and all(m["shape"] == [36, 36] and m["schema"] == "foxglove.RawImage" for m in lines)
+
+
+def test_a_foxglove_client_subscribes_to_the_wfs_frames_and_calls_a_service(live: BenchRun) -> None:
+    """``ghost foxglove`` as a process, and a client speaking the Foxglove WebSocket protocol
+    (https://github.com/foxglove/foxglove-sdk, ``foxglove.sdk.v1``) with the ``websockets`` library."""
+    import base64
+    import json as _json
+    import struct
+
+    import numpy as np
+    from google.protobuf import descriptor_pb2, message_factory
+    from websockets.sync.client import connect
+
+    ws_port = bus.free_loopback_port()
+    argv = [sys.executable, "-m", "tools.cli.app", "foxglove", "--ws-port", str(ws_port),
+            "--port", str(live.cfg.runtime.bus.port), "--root", live.opts.root]
+    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env={**os.environ, "COLUMNS": "300"})
+    topic = f"{live.opts.root}/wfs/frame"
+    try:
+        assert "Ctrl-C to stop" in proc.stderr.readline()
+        with connect(f"ws://127.0.0.1:{ws_port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10,
+                     max_size=None) as ws:
+            channels, services = {}, {}
+            deadline = time.monotonic() + 20
+            while (topic not in channels or not services) and time.monotonic() < deadline:
+                m = _json.loads(ws.recv(timeout=20))
+                if m["op"] == "advertise":
+                    channels.update({c["topic"]: c for c in m["channels"]})
+                elif m["op"] == "advertiseServices":
+                    services.update({s["name"]: s for s in m["services"]})
+            channel = channels[topic]
+            assert (channel["encoding"], channel["schemaName"]) == ("protobuf", "foxglove.RawImage")
+            ws.send(_json.dumps({"op": "subscribe", "subscriptions": [{"id": 3, "channelId": channel["id"]}]}))
+            seen: list = []  # what came instead, for the failure message
+            deadline = time.monotonic() + 30
+            while True:
+                assert time.monotonic() < deadline, f"no messageData in 30 s; got {seen[-20:]}"
+                m = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+                if isinstance(m, bytes) and m[0] == 0x01:  # messageData: subscription, log time, payload
+                    subscription, _log_time = struct.unpack_from("<IQ", m, 1)
+                    payload = m[13:]
+                    break
+                seen.append(m[0] if isinstance(m, bytes) else _json.loads(m).get("op"))
+            assert subscription == 3
+            files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"])).file
+            frame = message_factory.GetMessages(files)["foxglove.RawImage"].FromString(payload)
+            image = np.frombuffer(frame.data, "<u2").reshape(frame.height, frame.width)
+            assert image.shape == (36, 36) and frame.encoding == "mono16" and image.max() > 0
+            assert frame.ghost.frame > 0 and frame.ghost.t_publish_ns > 2**60  # exact nanoseconds
+            status = services[f"{live.opts.root}/rtc/control/status"]
+            ws.send(b"\x02" + struct.pack("<III", status["id"], 7, 4) + b"json" + b"{}")  # serviceCallRequest
+            while True:
+                m = ws.recv(timeout=30)
+                if isinstance(m, bytes) and m[0] == 0x03:  # serviceCallResponse
+                    _sid, call, n = struct.unpack_from("<III", m, 1)
+                    reply = _json.loads(m[13 + n:])
+                    break
+                assert not (isinstance(m, str) and _json.loads(m)["op"] == "serviceCallFailure"), m
+            assert call == 7 and reply["loop"] in ("open", "closed") and "gain" in reply
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(15) == 130
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)

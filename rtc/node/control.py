@@ -100,7 +100,9 @@ class ControlVerbs:
             p.pipeline.open(reset=True)
             p.stats.opened()
             if not p.lockstep:
-                p.send_now(p.pipeline.commands, max(p.last_frame, 0))
+                # a frame counter of its own: the last WFS frame already has its command (up to
+                # 2026-12-17 this one reused it, so two commands shared a frame on the wire)
+                p.send_now(p.pipeline.commands, p.local_frame())
         self._event("loop_opened", frame=p.last_frame, reason="requested")
         return {"loop": "open", "was_closed": was_closed}
 

@@ -33,7 +33,7 @@ from rtc.pipeline import Pipeline
 from rtc.telemetry import LoopStats
 from rtc.transport import bus, wire
 from rtc.transport.runtime import RtcNodeConfig
-from rtc.transport.shell import is_loop_frame
+from rtc.transport.shell import RTC_LOCAL_FRAME0, is_loop_frame
 
 FRAME_DTYPES = (np.dtype("<u2"), np.dtype("<f4"))
 Event = Callable[..., None]
@@ -76,6 +76,7 @@ class FramePath:
         # other up, docs/performance.md)
         self.latency_lock = threading.Lock()
         self.last_frame = -1
+        self._local_frames = 0
         self.last_divergence: dict[str, Any] | None = None  # frame and reason of the last self-opening
         self.measure: BusMeasure | None = None  # set while a calibration takes the frames
         self.calibrating = False
@@ -151,6 +152,11 @@ class FramePath:
         """Publish the commands computed from ``sample``; returns the publish stamp."""
         self.counts["commands"] += 1
         return self._command.put(commands, sample.frame, sample.t_exposure_ns, sample.t_readout_ns, t_done)
+
+    def local_frame(self) -> int:
+        """The next frame counter of a command no WFS frame caused (``RTC_LOCAL_FRAME0`` + n)."""
+        self._local_frames += 1
+        return RTC_LOCAL_FRAME0 + self._local_frames
 
     def send_now(self, commands: np.ndarray, frame: int) -> int:
         """Publish commands no frame caused (loop opened, calibration pokes) with this frame counter."""

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from functools import cache
 from importlib import metadata as package_metadata
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import foxglove
 import numpy as np
@@ -55,13 +55,12 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 
 from rtc.recording import schemas
+from rtc.recording.channels import Channels, kind_of
 from rtc.transport import wire
 
 log = logging.getLogger(__name__)
 
-TopicKind = Literal["array", "table", "json", "value"]
 JSON_SCHEMAS = ("ghost.Json", "ghost.JsonValue", "ghost.Table")  # topics whose values are JSON
-_VALUE_SCHEMA = {"title": "ghost.JsonValue"}  # any JSON value that is not an object
 
 # the layout of recordings up to 2026-12-17 (JSON, base64 data), which the reader still reads
 _LEGACY_KINDS = {"foxglove.RawImage": "image", "ghost.Array": "array", "ghost.Json": "json",
@@ -107,20 +106,12 @@ def software() -> dict[str, str]:
     return {"package": "ghost-bench", "version": version, "commit": commit, "dirty": dirty}
 
 
-def kind_of(value: Any) -> TopicKind:
-    """Storage kind of a value: an array sample, a table of integers, a JSON object or another JSON value."""
-    if isinstance(value, wire.Sample):
-        return "array"
-    if schemas.table_of(value):
-        return "table"
-    return "json" if isinstance(value, dict) else "value"
-
-
-class RecordingWriter:
+class RecordingWriter(Channels):
     """Write a recording (rosbag2-like: ``open``, ``create_topic``, ``write``, ``close``).
 
     The MCAP writer is the Foxglove SDK's (Rust: chunking, compression and
-    indexes off the Python path); this class only encodes the messages.
+    indexes off the Python path), the sink of this writer's channels
+    (:class:`rtc.recording.channels.Channels`, which encode the messages).
 
     Parameters
     ----------
@@ -142,10 +133,8 @@ class RecordingWriter:
         if compression.lower() not in kinds:
             raise ValueError(f"compression {compression!r}: expected one of {sorted(kinds)}")
         self.compression = kinds[compression.lower()]
-        self._context: foxglove.Context | None = None
         self._mcap: foxglove.mcap.MCAPWriter | None = None
-        self._channels: dict[tuple[str, str], foxglove.Channel] = {}
-        self._arrays: dict[tuple[str, np.dtype, tuple[int, ...]], tuple[schemas.ArrayEncoder, foxglove.Channel]] = {}
+        super().__init__()
 
     def open(self) -> None:
         """Create the file and write the MCAP header."""
@@ -153,8 +142,7 @@ class RecordingWriter:
         # compression_threads=0: compress on the writing thread (the recorder's, at its priority)
         options = MCAPWriteOptions(compression=compression, chunk_size=self.chunk_size, profile="",
                                    compression_threads=0)
-        self._context = foxglove.Context()
-        self._mcap = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._context,
+        self._mcap = foxglove.open_mcap(self.path, allow_overwrite=True, context=self.context,
                                         writer_options=options)
         self._mcap.write_metadata("software", software())
         log.info("recording to %s (%s, chunks of %d B)", self.path, self.compression, self.chunk_size)
@@ -164,54 +152,8 @@ class RecordingWriter:
             raise RuntimeError(f"recording {self.path} is not open")
         return self._mcap
 
-    def create_topic(self, name: str, value: wire.Sample | Any) -> foxglove.Channel:
-        """The channel of topic ``name`` for values like ``value`` (created, with its schema, at the first)."""
-        if isinstance(value, wire.Sample):
-            return self._array_topic(name, value)[1]
-        kind = kind_of(value)
-        schema_name = {"table": "ghost.Table", "json": "ghost.Json", "value": "ghost.JsonValue"}[kind]
-        channel = self._channels.get((name, schema_name))
-        if channel is None:
-            if kind == "table":
-                channel = self._channel(name, schema_name, "protobuf", schemas.file_descriptor_set(schema_name),
-                                        {"ghost.kind": kind})
-            else:
-                schema = schemas.json_schema(value) if kind == "json" else _VALUE_SCHEMA
-                channel = self._channel(name, schema_name, "json", json.dumps(schema).encode(), {"ghost.kind": kind})
-        return channel
-
-    def _channel(self, name: str, schema_name: str, encoding: str, schema: bytes,
-                 metadata: dict[str, str]) -> foxglove.Channel:
+    def _check_open(self) -> None:
         self._writer()
-        channel = foxglove.Channel(
-            name, schema=foxglove.Schema(name=schema_name, encoding="protobuf" if encoding == "protobuf"
-                                         else "jsonschema", data=schema),
-            message_encoding=encoding, context=self._context, metadata=metadata)
-        self._channels[(name, schema_name)] = channel
-        return channel
-
-    def _array_topic(self, topic: str, sample: wire.Sample) -> tuple[schemas.ArrayEncoder, foxglove.Channel]:
-        key = (topic, sample.array.dtype, sample.array.shape)
-        entry = self._arrays.get(key)
-        if entry is None:
-            encoder = schemas.ArrayEncoder(topic, sample)
-            channel = self._channels.get((topic, encoder.schema)) or self._channel(
-                topic, encoder.schema, "protobuf", schemas.file_descriptor_set(encoder.schema), encoder.metadata())
-            entry = self._arrays[key] = (encoder, channel)
-        return entry
-
-    def write(self, topic: str, value: wire.Sample | Any, log_time_ns: int) -> None:
-        """Write one array sample or JSON value, received at ``log_time_ns``.
-
-        MCAP's ``publish_time`` is the log time; the source's own stamps are
-        in the message (an array's ``t_publish_ns``, or a JSON object's).
-        """
-        if isinstance(value, wire.Sample):
-            encoder, channel = self._array_topic(topic, value)
-            channel.log(encoder.encode(value), log_time=log_time_ns)
-            return
-        data = schemas.encode_table(value) if kind_of(value) == "table" else wire.encode_json(value)
-        self.create_topic(topic, value).log(data, log_time=log_time_ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Store a named string-to-string map (bench configuration, versions)."""
@@ -235,12 +177,9 @@ class RecordingWriter:
         """Write the summary and close the file."""
         if self._mcap is None:
             return
-        for channel in self._channels.values():
-            channel.close()
-        self._channels.clear()
-        self._arrays.clear()
+        self.close_channels()
         self._mcap.close()
-        self._mcap, self._context = None, None
+        self._mcap = None
         log.info("recording %s closed", self.path)
 
 
@@ -389,6 +328,46 @@ class Recording:
                 topics[name] = TopicInfo(name, count, first or 0, last or 0, rate, ",".join(sorted(names)))
             self._index = (topics, metadata, attachments)
         return self._index
+
+    def indexed(self) -> tuple[list[TopicInfo], dict[str, dict[str, str]], list[str]] | None:
+        """Topics, metadata and attachment names from the file's summary and indexes alone (no message read).
+
+        Instant on any size; ``None`` for a file without a summary (its writer was killed: use
+        :meth:`topics`). Counts are exact; a topic's first and last times are those of the first and
+        last chunks holding it, so its rate is good to about a chunk's span.
+        """
+        from mcap.reader import make_reader
+
+        with open(self.path, "rb") as stream:
+            try:
+                reader = make_reader(stream)
+                summary = reader.get_summary()
+                if summary is None or summary.statistics is None:
+                    return None
+                metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            except _TRUNCATION_ERRORS:
+                return None
+        spans: dict[int, tuple[int, int]] = {}
+        for chunk in summary.chunk_indexes:
+            for cid in chunk.message_index_offsets:
+                lo, hi = spans.get(cid, (chunk.message_start_time, chunk.message_end_time))
+                spans[cid] = (min(lo, chunk.message_start_time), max(hi, chunk.message_end_time))
+        counts = summary.statistics.channel_message_counts
+        merged: dict[str, list[Any]] = {}
+        for cid, channel in summary.channels.items():
+            schema = summary.schemas.get(channel.schema_id)
+            entry = merged.setdefault(channel.topic, [0, None, None, set()])
+            entry[0] += counts.get(cid, 0)
+            if cid in spans:
+                entry[1] = spans[cid][0] if entry[1] is None else min(entry[1], spans[cid][0])
+                entry[2] = spans[cid][1] if entry[2] is None else max(entry[2], spans[cid][1])
+            entry[3].add(schema.name if schema is not None else "")
+        topics = []
+        for name, (count, first, last, names) in sorted(merged.items()):
+            span_s = ((last or 0) - (first or 0)) / 1e9
+            rate = (count - 1) / span_s if count > 1 and span_s > 0 else 0.0
+            topics.append(TopicInfo(name, count, first or 0, last or 0, rate, ",".join(sorted(names))))
+        return topics, metadata, sorted(a.name for a in summary.attachment_indexes)
 
     def topics(self) -> list[TopicInfo]:
         """Every topic with its message count, time span and mean rate (receive clock)."""

@@ -10,7 +10,7 @@ in docs/protocol.md; tests/test_docs.py holds it against this module.
 
 Frame counters: WFS exposures count periods since the bench epoch (the
 supervisor's start, or the Unix epoch), calibration pokes from 2**48,
-DM-local states from 2**49 (``rtc.transport.shell``).
+DM-local states from 2**49, RTC commands no frame caused from 2**50 (``rtc.transport.shell``).
 """
 
 from __future__ import annotations

@@ -4,7 +4,9 @@ Frame counters (wire header ``frame``) live in three disjoint ranges so that
 any stamp can be traced to its origin: WFS exposures and the loop commands
 computed from them count from 0; calibration pokes count from
 :data:`CALIBRATION_FRAME0`; DM states not caused by a command (start,
-``dm flat``, watchdog) count from :data:`DM_LOCAL_FRAME0`.
+``dm flat``, watchdog) count from :data:`DM_LOCAL_FRAME0`; commands the RTC
+sends that no frame caused (the hold of ``loop open``) count from
+:data:`RTC_LOCAL_FRAME0`.
 
 A node is a small class with ``describe()`` (its configuration, served on
 ``<root>/<node>/config``), ``state()`` (live counters, served on
@@ -34,6 +36,7 @@ log = logging.getLogger(__name__)
 
 CALIBRATION_FRAME0 = 1 << 48
 DM_LOCAL_FRAME0 = 1 << 49
+RTC_LOCAL_FRAME0 = 1 << 50
 
 
 def is_loop_frame(frame: int) -> bool:
@@ -112,6 +115,7 @@ class Shell:
         self.cpu_latency = "system default"  # the CPU wake-up latency limit held (set by run_node)
         self._handles: list[Any] = []
         self._flusher: bus.BatchFlusher | None = None
+        self.served: list[str] = []  # keys of the queryables declared through serve()
 
     @property
     def links(self) -> bool:
@@ -191,6 +195,7 @@ class Shell:
     def serve(self, key: str, handler: Callable[[str, Any], Any], worker: bus.SerialWorker | None = None) -> None:
         """Answer JSON queries on ``key``: on Zenoh's receive thread, or on ``worker``'s."""
         self._handles.append(bus.serve_json(self.session, key, handler, worker))
+        self.served.append(key)
 
     def close(self) -> None:
         for handle in reversed(self._handles):
@@ -234,7 +239,9 @@ def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, s
         # on a thread of the node's, not Zenoh's: a node's state may wait for a lock its loop thread holds
         # while that thread publishes (rtc.node.frame_path)
         queries = shell.worker(f"{node.name}-queries")
-        shell.serve(ctx.topics.config(node.name), lambda _k, _r: node.describe(), worker=queries)
+        # the config answer also names every queryable of the node (``ghost topic list``)
+        shell.serve(ctx.topics.config(node.name), lambda _k, _r: {**node.describe(), "serves": sorted(shell.served)},
+                    worker=queries)
         shell.serve(ctx.topics.state(node.name), lambda _k, _r: node.state(), worker=queries)
         token = bus.announce(session, node.name, ctx.root)
         log.info("node %s up", node.name)

@@ -3,7 +3,7 @@
 Each factory builds the one device its node runs, through ``tools.assembly.build``
 (the composition root), and hands it to the node's constructor.
 
-``ghost node NAME`` (and the supervisor, through ``python -m tools.cli.bench
+``ghost node run NAME`` (and the supervisor, through ``python -m tools.cli.bench
 node NAME``) end in :func:`node_main`: one BLAS thread, SIGTERM/SIGINT stop
 the node cleanly, a bad configuration or calibration file is one line on
 stderr and exit code 2, not a traceback.

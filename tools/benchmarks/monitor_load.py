@@ -56,8 +56,8 @@ def attached_monitor(bus_port: int, root: str, log_dir: Path, timeout_s: float =
     url = f"http://127.0.0.1:{port}/"
     log_dir.mkdir(parents=True, exist_ok=True)
     monitor_log = open(log_dir / "monitor.log", "wb")  # noqa: SIM115 - closed below
-    monitor = subprocess.Popen([sys.executable, "-m", "tools.cli.app", "monitor", "--port", str(port),
-                                "--bus-port", str(bus_port), "--root", root],
+    monitor = subprocess.Popen([sys.executable, "-m", "tools.cli.app", "monitor", "--http-port", str(port),
+                                "--port", str(bus_port), "--root", root],
                                stdout=monitor_log, stderr=subprocess.STDOUT, start_new_session=True)
     profile = tempfile.mkdtemp(prefix="ghost-bench-chromium-")
     browser: subprocess.Popen | None = None

@@ -19,11 +19,27 @@ from rtc.reconstructors import ReconstructorKind
 
 from tools.experiments.campaigns import ALL, CAMPAIGNS, DEFAULT_SECONDS as DEFAULT_CAMPAIGN_SECONDS
 from tools.assembly.config import BenchConfig, ConfigError, describe_validation_error, load_config
-from tools.cli.common import fail, stop_on_signals
+from tools.cli.common import EXIT_CODES_HELP, EXIT_INTERRUPTED, JSON_OUT, fail, stop_on_signals, write_json
 from tools.cli.progress import StageProgress, print_wide, progress_bar
 
 app = typer.Typer(help="GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC.",
-                  no_args_is_help=True, add_completion=False)
+                  epilog=EXIT_CODES_HELP, no_args_is_help=True, add_completion=False)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from rtc.recording.storage import software
+
+        sw = software()
+        dirty = " (with uncommitted changes)" if sw["dirty"] == "true" else ""
+        print(f"ghost {sw['version']} (ghost-bench), commit {sw['commit']}{dirty}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _ghost(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                        help="print the version and commit, and exit")) -> None:
+    """GHOST twin: a ZWFS second-stage AO bench with a COSMIC-like RTC."""
 experiment_app = typer.Typer(
     help="Run the paper's experiments in the in-process lockstep loop, or over the nodes (--distributed).",
     no_args_is_help=True)
@@ -124,7 +140,7 @@ def print_result_table(res) -> None:
 
 @experiment_app.command("median")
 def experiment_median(
-    json_out: Optional[Path] = typer.Option(None, "--json", help="write the result keys to this JSON file"),
+    json_out: Optional[str] = JSON_OUT,
     report: Optional[Path] = typer.Option(None, "--report", help="write the figures and summary.md of the run "
                                           "(with the no-turbulence floor) into this directory"),
     seconds: float = typer.Option(10.0, help="bench seconds of open loop and of closed loop", min=0.05),
@@ -178,8 +194,7 @@ def experiment_median(
             fail(str(exc), code=1)
     print_result_table(res)
     if json_out is not None:
-        json_out.write_text(json.dumps(res.summary(), indent=2) + "\n")
-        console.print(f"wrote {json_out}")
+        write_json(json_out, res.summary())
     if record is not None:
         console.print(f"recording: {record}")
     if report is not None:
@@ -233,13 +248,13 @@ def print_seed_summary(summary: list[dict]) -> None:
     print_wide(t)
 
 
-def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[Path], out: Optional[Path],
+def run_campaign_command(name: str, json_out: Optional[str], csv_out: Optional[Path], out: Optional[Path],
                          seconds: float, settle: float, threads: int, verbose: bool,
                          seeds: list[int] | None = None, summary_out: Optional[Path] = None,
                          distributed: bool = False, config: Optional[Path] = None, jobs: int = 1) -> None:
     """Arguments -> one ``run_campaign`` call -> table and files."""
     from tools.experiments.campaigns import run_campaign
-    from tools.experiments.rows import seed_summary, write_csv, write_json
+    from tools.experiments.rows import seed_summary, write_csv
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
     limit_threads(threads)
@@ -263,10 +278,11 @@ def run_campaign_command(name: str, json_out: Optional[Path], csv_out: Optional[
     if summary_out is not None:
         summary_out.write_text(json.dumps(summary, indent=1) + "\n")
         console.print(f"wrote {summary_out}")
-    for path, write in ((json_out, write_json), (csv_out, write_csv)):
-        if path is not None:
-            write(rows, path)
-            console.print(f"wrote {path}")
+    if json_out is not None:
+        write_json(json_out, list(rows))
+    if csv_out is not None:
+        write_csv(rows, csv_out)
+        console.print(f"wrote {csv_out}")
     if out is not None:
         console.print(f"wrote the figures into {out}")
 
@@ -275,7 +291,7 @@ def campaign_command(name: str, summary: str):
     """The typer command of one campaign (every campaign takes the same options)."""
 
     def command(
-        json_out: Optional[Path] = typer.Option(None, "--json", help="write the rows to this JSON file"),
+        json_out: Optional[str] = JSON_OUT,
         csv_out: Optional[Path] = typer.Option(None, "--csv", help="write the rows to this CSV file"),
         out: Optional[Path] = typer.Option(None, "--out", help="write the campaign figures into this directory"),
         seconds: float = typer.Option(DEFAULT_CAMPAIGN_SECONDS, help="bench seconds of open loop and of closed "
@@ -309,7 +325,7 @@ experiment_app.command(ALL)(campaign_command(ALL, "Every campaign of the paper, 
 
 @experiment_app.command("capture")
 def experiment_capture(
-    json_out: Optional[Path] = typer.Option(None, "--json", help="write the curves to this JSON file"),
+    json_out: Optional[str] = JSON_OUT,
     config: Optional[Path] = typer.Option(None, help="TOML bench configuration"),
     wind: Optional[float] = typer.Option(None, help="first-stage wind speed [m/s] (default 10)"),
     seeing: Optional[float] = typer.Option(None, help="seeing at 500 nm [arcsec] (default 0.7)"),
@@ -337,13 +353,12 @@ def experiment_capture(
     t.add_row("capture range [nm]", *("beyond" if c.capture_nm is None else f"{c.capture_nm:.0f}" for c in curves))
     Console().print(t)
     if json_out is not None:
-        json_out.write_text(json.dumps([c.as_dict() for c in curves], indent=1) + "\n")
-        console.print(f"wrote {json_out}")
+        write_json(json_out, [c.as_dict() for c in curves])
 
 
 @bench_app.command("core")
 def bench_core(
-    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+    json_out: Optional[str] = JSON_OUT,
     repeats: int = typer.Option(300, help="timed repetitions per item", min=10),
     threads: int = typer.Option(1, help="BLAS threads", min=1),
     residual_seconds: float = typer.Option(10.0, help="bench seconds of residuals to generate (no cache)"),
@@ -358,12 +373,12 @@ def bench_core(
     text = json.dumps(out, indent=2)
     print(text)
     if json_out is not None:
-        json_out.write_text(text + "\n")
+        write_json(json_out, text)
 
 
 @bench_app.command("transport")
 def bench_transport(
-    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+    json_out: Optional[str] = JSON_OUT,
     rate: float = typer.Option(5000.0, "--rate", min=10.0, max=20000.0, help="messages per second"),
     seconds: float = typer.Option(3.0, "--seconds", min=0.5, help="length of each probe"),
     port: int = typer.Option(7990, "--port", min=1024, max=65000, help="first loopback port of the probes"),
@@ -380,12 +395,12 @@ def bench_transport(
     text = json.dumps(out, indent=2)
     print(text)
     if json_out is not None:
-        json_out.write_text(text + "\n")
+        write_json(json_out, text)
 
 
 @bench_app.command("jitter")
 def bench_jitter(
-    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+    json_out: Optional[str] = JSON_OUT,
     seconds: float = typer.Option(10.0, "--seconds", min=0.1, help="length of the probe"),
     period_us: float = typer.Option(1000.0, "--period-us", min=50.0, help="time between wake-up deadlines"),
     priority: int = typer.Option(10, "--priority", min=0, max=99, help="SCHED_FIFO priority (0: normal)"),
@@ -414,25 +429,31 @@ def bench_jitter(
     text = json.dumps(out, indent=2)
     print(text)
     if json_out is not None:
-        json_out.write_text(text + "\n")
+        write_json(json_out, text)
 
 
 def _register_bench_commands() -> None:
     """The distributed bench (up, node, loop, calibrate, dm, router, info, bench latency) and the
     live tools (replay, monitor, status, report) live in their own modules."""
     from tools.cli.bench import register as register_bench
+    from tools.cli.introspect import register as register_introspect
     from tools.cli.monitor import register as register_monitor
 
     register_bench(app)
     register_monitor(app)
+    register_introspect(app)
 
 
 _register_bench_commands()
 
 
-def main() -> None:  # pragma: no cover
-    app()
+def main() -> None:
+    """The ``ghost`` entry point (typer turns Ctrl-C inside a verb into exit code 130; so does this, before)."""
+    try:
+        app(prog_name="ghost")
+    except KeyboardInterrupt:
+        raise SystemExit(EXIT_INTERRUPTED) from None
 
 
 if __name__ == "__main__":  # pragma: no cover
-    app()
+    main()

@@ -19,7 +19,7 @@ import typer
 
 from tools.cli.tables import print_info, print_latency_bench, print_summary
 from tools.cli.progress import StageProgress, progress_bar
-from tools.cli.common import (CONFIG, PORT, ROOT, ZENOH, LoopMode, bench_config, bus_config, console, fail,
+from tools.cli.common import (CONFIG, EXIT_INTERRUPTED, JSON_OUT, PORT, ROOT, ZENOH, write_json, LoopMode, bench_config, bus_config, console, fail,
                          stop_on_signals)
 from tools.cli.control import calibrate, dm_app, loop_app, router
 from tools.assembly.config import BenchConfig
@@ -42,7 +42,8 @@ def warn_unstable_gain(cfg: BenchConfig, closing: bool) -> None:
 
 
 def up(config: Optional[Path] = CONFIG,
-       duration: float = typer.Option(20.0, "--duration", min=0.5, help="seconds (bench seconds in lockstep)"),
+       duration: Optional[float] = typer.Option(None, "--duration", min=0.5,
+                                                help="seconds (bench seconds in lockstep); default: until Ctrl-C"),
        loop: LoopMode = typer.Option(LoopMode.closed, "--loop", help="close the loop after the open-loop phase"),
        record: Optional[Path] = typer.Option(None, "--record", help="record every stream to this MCAP file"),
        rate: Optional[float] = typer.Option(None, "--rate", help="loop rate [Hz] (default 350; SLM stays 350)"),
@@ -50,7 +51,7 @@ def up(config: Optional[Path] = CONFIG,
        port: Optional[int] = PORT, root: str = ROOT,
        run_dir: Optional[Path] = typer.Option(None, "--run-dir", help="where logs and shared files go"),
        calibration: Optional[Path] = typer.Option(None, "--calibration", help="calibration FITS to use"),
-       json_out: Optional[Path] = typer.Option(None, "--json", help="also write the summary here"),
+       json_out: Optional[str] = JSON_OUT,
        verbose: bool = typer.Option(False, "-v", help="log supervisor details")) -> None:
     """Start every node under the supervisor, run the loop, print rates, latency and OL/CL residual."""
     from calibration.fits import CalibrationFileError
@@ -63,19 +64,22 @@ def up(config: Optional[Path] = CONFIG,
     stop = stop_on_signals()
     opts = UpOptions(cfg, duration_s=duration, loop=loop.value, record=record, root=root, run_dir=run_dir,
                      calibration=calibration)
+    if duration is None:
+        console.print("running until Ctrl-C (or SIGTERM); --duration S stops after S seconds")
     try:
         with progress_bar(console, transient=True) as bar:
             summary = run_up(opts, stop, log=lambda m: console.log(m) if verbose else None,
                              progress=StageProgress(bar))
     except (BenchError, CalibrationFileError, RuntimeError) as exc:
         fail(str(exc), code=1)
-    print_summary(summary)
+    if json_out != "-":
+        print_summary(summary)
     if json_out is not None:
-        json_out.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        write_json(json_out, summary)
     if any(code not in (0, None) for code in summary["exit_codes"].values()):
         fail(f"some nodes did not stop cleanly: {summary['exit_codes']} (logs in {summary['run_dir']}/logs)", 1)
     if summary["interrupted"]:
-        raise typer.Exit(130)
+        raise typer.Exit(EXIT_INTERRUPTED)
 
 
 def node(name: str = typer.Argument(..., help="recorder, dm, slm, wfs, sci, rtc or clock"),
@@ -100,20 +104,23 @@ def node(name: str = typer.Argument(..., help="recorder, dm, slm, wfs, sci, rtc 
 
 
 def info(path: Path = typer.Argument(..., help="an MCAP recording of the bench"),
-         json_out: Optional[Path] = typer.Option(None, "--json", help="also write the report here")) -> None:
-    """Every topic of a recording with its message count, rate and missed frames; OL/CL residual."""
-    from tools.replay.info import summarise_recording
+         full: bool = typer.Option(False, "--full", help="read every message: missed frames, OL/CL residual"),
+         json_out: Optional[str] = JSON_OUT) -> None:
+    """Every topic of a recording with its message count and rate, from the file's index (instant);
+    --full adds the missed frames and the OL/CL residual."""
+    from tools.replay.info import index_of_recording, summarise_recording
 
     try:
-        report = summarise_recording(path)
+        report = {**summarise_recording(path), "full": True} if full else index_of_recording(path)
     except FileNotFoundError as exc:
         fail(str(exc))
-    print_info(report)
+    if json_out != "-":
+        print_info(report)
     if json_out is not None:
-        json_out.write_text(json.dumps(report, indent=2, default=str) + "\n")
+        write_json(json_out, report)
 
 
-def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="also write the JSON here"),
+def bench_latency(json_out: Optional[str] = JSON_OUT,
                   rates: list[float] = typer.Option([350.0, 1000.0, 5000.0], "--rate", help="loop rates [Hz]"),
                   duration: float = typer.Option(10.0, "--duration", min=1.0, help="measured seconds per rate"),
                   warmup: float = typer.Option(2.0, "--warmup", min=0.0, help="closed-loop seconds first"),
@@ -145,7 +152,7 @@ def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="
     text = json.dumps(out, indent=2)
     print(text)
     if json_out is not None:
-        json_out.write_text(text + "\n")
+        write_json(json_out, text)
     if any("error" in r for r in out["rates"].values()):
         raise typer.Exit(1)
 
@@ -153,7 +160,6 @@ def bench_latency(json_out: Optional[Path] = typer.Option(None, "--json", help="
 def register(app: typer.Typer) -> None:
     """Add the distributed-bench verbs to ``app`` (and ``latency`` to its ``bench`` group)."""
     app.command("up")(up)
-    app.command("node")(node)
     app.command("info")(info)
     app.command("calibrate")(calibrate)
     app.command("router")(router)
@@ -168,8 +174,10 @@ def register(app: typer.Typer) -> None:
 
 
 def main() -> None:  # pragma: no cover
+    """``python -m tools.cli.bench``: what the supervisor runs; ``node NAME`` here is ``ghost node run NAME``."""
     app = typer.Typer(help="GHOST distributed bench.", no_args_is_help=True, add_completion=False)
     register(app)
+    app.command("node")(node)
     app()
 
 

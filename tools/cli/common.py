@@ -28,7 +28,12 @@ class LoopMode(str, Enum):
     closed = "closed"
 
 
-def fail(message: str, code: int = 2) -> None:
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_NO_BENCH, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_CODES_HELP = ("Exit codes: 0 ok; 1 runtime error; 2 usage or configuration error; 3 no bench answered "
+                   "(nothing alive or answering on that port and root); 130 interrupted (Ctrl-C, SIGTERM).")
+
+
+def fail(message: str, code: int = EXIT_USAGE) -> None:
     console.print(f"[red]error:[/red] {message}")
     raise typer.Exit(code)
 
@@ -70,6 +75,16 @@ PORT = typer.Option(None, "--port", help="loopback port of the bench hub (defaul
 ROOT = typer.Option(keys.ROOT, "--root", help="key-expression root of the bench")
 ZENOH = typer.Option(None, "--zenoh-config", help="zenoh json5 file (multi-host setups)")
 CONFIG = typer.Option(None, "--config", help="bench TOML (see deploy/bench.toml)")
+JSON_OUT = typer.Option(None, "--json", help="write the result as JSON to this file ('-': stdout, instead of tables)")
+
+
+def write_json(destination: str | Path, value: Any) -> None:
+    """The ``--json`` convention of every verb: a file, or ``-`` for stdout (``value`` may be JSON text)."""
+    text = (value if isinstance(value, str) else json.dumps(value, indent=2, default=str)).rstrip("\n") + "\n"
+    if str(destination) == "-":
+        print(text, end="", flush=True)
+    else:
+        Path(destination).write_text(text)
 
 
 @contextmanager
@@ -96,7 +111,7 @@ def ask(session: Any, key: str, request: Any = None, timeout_s: float = 3.0) -> 
                     raise
                 time.sleep(0.2)
     except TimeoutError:
-        fail(f"nobody answered on {key}: is the bench up (ghost up) on this port and root?")
+        fail(f"nobody answered on {key}: is the bench up (ghost up) on this port and root?", code=EXIT_NO_BENCH)
     except bus.RemoteError as exc:
         detail = str(exc).split("failed: ", 1)[-1]
         try:

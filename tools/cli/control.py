@@ -16,7 +16,7 @@ import typer
 
 from rtc.reconstructors import ReconstructorKind
 
-from tools.cli.common import CONFIG, PORT, ROOT, ZENOH, ask, bench_config, client, console, fail, stop_on_signals
+from tools.cli.common import CONFIG, EXIT_INTERRUPTED, PORT, ROOT, ZENOH, ask, bench_config, client, console, fail, stop_on_signals
 
 loop_app = typer.Typer(help="Control the RTC loop over the bus.", no_args_is_help=True)
 dm_app = typer.Typer(help="Put the DM in a reference state (loop open).", no_args_is_help=True)
@@ -137,3 +137,5 @@ def router(port: Optional[int] = PORT, zenoh_config: Optional[Path] = ZENOH, con
         run_router(section.port, zenoh_config or section.zenoh_config, stop, section.lowlatency)
     except ValueError as exc:
         fail(str(exc))
+    if stop.is_set():
+        raise typer.Exit(EXIT_INTERRUPTED)

@@ -19,7 +19,7 @@ from rich.console import Console
 
 from rtc.transport import bus
 
-from tools.cli.common import CONFIG, PORT, ROOT, ZENOH, bench_config, bus_config, client, console, fail, stop_on_signals
+from tools.cli.common import CONFIG, EXIT_INTERRUPTED, EXIT_NO_BENCH, JSON_OUT, PORT, ROOT, ZENOH, write_json, bench_config, bus_config, client, console, fail, stop_on_signals
 
 
 def replay(path: Path = typer.Argument(..., help="an MCAP recording of the bench"),
@@ -67,6 +67,8 @@ def replay(path: Path = typer.Argument(..., help="an MCAP recording of the bench
     except ValueError as exc:
         fail(str(exc))
     print(json.dumps(stats))
+    if stop.is_set():
+        raise typer.Exit(EXIT_INTERRUPTED)
 
 
 def _alive(config: bus.BusConfig, root: str) -> list[str]:
@@ -90,10 +92,9 @@ def _port_free(port: int) -> bool:
 
 
 def monitor(host: str = typer.Option("127.0.0.1", "--host", help="address to serve the page on (loopback)"),
-            http_port: int = typer.Option(8050, "--port", help="port of the page"),
+            http_port: int = typer.Option(8050, "--http-port", help="port of the page"),
             allow_remote: bool = typer.Option(False, "--allow-remote", help="allow a non-loopback --host"),
-            bus_port: Optional[int] = typer.Option(None, "--bus-port", help="loopback port of the bench hub "
-                                                   "(default: [runtime.bus] port, 7447)"),
+            bus_port: Optional[int] = PORT,
             root: str = ROOT, zenoh_config: Optional[Path] = ZENOH,
             config: Optional[Path] = CONFIG, verbose: bool = typer.Option(False, "-v", help="info logging")
             ) -> None:
@@ -123,24 +124,25 @@ def monitor(host: str = typer.Option("127.0.0.1", "--host", help="address to ser
         server.close()
         model.close()
         session.close()
+    raise typer.Exit(EXIT_INTERRUPTED)
 
 
 def status(port: Optional[int] = PORT, root: str = ROOT, zenoh_config: Optional[Path] = ZENOH,
            interval: float = typer.Option(1.0, "--interval", min=0.0, help="seconds over which rates are measured"),
-           json_out: bool = typer.Option(False, "--json", help="print JSON instead of tables")) -> None:
+           json_out: Optional[str] = JSON_OUT) -> None:
     """Nodes alive, loop state, gain/leak/modes, rates, drops and rejects, latency, residual OL/CL."""
     from tools.cli.status import collect_status, status_tables
 
     with client(port, root, zenoh_config) as (session, _topics):
         facts = collect_status(session, root, interval)
-    if json_out:
-        print(json.dumps(facts, indent=1, default=str))
-    else:
+    if json_out is not None:
+        write_json(json_out, facts)
+    if json_out != "-":
         out = Console()
         for table in status_tables(facts):
             out.print(table)
     if not facts["alive"]:
-        fail(f"no node alive under root '{root}': is the bench up (ghost up) on this port?", code=1)
+        fail(f"no node alive under root '{root}': is the bench up (ghost up) on this port?", code=EXIT_NO_BENCH)
 
 
 def report(path: Path = typer.Argument(..., help="an MCAP recording of an OL -> CL run"),

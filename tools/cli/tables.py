@@ -70,6 +70,11 @@ def print_info(report: dict[str, Any]) -> None:
                   "-" if frame_rate is None else f"{frame_rate:.1f}", "-" if missed is None else str(missed),
                   "-" if missed is None else f"{100 * s['missing_fraction']:.3f}")
     print_wide(t)
+    if report.get("full") is False:
+        out.print("from the file's index (rates good to a chunk's span); --full reads every message for the "
+                  "missed frames and the OL/CL residual")
+    elif report.get("indexed") is False:
+        out.print("this file has no index (its recorder did not close it): every message was read")
     for name, s in report["topics"].items():
         if s.get("not_applied"):
             n = s["not_applied"]
@@ -81,7 +86,7 @@ def print_info(report: dict[str, Any]) -> None:
             f"{k} {n}" for k, n in lost["dropped"].items()) + "[/yellow]")
     if lost.get("rejected"):
         out.print("the recorder refused malformed messages: " + ", ".join(f"{k} {n}" for k, n in lost["rejected"].items()))
-    r = report["residual"]
+    r = report.get("residual") or {}
     if r.get("wfe_ol") is not None or r.get("wfe_cl") is not None:
         fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731
         red = f"   reduction x{r['reduction']:.2f}" if r.get("reduction") else ""

@@ -45,7 +45,7 @@ class BenchError(RuntimeError):
 @dataclass(frozen=True)
 class UpOptions:
     config: BenchConfig
-    duration_s: float = 20.0
+    duration_s: float | None = 20.0  # None: until stopped (Ctrl-C)
     loop: str = "closed"
     record: Path | None = None
     root: str = keys.ROOT
@@ -108,7 +108,7 @@ class BenchRun:
                 "--calibration", str(calibration), "--epoch-ns", str(epoch_ns)]
         if name == "recorder":
             argv += ["--record", str(Path(self.opts.record).resolve())]
-        if name == "clock":
+        if name == "clock" and self.opts.duration_s is not None:
             argv += ["--run-s", repr(self.opts.duration_s)]
             if self.opts.loop == "closed":
                 argv += ["--close-at-s", repr(self.open_loop_s)]
@@ -118,11 +118,15 @@ class BenchRun:
     def open_loop_s(self) -> float:
         if self.opts.open_loop_s is not None:
             return self.opts.open_loop_s
+        if self.opts.duration_s is None:
+            return self.cfg.runtime.supervisor.open_loop_s
         return min(self.cfg.runtime.supervisor.open_loop_s, self.opts.duration_s / 3)
 
     @property
-    def n_ticks(self) -> int:
-        """Ticks of a lockstep run (the clock's ``--run-s``)."""
+    def n_ticks(self) -> int | None:
+        """Ticks of a lockstep run (the clock's ``--run-s``; ``None``: until stopped)."""
+        if self.opts.duration_s is None:
+            return None
         return int(round(self.opts.duration_s * self.cfg.loop.rate_hz))
 
     def run_lockstep(self, stop: threading.Event) -> None:
@@ -131,10 +135,12 @@ class BenchRun:
         while not self.supervisor.wait_finished("clock", stop, timeout_s=0.5):
             if stop.is_set():
                 return
-            if self.progress is not None:
+            if self.progress is not None and n is not None:
                 tick = self.states(["clock"], timeout_s=0.5)["clock"].get("tick")
                 if isinstance(tick, int):
                     self.progress("lockstep ticks", tick + 1, n)
+        if n is None:  # until stopped: the clock never finishes by itself
+            return
         if self.progress is not None:
             self.progress("lockstep ticks", n, n)
         if "sci" not in self.supervisor.nodes:
@@ -246,7 +252,7 @@ def run_up(opts: UpOptions, stop: threading.Event, log: Log = print, progress: P
             if opts.loop == "closed" and not stop.wait(run.open_loop_s):
                 run.want_closed = True
                 log(f"closing the loop: {run.control('close')}")
-            stop.wait(max(0.0, opts.duration_s - (time.monotonic() - t0)))
+            stop.wait(None if opts.duration_s is None else max(0.0, opts.duration_s - (time.monotonic() - t0)))
         dt = time.monotonic() - t0
         after = run.states()
         status = after.get("rtc", {})

@@ -134,3 +134,25 @@ def summarise_recording(path: str | Path, settle_s: float = 0.3) -> dict[str, An
             "config": json.loads(bench["config_json"]) if "config_json" in bench else None,
             "residual": _split_residual(residuals, events, int(round(settle_s * rate))),
             "events": [e.get("event") for e in events]}
+
+
+def index_of_recording(path: str | Path) -> dict[str, Any]:
+    """What the file's summary and indexes say (counts, rates, schemas, metadata, attachments), instantly.
+
+    Falls back to :func:`summarise_recording` (which reads every message) for a file without a summary,
+    e.g. one whose recorder was killed; ``"full"`` says which it is.
+    """
+    rec = open_recording(path)
+    indexed = rec.indexed()
+    if indexed is None:
+        return {**summarise_recording(path), "full": True, "indexed": False}
+    topics, metadata, attachments = indexed
+    rec_meta = metadata.get("recorder", {})
+    bench = metadata.get("bench", {})
+    return {"path": str(path), "truncated": False, "full": False, "indexed": True,
+            "topics": {t.name: {"count": t.count, "rate_hz": t.rate_hz, "schema": t.schema,
+                                "span_s": (t.last_ns - t.first_ns) / 1e9} for t in topics},
+            "recorder": {k.removesuffix("_json"): json.loads(v) for k, v in rec_meta.items() if k.endswith("_json")}
+            or None, "metadata": sorted(metadata), "attachments": attachments, "software": metadata.get("software"),
+            "config": json.loads(bench["config_json"]) if "config_json" in bench else None,
+            "residual": {}, "events": []}
