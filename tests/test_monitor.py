@@ -195,6 +195,70 @@ def test_control_clicks_reach_the_rtc(monitor, browser, live: BenchRun) -> None:
     rtc(live, "set", {"gain": GAIN})
 
 
+CANVAS_COLOURS_JS = """
+const c = document.getElementById(arguments[0]);
+const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data, seen = new Set();
+for (let i = 0; i < d.length; i += 4) seen.add((d[i] << 16) | (d[i + 1] << 8) | d[i + 2]);
+return seen.size;
+"""
+
+
+def test_the_operator_panels_are_present_and_not_blank(monitor, browser) -> None:
+    driver = page(browser, monitor)
+    units = {"wfs": "ADU", "dm": "normalised command", "sci": "log10 contrast", "slm": "OPD [nm]"}
+    for name, unit in units.items():
+        assert wait_until(lambda n=name: driver.execute_script(DISTINCT_PIXELS_JS, f"img-{n}") > 16, 15.0), name
+        assert driver.execute_script(DISTINCT_PIXELS_JS, f"cbar-{name}") > 16, f"colour bar of {name}"
+        assert wait_until(lambda n=name, u=unit: u in text(driver, f"units-{n}"), 10.0), text(driver, f"units-{name}")
+        low, high = float(text(driver, f"vmin-{name}")), float(text(driver, f"vmax-{name}"))
+        assert low < high, (name, low, high)
+    # the residual in bench time, the per-mode RMS (the bench starts in open loop), the radial profile
+    for canvas in ("plot-residual", "plot-modes", "plot-profile"):
+        assert wait_until(lambda c=canvas: driver.execute_script(CANVAS_COLOURS_JS, c) > 8, 15.0), canvas
+    assert wait_until(lambda: "5 λ/D" in text(driver, "tbl-contrast"), 15.0)
+    contrast = dict(driver.execute_script(
+        "return [...document.querySelectorAll('#tbl-contrast tr')].map((r) => [...r.querySelectorAll('td')]"
+        ".map((c) => c.textContent)).filter((r) => r.length == 2)"))
+    assert all(0 < float(contrast[f"{r} λ/D"]) < 1 for r in (3, 5, 10)), contrast
+    assert "stroke used" in text(driver, "tbl-dm") and "on a rail" in text(driver, "tbl-dm")
+    for button in ("btn-modal", "btn-reset", "btn-calibrate", "btn-dm-flat", "btn-dm-zero", "btn-rec-start",
+                   "btn-rec-stop"):
+        assert driver.find_element("id", button).is_displayed(), button
+
+
+def test_record_reset_modal_gains_and_dm_flat_from_the_page(monitor, browser, live: BenchRun, tmp_path: Path) -> None:
+    driver = page(browser, monitor)
+    rtc(live, "open")
+    monitor.record_dir = tmp_path
+    name = driver.find_element("id", "in-rec")
+    name.clear()
+    name.send_keys("from-page.mcap")
+    driver.find_element("id", "btn-rec-start").click()
+    assert wait_until(lambda: "recording" in text(driver, "rec-state") and "written" in text(driver, "rec-state"),
+                      10.0), text(driver, "control-msg")
+    time.sleep(1.5)
+    driver.find_element("id", "btn-rec-stop").click()
+    assert wait_until(lambda: text(driver, "rec-state") == "not recording", 10.0), text(driver, "control-msg")
+    recorded = {t.name: t.count for t in open_recording(tmp_path / "from-page.mcap").topics()}
+    assert recorded.get(f"{live.opts.root}/wfs/frame", 0) > 50, recorded
+    modal = driver.find_element("id", "in-modal")
+    modal.clear()
+    modal.send_keys("none")
+    driver.find_element("id", "btn-modal").click()
+    assert wait_until(lambda: text(driver, "control-msg").startswith("set:"), 30.0), text(driver, "control-msg")
+    assert rtc(live, "status")["modal_gains"] is None
+    driver.find_element("id", "btn-reset").click()
+    assert wait_until(lambda: text(driver, "control-msg").startswith("reset:"), 10.0), text(driver, "control-msg")
+    driver.find_element("id", "btn-dm-flat").click()
+    assert wait_until(lambda: text(driver, "control-msg").startswith("flat:"), 10.0), text(driver, "control-msg")
+    # a path, not a file name, is refused: the page cannot write outside the record directory
+    name.clear()
+    name.send_keys("../escape.mcap")
+    driver.find_element("id", "btn-rec-start").click()
+    assert wait_until(lambda: "refused" in text(driver, "control-msg"), 10.0)
+    assert not (tmp_path.parent / "escape.mcap").exists()
+
+
 def test_control_endpoint_refuses_cross_site_requests(monitor) -> None:
     req = urllib.request.Request(monitor.url + "api/control/open", data=b"gain=1", method="POST",
                                  headers={"Content-Type": "application/x-www-form-urlencoded"})

@@ -95,6 +95,7 @@ def monitor(host: str = typer.Option("127.0.0.1", "--host", help="address to ser
             http_port: int = typer.Option(8050, "--http-port", help="port of the page"),
             allow_remote: bool = typer.Option(False, "--allow-remote", help="allow a non-loopback --host"),
             bus_port: Optional[int] = PORT,
+            record_dir: Path = typer.Option(Path("."), "--record-dir", help="where the page's Record button writes"),
             root: str = ROOT, zenoh_config: Optional[Path] = ZENOH,
             config: Optional[Path] = CONFIG, verbose: bool = typer.Option(False, "-v", help="info logging")
             ) -> None:
@@ -111,7 +112,7 @@ def monitor(host: str = typer.Option("127.0.0.1", "--host", help="address to ser
     session = bus.open_session(bus_config(section, zenoh_config or section.zenoh_config, listen=False))
     model = MonitorModel(session, root).start()
     try:
-        server = MonitorHttpServer(model, host, http_port, allow_remote).start()
+        server = MonitorHttpServer(model, host, http_port, allow_remote, record_dir).start()
     except OSError as exc:
         model.close()
         session.close()

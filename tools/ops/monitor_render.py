@@ -2,8 +2,13 @@
 
 * WFS frame (detector counts): linear, min..max of the frame;
 * DM state (24x24 map of normalised commands, absent actuators 0): linear
-  over the present actuators, absent ones grey;
-* science image (contrast): log10, the top ``SCI_DECADES`` decades below the peak.
+  over the present actuators' 1st to 99th percentiles, absent ones grey;
+* science image (contrast): log10, the top ``SCI_DECADES`` decades below the peak;
+* SLM phase (OPD, nm): linear and symmetric about 0, to the 99th percentile of
+  its magnitude over the pupil (a few edge pixels would wash the rest out), outside grey.
+
+Each comes with its value range and units, which the page writes beside a
+colour bar of the same map (:func:`colorbar`).
 
 Images are enlarged by an integer factor (nearest neighbour) so that pixels
 stay square in any browser.
@@ -17,6 +22,8 @@ from functools import lru_cache
 import numpy as np
 
 SCI_DECADES = 5.0
+UNITS = {"wfs": "ADU", "dm": "normalised command (0..1 = 0..200 V)", "sci": "log10 contrast", "slm": "OPD [nm]"}
+CMAPS = {"wfs": "viridis", "dm": "RdBu_r", "sci": "inferno", "slm": "RdBu_r"}
 TARGET_PX = 256
 ABSENT_RGB = (64, 64, 64)
 
@@ -81,20 +88,34 @@ def render(name: str, array: np.ndarray) -> tuple[bytes, dict[str, float]]:
     if name == "sci":
         a = np.log10(np.clip(np.where(finite, a, 0.0), 1e-12, None))
         vmax = float(a.max())
-        vmin, cmap, kind = vmax - SCI_DECADES, "inferno", "log10"
+        vmin, kind = vmax - SCI_DECADES, "log10"
         present = np.ones(a.shape, bool)
     elif name == "dm":
         present = finite & (a != 0.0)
         vals = a[present]
-        vmin, vmax = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
-        cmap, kind = "RdBu_r", "linear"
+        vmin, vmax = (float(np.percentile(vals, 1)), float(np.percentile(vals, 99))) if vals.size else (0.0, 1.0)
+        kind = "linear"
     elif name == "wfs":
         present = finite
         vals = a[present]
         vmin, vmax = (float(vals.min()), float(vals.max())) if vals.size else (0.0, 1.0)
-        cmap, kind = "viridis", "linear"
+        kind = "linear"
+    elif name == "slm":
+        present = finite & (a != 0.0)
+        vals = a[present]
+        vmax = float(np.percentile(np.abs(vals), 99)) if vals.size else 1.0
+        vmin, kind = -vmax, "linear"
     else:
         raise ValueError(f"unknown frame {name!r}")
-    rgb = colormap(cmap)[scale(np.where(present, a, vmin), vmin, vmax)]
+    rgb = colormap(CMAPS[name])[scale(np.where(present, a, vmin), vmin, vmax)]
     rgb[~present] = ABSENT_RGB
-    return encode_png(enlarge(rgb)), {"vmin": vmin, "vmax": vmax, "scale": kind}
+    return encode_png(enlarge(rgb)), {"vmin": vmin, "vmax": vmax, "scale": kind, "units": UNITS[name]}
+
+
+@lru_cache(maxsize=8)
+def colorbar(name: str, height: int = 256, width: int = 14) -> bytes:
+    """PNG of the colour bar of frame ``name``: its map from the top (vmax) to the bottom (vmin)."""
+    if name not in CMAPS:
+        raise ValueError(f"unknown frame {name!r}")
+    ramp = np.linspace(255, 0, height).astype(np.uint8)
+    return encode_png(np.repeat(colormap(CMAPS[name])[ramp][:, None, :], width, axis=1))

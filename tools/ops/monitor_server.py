@@ -4,8 +4,14 @@ Routes (``ThreadingHTTPServer``; everything served locally, no CDN)::
 
     GET  /                       the page (tools/monitor_page.html)
     GET  /api/state              MonitorModel.snapshot() as JSON
-    GET  /api/image/<name>.png   latest wfs | dm | sci frame (404 before the first one)
-    POST /api/control/<verb>     open | close | set, JSON body; the RTC's reply, or 409/504 with the reason
+    GET  /api/image/<name>.png   latest wfs | dm | sci | slm frame (404 before the first one); its value
+                                 range and units in the X-Range and X-Units headers
+    GET  /api/colorbar/<name>.png  the colour bar of that frame's map
+    POST /api/control/<verb>     open | close | set | reset | calibrate, JSON body; the RTC's reply,
+                                 or 409/504 with the reason
+    POST /api/dm/<verb>          flat | zero (the DM's reference states)
+    POST /api/record/start       {"name": "file.mcap"}: record every stream into the record directory
+    POST /api/record/stop        close that recording
 
 The server listens on loopback unless ``allow_remote`` is given. Control
 requests must carry ``Content-Type: application/json`` (a cross-site form
@@ -18,6 +24,7 @@ import ipaddress
 import json
 import logging
 import threading
+import time
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -25,12 +32,12 @@ from typing import Any
 
 from rtc.transport import bus, wire
 
-from tools.ops.monitor_model import IMAGES, MonitorModel
-from tools.ops.monitor_render import render
+from tools.ops.monitor_model import DM_VERBS, IMAGES, MonitorModel
+from tools.ops.monitor_render import colorbar, render
 
 log = logging.getLogger(__name__)
 PAGE = Path(__file__).with_name("monitor_page.html")
-POST_VERBS = ("open", "close", "set")
+POST_VERBS = ("open", "close", "set", "reset", "calibrate")
 MAX_BODY = 64 * 1024
 
 
@@ -85,6 +92,12 @@ class _Handler(BaseHTTPRequestHandler):
             self._json(HTTPStatus.OK, _finite(self.server.model.snapshot()))
         elif path.startswith("/api/image/") and path.endswith(".png"):
             self._image(path[len("/api/image/"):-len(".png")])
+        elif path.startswith("/api/colorbar/") and path.endswith(".png"):
+            name = path[len("/api/colorbar/"):-len(".png")]
+            if name in IMAGES:
+                self._send(HTTPStatus.OK, colorbar(name), "image/png")
+            else:
+                self._json(HTTPStatus.NOT_FOUND, {"error": f"no colour bar {name}"})
         else:
             self._json(HTTPStatus.NOT_FOUND, {"error": f"no such page {path}"})
 
@@ -100,13 +113,16 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Frame", str(sample.frame))
         self.send_header("X-Range", f"{info['vmin']:.4g} {info['vmax']:.4g} {info['scale']}")
+        self.send_header("X-Units", info["units"])
         self.end_headers()
         self.wfile.write(png)
 
     def do_POST(self) -> None:  # noqa: N802
         path = self.path.split("?", 1)[0]
-        verb = path[len("/api/control/"):] if path.startswith("/api/control/") else ""
-        if verb not in POST_VERBS:
+        routes = {**{f"/api/control/{v}": ("rtc", v) for v in POST_VERBS},
+                  **{f"/api/dm/{v}": ("dm", v) for v in DM_VERBS},
+                  "/api/record/start": ("record", "start"), "/api/record/stop": ("record", "stop")}
+        if path not in routes:
             self._json(HTTPStatus.NOT_FOUND, {"error": f"no such control {path}"})
             return
         if self.headers.get("Content-Type", "").split(";")[0].strip() != "application/json" or \
@@ -124,11 +140,23 @@ class _Handler(BaseHTTPRequestHandler):
         except ValueError as exc:
             self._json(HTTPStatus.BAD_REQUEST, {"error": f"bad request: {exc}"})
             return
+        node, verb = routes[path]
+        model = self.server.model
         try:
-            reply = self.server.model.control(verb, request)
+            if node == "rtc":
+                if verb == "calibrate" and not request.get("out"):  # beside the page's recordings
+                    request["out"] = str((self.server.record_dir / time.strftime(
+                        "calibration-%Y%m%d-%H%M%S.fits")).resolve())
+                reply = model.control(verb, request, timeout_s=30.0 if verb in ("set", "calibrate") else 3.0)
+            elif node == "dm":
+                reply = model.dm_control(verb)
+            elif verb == "start":
+                reply = model.start_recording(str(self.server.recording_path(request.get("name"))))
+            else:
+                reply = model.stop_recording()
         except TimeoutError as exc:
-            self._json(HTTPStatus.GATEWAY_TIMEOUT, {"error": f"the RTC did not answer: {exc}"})
-        except (bus.RemoteError, ValueError) as exc:
+            self._json(HTTPStatus.GATEWAY_TIMEOUT, {"error": f"the {node} node did not answer: {exc}"})
+        except (bus.RemoteError, ValueError, OSError) as exc:
             self._json(HTTPStatus.CONFLICT, {"error": _reason(exc)})
         else:
             self._json(HTTPStatus.OK, {"ok": True, "verb": verb, "reply": reply})
@@ -160,9 +188,10 @@ class MonitorHttpServer(ThreadingHTTPServer):
     daemon_threads = True
 
     def __init__(self, model: MonitorModel, host: str = "127.0.0.1", port: int = 8050,
-                 allow_remote: bool = False) -> None:
+                 allow_remote: bool = False, record_dir: str | Path = ".") -> None:
         check_host(host, allow_remote)
         self.model = model
+        self.record_dir = Path(record_dir)
         super().__init__((host, port), _Handler)
         self._thread: threading.Thread | None = None
 
@@ -176,6 +205,20 @@ class MonitorHttpServer(ThreadingHTTPServer):
         host, port = self.server_address[:2]
         names = {f"{host}:{port}", f"localhost:{port}", f"127.0.0.1:{port}"}
         return header in names or self.server_address[0] in ("0.0.0.0", "::")
+
+    def recording_path(self, name: Any) -> Path:
+        """Where a recording the page asks for goes: a plain file name inside :attr:`record_dir` (never a path).
+
+        Raises
+        ------
+        ValueError
+            For a name with a directory part, or not ending in ``.mcap``.
+        """
+        if name is None or name == "":
+            name = time.strftime("ghost-monitor-%Y%m%d-%H%M%S.mcap")
+        if not isinstance(name, str) or Path(name).name != name or name.startswith(".") or not name.endswith(".mcap"):
+            raise ValueError(f"refused: {name!r} is not a plain file name ending in .mcap")
+        return self.record_dir / name
 
     def start(self) -> MonitorHttpServer:
         """Serve in a background thread (returns ``self``)."""
