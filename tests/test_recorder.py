@@ -114,7 +114,8 @@ def test_record_and_read_back_is_lossless(sessions, tmp_path: Path) -> None:
     assert info[keys.key("dm", "command", root=root)].schema == "ghost.Array"
     assert info[events_key].schema == "ghost.Json"
     assert rec.metadata() == {"bench": {"loop_rate_hz": "350", "gain": "0.8"},  # and what the recorder lost
-                              "recorder": {"dropped_json": "{}", "rejected_json": '{"bad_header": 1}'},
+                              "recorder": {"dropped_json": "{}", "unwritten_json": "{}",
+                                           "rejected_json": '{"bad_header": 1}'},
                               "software": software()}
     assert rec.attachments() == {"cm.fits": fits}
     assert not rec.truncated
@@ -447,6 +448,44 @@ def test_a_recorder_that_falls_behind_drops_and_counts_instead_of_growing(sessio
     assert frames == sorted(frames)
     meta = open_recording(path).metadata()["recorder"]
     assert json.loads(meta["dropped_json"]) == {key: dropped[key]}
+
+
+class SlowWriter(RecordingWriter):
+    """A writer that takes ``seconds`` per sample: a recorder far behind at a stop."""
+
+    def __init__(self, path: Path, seconds: float) -> None:
+        super().__init__(path)
+        self.seconds = seconds
+
+    def write(self, *args, **kwargs):
+        time.sleep(self.seconds)
+        return super().write(*args, **kwargs)
+
+
+def test_a_recorder_far_behind_stops_within_its_budget_and_says_what_it_left_out(sessions, tmp_path: Path) -> None:
+    """A stop writes what is queued for at most ``drain_s``, counts the rest per key and still finishes an
+    indexed file: the supervisor's grace period never has to kill it mid-write."""
+    a, b, _ = sessions
+    key = keys.key("wfs", "frame", root=unique_root())
+    path = tmp_path / "far-behind.mcap"
+    recorder, pub = recording(a, b, key, SlowWriter(path, 0.02))
+    try:
+        for frame in range(400):  # 8 s of writing at 20 ms a sample
+            pub.put(np.full((4, 4), frame, np.uint16), frame, 0, 0)
+        assert wait_until(lambda: recorder.received + recorder.stats()["queued"] >= 400, 10.0)
+    finally:
+        pub.close()
+        t0 = time.monotonic()
+        recorder.close(drain_s=1.0)
+        took = time.monotonic() - t0
+    stats = recorder.stats()
+    assert took < 6.0, took  # the budget, then the counts and the summary (CI-safe bound)
+    rec = open_recording(path)
+    written = [m.frame for m in rec.messages()]
+    assert rec.indexed() is not None and not rec.truncated  # a finished file, with its summary
+    assert stats["unwritten"][key] > 0 and len(written) + stats["unwritten"][key] == 400
+    assert written == list(range(len(written)))  # the oldest first, none twice
+    assert json.loads(rec.metadata()["recorder"]["unwritten_json"]) == {key: stats["unwritten"][key]}
 
 
 def test_a_recorder_behind_still_keeps_every_json_message(sessions, tmp_path: Path) -> None:

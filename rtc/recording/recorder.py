@@ -20,6 +20,16 @@ are always queued) instead of growing the
 process's memory without limit (as it did at 5 kHz before the bound; docs/performance.md).
 Drops are counted per key (``stats()["dropped"]``), logged, and written with
 the other counts into the recording's ``recorder`` metadata at close.
+
+A stop is bounded: :meth:`Recorder.close` unsubscribes, then the writer
+writes what is queued for at most ``drain_s`` seconds; what is still queued
+then is counted per key as ``unwritten`` instead of written, and the file is
+finished (the counts, then MCAP's summary) in any case. So a recorder far
+behind at a stop still closes a complete, indexed file within its budget,
+and says what it left out; the supervisor's grace period is longer than the
+budget, so it never kills the recorder mid-write (up to 2026-12-17 a
+recorder behind by more than the grace period was killed, and the end of
+the run and the file's index were lost).
 """
 
 from __future__ import annotations
@@ -41,6 +51,7 @@ from rtc.recording.storage import RecordingWriter
 log = logging.getLogger(__name__)
 
 _SAMPLE, _METADATA, _ATTACHMENT, _STOP = range(4)
+DRAIN_S = 5.0  # the longest a stop spends writing what is queued (below the supervisor's grace_s of 10 s)
 
 
 def classify(key: str, payload: bytes, attachment: bytes | None) -> wire.Sample | Any:
@@ -96,6 +107,8 @@ class Recorder:
         self._queued = 0  # samples in the queue (receivers add, the writer subtracts)
         self._count_lock = threading.Lock()
         self.dropped: dict[str, int] = {}
+        self.unwritten: dict[str, int] = {}  # queued at a stop, past the drain budget
+        self._drain_deadline: float | None = None
         self._last_drop_log = 0.0
         self.capacity = capacity
         self.flush_interval_s = flush_interval_s
@@ -175,6 +188,13 @@ class Recorder:
         except Exception:
             log.exception("recorder writer thread failed; recording stops here")
         finally:
+            try:  # what the recorder lost, the last thing before the summary
+                self.writer.add_metadata("recorder", {
+                    "dropped_json": json.dumps(dict(sorted(self.dropped.items()))),
+                    "unwritten_json": json.dumps(dict(sorted(self.unwritten.items()))),
+                    "rejected_json": json.dumps(self.rejects.as_dict())})
+            except Exception:  # noqa: BLE001 - the file must still be finished
+                log.exception("could not write the recorder's counts")
             self.writer.close()
 
     def _loop(self) -> None:
@@ -187,11 +207,23 @@ class Recorder:
                 item = None
             if item is not None and item[0] == _STOP:
                 break
+            if item is not None and item[0] == _SAMPLE and self._drain_deadline is not None \
+                    and time.monotonic() > self._drain_deadline:
+                self._skip(item)  # past the stop's budget: counted, not written
+                continue
             if item is not None:
                 dirty |= self._handle(item)
             if dirty and time.monotonic() - last_flush >= self.flush_interval_s:
                 self.writer.flush()
                 last_flush, dirty = time.monotonic(), False
+
+    def _skip(self, item: tuple[Any, ...]) -> None:
+        _, key, _payload, attachment, _t = item
+        n = samples_of(attachment)
+        with self._count_lock:
+            self._queued -= n
+        self.received += n
+        self.unwritten[key] = self.unwritten.get(key, 0) + n
 
     def _handle(self, item: tuple[Any, ...]) -> bool:
         tag = item[0]
@@ -224,10 +256,11 @@ class Recorder:
     def stats(self) -> dict[str, Any]:
         """Counts of received, written and rejected messages, and the queue depth."""
         return {"received": self.received, "written": self.written, "queued": self._queued,
-                "dropped": dict(sorted(self.dropped.items())), "rejected": self.rejects.as_dict()}
+                "dropped": dict(sorted(self.dropped.items())), "unwritten": dict(sorted(self.unwritten.items())),
+                "rejected": self.rejects.as_dict()}
 
-    def close(self, timeout_s: float = 30.0) -> None:
-        """Stop subscribing, write what is queued, finalise the file."""
+    def close(self, drain_s: float = DRAIN_S) -> None:
+        """Stop subscribing, write what is queued for at most ``drain_s``, count the rest, finish the file."""
         if self._closed:
             return
         self._stopping = True
@@ -239,12 +272,14 @@ class Recorder:
         self._subscribers.clear()
         self._closed = True
         if self._thread is not None:
-            self._queue.put((_METADATA, "recorder", {"dropped_json": json.dumps(dict(sorted(self.dropped.items()))),
-                                                      "rejected_json": json.dumps(self.rejects.as_dict())}))
+            self._drain_deadline = time.monotonic() + drain_s
             self._queue.put((_STOP,))
-            self._thread.join(timeout_s)
+            self._thread.join(drain_s + 10.0)  # the drain, then the counts and MCAP's summary
             if self._thread.is_alive():
-                log.error("recorder writer thread did not finish within %.1f s", timeout_s)
+                log.error("recorder writer thread did not finish within %.1f s", drain_s + 10.0)
+        if self.unwritten:
+            log.warning("recorder stopped %.1f s into writing what it had queued: not written %s", drain_s,
+                        dict(sorted(self.unwritten.items())))
         log.info("recorder closed: %s", self.stats())
 
 

@@ -85,15 +85,19 @@ def load_config(path: str | Path | None) -> BenchConfig:
     path = Path(path)
     if path.suffix == ".json":
         try:
-            return BenchConfig.model_validate_json(path.read_text())
+            return BenchConfig.model_validate_json(path.read_text(encoding="utf-8"))
         except FileNotFoundError as exc:
             raise ConfigError(f"configuration file not found: {path}") from exc
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{path}: not UTF-8 text ({exc})") from exc
         except ValidationError as exc:
             raise ConfigError(f"{path}: {describe_validation_error(exc)}") from exc
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
         raise ConfigError(f"configuration file not found: {path}") from exc
+    except UnicodeDecodeError as exc:  # TOML is UTF-8 (found by tests/test_fuzz.py)
+        raise ConfigError(f"{path}: not UTF-8 text, as TOML must be ({exc})") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
     try:

@@ -84,6 +84,9 @@ def print_info(report: dict[str, Any]) -> None:
     if lost.get("dropped"):
         out.print("[yellow]the recorder fell behind and dropped: " + ", ".join(
             f"{k} {n}" for k, n in lost["dropped"].items()) + "[/yellow]")
+    if lost.get("unwritten"):
+        out.print("[yellow]the recorder was stopped with these still queued, and did not write them: " + ", ".join(
+            f"{k} {n}" for k, n in lost["unwritten"].items()) + "[/yellow]")
     if lost.get("rejected"):
         out.print("the recorder refused malformed messages: " + ", ".join(f"{k} {n}" for k, n in lost["rejected"].items()))
     r = report.get("residual") or {}
