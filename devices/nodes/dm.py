@@ -96,9 +96,15 @@ class DmNode:
         t = shell.topics
         self._state = shell.publisher(t.dm_state, link=True)  # the WFS camera takes the link
         self._events = shell.publisher(t.dm_events, lossless=True)
+        # in real time a command older than the watchdog's limit is refused as stale: after a pause (a
+        # stopped or starved DM) the queues hold commands from before it, and one applied then would put an
+        # old shape on the mirror (tests/test_faults.py: 189 frames old after a 2 s SIGSTOP). The age is
+        # the RTC's publish stamp against this host's clock: across hosts, clocks synchronised (NTP, PTP)
+        # well within ``watchdog_ms``.
+        self._max_age_ns = None if ctx.lockstep else int(self.settings.watchdog_ms * 1e6)
         self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
-                                     reject_nonfinite=True, realtime=ctx.runtime.sched.rt_priority,
-                                     link=True, poll=self._poll())
+                                     reject_nonfinite=True, check=self._fresh,
+                                     realtime=ctx.runtime.sched.rt_priority, link=True, poll=self._poll())
         shell.subscribe_json(t.rtc_events, self._on_rtc_event)
         shell.serve(t.control("dm", "flat"), self._control("flat", lambda: self.flat))
         shell.serve(t.control("dm", "zero"), self._control("zero", lambda: self.zero))
@@ -144,6 +150,12 @@ class DmNode:
         """Apply a state the RTC did not command (start, control, watchdog): a DM-local frame."""
         self._local_frames += 1
         self.apply(commands, DM_LOCAL_FRAME0 + self._local_frames, 0, 0)
+
+    def _fresh(self, sample: wire.Sample) -> wire.Reason | None:
+        """``STALE`` for a command published longer ago than the watchdog's limit (real time only)."""
+        if self._max_age_ns is not None and time.time_ns() - sample.t_publish_ns > self._max_age_ns:
+            return wire.Reason.STALE
+        return None
 
     def _on_command(self, sample: wire.Sample, t_receive: int) -> None:
         """The newest good command (rejected ones were counted by the queue; the last good one holds)."""

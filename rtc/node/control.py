@@ -106,6 +106,16 @@ class ControlVerbs:
         self._event("loop_opened", frame=p.last_frame, reason="requested")
         return {"loop": "open", "was_closed": was_closed}
 
+    def open_after_watchdog(self, event: dict) -> None:
+        """The DM went to its safe state (no command for its watchdog's time): open the loop if it is closed."""
+        p = self.path
+        with p.lock:
+            if not p.pipeline.closed or p.calibrating:
+                return
+            p.pipeline.open(reset=True)
+            p.stats.opened()
+        self._event("loop_opened", frame=p.last_frame, reason="dm_watchdog", silence_ms=event.get("silence_ms"))
+
     def close(self, request: dict) -> dict:
         self._require_idle("close")
         level = request.get("open_loop_level")

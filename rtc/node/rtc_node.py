@@ -95,6 +95,14 @@ class RtcNode:
         for verb, handler in self.control.verbs.items():
             shell.serve(t.control("rtc", verb), lambda _k, req, h=handler: h(req if req is not None else {}),
                         worker=worker)
+        # a DM that fell to its safe state (watchdog) opens the loop: the RTC's integrator still holds the shape
+        # from before the silence, and closing again is the operator's call (tests/test_faults.py)
+        if not ctx.lockstep:
+            def on_dm_event(msg: Any, _reason: Any) -> None:
+                if msg is not None and isinstance(msg.value, dict) and msg.value.get("event") == "watchdog":
+                    worker.submit(self.control.open_after_watchdog, msg.value)
+
+            shell.subscribe_json(t.dm_events, on_dm_event)
         # the status takes the frame lock: answered on a thread of its own, never on Zenoh's (frame_path)
         shell.serve(t.control("rtc", "status"), lambda _k, _req: self.reporter.status(),
                     worker=shell.worker("rtc-status", priority=max(0, ctx.runtime.sched.bus_priority - 1)))

@@ -82,6 +82,7 @@ class Reason(str, enum.Enum):
     NONFINITE = "nonfinite"
     BAD_JSON = "bad_json"
     CALLBACK_ERROR = "callback_error"
+    STALE = "stale"  # older than its consumer accepts (a DM command past the watchdog's age)
 
 
 class WireError(ValueError):

@@ -371,7 +371,8 @@ def bench_core(
     out = run_core_bench(repeats=repeats, residual_seconds=residual_seconds, memory=memory,
                          log=lambda msg: console.print(msg))
     text = json.dumps(out, indent=2)
-    print(text)
+    if json_out != "-":  # a benchmark prints its JSON; --json - prints it once
+        print(text)
     if json_out is not None:
         write_json(json_out, text)
 
@@ -393,7 +394,8 @@ def bench_transport(
         console.print(f"{kind:15s} sender {r['sender_cpu_us_per_msg']:6.1f} us"
                       + ("" if recv is None else f"   receiver {recv:6.1f} us ({r['received']} of {r['messages']})"))
     text = json.dumps(out, indent=2)
-    print(text)
+    if json_out != "-":  # a benchmark prints its JSON; --json - prints it once
+        print(text)
     if json_out is not None:
         write_json(json_out, text)
 
@@ -427,7 +429,8 @@ def bench_jitter(
                   f"p99 {out['p99_us']:.0f} us, p99.9 {out['p999_us']:.0f} us, max {out['max_us']:.0f} us; "
                   f"{out['late_over_loop_period']} wake-ups later than a {rate:g} Hz period (CPUs {out['cpus']})")
     text = json.dumps(out, indent=2)
-    print(text)
+    if json_out != "-":  # a benchmark prints its JSON; --json - prints it once
+        print(text)
     if json_out is not None:
         write_json(json_out, text)
 

@@ -150,11 +150,43 @@ def bench_latency(json_out: Optional[str] = JSON_OUT,
                                 progress=StageProgress(bar), record_dir=record, floor=floor, monitor=monitor)
     print_latency_bench(out)
     text = json.dumps(out, indent=2)
-    print(text)
+    if json_out != "-":  # a benchmark prints its JSON; --json - prints it once
+        print(text)
     if json_out is not None:
         write_json(json_out, text)
     if any("error" in r for r in out["rates"].values()):
         raise typer.Exit(1)
+
+
+def bench_soak(duration: float = typer.Option(3600.0, "--duration", min=1.0, help="seconds of closed loop"),
+               interval: float = typer.Option(60.0, "--interval", min=1.0, help="seconds per row"),
+               rate: Optional[float] = typer.Option(None, "--rate", help="loop rate [Hz] (default 350)"),
+               config: Optional[Path] = CONFIG, port: Optional[int] = PORT, root: str = typer.Option(
+                   "ghostsoak", "--root", help="key-expression root of the soaked bench"),
+               record: Optional[Path] = typer.Option(None, "--record", help="record the run to this MCAP file"),
+               json_out: Optional[str] = JSON_OUT) -> None:
+    """The bench closed for a long time: per interval, each node's memory and CPU, the RTC's frames, drops,
+    overruns and latency, DM watchdog trips and restarts; then memory growth per node."""
+    from tools.benchmarks.soak import run_soak
+
+    cfg = bench_config(config, rate=rate, port=port)
+    stop = stop_on_signals()
+    console.print(f"soaking the bench for {duration:g} s, a row every {interval:g} s (Ctrl-C stops early)")
+    with progress_bar(console, transient=True) as bar:
+        out = run_soak(cfg, duration, interval, stop, root=root, record=record, log=console.log,
+                       progress=StageProgress(bar))
+    for r in out["rows"]:
+        rss = " ".join(f"{n} {v:.0f}" for n, v in r["rss_mb"].items() if v is not None)
+        console.print(f"{r['t_s']:7.1f} s  {r['loop']:6s} frames {r['frames']} missed {r['missed']} overruns "
+                      f"{r['overruns']} compute p99 {r['compute_us']['p99_us']} us  frame->DM p99 "
+                      f"{r['frame_to_dm_us']['p99_us']} us  watchdog {r['dm_watchdog']}  RSS MB: {rss}")
+    text = json.dumps(out, indent=2, default=str)
+    if json_out != "-":  # a benchmark prints its JSON; --json - prints it once
+        print(text)
+    if json_out is not None:
+        write_json(json_out, text)
+    if stop.is_set():
+        raise typer.Exit(EXIT_INTERRUPTED)
 
 
 def register(app: typer.Typer) -> None:
@@ -171,6 +203,7 @@ def register(app: typer.Typer) -> None:
         bench = typer.Typer(help="Benchmarks; they print JSON.", no_args_is_help=True)
         app.add_typer(bench, name="bench")
     bench.command("latency")(bench_latency)
+    bench.command("soak")(bench_soak)
 
 
 def main() -> None:  # pragma: no cover

@@ -185,7 +185,10 @@ class BenchRun:
         self.events.append(event)
         self.log(f"supervisor: {event}")
         if event["event"] == "restarted" and event["node"] == "rtc" and self.want_closed:
-            self.control("close")
+            # a restarted RTC comes back with the loop open, and stays so: closing a loop after a crash is
+            # the operator's call (up to 2026-12-17 ghost up closed it again by itself)
+            self.want_closed = False
+            self.log("the RTC restarted with the loop open; `ghost loop close` closes it")
 
     def control(self, verb: str, request: dict | None = None, timeout_s: float = 5.0) -> Any:
         return bus.query_json(self.session, self.topics.control("rtc", verb), request or {}, timeout_s=timeout_s)

@@ -1,0 +1,201 @@
+"""Faults, each measured (issue 19): every node killed in turn, a DM that stops answering, a slow subscriber.
+
+One real-time bench (``ghost up``'s supervisor, recording, loop closed at a
+low rate and gain: the plumbing, not the loop's performance). In turn, each
+node's process group gets SIGKILL; for each fault the test measures
+
+* what the DM did meanwhile: its watchdog events (the safe state of the
+  configuration) and that every state it published was finite in 0..1;
+* how long the supervisor took to have the node alive again;
+* in what state the loop came back (a restarted RTC: open, and it stays open);
+* what the recording shows: the WFS frames missing over the fault, and that
+  every file (the killed recorder's and the one its restart began) reads.
+
+It prints one line per fault (``pytest -s``), the table of issue 19's note.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rtc.recording.storage import open_recording
+from rtc.transport import bus
+from tools.assembly.config import BenchConfig
+from tools.ops.up import BenchRun, UpOptions
+from waiting import wait_until
+
+RATE_HZ = 100.0
+GAIN = 0.3
+SMALL_TURBULENCE = {"n_act": 16, "n_modes": 120, "seeing_arcsec": 0.3}
+KILLED = ("rtc", "dm", "slm", "wfs", "sci", "recorder")
+RESTART_BOUND_S = 30.0  # CI-safe; the measured values are printed
+
+
+class Watch:
+    """The DM's events and states, time-stamped on arrival."""
+
+    def __init__(self, run: BenchRun) -> None:
+        self.events: list[tuple[float, dict]] = []
+        self.states: list[tuple[float, int, bool, int]] = []  # (t, frame, finite and in 0..1, applied ns)
+        self._lock = threading.Lock()
+        self.rtc_events: list[tuple[float, dict]] = []
+        self._subs = [
+            bus.subscribe_json(run.session, run.topics.dm_events, self._event),
+            bus.subscribe_json(run.session, run.topics.rtc_events, self._rtc_event),
+            bus.subscribe(run.session, run.topics.dm_state, self._state)]
+
+    def _rtc_event(self, msg, _reason) -> None:
+        if msg is not None and isinstance(msg.value, dict) and msg.value.get("event") == "loop_opened":
+            with self._lock:
+                self.rtc_events.append((time.monotonic(), msg.value))
+
+    def opened_since(self, t0: float) -> list[str]:
+        with self._lock:
+            return [e.get("reason", "?") for t, e in self.rtc_events if t >= t0]
+
+    def _event(self, msg, _reason) -> None:
+        if msg is not None:
+            with self._lock:
+                self.events.append((time.monotonic(), msg.value))
+
+    def _state(self, sample, _reason) -> None:
+        if sample is not None:
+            a = sample.array
+            with self._lock:
+                self.states.append((time.monotonic(), sample.frame,
+                                    bool(np.all(np.isfinite(a)) and a.min() >= 0.0 and a.max() <= 1.0),
+                                    sample.t_aux_ns))
+
+    def since(self, t0: float) -> tuple[list[dict], list[tuple[float, int, bool, int]]]:
+        with self._lock:
+            return [e for t, e in self.events if t >= t0], [s for s in self.states if s[0] >= t0]
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
+
+
+def status(run: BenchRun) -> dict:
+    return run.control("status", timeout_s=20.0)
+
+
+def close_loop(run: BenchRun) -> None:
+    if status(run)["loop"] != "closed":
+        run.control("close", timeout_s=20.0)
+    assert wait_until(lambda: status(run)["loop"] == "closed", 20.0)
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("faults")
+    rt = {"clock": "realtime", "cube_seconds": 0.5, "bus": {"port": bus.free_loopback_port()}}
+    cfg = BenchConfig().with_changes(turbulence=SMALL_TURBULENCE, runtime=rt, loop={"gain": GAIN, "rate_hz": RATE_HZ},
+                                     slm={"rate_hz": RATE_HZ})
+    opts = UpOptions(cfg, duration_s=None, loop="closed", record=tmp / "faults.mcap",
+                     root=f"f{uuid.uuid4().hex[:10]}", run_dir=tmp / "run")
+    with BenchRun(opts, log=lambda m: None) as run:
+        run.want_closed = True
+        close_loop(run)
+        time.sleep(1.0)
+        yield run
+
+
+def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRun) -> None:
+    watch = Watch(bench)
+    rows = []
+    try:
+        for name in KILLED:
+            node = bench.supervisor.nodes[name]
+            close_loop(bench) if name != "rtc" or status(bench)["loop"] != "closed" else None
+            time.sleep(1.0)
+            restarts, pid, frame0 = node.restarts, node.pid, status(bench)["frame"]
+            t_kill = time.monotonic()
+            os.killpg(pid, signal.SIGKILL)
+            assert wait_until(lambda n=node, r=restarts: n.restarts > r and bench.supervisor.is_alive(n.name),
+                              RESTART_BOUND_S), f"{name} not back within {RESTART_BOUND_S} s"
+            assert node.pid != pid
+            # the loop's frames flow again; a restarted RTC is open and stays open
+            assert wait_until(lambda f=frame0: status(bench)["frame"] > f + RATE_HZ, 20.0), name
+            time.sleep(1.0)
+            loop = status(bench)["loop"]
+            events, states = watch.since(t_kill)
+            watchdogs = [e for e in events if e.get("event") == "watchdog"]
+            assert all(s[2] for s in states), f"{name}: a DM state out of 0..1 or not finite"
+            if watchdogs:  # the DM went to its safe state: the loop is open, and stays open
+                assert loop == "open", f"{name}: the DM's watchdog fired, the loop must be open"
+            if name == "rtc":
+                assert loop == "open", "a restarted RTC must come back with the loop open"
+                assert watchdogs and {e["safe_state"] for e in watchdogs} == {
+                    bench.cfg.runtime.dm.safe_state.value}, watchdogs
+            rows.append({"fault": f"kill -9 {name}", "opened": watch.opened_since(t_kill),
+                         "restart_s": node.restart_s[-1], "watchdogs": len(watchdogs),
+                         "safe_state": sorted({e["safe_state"] for e in watchdogs}), "loop_after": loop,
+                         "frames": (frame0, status(bench)["frame"]), "t": (t_kill, time.monotonic())})
+        # a DM that stops answering for 2 s (SIGSTOP), then goes on: it applies the newest command, not the backlog
+        close_loop(bench)
+        time.sleep(1.0)
+        dm = bench.supervisor.nodes["dm"]
+        t_stop = time.monotonic()
+        os.killpg(dm.pid, signal.SIGSTOP)
+        time.sleep(2.0)
+        rtc_frame = status(bench)["frame"]
+        t_cont_ns = time.time_ns()
+        os.killpg(dm.pid, signal.SIGCONT)
+        t_cont = time.monotonic()
+        # what the DM applied after it went on (its states' applied stamp; states applied before the pause may
+        # still arrive after it, from its send queue): a fresh command, or its safe state, never the backlog
+        def applied_after() -> list:
+            return [s for s in watch.since(t_cont - 3.0)[1] if s[3] >= t_cont_ns]
+
+        assert wait_until(lambda: len(applied_after()) > 0, 10.0)
+        time.sleep(0.5)
+        assert all(s[2] for s in watch.since(t_stop)[1])
+        loop_frames = [s[1] for s in applied_after() if s[1] < 2**48]
+        stale = max((rtc_frame - f for f in loop_frames), default=None)  # frames behind the RTC, at worst
+        assert stale is None or stale < 0.5 * RATE_HZ, f"the DM applied a command {stale} frames old after its pause"
+        events, _states = watch.since(t_stop)
+        watchdogs = [e for e in events if e.get("event") == "watchdog"]
+        rows.append({"fault": "SIGSTOP dm 2 s", "opened": watch.opened_since(t_stop), "restart_s": None,
+                     "watchdogs": len(watchdogs), "safe_state": sorted({e["safe_state"] for e in watchdogs}),
+                     "loop_after": status(bench)["loop"], "stale_frames": stale, "frames": (rtc_frame, rtc_frame),
+                     "t": (t_stop, time.monotonic())})
+        # a slow subscriber (50 ms per WFS frame, in this process) does not slow the loop
+        f0, t0 = status(bench)["frames"], time.monotonic()
+        slow = bus.subscribe(bench.session, bench.topics.wfs_frame, lambda s, r: time.sleep(0.05))
+        try:
+            time.sleep(3.0)
+            handled = (status(bench)["frames"] - f0) / ((time.monotonic() - t0) * RATE_HZ)
+        finally:
+            slow.close()
+        assert handled > 0.8, f"with a slow subscriber the RTC handled {handled:.0%} of its frames"
+        rows.append({"fault": "slow subscriber (50 ms/frame)", "opened": watch.opened_since(t0), "restart_s": None,
+                     "watchdogs": 0, "safe_state": [],
+                     "loop_after": status(bench)["loop"], "handled": handled, "frames": (0, 0), "t": (t0, t0)})
+    finally:
+        watch.close()
+    bench.finish()  # stop every node: the recorder closes its (second) file
+    path = Path(bench.opts.record)
+    parts = sorted(path.parent.glob(f"{path.stem}*{path.suffix}"))
+    assert len(parts) == 2, parts  # the killed recorder's file and its restart's
+    frames = []
+    for part in parts:
+        rec = open_recording(part)
+        frames += [m.frame for m in rec.messages([bench.topics.wfs_frame]) if m.frame < 2**48]
+    present = set(frames)
+    for row in rows:
+        lo, hi = row["frames"]
+        row["missing_wfs"] = sum(1 for f in range(lo + 1, hi + 1) if f not in present) if hi > lo else 0
+        print(f"{row['fault']:32s} restart {row['restart_s'] if row['restart_s'] is None else round(row['restart_s'], 2)}"
+              f" s  DM watchdog {row['watchdogs']} {row['safe_state']}  loop after {row['loop_after']}"
+              f" (opened: {', '.join(row['opened']) or '-'})  "
+              f"WFS frames missing in the recording {row['missing_wfs']} of {hi - lo}"
+              + (f"  oldest command applied after it: {row['stale_frames']} frames behind" if "stale_frames" in row else "")
+              + (f"  handled {row['handled']:.1%}" if "handled" in row else ""))
+    assert sum(1 for f in range(min(present), max(present) + 1) if f not in present) < len(present)

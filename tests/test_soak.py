@@ -1,0 +1,48 @@
+"""``ghost bench soak``, short (CI's run): the bench closed, one row per interval, memory per node.
+
+The one-hour figures are in docs/performance.md; this checks that the soak
+runs, measures every node and interval, and that nothing restarts in it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+from rtc.transport import bus
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = """
+[turbulence]
+n_act = 16
+n_modes = 120
+seeing_arcsec = 0.3
+[loop]
+gain = 0.3
+[runtime]
+cube_seconds = 0.5
+"""
+
+
+def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL)
+    argv = [sys.executable, "-m", "tools.cli.app", "bench", "soak", "--duration", "12", "--interval", "4",
+            "--rate", "100", "--config", str(config), "--port", str(bus.free_loopback_port()),
+            "--root", f"soak{uuid.uuid4().hex[:8]}", "--json", "-"]
+    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "COLUMNS": "200"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout)
+    rows = out["rows"]
+    assert len(rows) == 3 and [r["t_s"] for r in rows] == sorted(r["t_s"] for r in rows)
+    nodes = {"recorder", "dm", "slm", "wfs", "sci", "rtc"} - {"recorder"}  # no --record: no recorder
+    for r in rows:
+        assert nodes <= set(r["rss_mb"]) and all(r["rss_mb"][n] > 10 for n in nodes), r["rss_mb"]
+        assert r["frames"] > 0.5 * 100 * 4 and r["compute_us"]["p50_us"] is not None
+    summary = out["summary"]
+    assert summary["intervals"] == 3 and summary["restarts"] == {}
+    assert set(summary["rss_growth_mb_after_warmup"]) >= nodes

@@ -1,0 +1,84 @@
+"""``ghost bench soak``: the real-time bench closed for a long time, measured interval by interval.
+
+The bench runs as ``ghost up`` runs it (every node, loop closed, the recorder
+optional). Every ``interval_s`` the soak takes, per node, the resident memory
+and CPU seconds (``/proc``), and from the RTC the frames handled, missed,
+overruns, rejects and the latency percentiles of that interval (its counters
+are reset at each interval's start), the DM's watchdog trips, and the
+supervisor's restarts. The summary gives each node's memory growth from the
+end of the warm-up (the first interval) to the end, the restarts, and the
+worst interval.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from rtc.transport import bus
+from tools.assembly.config import BenchConfig
+from tools.ops.up import BenchRun, Progress, UpOptions
+
+
+def _ask(run: BenchRun, verb: str) -> dict[str, Any]:
+    return bus.query_json(run.session, run.topics.control("rtc", verb), {}, timeout_s=20.0)
+
+
+def run_soak(cfg: BenchConfig, duration_s: float, interval_s: float, stop: Any, *, root: str = "ghostsoak",
+             record: Any = None, log: Callable[[str], None] = print, progress: Progress | None = None
+             ) -> dict[str, Any]:
+    """Run the bench closed for ``duration_s``; one row per ``interval_s`` (see the module docstring)."""
+    c = cfg.with_changes(runtime={"clock": "realtime"})
+    opts = UpOptions(c, duration_s=None, loop="closed", root=root, record=record)
+    rows: list[dict[str, Any]] = []
+    with BenchRun(opts, log, progress) as run:
+        run.want_closed = True
+        _ask(run, "close")
+        _ask(run, "reset")
+        t0 = time.monotonic()
+        n = max(1, int(round(duration_s / interval_s)))
+        for k in range(n):
+            if stop.wait(max(0.0, t0 + (k + 1) * interval_s - time.monotonic())):
+                break
+            status = _ask(run, "status")
+            _ask(run, "reset")  # the next interval's counters and latency from zero
+            usage = run.usage()
+            dm = run.states(["dm"]).get("dm", {})
+            restarts = {name: node.restarts for name, node in run.supervisor.nodes.items()}
+            lat = status.get("latency") or {}
+            rows.append({
+                "t_s": round(time.monotonic() - t0, 1), "loop": status.get("loop"),
+                "frames": status.get("frames"), "missed": status.get("missed"), "stale": status.get("stale"),
+                "overruns": status.get("overruns"), "rejected": status.get("rejected"),
+                "divergences": status.get("divergences"),
+                "compute_us": {q: lat.get("compute", {}).get(q) for q in ("p50_us", "p99_us", "max_us")},
+                "frame_to_dm_us": {q: lat.get("frame_to_dm", {}).get(q) for q in ("p50_us", "p99_us", "max_us")},
+                "dm_watchdog": dm.get("watchdog"), "restarts": restarts,
+                "rss_mb": {name: u["rss_mb"] for name, u in usage.items()},
+                "cpu_s": {name: u["cpu_s"] for name, u in usage.items()}})
+            if progress is not None:
+                progress("soak", k + 1, n)
+            if status.get("loop") != "closed":  # it opened itself (reported in the row): measure closed
+                log(f"the loop opened itself at {rows[-1]['t_s']} s; closing it again")
+                _ask(run, "close")
+        run.finish()
+    return {"rate_hz": c.loop.rate_hz, "duration_s": duration_s, "interval_s": interval_s, "rows": rows,
+            "summary": summarise(rows, cfg.loop.rate_hz, interval_s)}
+
+
+def summarise(rows: list[dict[str, Any]], rate_hz: float, interval_s: float) -> dict[str, Any]:
+    """Memory growth per node after the first interval (the warm-up), restarts, the worst interval."""
+    if not rows:
+        return {}
+    first, last = rows[0], rows[-1]
+    growth = {name: (None if last["rss_mb"].get(name) is None or first["rss_mb"].get(name) is None
+                     else last["rss_mb"][name] - first["rss_mb"][name]) for name in first["rss_mb"]}
+    expected = rate_hz * interval_s
+    handled = [r["frames"] / expected for r in rows if isinstance(r.get("frames"), int)]
+    p99 = [r["compute_us"]["p99_us"] for r in rows if r["compute_us"].get("p99_us") is not None]
+    return {"intervals": len(rows), "rss_growth_mb_after_warmup": growth,
+            "restarts": {name: n for name, n in last["restarts"].items() if n},
+            "loop_opened_itself": sum(1 for r in rows if r["loop"] != "closed"),
+            "handled_min": min(handled) if handled else None, "handled_mean": sum(handled) / len(handled)
+            if handled else None, "compute_p99_us_max": max(p99) if p99 else None,
+            "dm_watchdog_trips": last.get("dm_watchdog")}
