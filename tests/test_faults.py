@@ -19,7 +19,6 @@ import os
 import signal
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -27,13 +26,10 @@ import pytest
 
 from rtc.recording.storage import open_recording
 from rtc.transport import bus
-from tools.assembly.config import BenchConfig
-from tools.ops.up import BenchRun, UpOptions
+from tools.ops.up import BenchRun
+from benches import RATE_HZ, small_bench
 from waiting import wait_until
 
-RATE_HZ = 100.0
-GAIN = 0.3
-SMALL_TURBULENCE = {"n_act": 16, "n_modes": 120, "seeing_arcsec": 0.3}
 KILLED = ("rtc", "dm", "slm", "wfs", "sci", "recorder")
 RESTART_BOUND_S = 30.0  # CI-safe; the measured values are printed
 
@@ -94,12 +90,7 @@ def close_loop(run: BenchRun) -> None:
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("faults")
-    rt = {"clock": "realtime", "cube_seconds": 0.5, "bus": {"port": bus.free_loopback_port()}}
-    cfg = BenchConfig().with_changes(turbulence=SMALL_TURBULENCE, runtime=rt, loop={"gain": GAIN, "rate_hz": RATE_HZ},
-                                     slm={"rate_hz": RATE_HZ})
-    opts = UpOptions(cfg, duration_s=None, loop="closed", record=tmp / "faults.mcap",
-                     root=f"f{uuid.uuid4().hex[:10]}", run_dir=tmp / "run")
+    opts = small_bench(tmp_path_factory.mktemp("faults"), "faults", None, "closed")
     with BenchRun(opts, log=lambda m: None) as run:
         run.want_closed = True
         close_loop(run)
@@ -113,8 +104,11 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
     try:
         for name in KILLED:
             node = bench.supervisor.nodes[name]
-            close_loop(bench) if name != "rtc" or status(bench)["loop"] != "closed" else None
+            t_close = time.monotonic()
+            close_loop(bench)
             time.sleep(1.0)
+            # closing arms the watchdog from the closing, not from the last open-loop command
+            assert not [e for e in watch.since(t_close)[0] if e.get("event") == "watchdog"], f"before {name}"
             restarts, pid, frame0 = node.restarts, node.pid, status(bench)["frame"]
             t_kill = time.monotonic()
             os.killpg(pid, signal.SIGKILL)

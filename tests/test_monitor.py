@@ -28,24 +28,21 @@ from pathlib import Path
 import pytest
 
 from rtc.transport import bus
-from tools.assembly.config import BenchConfig
 from tools.ops.monitor_model import MonitorModel
 from tools.ops.monitor_server import MonitorHttpServer, check_host
 from rtc.recording.storage import open_recording
 from tools.replay.replay import ReplayOptions, run_replay
 from tools.experiments.report import FIGURES
-from tools.ops.up import BenchRun, UpOptions
+from tools.ops.up import BenchRun
 from tools.benchmarks.monitor_load import CHROME_FLAGS, CHROMIUM
+from benches import GAIN, RATE_HZ, small_bench
 from waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
-SMALL_TURBULENCE = {"n_act": 16, "n_modes": 120, "seeing_arcsec": 0.3}  # cheap first stage (test_bus_bench)
-GAIN = 0.3  # stable with the 3-4 frame delays of a loaded 2-core machine
 # Loop and SLM rate of this module's bench. At 350 Hz the recorder (nice 10) does not keep up on a
 # 2-core VM whose host steals CPU: it wrote 73-530 of ~1800 messages/s, 6-18 s behind, so a copy of
 # the live file ended before the closed loop (docs/performance.md). These tests are about the monitor,
 # status and report plumbing; at 100 Hz the recorder keeps up (0.35 s behind, measured the same way).
-RATE_HZ = 100.0
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
 # The bench's real-time threads, Chromium and the monitor fill both cores of a 2-core machine: there
 # the RTC's control thread (an ordinary one) has waited over 5 s for a CPU. These tests are about
@@ -66,12 +63,7 @@ def rtc(live: BenchRun, verb: str, request: dict | None = None):
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     """A real-time bench at RATE_HZ, recording, loop open (a low gain: plumbing, not performance)."""
-    tmp = tmp_path_factory.mktemp("monitor")
-    rt = {"clock": "realtime", "cube_seconds": 0.5, "bus": {"port": bus.free_loopback_port()}}
-    cfg = BenchConfig().with_changes(turbulence=SMALL_TURBULENCE, runtime=rt, loop={"gain": GAIN, "rate_hz": RATE_HZ},
-                                     slm={"rate_hz": RATE_HZ})
-    opts = UpOptions(cfg, duration_s=120, loop="open", record=tmp / "live.mcap", root=f"m{uuid.uuid4().hex[:10]}",
-                     run_dir=tmp / "run")
+    opts = small_bench(tmp_path_factory.mktemp("monitor"), "monitor", 120, "open")
     with BenchRun(opts, log=lambda m: None) as run:
         time.sleep(1.0)
         yield run

@@ -89,6 +89,7 @@ class DmNode:
                        "watchdog": 0}
         self.loop_closed = False
         self._last_command_ns = 0
+        self._closed_at_ns = 0  # when the RTC last said the loop closed
         self._lock = threading.Lock()
         self._cells = np.flatnonzero(self.dm.layout)  # the actuators' cells of the published map
         self._grid_2d = np.zeros(self.dm.layout.shape, np.float32)  # the map (0 where no actuator)
@@ -130,6 +131,7 @@ class DmNode:
         try:
             status = bus.query_json(self.shell.session, self.shell.topics.state("rtc"), timeout_s=0.3)
             self.loop_closed = status.get("loop") == "closed"
+            self._closed_at_ns = time.time_ns() if self.loop_closed else 0  # armed from the start
         except (TimeoutError, bus.RemoteError, AttributeError):
             self.loop_closed = False
 
@@ -170,6 +172,9 @@ class DmNode:
         if msg is None or not isinstance(msg.value, dict):
             return
         if msg.value.get("event") == "loop_closed":
+            # the watchdog counts the silence from the closing on, not from the last (open-loop) command:
+            # measured from that one it fired at every closing (and now that opens the loop again)
+            self._closed_at_ns = time.time_ns()
             self.loop_closed = True
         elif msg.value.get("event") == "loop_opened":
             self.loop_closed = False
@@ -212,7 +217,7 @@ class DmNode:
         timeout_ns = self.settings.watchdog_ms * 1e6
         tripped_at = -1
         while not stop.wait(self.settings.watchdog_ms / 4e3):
-            last = self._last_command_ns
+            last = max(self._last_command_ns, self._closed_at_ns)
             silence = time.time_ns() - last
             if self.loop_closed and last and silence > timeout_ns and tripped_at != last:
                 tripped_at = last

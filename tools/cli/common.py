@@ -126,3 +126,20 @@ def stop_on_signals() -> threading.Event:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     return stop
+
+
+def serving_session(host: str, allow_remote: bool, config: Optional[Path], port: Optional[int],
+                    zenoh_config: Optional[Path], verbose: bool) -> tuple[BusSection, Any]:
+    """For a verb that serves the bench to clients (``monitor``, ``foxglove``): the host checked (loopback
+    unless ``--allow-remote``), logging set, and a session on the bench's bus."""
+    import logging
+
+    from tools.ops.monitor_server import check_host
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
+    try:
+        check_host(host, allow_remote)
+    except ValueError as exc:
+        fail(str(exc))
+    section = bench_config(config, port=port).runtime.bus
+    return section, bus.open_session(bus_config(section, zenoh_config or section.zenoh_config, listen=False))

@@ -7,7 +7,6 @@ one library call (``tools.ops.introspect``, ``rtc.recording``) -> a table or JSO
 from __future__ import annotations
 
 import json
-import logging
 import queue
 import sys
 import time
@@ -19,8 +18,8 @@ from rich.console import Console
 from rich.table import Table
 
 from rtc.transport import bus, keys
-from tools.cli.common import (CONFIG, EXIT_INTERRUPTED, EXIT_NO_BENCH, JSON_OUT, PORT, ROOT, ZENOH, bench_config,
-                              bus_config, client, console, fail, stop_on_signals, write_json)
+from tools.cli.common import (CONFIG, EXIT_INTERRUPTED, EXIT_NO_BENCH, JSON_OUT, PORT, ROOT, ZENOH, client, console,
+                              fail, serving_session, stop_on_signals, write_json)
 
 topic_app = typer.Typer(help="Streams of a running bench: list, echo, hz (like ros2 topic).", no_args_is_help=True)
 node_app = typer.Typer(help="Nodes of a running bench: list, info; run one alone.", no_args_is_help=True)
@@ -304,15 +303,8 @@ def foxglove(ws_port: int = typer.Option(8765, "--ws-port", help="port of the Fo
     from rtc.recording.live import LiveServer
     from rtc.recording.recorder import Recorder
     from tools.ops.foxglove_services import control_services
-    from tools.ops.monitor_server import check_host
 
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
-    try:
-        check_host(host, allow_remote)
-    except ValueError as exc:
-        fail(str(exc))
-    section = bench_config(config, port=port).runtime.bus
-    session = bus.open_session(bus_config(section, zenoh_config or section.zenoh_config, listen=False))
+    section, session = serving_session(host, allow_remote, config, port, zenoh_config, verbose)
     server = LiveServer(host, ws_port, control_services(session, keys.Topics(root)), name=f"ghost bench '{root}'")
     live = Recorder(server, flush_interval_s=1.0)
     stop = stop_on_signals()

@@ -19,7 +19,8 @@ from rich.console import Console
 
 from rtc.transport import bus
 
-from tools.cli.common import CONFIG, EXIT_INTERRUPTED, EXIT_NO_BENCH, JSON_OUT, PORT, ROOT, ZENOH, write_json, bench_config, bus_config, client, console, fail, stop_on_signals
+from tools.cli.common import (CONFIG, EXIT_INTERRUPTED, EXIT_NO_BENCH, JSON_OUT, PORT, ROOT, ZENOH, bench_config,
+                              bus_config, client, console, fail, serving_session, stop_on_signals, write_json)
 
 
 def replay(path: Path = typer.Argument(..., help="an MCAP recording of the bench"),
@@ -101,15 +102,9 @@ def monitor(host: str = typer.Option("127.0.0.1", "--host", help="address to ser
             ) -> None:
     """Serve a live web page of a bench or a replay: frames, residual, latency, counters, loop controls."""
     from tools.ops.monitor_model import MonitorModel
-    from tools.ops.monitor_server import MonitorHttpServer, check_host
+    from tools.ops.monitor_server import MonitorHttpServer
 
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING)
-    try:
-        check_host(host, allow_remote)
-    except ValueError as exc:
-        fail(str(exc))
-    section = bench_config(config, port=bus_port).runtime.bus
-    session = bus.open_session(bus_config(section, zenoh_config or section.zenoh_config, listen=False))
+    section, session = serving_session(host, allow_remote, config, bus_port, zenoh_config, verbose)
     model = MonitorModel(session, root).start()
     try:
         server = MonitorHttpServer(model, host, http_port, allow_remote, record_dir).start()
