@@ -74,10 +74,10 @@ def is_wake(zs: zenoh.Sample) -> bool:
 
 
 def is_loopback_endpoint(endpoint: str) -> bool:
-    """True for ``tcp/<loopback host>:<port>`` endpoints (127.0.0.0/8, localhost, ::1)."""
+    """True for ``tcp/`` or ``tls/<loopback host>:<port>`` endpoints (127.0.0.0/8, localhost, ::1)."""
     proto, _, rest = endpoint.partition("/")
     host = rest.split("?")[0].split("#")[0].rpartition(":")[0].strip("[]")
-    if proto != "tcp" or not host:
+    if proto not in ("tcp", "tls") or not host:
         return False
     if host == "localhost":
         return True
@@ -87,11 +87,43 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return False
 
 
-def _require_loopback(endpoints: Any, where: str) -> None:
+def require_loopback(endpoints: Any, where: str, remote_tls: bool = False) -> None:
+    """Refuse non-loopback endpoints; with ``remote_tls`` (``remote`` set and mutual TLS configured), those on
+    ``tls/`` pass."""
     flat = [e for v in endpoints.values() for e in v] if isinstance(endpoints, dict) else endpoints or []
-    bad = [e for e in flat if not is_loopback_endpoint(e)]
+    bad = [e for e in flat if not is_loopback_endpoint(e) and not (remote_tls and e.startswith("tls/"))]
     if bad:
-        raise ValueError(f"{where}: non-loopback endpoints {bad} are not allowed")
+        hint = ("only tls/ endpoints may leave loopback" if remote_tls else
+                "leaving loopback needs [runtime.bus] remote = true and a zenoh file with mutual TLS "
+                "(ghost certs init)")
+        raise ValueError(f"{where}: non-loopback endpoints {bad} are not allowed: {hint}")
+
+
+def check_endpoints(conf: zenoh.Config, where: str, remote: bool, source: Any = None) -> None:
+    """A session's listen and connect endpoints: loopback, or with ``remote`` ``tls/`` under mutual TLS.
+
+    Raises
+    ------
+    ValueError
+        Naming the endpoints, or the missing TLS settings.
+    """
+    remote_tls = remote and mutual_tls(conf)
+    if remote and not remote_tls:
+        raise ValueError(f"{where}: a remote bus needs mutual TLS: {source or 'the zenoh file'} must set "
+                         "transport/link/tls (root_ca_certificate, listen_ and connect_certificate and keys, "
+                         "enable_mtls: true); ghost certs init writes such files")
+    for section in ("listen", "connect"):
+        require_loopback(json.loads(conf.get_json(f"{section}/endpoints")), f"{where} {section}", remote_tls)
+
+
+def mutual_tls(conf: zenoh.Config) -> bool:
+    """Whether a zenoh configuration enables TLS with mutual authentication and names its CA and certificate."""
+    try:
+        tls = json.loads(conf.get_json("transport/link/tls"))
+    except Exception:  # noqa: BLE001 - a missing section reads as no TLS
+        return False
+    return bool(tls.get("enable_mtls") and tls.get("root_ca_certificate") and tls.get("listen_certificate")
+                and tls.get("connect_certificate"))
 
 
 class BusConfig(BaseModel):
@@ -111,6 +143,10 @@ class BusConfig(BaseModel):
     lowlatency : bool
         Zenoh's low-latency unicast transport (no batching task, QoS off, so
         priorities are ignored). Every session of one bench must agree.
+    remote : bool
+        Leave loopback: then ``config_file`` must enable mutual TLS (a CA and
+        this node's certificate, ``ghost certs init``) and every non-loopback
+        endpoint must be ``tls/``; the session refuses to open otherwise.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -120,11 +156,12 @@ class BusConfig(BaseModel):
     connect: list[str] = Field(default_factory=list)
     config_file: Path | None = None
     lowlatency: bool = False
+    remote: bool = False
 
     @field_validator("listen", "connect")
     @classmethod
     def _loopback_only(cls, value: list[str]) -> list[str]:
-        _require_loopback(value, "BusConfig")
+        require_loopback(value, "BusConfig")
         return value
 
     @model_validator(mode="after")
@@ -151,8 +188,7 @@ class BusConfig(BaseModel):
         if self.lowlatency:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
-        for section in ("listen", "connect"):
-            _require_loopback(json.loads(conf.get_json(f"{section}/endpoints")), f"zenoh {section}")
+        check_endpoints(conf, "zenoh", self.remote, self.config_file)
         return conf
 
 

@@ -322,6 +322,36 @@ def foxglove(ws_port: int = typer.Option(8765, "--ws-port", help="port of the Fo
     raise typer.Exit(EXIT_INTERRUPTED)
 
 
+certs_app = typer.Typer(help="Certificates and Zenoh files of a bench over mutual TLS (several hosts).",
+                        no_args_is_help=True)
+
+
+@certs_app.command("init")
+def certs_init(directory: Path = typer.Argument(..., help="new directory for the CA, keys, certificates, zenoh files"),
+               hub: str = typer.Option(..., "--hub", help="the hub's endpoint, e.g. tls/10.0.0.1:7447"),
+               operator: Optional[list[str]] = typer.Option(None, "--operator", help="operator names (repeatable; "
+                                                            "default one, 'operator')"),
+               host: Optional[list[str]] = typer.Option(None, "--host", help="host names or addresses the "
+                                                        "certificates name (repeatable; localhost always)"),
+               root: str = ROOT) -> None:
+    """A CA, a key and certificate per node and operator, and their Zenoh files: the hub a router with mutual
+    TLS and the bench's access control, every node and operator a client of it ([runtime.bus] remote = true)."""
+    from rtc.transport import certs
+
+    if not hub.startswith("tls/"):
+        fail(f"--hub {hub}: the hub of a remote bench listens on tls/ (mutual TLS)")
+    try:
+        identities = certs.init(directory, operators=operator or ["operator"], hosts=host or [])
+    except FileExistsError as exc:
+        fail(str(exc), code=1)
+    files = certs.write_zenoh_configs(directory, identities, hub, root)
+    for name, path in files.items():
+        print(f"{name:20s} {path}")
+    console.print(f"CA and {len(identities)} identities in {directory}; keys are mode 0600, keep ca-key.pem offline. "
+                  "Start the hub with `ghost router --zenoh-config DIR/zenoh-hub.json5`, each node with "
+                  "`ghost node run NAME --zenoh-config DIR/zenoh-NAME.json5` and [runtime.bus] remote = true.")
+
+
 def register(app: typer.Typer) -> None:
     """Add ``topic``, ``node``, ``param``, ``record``, ``cat`` and ``foxglove`` to ``app``."""
     from tools.cli.bench import node
@@ -330,6 +360,7 @@ def register(app: typer.Typer) -> None:
     app.add_typer(topic_app, name="topic")
     app.add_typer(node_app, name="node")
     app.add_typer(param_app, name="param")
+    app.add_typer(certs_app, name="certs")
     app.command("record")(record)
     app.command("cat")(cat)
     app.command("foxglove")(foxglove)

@@ -1,0 +1,119 @@
+"""A bench's bus over mutual TLS with access control (issue 19), on loopback.
+
+``ghost certs init`` makes a CA, a certificate per node and operator and
+their Zenoh files; here the hub (a router, from ``zenoh-hub.json5``) and
+clients (from their own files) meet on ``tls/127.0.0.1``, and the test checks
+what the access control promises: a client without a certificate reaches
+nothing, a device's certificate cannot publish DM commands or query the loop's
+control, the RTC's and an operator's can. Leaving loopback needs ``remote``
+and mutual TLS. (Across network namespaces: not yet, see the issue.)
+"""
+from __future__ import annotations
+
+import json
+import os
+import stat
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from cryptography import x509
+
+from rtc.transport import bus, certs
+from tools.ops.router import router_config
+from waiting import wait_until
+
+ROOT = "tlsbench"
+
+
+@pytest.fixture(scope="module")
+def bench_certs(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("certs")
+    port = bus.free_loopback_port()
+    ids = certs.init(directory, operators=["alice"])
+    files = certs.write_zenoh_configs(directory, ids, f"tls/127.0.0.1:{port}", ROOT)
+    return directory, ids, files
+
+
+def test_certs_are_signed_by_the_ca_and_keys_are_private(bench_certs) -> None:
+    directory, ids, files = bench_certs
+    ca = x509.load_pem_x509_certificate((directory / "ca.pem").read_bytes())
+    assert set(ids) == {*certs.NODES, "operator-alice"} and set(files) == set(ids)
+    for name, identity in ids.items():
+        cert = x509.load_pem_x509_certificate(identity.certificate.read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)[0].value == name
+        assert stat.S_IMODE(os.stat(identity.key).st_mode) == 0o600
+    assert stat.S_IMODE(os.stat(directory / "ca-key.pem").st_mode) == 0o600
+    with pytest.raises(FileExistsError):
+        certs.init(directory)  # a CA is never replaced
+
+
+def test_leaving_loopback_needs_remote_and_mutual_tls(bench_certs, tmp_path: Path) -> None:
+    _directory, _ids, files = bench_certs
+    rtc = json.loads(files["rtc"].read_text().split("\n", 1)[1])
+    rtc["connect"]["endpoints"] = ["tls/192.0.2.1:7447"]  # off loopback (TEST-NET-1: never a target)
+    remote_file = tmp_path / "remote.json5"
+    remote_file.write_text(json.dumps(rtc))
+    with pytest.raises(ValueError, match="non-loopback"):
+        bus.BusConfig(config_file=remote_file).to_zenoh()  # remote not set
+    bus.BusConfig(config_file=remote_file, remote=True).to_zenoh()  # remote and mutual TLS: accepted
+    plain = dict(rtc, transport={})
+    plain["connect"] = {"endpoints": ["tcp/192.0.2.1:7447"]}
+    (tmp_path / "plain.json5").write_text(json.dumps(plain))
+    with pytest.raises(ValueError, match="mutual TLS"):
+        bus.BusConfig(config_file=tmp_path / "plain.json5", remote=True).to_zenoh()
+    with pytest.raises(ValueError, match="mutual TLS"):
+        router_config(0, tmp_path / "plain.json5", remote=True)
+
+
+def client(files: dict, name: str | None) -> zenoh.Session:
+    if name is None:  # TLS, the CA, but no certificate of its own
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        hub = json.loads(files["rtc"].read_text().split("\n", 1)[1])["connect"]["endpoints"]
+        conf.insert_json5("connect/endpoints", json.dumps(hub))
+        conf.insert_json5("transport/link/tls", json.dumps(
+            {"root_ca_certificate": str(files["rtc"].parent / "ca.pem")}))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        return zenoh.open(conf)
+    return bus.open_session(bus.BusConfig(config_file=files[name]))
+
+
+def test_the_hub_admits_only_certified_peers_and_enforces_who_publishes_and_controls(bench_certs) -> None:
+    _directory, _ids, files = bench_certs
+    hub = zenoh.open(router_config(0, files["hub"]))
+    sessions: list[zenoh.Session] = []
+    try:
+        dm = client(files, "dm")
+        sessions.append(dm)
+        commands: list[bytes] = []
+        sub = dm.declare_subscriber(f"{ROOT}/dm/command", lambda s: commands.append(s.payload.to_bytes()))
+        rtc = client(files, "rtc")
+        sessions.append(rtc)
+        queryable = rtc.declare_queryable(f"{ROOT}/rtc/control/status", lambda q: q.reply(q.key_expr, b"ok"))
+
+        def asks(session: zenoh.Session) -> bool:
+            return any(r.ok is not None for r in session.get(f"{ROOT}/rtc/control/status", timeout=2.0))
+
+        assert wait_until(lambda: (rtc.put(f"{ROOT}/dm/command", b"rtc") or True) and b"rtc" in commands, 10.0)
+        wfs = client(files, "wfs")
+        sessions.append(wfs)
+        time.sleep(1.0)
+        for _ in range(5):
+            wfs.put(f"{ROOT}/dm/command", b"wfs")  # refused at the hub
+        time.sleep(1.0)
+        assert b"wfs" not in commands
+        operator = client(files, "operator-alice")
+        sessions.append(operator)
+        assert wait_until(lambda: asks(operator), 10.0)  # an operator may call the loop's control
+        assert not asks(wfs)  # a device may not
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            sessions.append(client(files, None))  # no certificate of its own: the hub's TLS refuses it
+        sub.undeclare()
+        queryable.undeclare()
+    finally:
+        for s in reversed(sessions):
+            s.close()
+        hub.close()
