@@ -5,8 +5,8 @@ their Zenoh files; here the hub (a router, from ``zenoh-hub.json5``) and
 clients (from their own files) meet on ``tls/127.0.0.1``, and the test checks
 what the access control promises: a client without a certificate reaches
 nothing, a device's certificate cannot publish DM commands or query the loop's
-control, the RTC's and an operator's can. Leaving loopback needs ``remote``
-and mutual TLS. (Across network namespaces: not yet, see the issue.)
+control, the RTC's and an operator's can. Leaving loopback needs ``tls/``
+endpoints and mutual TLS (tests/test_netns.py does it across namespaces).
 """
 from __future__ import annotations
 
@@ -50,22 +50,23 @@ def test_certs_are_signed_by_the_ca_and_keys_are_private(bench_certs) -> None:
         certs.init(directory)  # a CA is never replaced
 
 
-def test_leaving_loopback_needs_remote_and_mutual_tls(bench_certs, tmp_path: Path) -> None:
+def test_leaving_loopback_needs_tls_endpoints_and_mutual_tls(bench_certs, tmp_path: Path) -> None:
     _directory, _ids, files = bench_certs
     rtc = json.loads(files["rtc"].read_text().split("\n", 1)[1])
     rtc["connect"]["endpoints"] = ["tls/192.0.2.1:7447"]  # off loopback (TEST-NET-1: never a target)
     remote_file = tmp_path / "remote.json5"
     remote_file.write_text(json.dumps(rtc))
-    with pytest.raises(ValueError, match="non-loopback"):
-        bus.BusConfig(config_file=remote_file).to_zenoh()  # remote not set
-    bus.BusConfig(config_file=remote_file, remote=True).to_zenoh()  # remote and mutual TLS: accepted
+    bus.BusConfig(config_file=remote_file).to_zenoh()  # tls/ under mutual TLS: accepted
+    tcp = dict(rtc, connect={"endpoints": ["tcp/192.0.2.1:7447"]})
+    (tmp_path / "tcp.json5").write_text(json.dumps(tcp))
+    with pytest.raises(ValueError, match="only tls/"):
+        bus.BusConfig(config_file=tmp_path / "tcp.json5").to_zenoh()  # TLS on, but a plain TCP endpoint
     plain = dict(rtc, transport={})
-    plain["connect"] = {"endpoints": ["tcp/192.0.2.1:7447"]}
     (tmp_path / "plain.json5").write_text(json.dumps(plain))
     with pytest.raises(ValueError, match="mutual TLS"):
-        bus.BusConfig(config_file=tmp_path / "plain.json5", remote=True).to_zenoh()
+        bus.BusConfig(config_file=tmp_path / "plain.json5").to_zenoh()  # tls/ endpoint, no mutual TLS
     with pytest.raises(ValueError, match="mutual TLS"):
-        router_config(0, tmp_path / "plain.json5", remote=True)
+        router_config(0, tmp_path / "plain.json5")
 
 
 def client(files: dict, name: str | None) -> zenoh.Session:

@@ -88,30 +88,25 @@ def is_loopback_endpoint(endpoint: str) -> bool:
 
 
 def require_loopback(endpoints: Any, where: str, remote_tls: bool = False) -> None:
-    """Refuse non-loopback endpoints; with ``remote_tls`` (``remote`` set and mutual TLS configured), those on
-    ``tls/`` pass."""
+    """Refuse non-loopback endpoints; with ``remote_tls`` (mutual TLS configured), those on ``tls/`` pass."""
     flat = [e for v in endpoints.values() for e in v] if isinstance(endpoints, dict) else endpoints or []
     bad = [e for e in flat if not is_loopback_endpoint(e) and not (remote_tls and e.startswith("tls/"))]
     if bad:
         hint = ("only tls/ endpoints may leave loopback" if remote_tls else
-                "leaving loopback needs [runtime.bus] remote = true and a zenoh file with mutual TLS "
-                "(ghost certs init)")
+                "leaving loopback needs a zenoh file with mutual TLS (ghost certs init)")
         raise ValueError(f"{where}: non-loopback endpoints {bad} are not allowed: {hint}")
 
 
-def check_endpoints(conf: zenoh.Config, where: str, remote: bool, source: Any = None) -> None:
-    """A session's listen and connect endpoints: loopback, or with ``remote`` ``tls/`` under mutual TLS.
+def check_endpoints(conf: zenoh.Config, where: str) -> None:
+    """A session's listen and connect endpoints: loopback; off loopback only ``tls/`` ones, and only when the
+    configuration enables mutual TLS (:func:`mutual_tls`: the one setting that leaves loopback).
 
     Raises
     ------
     ValueError
-        Naming the endpoints, or the missing TLS settings.
+        Naming the endpoints and what would allow them.
     """
-    remote_tls = remote and mutual_tls(conf)
-    if remote and not remote_tls:
-        raise ValueError(f"{where}: a remote bus needs mutual TLS: {source or 'the zenoh file'} must set "
-                         "transport/link/tls (root_ca_certificate, listen_ and connect_certificate and keys, "
-                         "enable_mtls: true); ghost certs init writes such files")
+    remote_tls = mutual_tls(conf)
     for section in ("listen", "connect"):
         require_loopback(json.loads(conf.get_json(f"{section}/endpoints")), f"{where} {section}", remote_tls)
 
@@ -127,7 +122,7 @@ def mutual_tls(conf: zenoh.Config) -> bool:
 
 
 class BusConfig(BaseModel):
-    """Zenoh session options, loopback only.
+    """Zenoh session options: loopback, or mutual TLS (see below).
 
     Attributes
     ----------
@@ -143,10 +138,11 @@ class BusConfig(BaseModel):
     lowlatency : bool
         Zenoh's low-latency unicast transport (no batching task, QoS off, so
         priorities are ignored). Every session of one bench must agree.
-    remote : bool
-        Leave loopback: then ``config_file`` must enable mutual TLS (a CA and
-        this node's certificate, ``ghost certs init``) and every non-loopback
-        endpoint must be ``tls/``; the session refuses to open otherwise.
+
+    Off loopback only through ``config_file``: its non-loopback endpoints must
+    be ``tls/`` and it must enable mutual TLS (a CA and this node's
+    certificate: ``ghost certs init`` writes such files); otherwise the
+    session refuses to open.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -156,7 +152,6 @@ class BusConfig(BaseModel):
     connect: list[str] = Field(default_factory=list)
     config_file: Path | None = None
     lowlatency: bool = False
-    remote: bool = False
 
     @field_validator("listen", "connect")
     @classmethod
@@ -188,7 +183,7 @@ class BusConfig(BaseModel):
         if self.lowlatency:
             conf.insert_json5("transport/unicast/lowlatency", "true")
             conf.insert_json5("transport/unicast/qos/enabled", "false")
-        check_endpoints(conf, "zenoh", self.remote, self.config_file)
+        check_endpoints(conf, f"zenoh ({self.config_file})" if self.config_file else "zenoh")
         return conf
 
 

@@ -53,7 +53,8 @@ class SafeState(str, Enum):
 
 
 class BusSection(_Frozen):
-    """Where the nodes meet. Loopback only unless ``remote``, and then only over mutual TLS.
+    """Where the nodes meet. Loopback only, unless ``zenoh_config`` enables mutual TLS (then ``tls/`` endpoints
+    may leave it: ``ghost certs init``).
 
     ``local_link`` sends the two hops of the loop's critical path (WFS frame
     -> RTC, command -> DM) also as Unix datagrams between the nodes of one
@@ -75,8 +76,6 @@ class BusSection(_Frozen):
     port: int = Field(7447, ge=1024, le=65535, description="TCP port on 127.0.0.1 of the bench hub")
     zenoh_config: Path | None = Field(None, description="zenoh json5 file (multi-host setups)")
     lowlatency: bool = Field(False, description="zenoh low-latency transport (QoS off); same on every node")
-    remote: bool = Field(False, description="leave loopback: zenoh_config must enable mutual TLS and every "
-                                            "non-loopback endpoint be tls/ (ghost certs init writes both)")
     local_link: bool = Field(True, description="real time: WFS frames and DM commands also go as Unix "
                                                "datagrams between nodes on one host (rtc.transport.local_link)")
     batch_us: int = Field(2000, ge=0, le=100_000,

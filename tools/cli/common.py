@@ -63,7 +63,7 @@ def bus_config(section: BusSection, zenoh_config: Optional[Path], listen: bool =
     """How a node or a CLI verb joins the bench: connect to the hub port, or a zenoh json5 file."""
     try:
         if zenoh_config is not None:
-            return bus.BusConfig(config_file=zenoh_config, lowlatency=section.lowlatency, remote=section.remote)
+            return bus.BusConfig(config_file=zenoh_config, lowlatency=section.lowlatency)
         return bus.BusConfig(listen=["tcp/127.0.0.1:0"] if listen else [], connect=[f"tcp/127.0.0.1:{section.port}"],
                              lowlatency=section.lowlatency)
     except ValidationError as exc:

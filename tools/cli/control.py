@@ -134,7 +134,7 @@ def router(port: Optional[int] = PORT, zenoh_config: Optional[Path] = ZENOH, con
     section = bench_config(config, port=port).runtime.bus
     console.print(f"zenoh router on tcp/127.0.0.1:{section.port} (Ctrl-C to stop)")
     try:
-        run_router(section.port, zenoh_config or section.zenoh_config, stop, section.lowlatency, section.remote)
+        run_router(section.port, zenoh_config or section.zenoh_config, stop, section.lowlatency)
     except ValueError as exc:
         fail(str(exc))
     if stop.is_set():

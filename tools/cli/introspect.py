@@ -335,7 +335,7 @@ def certs_init(directory: Path = typer.Argument(..., help="new directory for the
                                                         "certificates name (repeatable; localhost always)"),
                root: str = ROOT) -> None:
     """A CA, a key and certificate per node and operator, and their Zenoh files: the hub a router with mutual
-    TLS and the bench's access control, every node and operator a client of it ([runtime.bus] remote = true)."""
+    TLS and the bench's access control, every node and operator a client of it."""
     from rtc.transport import certs
 
     if not hub.startswith("tls/"):
@@ -349,7 +349,8 @@ def certs_init(directory: Path = typer.Argument(..., help="new directory for the
         print(f"{name:20s} {path}")
     console.print(f"CA and {len(identities)} identities in {directory}; keys are mode 0600, keep ca-key.pem offline. "
                   "Start the hub with `ghost router --zenoh-config DIR/zenoh-hub.json5`, each node with "
-                  "`ghost node run NAME --zenoh-config DIR/zenoh-NAME.json5` and [runtime.bus] remote = true.")
+                  "`ghost node run NAME --zenoh-config DIR/zenoh-NAME.json5`; an operator's verbs take "
+                  "--zenoh-config DIR/zenoh-operator-NAME.json5.")
 
 
 def register(app: typer.Typer) -> None:

@@ -18,10 +18,9 @@ from rtc.transport import bus
 log = logging.getLogger(__name__)
 
 
-def router_config(port: int, config_file: Path | None = None, lowlatency: bool = False,
-                  remote: bool = False) -> zenoh.Config:
-    """Router-mode config listening on ``tcp/127.0.0.1:<port>`` (or the file's endpoints; with ``remote``,
-    ``tls/`` endpoints off loopback under mutual TLS, ``rtc.transport.bus.check_endpoints``)."""
+def router_config(port: int, config_file: Path | None = None, lowlatency: bool = False) -> zenoh.Config:
+    """Router-mode config listening on ``tcp/127.0.0.1:<port>`` (or the file's endpoints: off loopback only
+    ``tls/`` ones under mutual TLS, ``rtc.transport.bus.check_endpoints``)."""
     conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
     conf.insert_json5("mode", '"router"')
     if config_file is None:
@@ -30,14 +29,13 @@ def router_config(port: int, config_file: Path | None = None, lowlatency: bool =
     if lowlatency:  # must match the bench's sessions (runtime.bus.lowlatency)
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
-    bus.check_endpoints(conf, "router", remote, config_file)
+    bus.check_endpoints(conf, f"router ({config_file})" if config_file else "router")
     return conf
 
 
-def run_router(port: int, config_file: Path | None, stop: threading.Event, lowlatency: bool = False,
-               remote: bool = False) -> str:
+def run_router(port: int, config_file: Path | None, stop: threading.Event, lowlatency: bool = False) -> str:
     """Run a router until ``stop`` is set; returns its zenoh id."""
-    session = zenoh.open(router_config(port, config_file, lowlatency, remote))
+    session = zenoh.open(router_config(port, config_file, lowlatency))
     zid = str(session.zid())
     log.info("zenoh router %s listening on 127.0.0.1:%d", zid, port)
     try:
