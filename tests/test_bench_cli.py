@@ -141,6 +141,11 @@ def test_deploy_router_config_is_loopback() -> None:
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     units = (DEPLOY / "ghost-node@.service").read_text() + (DEPLOY / "ghost-router.service").read_text()
     assert "ghost node run %i" in units and "ghost router" in units
+    # each node only its own arguments: the recorder's --record and the clock's --run-s from their env files
+    exec_start = "".join(line for line in units.splitlines() if not line.startswith("#"))
+    assert "--record" not in exec_start and "$GHOST_NODE_ARGS" in units and "EnvironmentFile=-/etc/ghost/node-%i.env" in units
+    assert (DEPLOY / "node-recorder.env").read_text().count("GHOST_NODE_ARGS=--record ") == 1
+    assert "--run-s" in (DEPLOY / "node-clock.env").read_text()
 
 
 def test_toml_writer_round_trips_the_configuration() -> None:
