@@ -118,3 +118,57 @@ def test_the_hub_admits_only_certified_peers_and_enforces_who_publishes_and_cont
         for s in reversed(sessions):
             s.close()
         hub.close()
+
+
+def test_a_killed_hub_comes_back_and_its_clients_reconnect(bench_certs) -> None:
+    """kill -9 the hub (a router process): its clients lose each other, and find each other again once it
+    is restarted (the time is printed)."""
+    import signal
+    import subprocess
+    import sys
+
+    _directory, _ids, files = bench_certs
+    repo = Path(__file__).resolve().parents[1]
+    argv = [sys.executable, "-m", "tools.cli.app", "router", "--zenoh-config", str(files["hub"])]
+
+    import socket
+
+    port = int(json.loads(files["hub"].read_text().split("\n", 1)[1])["listen"]["endpoints"][0].rsplit(":", 1)[1])
+
+    def listening() -> bool:
+        with socket.socket() as sock:
+            return sock.connect_ex(("127.0.0.1", port)) == 0
+
+    def hub() -> subprocess.Popen:
+        proc = subprocess.Popen(argv, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True)
+        assert wait_until(listening, 30.0), "the hub did not come up"
+        return proc
+
+    proc = hub()
+    sessions: list[zenoh.Session] = []
+    try:
+        dm, rtc = client(files, "dm"), client(files, "rtc")
+        sessions += [dm, rtc]
+        got: list[bytes] = []
+        sub = dm.declare_subscriber(f"{ROOT}/dm/command", lambda s: got.append(s.payload.to_bytes()))
+        assert wait_until(lambda: (rtc.put(f"{ROOT}/dm/command", b"before") or True) and b"before" in got, 10.0)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        time.sleep(1.0)
+        got.clear()
+        rtc.put(f"{ROOT}/dm/command", b"during")
+        time.sleep(0.5)
+        assert b"during" not in got  # no hub: nothing goes
+        t0 = time.monotonic()
+        proc = hub()
+        assert wait_until(lambda: (rtc.put(f"{ROOT}/dm/command", b"after") or True) and b"after" in got, 60.0), \
+            "the clients did not find each other again through the restarted hub"
+        print(f"clients reconnected {time.monotonic() - t0:.2f} s after the hub restarted")
+        sub.undeclare()
+    finally:
+        for s in sessions:
+            s.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
