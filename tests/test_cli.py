@@ -25,6 +25,15 @@ def ghost(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
                           timeout=timeout, env={**os.environ, "COLUMNS": "200"})
 
 
+def ghost_here(*args: str):
+    """The same app in this process (typer's runner: the exit code a process would get, no interpreter start)."""
+    from typer.testing import CliRunner
+
+    from tools.cli.app import app
+
+    return CliRunner().invoke(app, list(args), env={"COLUMNS": "200"})
+
+
 def nowhere() -> list[str]:
     """Options that point a verb at a bench that is not there."""
     return ["--port", str(bus.free_loopback_port()), "--root", f"none{uuid.uuid4().hex[:8]}"]
@@ -42,17 +51,17 @@ def test_version_and_the_exit_codes_in_the_help() -> None:
 @pytest.mark.parametrize("args", [["nosuchverb"], ["up", "--duration", "0.1"], ["info", "/nonexistent.mcap"],
                                   ["topic", "hz"], ["status", "--interval", "-1"]])
 def test_usage_errors_exit_2(args: list[str]) -> None:
-    proc = ghost(*args)
-    assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
+    result = ghost_here(*args)
+    assert result.exit_code == 2, (args, result.output)
 
 
 @pytest.mark.parametrize("args", [["status", "--interval", "0.2"], ["loop", "open"], ["node", "list"],
                                   ["topic", "list", "--window", "0.2"], ["topic", "hz", "wfs/frame", "--duration", "1"],
                                   ["node", "info", "rtc"], ["record", "/tmp/never-written.mcap", "--duration", "1"]])
 def test_no_bench_answered_exits_3_in_every_verb(args: list[str]) -> None:
-    proc = ghost(*args, *nowhere())
-    assert proc.returncode == 3, (args, proc.stdout, proc.stderr)
-    assert "bench" in proc.stderr or "answered" in proc.stderr or "alive" in proc.stderr
+    result = ghost_here(*args, *nowhere())
+    assert result.exit_code == 3, (args, result.output)
+    assert "bench" in result.output or "answered" in result.output or "alive" in result.output
 
 
 def test_a_runtime_error_exits_1(tmp_path: Path) -> None:
@@ -62,8 +71,8 @@ def test_a_runtime_error_exits_1(tmp_path: Path) -> None:
     writer = RecordingWriter(path)
     writer.open()
     writer.close()
-    proc = ghost("report", str(path), "--out", str(tmp_path / "r"))
-    assert proc.returncode == 1, proc.stderr
+    result = ghost_here("report", str(path), "--out", str(tmp_path / "r"))
+    assert result.exit_code == 1, result.output
 
 
 @pytest.mark.parametrize("args", [["topic", "echo", "wfs/frame"], ["topic", "hz", "wfs/frame"]])

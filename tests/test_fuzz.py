@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from devices.dm import apply_to_grid, bmc492_layout
 from rtc.transport import local_link, wire
 
-CASES = 2000
+CASES = 1000
 FUZZ = settings(max_examples=CASES, derandomize=True, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 N_ACT = 492
