@@ -112,8 +112,11 @@ def topic_echo(key: str = typer.Argument(..., help="key expression, e.g. ghost/w
                     console.print(f"[yellow]{got}: malformed message: {values}[/yellow]")
                     continue
                 for value, _stamp in values:
-                    print(json.dumps({"key": got, **(summarise(value) if isinstance(summarise(value), dict)
-                                                     else {"value": value})}, indent=1, default=str), flush=True)
+                    if count is not None and shown >= count:
+                        break
+                    body = summarise(value)
+                    print(json.dumps({"key": got, **body} if isinstance(body, dict) else {"key": got, "value": body},
+                                     indent=1, default=str), flush=True)
                     shown += 1
         finally:
             sub.undeclare()

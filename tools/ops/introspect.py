@@ -82,7 +82,7 @@ def sample_streams(session: zenoh.Session, key_expr: str, window_s: float) -> di
             entry = seen.setdefault(key, StreamSeen(key))
             for value, stamp in values:
                 entry.kind = kind_of(value)
-                entry.first_ns = entry.first_ns or stamp
+                entry.first_ns = min(entry.first_ns or stamp, stamp)
                 entry.last_ns = max(entry.last_ns, stamp)
                 entry.samples += 1
 
