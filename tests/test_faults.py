@@ -109,6 +109,8 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
             time.sleep(1.0)
             # closing arms the watchdog from the closing, not from the last open-loop command
             assert not [e for e in watch.since(t_close)[0] if e.get("event") == "watchdog"], f"before {name}"
+            if name == "dm":  # a gain too low to diverge within a second: the DM's silence is what must open it
+                bench.control("set", {"gain": 0.02}, timeout_s=30.0)
             restarts, pid, frame0 = node.restarts, node.pid, status(bench)["frame"]
             t_kill = time.monotonic()
             os.killpg(pid, signal.SIGKILL)
@@ -124,6 +126,9 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
             assert all(s[2] for s in states), f"{name}: a DM state out of 0..1 or not finite"
             if watchdogs:  # the DM went to its safe state: the loop is open, and stays open
                 assert loop == "open", f"{name}: the DM's watchdog fired, the loop must be open"
+            if name == "dm":  # the RTC heard no DM state for twice the watchdog: it opened the loop
+                assert loop == "open" and "dm_silent" in watch.opened_since(t_kill), watch.opened_since(t_kill)
+                bench.control("set", {"gain": bench.cfg.loop.gain}, timeout_s=30.0)
             if name == "rtc":
                 assert loop == "open", "a restarted RTC must come back with the loop open"
                 assert watchdogs and {e["safe_state"] for e in watchdogs} == {
@@ -148,8 +153,10 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
         def applied_after() -> list:
             return [s for s in watch.since(t_cont - 3.0)[1] if s[3] >= t_cont_ns]
 
-        assert wait_until(lambda: len(applied_after()) > 0, 10.0)
-        time.sleep(0.5)
+        # it answers again; and whatever it applied since is fresh (the RTC, hearing no DM state, opened the loop
+        # during the pause: its hold command, sent then, is refused as stale)
+        assert wait_until(lambda: "received" in bench.states(["dm"]).get("dm", {}), 10.0)
+        time.sleep(1.0)
         assert all(s[2] for s in watch.since(t_stop)[1])
         loop_frames = [s[1] for s in applied_after() if s[1] < 2**48]
         stale = max((rtc_frame - f for f in loop_frames), default=None)  # frames behind the RTC, at worst
@@ -157,6 +164,7 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
         events, _states = watch.since(t_stop)
         watchdogs = [e for e in events if e.get("event") == "watchdog"]
         rows.append({"fault": "SIGSTOP dm 2 s", "opened": watch.opened_since(t_stop), "restart_s": None,
+                     "applied_after": len(applied_after()),
                      "watchdogs": len(watchdogs), "safe_state": sorted({e["safe_state"] for e in watchdogs}),
                      "loop_after": status(bench)["loop"], "stale_frames": stale, "frames": (rtc_frame, rtc_frame),
                      "t": (t_stop, time.monotonic())})
@@ -190,6 +198,7 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
               f" s  DM watchdog {row['watchdogs']} {row['safe_state']}  loop after {row['loop_after']}"
               f" (opened: {', '.join(row['opened']) or '-'})  "
               f"WFS frames missing in the recording {row['missing_wfs']} of {hi - lo}"
-              + (f"  oldest command applied after it: {row['stale_frames']} frames behind" if "stale_frames" in row else "")
+              + (f"  applied after it: {row['applied_after']} states, the oldest loop command {row['stale_frames']}"
+                 " frames behind" if "stale_frames" in row else "")
               + (f"  handled {row['handled']:.1%}" if "handled" in row else ""))
     assert sum(1 for f in range(min(present), max(present) + 1) if f not in present) < len(present)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -82,6 +83,7 @@ class ControlVerbs:
         self._bias_adu, self._two_step = bias_adu, two_step
         self._on_reset = on_reset
         self._set_lock = threading.Lock()  # one change of loop settings or pipeline at a time
+        self._closed_at_ns = 0  # when the loop last closed
 
     @property
     def verbs(self) -> dict[str, Callable[[dict], dict]]:
@@ -108,13 +110,24 @@ class ControlVerbs:
 
     def open_after_watchdog(self, event: dict) -> None:
         """The DM went to its safe state (no command for its watchdog's time): open the loop if it is closed."""
+        self._open_for("dm_watchdog", silence_ms=event.get("silence_ms"))
+
+    def open_if_dm_silent(self, silent_ns: float) -> None:
+        """No DM state for ``silent_ns`` while closed (a dead or stopped DM): open the loop, so the integrator
+        does not wind up against a mirror that does not move, and a restarted DM starts from a loop open."""
+        p = self.path
+        last = p.last_dm_state_ns
+        if p.pipeline.closed and last and time.time_ns() - max(last, self._closed_at_ns) > silent_ns:
+            self._open_for("dm_silent", silence_ms=(time.time_ns() - last) / 1e6)
+
+    def _open_for(self, reason: str, **fields: Any) -> None:
         p = self.path
         with p.lock:
             if not p.pipeline.closed or p.calibrating:
                 return
             p.pipeline.open(reset=True)
             p.stats.opened()
-        self._event("loop_opened", frame=p.last_frame, reason="dm_watchdog", silence_ms=event.get("silence_ms"))
+        self._event("loop_opened", frame=p.last_frame, reason=reason, **fields)
 
     def close(self, request: dict) -> dict:
         self._require_idle("close")
@@ -126,6 +139,7 @@ class ControlVerbs:
             level = float(level) if level is not None else p.stats.open_loop_level()
             p.pipeline.close(open_loop_level=level)
             p.stats.closed()
+            self._closed_at_ns = time.time_ns()  # the DM's silence counts from here (open_if_dm_silent)
         self._event("loop_closed", frame=p.last_frame, open_loop_level=level)
         return {"loop": "closed", "open_loop_level": level}
 

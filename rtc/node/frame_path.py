@@ -77,6 +77,7 @@ class FramePath:
         self.latency_lock = threading.Lock()
         self.last_frame = -1
         self._local_frames = 0
+        self.last_dm_state_ns = 0  # when a DM state last arrived (the DM is alive and applying)
         self.last_divergence: dict[str, Any] | None = None  # frame and reason of the last self-opening
         self.measure: BusMeasure | None = None  # set while a calibration takes the frames
         self.calibrating = False
@@ -164,6 +165,8 @@ class FramePath:
 
     def on_dm_state(self, sample: wire.Sample | None, reason: Any) -> None:
         """A DM state: the applied stamp of a loop command closes its latency chain."""
+        if sample is not None:
+            self.last_dm_state_ns = time.time_ns()
         if sample is not None and is_loop_frame(sample.frame):
             with self.latency_lock:  # not the frame lock: this runs on Zenoh's thread (see ``latency_lock``)
                 self.latency.applied(sample.frame, sample.t_aux_ns)

@@ -126,8 +126,11 @@ class RtcNode:
 
     def run(self, stop: threading.Event) -> None:
         period = 1.0 / self.settings.telemetry_hz
+        silent_ns = 2e6 * self.ctx.runtime.dm.watchdog_ms  # twice the DM's own watchdog
         while not stop.wait(period):
             self.reporter.publish_telemetry()
+            if not self.ctx.lockstep:
+                self.control.open_if_dm_silent(silent_ns)
 
     def describe(self) -> dict[str, Any]:
         p = self.path.pipeline
