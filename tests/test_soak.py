@@ -32,7 +32,7 @@ def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
     config.write_text(SMALL)
     argv = [sys.executable, "-m", "tools.cli.app", "bench", "soak", "--duration", "12", "--interval", "4",
             "--rate", "100", "--config", str(config), "--port", str(bus.free_loopback_port()),
-            "--root", f"soak{uuid.uuid4().hex[:8]}", "--json", "-"]
+            "--root", f"soak{uuid.uuid4().hex[:8]}", "--rows", str(tmp_path / "rows.jsonl"), "--json", "-"]
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "COLUMNS": "200"})
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -43,6 +43,8 @@ def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
     for r in rows:
         assert nodes <= set(r["rss_mb"]) and all(r["rss_mb"][n] > 10 for n in nodes), r["rss_mb"]
         assert r["frames"] > 0.5 * 100 * 4 and r["compute_us"]["p50_us"] is not None
+    kept = [json.loads(line) for line in (tmp_path / "rows.jsonl").read_text().splitlines()]
+    assert kept == json.loads(json.dumps(rows))  # each row on disk as it was measured
     summary = out["summary"]
     assert summary["intervals"] == 3 and summary["restarts"] == {}
     assert set(summary["rss_growth_mb_after_warmup"]) >= nodes

@@ -25,9 +25,12 @@ def _ask(run: BenchRun, verb: str) -> dict[str, Any]:
 
 
 def run_soak(cfg: BenchConfig, duration_s: float, interval_s: float, stop: Any, *, root: str = "ghostsoak",
-             record: Any = None, log: Callable[[str], None] = print, progress: Progress | None = None
-             ) -> dict[str, Any]:
-    """Run the bench closed for ``duration_s``; one row per ``interval_s`` (see the module docstring)."""
+             record: Any = None, log: Callable[[str], None] = print, progress: Progress | None = None,
+             on_row: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Run the bench closed for ``duration_s``; one row per ``interval_s`` (see the module docstring).
+
+    ``on_row`` gets each row as it is measured (``ghost bench soak`` appends it to a file at once, so an
+    interrupted or crashed soak keeps what it measured)."""
     c = cfg.with_changes(runtime={"clock": "realtime"})
     opts = UpOptions(c, duration_s=None, loop="closed", root=root, record=record)
     rows: list[dict[str, Any]] = []
@@ -56,6 +59,8 @@ def run_soak(cfg: BenchConfig, duration_s: float, interval_s: float, stop: Any, 
                 "dm_watchdog": dm.get("watchdog"), "restarts": restarts,
                 "rss_mb": {name: u["rss_mb"] for name, u in usage.items()},
                 "cpu_s": {name: u["cpu_s"] for name, u in usage.items()}})
+            if on_row is not None:
+                on_row(rows[-1])
             if progress is not None:
                 progress("soak", k + 1, n)
             if status.get("loop") != "closed":  # it opened itself (reported in the row): measure closed

@@ -163,7 +163,10 @@ def bench_soak(duration: float = typer.Option(3600.0, "--duration", min=1.0, hel
                rate: Optional[float] = typer.Option(None, "--rate", help="loop rate [Hz] (default 350)"),
                config: Optional[Path] = CONFIG, port: Optional[int] = PORT, root: str = typer.Option(
                    "ghostsoak", "--root", help="key-expression root of the soaked bench"),
-               record: Optional[Path] = typer.Option(None, "--record", help="record the run to this MCAP file"),
+               record: Optional[Path] = typer.Option(None, "--record", help="record the run to this MCAP file "
+                                                     "(about 16 MB/s at 350 Hz, mostly the SLM phase)"),
+               rows_out: Optional[Path] = typer.Option(None, "--rows", help="append each interval's row to this "
+                                                       "JSON-lines file as it is measured"),
                json_out: Optional[str] = JSON_OUT) -> None:
     """The bench closed for a long time: per interval, each node's memory and CPU, the RTC's frames, drops,
     overruns and latency, DM watchdog trips and restarts; then memory growth per node."""
@@ -172,9 +175,14 @@ def bench_soak(duration: float = typer.Option(3600.0, "--duration", min=1.0, hel
     cfg = bench_config(config, rate=rate, port=port)
     stop = stop_on_signals()
     console.print(f"soaking the bench for {duration:g} s, a row every {interval:g} s (Ctrl-C stops early)")
+    def keep(row: dict) -> None:
+        if rows_out is not None:
+            with rows_out.open("a") as f:
+                f.write(json.dumps(row, default=str) + "\n")
+
     with progress_bar(console, transient=True) as bar:
         out = run_soak(cfg, duration, interval, stop, root=root, record=record, log=console.log,
-                       progress=StageProgress(bar))
+                       progress=StageProgress(bar), on_row=keep)
     for r in out["rows"]:
         rss = " ".join(f"{n} {v:.0f}" for n, v in r["rss_mb"].items() if v is not None)
         console.print(f"{r['t_s']:7.1f} s  {r['loop']:6s} frames {r['frames']} missed {r['missed']} overruns "
