@@ -42,6 +42,8 @@ from rtc.transport.inputs import Poll
 from rtc.transport.runtime import SafeState
 from rtc.transport.shell import DM_LOCAL_FRAME0, NodeContext, Shell, rate_since
 
+CLOSING_GRACE_NS = 500_000_000  # after a closing, the watchdog waits this long more for the first command
+
 log = logging.getLogger(__name__)
 POLL_MAX_LEAD = 0.30  # busy-wait from at most this fraction of a period before a command is due
 POLL_MIN_LEAD_US = 200  # a shorter window gained nothing: a timed wake-up comes about that late (docs/performance.md)
@@ -174,7 +176,7 @@ class DmNode:
         if msg.value.get("event") == "loop_closed":
             # the watchdog counts the silence from the closing on, not from the last (open-loop) command:
             # measured from that one it fired at every closing (and now that opens the loop again)
-            self._closed_at_ns = time.time_ns()
+            self._closed_at_ns = time.time_ns() + CLOSING_GRACE_NS  # the first command may take a while
             self.loop_closed = True
         elif msg.value.get("event") == "loop_opened":
             self.loop_closed = False

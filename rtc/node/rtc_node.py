@@ -126,7 +126,9 @@ class RtcNode:
 
     def run(self, stop: threading.Event) -> None:
         period = 1.0 / self.settings.telemetry_hz
-        silent_ns = 2e6 * self.ctx.runtime.dm.watchdog_ms  # twice the DM's own watchdog
+        # twice the DM's own watchdog, and 1 s at least: right after a closing, on a loaded machine, the first
+        # DM state has taken longer than 200 ms (CI's clean-clone run)
+        silent_ns = max(2e6 * self.ctx.runtime.dm.watchdog_ms, 1e9)
         while not stop.wait(period):
             self.reporter.publish_telemetry()
             if not self.ctx.lockstep:
