@@ -121,6 +121,72 @@ def test_router_routes_between_clients(tmp_path: Path) -> None:
         assert proc.wait(15) == 130  # interrupted, as every verb
 
 
+def test_the_router_counts_and_logs_what_its_access_control_refuses(tmp_path: Path) -> None:
+    # loopback, no TLS: the subject is the interface (a certs-init hub names certificates; test_netns.py)
+    port = bus.free_loopback_port()
+    hub = tmp_path / "hub.json5"
+    hub.write_text(json.dumps({
+        "mode": "router", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}, "scouting": {"multicast": {"enabled": False}},
+        "access_control": {"enabled": True, "default_permission": "allow",
+                           "rules": [{"id": "r", "messages": ["put", "query"], "flows": ["ingress"],
+                                      "permission": "deny", "key_exprs": ["tacl/dm/**"]}],
+                           "subjects": [{"id": "lo", "interfaces": ["lo"]}],
+                           "policies": [{"rules": ["r"], "subjects": ["lo"]}]}}))
+    log = open(tmp_path / "router.log", "wb")  # noqa: SIM115
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli.bench", "router", "--zenoh-config", str(hub),
+                             "--root", "tacl"], cwd=REPO, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    sessions: list = []
+    try:
+        client = bus.BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+        deadline = time.monotonic() + 30
+        while not sessions:
+            try:
+                sessions.append(bus.open_session(client))
+            except Exception:  # noqa: BLE001 - router still starting
+                assert time.monotonic() < deadline, (tmp_path / "router.log").read_text()
+                time.sleep(0.2)
+        sessions.append(bus.open_session(client))
+        sender, receiver = sessions  # two clients: what one session sends itself never crosses the router
+        got: list[str] = []
+        sub = receiver.declare_subscriber("tacl/**", lambda s: got.append(str(s.key_expr)))
+        served = bus.serve_json(receiver, "tacl/dm/control/open", lambda _k, _r: {"opened": True})
+        deadline = time.monotonic() + 30
+        while True:  # the router declares its queryable just after it listens
+            try:
+                assert bus.query_json(sender, "tacl/hub/refusals", {}, timeout_s=5.0)["refused"] == 0
+                break
+            except TimeoutError:
+                assert time.monotonic() < deadline, (tmp_path / "router.log").read_text()
+                time.sleep(0.1)
+        for _ in range(20):
+            sender.put("tacl/dm/command", b"x")
+            sender.put("tacl/ok", b"y")
+        with pytest.raises(TimeoutError):  # refused at the router: it never reaches the queryable
+            bus.query_json(sender, "tacl/dm/control/open", {}, timeout_s=1.0)
+
+        def counted() -> dict:
+            return bus.query_json(sender, "tacl/hub/refusals", {}, timeout_s=5.0)
+
+        deadline = time.monotonic() + 10
+        while counted()["refused"] < 21 or got.count("tacl/ok") < 20:
+            assert time.monotonic() < deadline, (counted(), got)
+            time.sleep(0.1)
+        kinds = {(r["action"], r["key"]): r["refused"] for r in counted()["by_kind"]}
+        assert kinds == {("put", "tacl/dm/command"): 20, ("query", "tacl/dm/control/open"): 1}, kinds
+        assert "tacl/dm/command" not in got, got
+        sub.undeclare()
+        served.undeclare()
+    finally:
+        for s in sessions:
+            s.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(15)
+        log.close()
+    text = (tmp_path / "router.log").read_text()
+    assert "access control refused" in text and "a put on tacl/dm/command" in text, text[-2000:]
+    assert "19 more put on tacl/dm/command" in text, text[-2000:]  # the rest logged as a count at stop
+
+
 def test_deploy_bench_toml_is_the_default_bench() -> None:
     assert load_config(DEPLOY / "bench.toml") == BenchConfig()
 

@@ -142,7 +142,8 @@ def test_the_loop_closes_across_namespaces_and_the_hub_refuses_what_it_must(tmp_
 
     try:
         spaces.create()
-        start("hub", "tools.cli.app", "router", "--zenoh-config", str(files["hub"]), "--config", str(bench))
+        start("hub", "tools.cli.app", "router", "--zenoh-config", str(files["hub"]), "--config", str(bench),
+              "--root", opts.root)
 
         def hub_listens() -> bool:
             out = subprocess.run(in_ns(spaces.names["hub"], "ss", "-Hltn", f"sport = :{PORT}"), capture_output=True,
@@ -192,6 +193,12 @@ def test_the_loop_closes_across_namespaces_and_the_hub_refuses_what_it_must(tmp_
         assert forged.returncode == 0, forged.stderr
         after = ask("query", f"{opts.root}/dm/state")["received"]
         assert after == before, (before, after)
+        # both refusals counted by the hub, per identity, action and key (and logged: below)
+        refusals = {(r["identity"], r["action"], r["key"]): r["refused"]
+                    for r in ask("query", f"{opts.root}/hub/refusals")["by_kind"]}
+        assert refusals.get(("wfs", "put", f"{opts.root}/dm/command")) == 50, refusals
+        assert refusals.get(("wfs", "query", f"{opts.root}/rtc/control/open"), 0) >= 1, refusals
+        assert not any(who == "operator-alice" or who == "rtc" for who, _, _ in refusals), refusals
         agent.stdin.close()
         # refused: no certificate at all (the CA, but nothing of its own): the TLS handshake fails
         stranger = ("import sys, json, zenoh; c = zenoh.Config(); c.insert_json5('mode', '\"client\"'); "
@@ -221,3 +228,6 @@ def test_the_loop_closes_across_namespaces_and_the_hub_refuses_what_it_must(tmp_
         spaces.remove()
     remaining = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert spaces.tag not in remaining, remaining
+    logged = (tmp_path / "router.log").read_text()
+    assert f"access control refused wfs a put on {opts.root}/dm/command" in logged, logged[-2000:]
+    assert f"access control refused wfs a query on {opts.root}/rtc/control/open" in logged, logged[-2000:]

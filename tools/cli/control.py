@@ -126,15 +126,19 @@ def calibrate(two_step: bool = typer.Option(True, "--two-step/--one-step", help=
     print(json.dumps(result))
 
 
-def router(port: Optional[int] = PORT, zenoh_config: Optional[Path] = ZENOH, config: Optional[Path] = CONFIG) -> None:
-    """A zenoh router on loopback (for multi-host setups; zenohd is not available here)."""
+def router(port: Optional[int] = PORT, zenoh_config: Optional[Path] = ZENOH, config: Optional[Path] = CONFIG,
+           root: str = ROOT) -> None:
+    """A zenoh router on loopback (for multi-host setups; zenohd is not available here).
+
+    With a ``ghost certs init`` hub file (mutual TLS, access control) it logs what the access control refuses
+    and answers ``<root>/hub/refusals`` with the counts."""
     from tools.ops.router import run_router
 
     stop = stop_on_signals()
     section = bench_config(config, port=port).runtime.bus
     console.print(f"zenoh router on tcp/127.0.0.1:{section.port} (Ctrl-C to stop)")
     try:
-        run_router(section.port, zenoh_config or section.zenoh_config, stop, section.lowlatency)
+        run_router(section.port, zenoh_config or section.zenoh_config, stop, section.lowlatency, root)
     except ValueError as exc:
         fail(str(exc))
     if stop.is_set():
