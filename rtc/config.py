@@ -7,7 +7,7 @@ the code they configure and are re-exported here.
 """
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from rtc.controllers import DEFAULT_CONTROLLER, resolve
 from rtc.kernels import MatrixStorage
@@ -28,8 +28,11 @@ class LoopConfig(BaseModel):
         None, description="optional per-mode gain multipliers (length >= n_modes)"
     )
     rate_hz: float = Field(350.0, gt=0.0, le=10000.0, description="loop rate")
-    controller: str = Field(DEFAULT_CONTROLLER, description="control law, 'module:Class': a subclass of "
-                            "rtc.pipeline.Pipeline (see rtc/controllers.py)")
+    controller: str = Field(DEFAULT_CONTROLLER, description="control law: a name of rtc.controllers.NAMES "
+                            "(integrator, averaging, modal-integrator, predictive, policy) or 'module:Class', a "
+                            "subclass of rtc.pipeline.Pipeline (see rtc/controllers.py)")
+    law: dict[str, float | int | bool | str] = Field(
+        default_factory=dict, description="the control law's own parameters (its Params model validates them)")
     reconstructor: ReconstructorKind = Field(
         ReconstructorKind.linear, description="ZWFS reconstruction before the MVM: linear (the paper's), arcsin "
         "(exact inversion of Eq. 1) or second-order (N'Diaye et al. 2013); see rtc/reconstructors.py")
@@ -43,6 +46,16 @@ class LoopConfig(BaseModel):
     def _controller_is_a_pipeline(cls, value: str) -> str:
         resolve(value)
         return value
+
+    @model_validator(mode="after")
+    def _law_params_fit_the_law(self) -> LoopConfig:
+        params = getattr(resolve(self.controller), "Params", None)
+        if params is None:
+            if self.law:
+                raise ValueError(f"loop.law: the law {self.controller!r} takes no parameters (got {dict(self.law)})")
+        else:
+            params.model_validate(dict(self.law))
+        return self
 
 
 def describe_validation_error(exc: ValidationError, aliases: dict[str, str] | None = None) -> str:

@@ -25,13 +25,22 @@ import numpy as np
 from rtc.pipeline import Pipeline
 
 DEFAULT_CONTROLLER = "rtc.pipeline:Pipeline"  # the paper's leaky integrator
+# the laws shipped, by name (``loop.controller`` takes a name or "module:Class")
+NAMES = {
+    "integrator": DEFAULT_CONTROLLER,
+    "averaging": "rtc.controllers:AveragingIntegrator",
+    "modal-integrator": "rtc.laws.modal:ModalIntegrator",
+    "predictive": "rtc.laws.predictive:PredictiveLaw",
+    "policy": "rtc.laws.policy:PolicyLaw",
+}
 
 
 def resolve(path: str) -> type[Pipeline]:
-    """The class ``"module:Class"`` names; ``ValueError`` saying what is wrong otherwise."""
+    """The class a name of :data:`NAMES` or ``"module:Class"`` names; ``ValueError`` saying what is wrong."""
+    path = NAMES.get(path, path)
     module, _, name = path.partition(":")
     if not module or not name:
-        raise ValueError(f"expected 'module:Class', got {path!r}")
+        raise ValueError(f"expected one of {', '.join(NAMES)} or 'module:Class', got {path!r}")
     try:
         found = getattr(importlib.import_module(module), name, None)
     except ImportError as exc:

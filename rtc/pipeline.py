@@ -341,6 +341,16 @@ class Pipeline:
         kernels.touch(cm, i, j)
         self._prime_row = j
 
+    def rehearse(self, frame: np.ndarray) -> None:
+        """The open-loop frame path and telemetry on ``frame``, changing no state of the law (the RTC
+        node warms its code and caches with it before frames arrive)."""
+        closed = self.closed
+        self.closed = False
+        try:
+            self.review(self.react(frame), False)
+        finally:
+            self.closed = closed
+
     def telemetry(self) -> tuple[np.ndarray, float]:
         """Per-mode residual (command units) and its quadratic sum for the last ``react``."""
         m = self._control

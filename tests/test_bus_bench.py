@@ -110,18 +110,30 @@ def in_process_run(cfg: BenchConfig, n_ol: int, n_cl: int) -> tuple[list, list, 
     return frames, commands, residuals
 
 
-@pytest.mark.parametrize("controller", [controllers.DEFAULT_CONTROLLER, "rtc.controllers:AveragingIntegrator"])
-def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Path, controller: str) -> None:
-    """Also with another control law (``loop.controller``): the RTC node runs the class the configuration names."""
+@pytest.mark.parametrize("controller,law", [(controllers.DEFAULT_CONTROLLER, {}),
+                                            ("rtc.controllers:AveragingIntegrator", {}),
+                                            ("predictive", {"warmup": 25, "refit_modes": 60}),
+                                            ("policy", {"remote": True, "weights": "two-tap.npz"})])
+def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Path, controller: str, law: dict) -> None:
+    """Also with another control law (``loop.controller``, ``loop.law``): the RTC node runs the class the
+    configuration names (the predictive law predicts from the 26th frame: 15 of open loop learned, then 10).
+    The learning hook's example runs in the policy node over the bus, against the in-process policy."""
     n_ol, n_cl = 15, 30
     cfg = bench_config("lockstep", supervisor={"open_loop_s": n_ol / RATE_HZ})
-    cfg = cfg.with_changes(loop={"controller": controller})
-    frames, commands, residuals = in_process_run(cfg, n_ol, n_cl)
+    if "weights" in law:  # a two-tap filter per mode: not the integrator
+        n = cfg.loop.n_modes
+        law = {**law, "weights": str(tmp_path / law["weights"])}
+        np.savez(law["weights"], a=np.tile(np.float32([0.9, 0.09]), (n, 1)),
+                 b=np.tile(np.float32([0.6, 0.2]), (n, 1)) * cfg.loop.gain)
+    cfg = cfg.with_changes(loop={"controller": controller, "law": law})
+    here = cfg.with_changes(loop={"law": {**law, "remote": False}}) if law.get("remote") else cfg
+    frames, commands, residuals = in_process_run(here, n_ol, n_cl)
     root, record = unique_root(), tmp_path / "lockstep.mcap"
     opts = UpOptions(cfg, duration_s=(n_ol + n_cl) / RATE_HZ, loop="closed", record=record, root=root,
                      run_dir=tmp_path / "run")
     summary = run_up(opts, threading.Event(), log=lambda m: None)
     assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
+    assert ("policy" in summary["exit_codes"]) == bool(law.get("remote"))  # the policy ran in its own process
 
     rec = open_recording(record)
     t = keys.Topics(root)
@@ -136,7 +148,8 @@ def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Pa
     for j, command in enumerate(commands):  # the closed-loop commands, bit for bit
         np.testing.assert_array_equal(got_commands[n_ol + j], command)
     if controller != controllers.DEFAULT_CONTROLLER:  # and they are another law's
-        default_commands = in_process_run(cfg.with_changes(loop={"controller": controllers.DEFAULT_CONTROLLER}), n_ol, n_cl)[1]
+        default_commands = in_process_run(cfg.with_changes(loop={"controller": controllers.DEFAULT_CONTROLLER, "law": {}}),
+                                          n_ol, n_cl)[1]
         assert not np.allclose(default_commands[-1], commands[-1], rtol=0, atol=1e-6)
     # the recording explains itself
     assert rec.attachments()["calibration.fits"] == (tmp_path / "run" / "calibration.fits").read_bytes()

@@ -98,7 +98,7 @@ class FramePath:
         """
         frame = np.full(self.frame_shape, bias_adu + 1000.0, dtype=np.uint16)
         for _ in range(n):
-            self.pipeline.review(self.pipeline.react(frame), False)
+            self.pipeline.rehearse(frame)
 
     def check(self, sample: wire.Sample) -> wire.Reason | None:
         """Why a frame is rejected, or None."""

@@ -520,6 +520,45 @@ def serve_json(session: zenoh.Session, key: str, handler: Callable[[str, Any], A
         key, lambda query: worker.submit(_answer_later, query, handler, time.monotonic()))
 
 
+def serve_samples(session: zenoh.Session, key: str, handler: Callable[[wire.Sample], tuple[np.ndarray, int]]) -> Any:
+    """Declare a queryable answering array samples: ``handler(sample) -> (array, frame)``, on Zenoh's thread.
+
+    The request is a wire sample (payload and attachment); so is the reply. A request that does not decode,
+    or a handler that raises, is answered with ``reply_err`` holding ``{"error": ...}``.
+    """
+    def on_query(query: zenoh.Query) -> None:
+        try:
+            payload, attachment = query.payload, query.attachment
+            sample = wire.decode(b"" if payload is None else payload.to_bytes(),
+                                 None if attachment is None else attachment.to_bytes(), key=str(query.key_expr))
+            array, frame = handler(sample)
+            body, header = wire.encode(array, frame, sample.t_exposure_ns, sample.t_readout_ns)
+            query.reply(query.key_expr, body, attachment=header)
+        except Exception as exc:  # noqa: BLE001 - report to the caller instead of dying
+            log.warning("query on %s failed: %s", key, exc)
+            query.reply_err(wire.encode_json({"error": f"{type(exc).__name__}: {exc}"}))
+
+    return session.declare_queryable(key, on_query)
+
+
+def query_sample(session: zenoh.Session, key: str, array: np.ndarray, frame: int, timeout_s: float) -> wire.Sample | None:
+    """Send ``array`` as a wire sample and return the reply's sample; ``None`` if no queryable answered in time.
+
+    Raises
+    ------
+    RemoteError
+        If the queryable answered with an error.
+    """
+    body, header = wire.encode(array, frame, 0, 0)
+    for reply in session.get(key, payload=body, attachment=header, timeout=timeout_s):
+        if reply.ok is not None:
+            att = reply.ok.attachment
+            return wire.decode(reply.ok.payload.to_bytes(), None if att is None else att.to_bytes(), key=key)
+        err = reply.err
+        raise RemoteError(f"query {key!r} failed: {err.payload.to_bytes().decode(errors='replace') if err else '?'}")
+    return None
+
+
 SLOW_QUERY_S = 1.0  # a worker's answer later than this is logged with where the time went
 
 

@@ -99,6 +99,7 @@ class Topics:
         self.rtc_residual = key("rtc", "residual", root=root)
         self.rtc_latency = key("rtc", "latency", root=root)
         self.clock_tick = key("clock", "tick", root=root)
+        self.policy_act = key("policy", "act", root=root)
         self.supervisor_events = key("supervisor", "events", root=root)
         self.everything = everything(root)
 

@@ -192,6 +192,11 @@ class Shell:
         self._handles.append(worker)
         return worker
 
+    def serve_samples(self, key: str, handler: Callable[[wire.Sample], tuple[Any, int]]) -> None:
+        """Answer array-sample queries on ``key`` (``bus.serve_samples``) on Zenoh's receive thread."""
+        self._handles.append(bus.serve_samples(self.session, key, handler))
+        self.served.append(key)
+
     def serve(self, key: str, handler: Callable[[str, Any], Any], worker: bus.SerialWorker | None = None) -> None:
         """Answer JSON queries on ``key``: on Zenoh's receive thread, or on ``worker``'s."""
         self._handles.append(bus.serve_json(self.session, key, handler, worker))

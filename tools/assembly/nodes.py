@@ -32,10 +32,10 @@ Factory = Callable[[NodeContext, Shell], Node]
 
 # start order: the recorder first (it sees everything), then the DM (its state is what the
 # cameras ask for), the light sources and cameras, the RTC; the lockstep clock last.
-START_ORDER = ("recorder", "dm", "slm", "wfs", "sci", "rtc", "clock")
+START_ORDER = ("recorder", "dm", "slm", "wfs", "sci", "policy", "rtc", "clock")
 # stop order: the clock and the light first, then the camera, so every stream downstream just ends
 # (stopping a consumer first makes its publishers stall on the closing link: a gap in their streams)
-STOP_ORDER = ("clock", "slm", "wfs", "rtc", "sci", "dm", "recorder")
+STOP_ORDER = ("clock", "slm", "wfs", "rtc", "policy", "sci", "dm", "recorder")
 DEVICE_NODES = ("dm", "slm", "wfs", "sci")
 # the loop's critical path runs at a higher priority, nodes off it yield the CPU (runtime.sched)
 CRITICAL_NODES = ("rtc", "dm", "wfs")
@@ -97,6 +97,8 @@ def _sci(cfg: BenchConfig) -> Factory:
 
 
 def _rtc(cfg: BenchConfig) -> Factory:
+    from rtc.laws.policy import PolicyLaw
+    from rtc.node.policy import BusPolicy
     from rtc.node.rtc_node import RtcNode
 
     def make(ctx: NodeContext, shell: Shell) -> Node:
@@ -105,7 +107,11 @@ def _rtc(cfg: BenchConfig) -> Factory:
         terms = build.zwfs_terms(cfg)
 
         def pipeline_for(c, loop):
-            return build.pipeline_for(c, loop, bias, cfg.calibration.rcond, terms)
+            pipeline = build.pipeline_for(c, loop, bias, cfg.calibration.rcond, terms)
+            if isinstance(pipeline, PolicyLaw) and pipeline.params.remote:  # the learning hook, over the bus
+                pipeline.attach(BusPolicy(shell.session, shell.topics.policy_act, pipeline.params.timeout_ms,
+                                          ctx.lockstep))
+            return pipeline
 
         return RtcNode(ctx, shell, calibration=cal, calibration_source=source,
                        pipeline=pipeline_for(cal, cfg.loop), pipeline_for=pipeline_for,
@@ -115,13 +121,30 @@ def _rtc(cfg: BenchConfig) -> Factory:
     return make
 
 
+def _policy(cfg: BenchConfig) -> Factory:
+    from rtc.laws.policy import PolicyParams, PolicyRunner, build_policy
+    from rtc.node.policy import PolicyNode
+
+    def make(ctx: NodeContext, shell: Shell) -> Node:
+        params = PolicyParams.model_validate(dict(cfg.loop.law))
+        return PolicyNode(ctx, shell, PolicyRunner(build_policy(params)), params.policy)
+    return make
+
+
+def uses_policy_node(cfg: BenchConfig) -> bool:
+    """Whether the bench runs the policy node: ``loop.controller = "policy"`` with ``loop.law.remote``."""
+    from rtc.laws.policy import PolicyLaw
+    return issubclass(build.resolve_controller(cfg.loop.controller), PolicyLaw) and bool(cfg.loop.law.get("remote"))
+
+
 def _clock(cfg: BenchConfig) -> Factory:
     from devices.nodes.clock import ClockNode
     return ClockNode
 
 
 FACTORIES: dict[str, Callable[[BenchConfig], Factory]] = {
-    "recorder": _recorder, "dm": _dm, "slm": _slm, "wfs": _wfs, "sci": _sci, "rtc": _rtc, "clock": _clock}
+    "recorder": _recorder, "dm": _dm, "slm": _slm, "wfs": _wfs, "sci": _sci, "policy": _policy, "rtc": _rtc,
+    "clock": _clock}
 
 
 def node_context(cfg: BenchConfig, bus: BusConfig, root: str, calibration: Path | None = None, epoch_ns: int = 0,

@@ -28,7 +28,7 @@ from rtc.transport import bus, keys
 
 from tools.assembly.build import calibrate, residual_cube
 from tools.assembly.config import BenchConfig
-from tools.assembly.nodes import START_ORDER, STOP_ORDER
+from tools.assembly.nodes import START_ORDER, STOP_ORDER, uses_policy_node
 from tools.ops.router import router_config
 from rtc.transport.runtime import Clock, cube_frames
 from tools.ops.supervisor import Supervisor
@@ -154,7 +154,8 @@ class BenchRun:
         self.log(f"the science camera did not integrate the last tick {n - 1} within {LAST_TICK_WAIT_S} s")
 
     def node_names(self) -> list[str]:
-        return [n for n in START_ORDER if (n != "recorder" or self.opts.record) and (n != "clock" or self.lockstep)]
+        return [n for n in START_ORDER if (n != "recorder" or self.opts.record) and (n != "clock" or self.lockstep)
+                and (n != "policy" or uses_policy_node(self.cfg))]
 
     def __enter__(self) -> BenchRun:
         self.run_dir.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,169 @@
+"""The base of modal laws: the frame's KL-mode residual in, the modes' new commands out.
+
+The integrator's frame path (``rtc.kernels.react``) multiplies the pixels by
+``M2C_N diag(g) CM_N`` and integrates in actuator space. A modal law needs the
+modes themselves, so :class:`ModalLaw` multiplies by ``diag(g) CM_N``
+(``n_modes x n_valid``, smaller than the actuator matrix), hands the gained
+modal residual ``y_m`` to :meth:`ModalLaw.control`, and turns the modal
+command it returns into actuators with ``M2C_N`` (``n_act x n_modes``). The
+two products together move about as many bytes as the integrator's one.
+Bias, flux normalisation and reference are folded around the MVM as in
+:meth:`rtc.pipeline.Pipeline.measure`; the telemetry's residual is ``y_m``
+itself (no projection back from the actuators).
+
+Sign convention, as the integrator's: the sensor reads ``m = phi + a`` (the
+turbulence plus what the DM's modal offset ``a`` adds), and the
+integrator is ``a <- leak a - g m``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from rtc import kernels
+from rtc.pipeline import Control, Pipeline
+
+
+@dataclass(frozen=True)
+class ModalControl(Control):
+    """:class:`rtc.pipeline.Control` plus the modal matrices."""
+
+    modal: np.ndarray | None = None  # (n_modes, n_valid) float32: diag(g) CM_N
+    modal_bias: np.ndarray | None = None  # (n_modes,) modal @ (bias * 1)
+    modal_ref: np.ndarray | None = None  # (n_modes,) modal @ reference
+    m2c_n: np.ndarray | None = None  # (n_act, n_modes) float32
+    gains: np.ndarray | None = None  # (n_modes,) float32: gain x modal gain of each mode
+
+
+class NoParams(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ModalLaw(Pipeline):
+    """A law in KL-mode space; subclasses implement :meth:`control` (and :meth:`reset_law`).
+
+    ``Params`` (a pydantic model) validates ``loop.law`` for the subclass; :attr:`params` holds it.
+    """
+
+    Params: type[BaseModel] = NoParams
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        self.params = self.Params.model_validate(dict(self.config.law))
+        n = self.config.n_modes
+        self._ym = np.zeros(n, np.float32)
+        self._a = np.zeros(n, np.float32)  # the modal offset applied now (what the last command asked for)
+        self._scratch = np.zeros(self.flat.size, np.float32)
+        self.reset_law(n)
+
+    # --- what a subclass provides -------------------------------------------------------------------------
+    def reset_law(self, n_modes: int) -> None:
+        """(Re)initialise the law's own state for ``n_modes`` modes (at start, on ``open``, on a new N)."""
+
+    def control(self, ym: np.ndarray, closed: bool) -> np.ndarray | None:
+        """This frame's gained modal residual ``ym`` (``g m``) -> the new modal offset ``a`` (closed loop).
+
+        Called on every frame, open loop too (``closed`` False: the law may learn; its return is ignored).
+        """
+        raise NotImplementedError
+
+    # --- the frame path ------------------------------------------------------------------------------------
+    def _compile(self, config):  # type: ignore[no-untyped-def]
+        control = super()._compile(config)
+        n = config.n_modes
+        cm, m2c_n, _ = self._inverses(n, control.transform)
+        g = np.full(n, config.gain)
+        if config.modal_gains is not None:
+            g = g * np.asarray(config.modal_gains[:n], dtype=np.float64)
+        modal = np.ascontiguousarray(g[:, None] * cm, dtype=np.float32)
+        if control.transform is None:
+            ref, bias = self.reference.astype(np.float64), float(self.bias)
+        else:
+            ref, bias = control.transform.apply(self.reference.astype(np.float32)).astype(np.float64), 0.0
+        return ModalControl(**{f.name: getattr(control, f.name) for f in fields(Control)},
+                            modal=modal, modal_bias=(modal.astype(np.float64).sum(axis=1) * bias).astype(np.float32),
+                            modal_ref=(modal.astype(np.float64) @ ref).astype(np.float32),
+                            m2c_n=np.ascontiguousarray(m2c_n, dtype=np.float32), gains=g.astype(np.float32))
+
+    def install(self, control: Control) -> None:
+        n_before = self.config.n_modes
+        super().install(control)
+        if control.config.n_modes != n_before:  # the law's state is per mode: start it again
+            self._ym = np.zeros(control.config.n_modes, np.float32)
+            self._a = np.zeros(control.config.n_modes, np.float32)
+            self._u[:] = 0
+            self.reset_law(control.config.n_modes)
+
+    def measure_modes(self, frame: np.ndarray) -> np.ndarray:
+        """The frame's gained modal residual ``diag(g) CM_N s`` (a reused buffer); sets :attr:`dark`."""
+        m = self._control
+        v, ym = self._sig, self._ym
+        s = kernels.gather(frame.reshape(-1), self._index, v) - self._n_bias
+        self.dark = not s > 0.0
+        if self.dark:
+            return ym
+        if m.transform is not None:
+            v -= self.bias
+            v = m.transform.apply(v, self._n_valid / s)
+            k = 1.0
+        else:
+            k = self._n_valid / s
+        kernels.mvm_f32(m.modal, v, ym)
+        kernels.finish(ym, k, m.modal_bias, m.modal_ref, ym, 1.0, ym, ym, False)  # open-loop branch: ym only
+        return ym
+
+    def react(self, frame: np.ndarray) -> np.ndarray:
+        ym = self.measure_modes(frame)
+        if self.dark:
+            return self._commands
+        a = self.control(ym, self.closed)
+        if self.closed and a is not None:
+            self._a[:] = a
+            kernels.mvm_f32(self._control.m2c_n, self._a, self._u)
+            self._commands = self.clip(self._u)
+        else:
+            self._a[:] = 0.0
+        return self._commands
+
+    def rehearse(self, frame: np.ndarray) -> None:
+        """The measurement and telemetry alone: the law does not see the frame (it would learn from it)."""
+        self.measure_modes(frame)
+        self.telemetry()
+
+    def telemetry(self) -> tuple[np.ndarray, float]:
+        m = self._control
+        residual = self._ym / m.gains * m.weights
+        return residual, float(np.sqrt(residual @ residual))
+
+    def open(self, reset: bool = True) -> None:
+        super().open(reset)
+        if reset:
+            self._a[:] = 0.0
+            self.reset_law(self.config.n_modes)
+
+    def prime(self) -> None:
+        """Keep the two matrices in the caches while waiting for a frame (a block of rows per call)."""
+        m = self._control
+        i = self._prime_row if self._prime_row < m.modal.shape[0] + m.m2c_n.shape[0] else 0
+        if i < m.modal.shape[0]:
+            kernels.touch(m.modal, i, i + 41)
+        else:
+            kernels.touch(m.m2c_n, i - m.modal.shape[0], i - m.modal.shape[0] + 82)
+        self._prime_row = i + 41
+
+
+class ModalIntegrator(ModalLaw):
+    """The leaky integrator written as a modal law: ``a <- leak a - g m``.
+
+    The same law as the default pipeline, through the modal path (two MVMs): the reference that a modal
+    law's cost and numbers are weighed against, and the simplest example of :meth:`ModalLaw.control`.
+    """
+
+    def control(self, ym: np.ndarray, closed: bool) -> np.ndarray | None:
+        if not closed:
+            return None
+        a = self._a * self.leak
+        a -= ym
+        return a

@@ -1,0 +1,136 @@
+"""A predictive law: each KL mode's pseudo-open-loop turbulence predicted one frame ahead, learned online.
+
+The loop has one frame of delay (a command computed from frame k is on the DM
+for frame k+1), so the integrator always corrects the turbulence of a frame
+ago. :class:`PredictiveLaw` instead:
+
+1. reconstructs the pseudo-open-loop (POL) modal turbulence of frame ``k``,
+   ``phi_k = m_k - a_k`` (the measured residual minus the DM's own modal
+   offset during that frame: ``m = phi + a``, ``rtc/laws/modal.py``);
+2. predicts ``phi_{k+1}`` per mode with a linear filter of order ``order``
+   over the last POL values, ``phi_{k+1} ~ w . (phi_k, ..., phi_{k-p+1})``:
+   the LMMSE (least-squares) predictor, the per-mode form of the
+   "empirical orthogonal functions" of Guyon & Males (2017) and of CACAO's
+   predictive filters;
+3. commands ``a_{k+1} = -gain_p phi_{k+1}``.
+
+It learns from the loop's own telemetry, in open loop as in closed loop (in
+open loop the DM sits at the flat: POL is the measurement): every frame adds
+its regressor to exponentially forgotten normal equations (``forget``, the
+memory is 1 / (1 - forget) frames), and a block of ``refit_modes`` modes is
+re-solved per frame, with a ridge of ``ridge`` times the regressor's mean
+power. So a frame costs the same work whatever happened before, and a full
+refit takes ``n_modes / refit_modes`` frames. Until ``warmup`` frames are
+learned the law is the leaky integrator (``loop.gain``, ``loop.leak``), so
+a loop closed before the predictor has data still corrects.
+
+The POL reconstruction assumes the sensor reads the DM's modal offset with
+the calibrated interaction matrix, i.e. a linear, calibrated sensor: the
+ZWFS in closed loop. An optical gain below 1 leaves a share of the DM's
+offset in the POL estimate, which the predictor then partly re-applies (it
+converges like an integrator of that gain).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field
+
+from rtc.laws.modal import ModalLaw
+
+
+class PredictiveParams(BaseModel):
+    """``loop.law`` of the predictive law."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    order: int = Field(4, ge=1, le=16, description="past POL values per prediction")
+    forget: float = Field(0.999, gt=0.9, le=1.0, description="forgetting factor of the normal equations")
+    ridge: float = Field(1e-3, ge=0.0, le=1.0, description="ridge, relative to the regressor's mean power")
+    warmup: int = Field(700, ge=1, description="frames learned before the predictor replaces the integrator")
+    refit_modes: int = Field(35, ge=1, description="modes whose filter is re-solved per frame")
+    gain: float = Field(1.0, gt=0.0, le=1.5, description="fraction of the predicted turbulence corrected")
+
+
+@njit(nogil=True, cache=True)
+def learn_and_predict(m: np.ndarray, a_now: np.ndarray, hist: np.ndarray, rr: np.ndarray, rb: np.ndarray,
+                      w: np.ndarray, forget: float, learn: bool, pred: np.ndarray) -> None:
+    """One frame of the predictor, every mode: POL ``phi = m - a_now``; the normal equations take the old
+    history as regressor and ``phi`` as target; the history shifts ``phi`` in; ``pred = w . hist``."""
+    n, p = hist.shape
+    lam = np.float32(forget)
+    for i in range(n):
+        phi = m[i] - a_now[i]
+        if learn:
+            for j in range(p):
+                hj = hist[i, j]
+                rb[i, j] = lam * rb[i, j] + hj * phi
+                for q in range(p):
+                    rr[i, j, q] = lam * rr[i, j, q] + hj * hist[i, q]
+        for j in range(p - 1, 0, -1):
+            hist[i, j] = hist[i, j - 1]
+        hist[i, 0] = phi
+        acc = np.float32(0.0)
+        for j in range(p):
+            acc += w[i, j] * hist[i, j]
+        pred[i] = acc
+
+
+class PredictiveLaw(ModalLaw):
+    """Per-mode LMMSE prediction of the pseudo-open-loop turbulence (module docstring); ``loop.law`` sets
+    :class:`PredictiveParams`."""
+
+    Params = PredictiveParams
+
+    def reset_law(self, n_modes: int) -> None:
+        p = self.params.order
+        self._hist = np.zeros((n_modes, p), np.float32)
+        self._rr = np.zeros((n_modes, p, p), np.float32)
+        self._rb = np.zeros((n_modes, p), np.float32)
+        self._w = np.zeros((n_modes, p), np.float32)
+        self._pred = np.zeros(n_modes, np.float32)
+        self._m = np.zeros(n_modes, np.float32)
+        self.learned = 0  # frames in the normal equations
+        self._next_fit = 0
+
+    def open(self, reset: bool = True) -> None:
+        """Open the loop; the predictor keeps what it learned (only a new number of modes starts it again)."""
+        hist, rr, rb, w, learned = self._hist, self._rr, self._rb, self._w, self.learned
+        super().open(reset)
+        if hist.shape[0] == self.config.n_modes:
+            self._hist, self._rr, self._rb, self._w, self.learned = hist, rr, rb, w, learned
+
+    def control(self, ym: np.ndarray, closed: bool) -> np.ndarray | None:
+        prm = self.params
+        m = self._m
+        np.divide(ym, self._control.gains, out=m)  # the modal residual itself
+        learn = self.learned >= prm.order  # the history holds real values from here
+        learn_and_predict(m, self._a, self._hist, self._rr, self._rb, self._w, prm.forget, learn, self._pred)
+        self.learned += 1
+        self._refit()
+        if not closed:
+            return None
+        if self.learned < prm.warmup:
+            a = self._a * self.leak
+            a -= ym
+            return a
+        return self._pred * np.float32(-prm.gain)
+
+    def _refit(self) -> None:
+        """Re-solve the filters of the next ``refit_modes`` modes (bounded work per frame)."""
+        if self.learned <= self.params.order:
+            return
+        n = self._w.shape[0]
+        i = self._next_fit
+        j = min(n, i + self.params.refit_modes)
+        rr = self._rr[i:j].astype(np.float64)
+        power = np.trace(rr, axis1=1, axis2=2) / rr.shape[1]
+        rr += (self.params.ridge * power + 1e-30)[:, None, None] * np.eye(rr.shape[1])
+        self._w[i:j] = np.linalg.solve(rr, self._rb[i:j, :, None].astype(np.float64))[..., 0]
+        self._next_fit = 0 if j >= n else j
+
+    def describe(self) -> dict:
+        """What the law has learned, in brief (for status and recordings)."""
+        w = self._w
+        return {"learned_frames": int(self.learned), "predicting": bool(self.learned >= self.params.warmup),
+                "filter_sum_mean": float(w.sum(axis=1).mean()) if w.size else 0.0}

@@ -1,0 +1,173 @@
+"""The control laws of rtc/laws: modal integrator, predictive law, optimised modal gains, their settings."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from rtc.config import LoopConfig
+from rtc.controllers import NAMES, resolve
+from rtc.laws.modal import ModalIntegrator
+from rtc.laws.modal_gains import GAINS, optimise, rejection
+from rtc.laws.policy import PolicyLaw, observation_layout, split_observation
+from rtc.laws.predictive import PredictiveLaw
+from rtc.pipeline import Pipeline
+
+N_PIX, N_MODES, N_ACT = 40, 6, 10
+
+
+def toy(cls: type[Pipeline], **loop: object) -> tuple[Pipeline, np.ndarray, np.ndarray]:
+    """A linear sensor (``N_PIX`` pixels) of ``N_MODES`` modes and a DM of ``N_ACT`` actuators."""
+    rng = np.random.default_rng(1)
+    im = rng.normal(size=(N_PIX, N_MODES))
+    m2c = rng.normal(size=(N_ACT, N_MODES)) * 0.01
+    cfg = LoopConfig(**{"gain": 0.5, "leak": 1.0, "n_modes": N_MODES, **loop})
+    return cls(np.ones(N_PIX, bool), np.ones(N_PIX), im, m2c, np.full(N_ACT, 0.5), cfg), im, m2c
+
+
+def run_plant(pipe: Pipeline, im: np.ndarray, m2c: np.ndarray, phi: np.ndarray, close_at: int) -> np.ndarray:
+    """The toy bench with one frame of delay: frame k sees ``phi_k`` plus the DM of step k-1. Returns the
+    true modal residual of every frame."""
+    applied = pipe.commands.copy()
+    out = []
+    for k, p in enumerate(phi):
+        if k == close_at:
+            pipe.close()
+        a = np.linalg.lstsq(m2c, applied - 0.5, rcond=None)[0]
+        out.append(p + a)
+        applied = pipe.step((1.0 + im @ (p + a)).astype(np.float32)).commands.copy()
+    return np.array(out)
+
+
+def test_the_modal_integrator_is_the_integrator() -> None:
+    base, im, m2c = toy(Pipeline, leak=0.95)
+    modal, _, _ = toy(ModalIntegrator, leak=0.95)
+    rng = np.random.default_rng(2)
+    phi = rng.normal(scale=0.01, size=(60, N_MODES))
+    a, b = run_plant(base, im, m2c, phi, 10), run_plant(modal, im, m2c, phi, 10)
+    np.testing.assert_allclose(b, a, rtol=1e-3, atol=1e-5)  # float32 frames: 1e-5 of a 1e-2 signal
+    np.testing.assert_allclose(modal.commands, base.commands, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(modal.telemetry()[0], base.telemetry()[0], rtol=1e-3, atol=1e-8)
+
+
+def test_the_predictive_law_learns_predictable_turbulence_and_beats_the_integrator() -> None:
+    """Sinusoids (perfectly predictable by an order-2 filter): the integrator lags them, the predictor not."""
+    k = np.arange(3000)[:, None]
+    phi = 0.01 * np.sin(2 * np.pi * k * np.linspace(0.01, 0.06, N_MODES)[None, :] + np.arange(N_MODES))
+    integ, im, m2c = toy(Pipeline, gain=0.5, leak=0.99)
+    pred, _, _ = toy(PredictiveLaw, gain=0.5, leak=0.99, controller="predictive",
+                     law={"order": 4, "warmup": 500, "refit_modes": 2, "forget": 0.999})
+    r_int = run_plant(integ, im, m2c, phi, 200)[1500:]
+    r_pred = run_plant(pred, im, m2c, phi, 200)[1500:]
+    assert pred.learned == 3000 and pred.describe()["predicting"]
+    rms_int, rms_pred = np.sqrt(np.mean(r_int**2)), np.sqrt(np.mean(r_pred**2))
+    assert rms_pred < 0.05 * rms_int, (rms_pred, rms_int)
+    pred.open(reset=True)  # opening keeps what it learned
+    assert pred.learned == 3000
+
+
+def test_the_predictive_law_is_the_integrator_until_warmed_up() -> None:
+    integ, im, m2c = toy(Pipeline, gain=0.5, leak=0.99)
+    pred, _, _ = toy(PredictiveLaw, gain=0.5, leak=0.99, controller="predictive", law={"warmup": 10_000})
+    rng = np.random.default_rng(3)
+    phi = rng.normal(scale=0.01, size=(80, N_MODES))
+    np.testing.assert_allclose(run_plant(pred, im, m2c, phi, 5), run_plant(integ, im, m2c, phi, 5),
+                               rtol=1e-3, atol=1e-5)  # float32 frames: 1e-5 of a 1e-2 signal
+
+
+def test_law_names_and_parameters_are_validated_naming_the_field() -> None:
+    assert resolve("predictive") is PredictiveLaw and set(NAMES) >= {"integrator", "predictive", "policy"}
+    with pytest.raises(ValidationError, match="order"):
+        LoopConfig(controller="predictive", law={"order": 0})
+    with pytest.raises(ValidationError, match="extra|nope"):
+        LoopConfig(controller="predictive", law={"nope": 1})
+    with pytest.raises(ValidationError, match="takes no parameters"):
+        LoopConfig(law={"order": 3})
+    assert LoopConfig(controller="predictive", law={"order": 3}).law == {"order": 3}
+
+
+class Scripted:
+    """A policy that records what it is given and answers a fixed action (``bad``: the wrong size)."""
+
+    def __init__(self, bad: bool = False) -> None:
+        self.bad, self.seen, self.resets = bad, [], []
+
+    def reset(self, n_modes: int) -> None:
+        self.resets.append(n_modes)
+
+    def act(self, obs: np.ndarray):
+        self.seen.append(obs.copy())
+        o = split_observation(obs)
+        return np.zeros(o.residual.size + (1 if self.bad else 0), np.float32) - 0.001 if o.closed else None
+
+
+def test_the_learning_hooks_example_policy_is_by_default_the_integrator() -> None:
+    integ, im, m2c = toy(Pipeline, gain=0.5, leak=0.95)
+    hook, _, _ = toy(PolicyLaw, gain=0.5, leak=0.95, controller="policy")
+    rng = np.random.default_rng(5)
+    phi = rng.normal(scale=0.01, size=(60, N_MODES))
+    np.testing.assert_allclose(run_plant(hook, im, m2c, phi, 10), run_plant(integ, im, m2c, phi, 10),
+                               rtol=1e-3, atol=1e-5)
+    assert hook.describe()["actions"] == 50
+
+
+def test_the_policy_sees_the_observation_space_and_a_bad_action_is_refused() -> None:
+    hook, im, m2c = toy(PolicyLaw, gain=0.5, leak=0.95, controller="policy",
+                        law={"policy": "tests.test_laws:Scripted"})
+    policy = hook._runner.policy
+    phi = np.full((4, N_MODES), 0.01)
+    run_plant(hook, im, m2c, phi, 2)
+    assert len(policy.seen) == 4 and policy.resets == [N_MODES]
+    first, closed = split_observation(policy.seen[0]), split_observation(policy.seen[3])
+    assert policy.seen[0].size == observation_layout(N_MODES) and first.fresh and not first.closed
+    frame = (1.0 + im @ phi[0]).astype(np.float32)  # flux-normalised, reference subtracted, CM applied, no gain
+    np.testing.assert_allclose(first.residual, np.linalg.pinv(im) @ (frame * N_PIX / frame.sum() - 1.0), rtol=1e-4)
+    assert closed.closed and not closed.fresh and closed.leak == pytest.approx(0.95)
+    np.testing.assert_allclose(closed.applied, -0.001, rtol=1e-5)  # the action of the frame before
+    np.testing.assert_allclose(closed.gains, 0.5)
+    bad, _, _ = toy(PolicyLaw, controller="policy", law={"policy": "tests.test_laws:Scripted", "bad": True})
+    bad.close()
+    with pytest.raises(ValueError, match="expected 6 finite"):
+        bad.step(np.ones(N_PIX, np.float32))
+    with pytest.raises(ValidationError, match="cannot import"):
+        LoopConfig(controller="policy", law={"policy": "no.such:Policy"})
+
+
+def simulate_integrator(phi: np.ndarray, noise: np.ndarray, gain: float, leak: float) -> np.ndarray:
+    """The loop model of rtc/laws/modal_gains.py in the time domain: the measurements ``m_k``."""
+    a = np.zeros(phi.shape[1])
+    out = np.empty_like(phi)
+    for k in range(phi.shape[0]):
+        m = phi[k] + a + noise[k]
+        out[k] = m
+        a = leak * a - gain * m
+    return out
+
+
+def test_modal_gains_follow_the_signal_to_noise_ratio() -> None:
+    rng = np.random.default_rng(4)
+    t = 8192
+    slow = np.zeros(t)
+    for k in range(1, t):  # a slow AR(1) turbulence (correlation 0.995)
+        slow[k] = 0.995 * slow[k - 1] + rng.normal(scale=0.1)
+    phi = np.stack([slow, 0.3 * slow, 0.0 * slow], axis=1)
+    noise = rng.normal(scale=0.05, size=(t, 3))
+    ol = optimise(phi + noise, 0.99, None)
+    assert ol.gains[0] > ol.gains[1] > ol.gains[2] == GAINS[0], ol.gains  # more signal, more gain; noise: none
+    # from closed-loop telemetry at another gain, the same optimum (the rejection is divided out)
+    cl = optimise(simulate_integrator(phi, noise, 0.3, 0.99), 0.99, 0.3)
+    for mode in range(2):
+        assert abs(np.log(cl.gains[mode] / ol.gains[mode])) < 0.25, (cl.gains, ol.gains)
+    assert np.all(cl.residual_opt <= cl.residual_now * (1 + 1e-9))
+    assert cl.factors(0.5) == pytest.approx(cl.gains / 0.5)
+
+
+def test_the_rejection_is_the_loop_model() -> None:
+    """``S`` at frequency 0 of a pure integrator is 0, and the time-domain loop's response matches ``S``."""
+    assert abs(rejection(np.array([0.4]), 1.0, np.array([0.0]))[0, 0]) < 1e-12
+    f = 0.05
+    k = np.arange(4000)
+    phi = np.sin(2 * np.pi * f * k)[:, None]
+    m = simulate_integrator(phi, np.zeros_like(phi), 0.4, 0.99)[2000:, 0]
+    ratio = np.sqrt(np.mean(m**2) / np.mean(phi[2000:, 0] ** 2))
+    assert ratio == pytest.approx(abs(rejection(np.array([0.4]), 0.99, np.array([f]))[0, 0]), rel=0.02)
