@@ -6,6 +6,7 @@ it started when it leaves the ``with`` block, whatever happens.
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -32,6 +33,7 @@ from rtc.recording.storage import open_recording
 from tools.replay.info import summarise_recording
 from rtc.transport.runtime import cube_frames
 from tools.assembly.toml_out import dumps
+from tools.ops import modal_gains
 from tools.ops.up import BenchRun, UpOptions, run_up
 from waiting import wait_until
 
@@ -157,6 +159,12 @@ def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Pa
     report = summarise_recording(record)
     assert report["topics"][t.wfs_frame]["missing"] == 0
     assert report["residual"]["n_ol"] == n_ol
+    # ghost loop optimise --recording finds the closed-loop frames and the settings they ran with
+    tel = modal_gains.from_recording(record)
+    assert tel.closed and tel.residual.shape == (n_cl, cfg.loop.n_modes) and tel.gain == cfg.loop.gain
+    np.testing.assert_array_equal(tel.residual, np.stack(residuals[n_ol:]))
+    with pytest.raises(ValueError, match="at least 256"):
+        modal_gains.optimise_telemetry(tel)
 
 
 def test_an_experiment_over_the_distributed_bench_gives_the_in_process_numbers() -> None:
@@ -379,6 +387,42 @@ def test_per_mode_gains_are_set_from_a_file_with_the_cli(live: BenchRun, tmp_pat
     assert control(live, "status")["modal_gains"]["n"] == 350
     result = ghost(live, "loop", "set", "--modal-gains", "none")
     assert result.exit_code == 0 and control(live, "status")["modal_gains"] is None, result.output
+
+
+def test_the_control_law_is_switched_live_and_reclosed(live: BenchRun) -> None:
+    ensure_closed(live)
+    result = ghost(live, "loop", "set", "--controller", "predictive", "--law", "order=0")
+    assert result.exit_code == 1 and "order" in result.output, result.output  # refused, nothing changed
+    assert control(live, "status")["controller"] == controllers.DEFAULT_CONTROLLER
+    result = ghost(live, "loop", "set", "--controller", "predictive", "--law", "warmup=50", "--law", "order=3")
+    assert result.exit_code == 0, result.output
+    assert '"controller": "predictive"' in result.output and '"loop": "closed"' in result.output, result.output
+    assert wait_until(lambda: (control(live, "status")["law_state"] or {}).get("predicting"), CONTROL_TIMEOUT_S,
+                      period_s=0.2), control(live, "status")["law_state"]
+    status = control(live, "status")
+    assert status["law"] == {"warmup": 50, "order": 3} and status["loop"] in ("closed", "open")
+    changed = [e for e in live.rtc_events if e.get("event") == "config_changed" and e.get("controller") == "predictive"]
+    assert changed and changed[-1]["law"] == {"warmup": 50, "order": 3}  # the events (and the recording) say so
+    assert control(live, "set", {"controller": "integrator"})["law"] == {}
+    assert control(live, "status")["controller"] == "integrator"
+    ensure_closed(live)
+
+
+def test_modal_gains_are_optimised_from_live_telemetry_and_applied(live: BenchRun, tmp_path: Path) -> None:
+    ensure_closed(live)
+    out = tmp_path / "mg.txt"
+    result = ghost(live, "loop", "optimise", "--seconds", "3", "--apply", "--out", str(out))
+    if result.exit_code == 1 and "changed while" in result.output:  # the loop opened itself meanwhile (CI load)
+        ensure_closed(live)
+        result = ghost(live, "loop", "optimise", "--seconds", "3", "--apply", "--out", str(out))
+    assert result.exit_code == 0, result.output
+    factors = np.loadtxt(out)
+    assert factors.shape == (350,) and np.all(factors > 0)
+    summary = json.loads(result.output.splitlines()[-1])
+    assert summary["from"] == "closed loop" and summary["frames"] >= 256 and summary["predicted_residual_ratio"] <= 1
+    got = control(live, "status")["modal_gains_factors"]
+    np.testing.assert_allclose(got, factors, rtol=1e-5)
+    control(live, "set", {"modal_gains": None})
 
 
 def test_changing_the_loop_settings_does_not_stop_the_loop(live: BenchRun) -> None:

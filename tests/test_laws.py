@@ -113,7 +113,7 @@ def test_the_learning_hooks_example_policy_is_by_default_the_integrator() -> Non
 
 def test_the_policy_sees_the_observation_space_and_a_bad_action_is_refused() -> None:
     hook, im, m2c = toy(PolicyLaw, gain=0.5, leak=0.95, controller="policy",
-                        law={"policy": "tests.test_laws:Scripted"})
+                        law={"policy": f"{__name__}:Scripted"})
     policy = hook._runner.policy
     phi = np.full((4, N_MODES), 0.01)
     run_plant(hook, im, m2c, phi, 2)
@@ -125,7 +125,7 @@ def test_the_policy_sees_the_observation_space_and_a_bad_action_is_refused() -> 
     assert closed.closed and not closed.fresh and closed.leak == pytest.approx(0.95)
     np.testing.assert_allclose(closed.applied, -0.001, rtol=1e-5)  # the action of the frame before
     np.testing.assert_allclose(closed.gains, 0.5)
-    bad, _, _ = toy(PolicyLaw, controller="policy", law={"policy": "tests.test_laws:Scripted", "bad": True})
+    bad, _, _ = toy(PolicyLaw, controller="policy", law={"policy": f"{__name__}:Scripted", "bad": True})
     bad.close()
     with pytest.raises(ValueError, match="expected 6 finite"):
         bad.step(np.ones(N_PIX, np.float32))

@@ -112,6 +112,21 @@ def test_the_hub_admits_only_certified_peers_and_enforces_who_publishes_and_cont
         assert not asks(wfs)  # a device may not
         with pytest.raises(zenoh.ZError, match="Unable to connect"):
             sessions.append(client(files, None))  # no certificate of its own: the hub's TLS refuses it
+        # the learning hook's actions go to the DM: only the policy node may answer them
+        def actions() -> set[bytes]:
+            return {r.ok.payload.to_bytes() for r in rtc.get(f"{ROOT}/policy/act", target=zenoh.QueryTarget.ALL,
+                                                           consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
+                    if r.ok is not None}
+
+        forged = wfs.declare_queryable(f"{ROOT}/policy/act", lambda q: q.reply(q.key_expr, b"wfs"))
+        policy = client(files, "policy")
+        sessions.append(policy)
+        real = policy.declare_queryable(f"{ROOT}/policy/act", lambda q: q.reply(q.key_expr, b"policy"))
+        assert wait_until(lambda: b"policy" in actions(), 10.0)
+        time.sleep(1.0)  # the forged queryable's declaration has had time to reach the hub
+        assert actions() == {b"policy"}  # the wfs's forged answers are refused at the hub
+        forged.undeclare()
+        real.undeclare()
         sub.undeclare()
         queryable.undeclare()
     finally:

@@ -76,6 +76,54 @@ def learn_and_predict(m: np.ndarray, a_now: np.ndarray, hist: np.ndarray, rr: np
         pred[i] = acc
 
 
+@njit(nogil=True, cache=True)
+def refit(rr: np.ndarray, rb: np.ndarray, w: np.ndarray, i: int, j: int, ridge: float) -> None:
+    """Solve ``(R + ridge tr(R)/p I) w = b`` for modes ``i..j`` by Cholesky, in float64 (``p`` x ``p`` each).
+
+    A mode whose matrix is not positive definite (no data yet) keeps its filter."""
+    p = rr.shape[1]
+    a = np.empty((p, p))
+    y = np.empty(p)
+    for m in range(i, j):
+        power = 0.0
+        for q in range(p):
+            power += rr[m, q, q]
+        power /= p
+        for r in range(p):
+            for c in range(p):
+                a[r, c] = rr[m, r, c]
+            a[r, r] += ridge * power + 1e-30
+        ok = True
+        for c in range(p):  # a = L L^T, L in the lower triangle
+            d = a[c, c]
+            for k in range(c):
+                d -= a[c, k] * a[c, k]
+            if d <= 0.0:
+                ok = False
+                break
+            d = np.sqrt(d)
+            a[c, c] = d
+            for r in range(c + 1, p):
+                v = a[r, c]
+                for k in range(c):
+                    v -= a[r, k] * a[c, k]
+                a[r, c] = v / d
+        if not ok:
+            continue
+        for r in range(p):  # L y = b
+            v = rb[m, r]
+            for k in range(r):
+                v -= a[r, k] * y[k]
+            y[r] = v / a[r, r]
+        for r in range(p - 1, -1, -1):  # L^T w = y
+            v = y[r]
+            for k in range(r + 1, p):
+                v -= a[k, r] * y[k]
+            y[r] = v / a[r, r]
+        for r in range(p):
+            w[m, r] = y[r]
+
+
 class PredictiveLaw(ModalLaw):
     """Per-mode LMMSE prediction of the pseudo-open-loop turbulence (module docstring); ``loop.law`` sets
     :class:`PredictiveParams`."""
@@ -123,10 +171,7 @@ class PredictiveLaw(ModalLaw):
         n = self._w.shape[0]
         i = self._next_fit
         j = min(n, i + self.params.refit_modes)
-        rr = self._rr[i:j].astype(np.float64)
-        power = np.trace(rr, axis1=1, axis2=2) / rr.shape[1]
-        rr += (self.params.ridge * power + 1e-30)[:, None, None] * np.eye(rr.shape[1])
-        self._w[i:j] = np.linalg.solve(rr, self._rb[i:j, :, None].astype(np.float64))[..., 0]
+        refit(self._rr, self._rb, self._w, i, j, self.params.ridge)
         self._next_fit = 0 if j >= n else j
 
     def describe(self) -> dict:

@@ -35,7 +35,8 @@ from rtc.pipeline import Pipeline
 from rtc.transport import bus, keys
 
 log = logging.getLogger(__name__)
-SETTABLE = ("gain", "leak", "n_modes", "modal_gains", "reconstructor")
+SETTABLE = ("gain", "leak", "n_modes", "modal_gains", "reconstructor", "controller", "law")
+LAW_FIELDS = ("controller", "law")  # a change of law builds a new pipeline
 PipelineFor = Callable[[Calibration, LoopConfig], Pipeline]
 
 
@@ -153,6 +154,8 @@ class ControlVerbs:
         unknown = sorted(set(request) - set(SETTABLE))
         if unknown or not request:
             raise ValueError(f"refused: settable fields are {', '.join(SETTABLE)}; got {unknown or 'nothing'}")
+        if any(k in request for k in LAW_FIELDS):
+            return self._switch_law(request)
         with self._set_lock:
             pipeline = self.path.pipeline
             try:
@@ -167,6 +170,38 @@ class ControlVerbs:
         self._event("config_changed", frame=self.path.last_frame, **request)
         return {"gain": config.gain, "leak": config.leak, "n_modes": config.n_modes,
                 "modal_gains": describe_modal_gains(config), "reconstructor": config.reconstructor.value}
+
+    def _switch_law(self, request: dict) -> dict:
+        """A new control law (``controller``, ``law``, with any other settings): built outside the frame lock
+        from the calibration in force, then swapped in under it. A closed loop is opened (the old law's DM
+        offset is dropped: the laws keep different states) and closed again with the new law at once, with the
+        divergence test armed at the same open-loop level."""
+        self._require_idle("set")
+        changes = dict(request)
+        if "controller" in changes and "law" not in changes:
+            changes["law"] = {}  # another law's parameters do not carry over
+        with self._set_lock:
+            old = self.path.pipeline.config
+            try:
+                loop = LoopConfig.model_validate({**old.model_dump(), **changes})
+                pipeline = self._pipeline_for(self.calibration, loop)
+                self.path.warm_up(self._bias_adu, pipeline=pipeline)
+            except ValidationError as exc:
+                raise ValueError("refused: " + describe_validation_error(exc).replace("\n", " ")) from None
+            except (ValueError, ImportError) as exc:
+                raise ValueError(f"refused: {exc}") from None
+            p = self.path
+            with p.lock:
+                was_closed = p.pipeline.closed
+                level = p.stats.open_loop_level()
+                p.pipeline.open(reset=True)
+                p.pipeline = pipeline
+                if was_closed:
+                    pipeline.close(open_loop_level=level)
+                    self._closed_at_ns = time.time_ns()
+        self._event("config_changed", frame=p.last_frame, **request, reclosed=was_closed)
+        return {"controller": loop.controller, "law": dict(loop.law), "gain": loop.gain, "leak": loop.leak,
+                "n_modes": loop.n_modes, "modal_gains": describe_modal_gains(loop), "loop": p.loop_state}
 
     def reset(self, request: dict) -> dict:
         with self.path.lock:

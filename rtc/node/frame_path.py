@@ -90,7 +90,7 @@ class FramePath:
     def loop_state(self) -> str:
         return "calibrating" if self.calibrating else ("closed" if self.pipeline.closed else "open")
 
-    def warm_up(self, bias_adu: float, n: int = 20) -> None:
+    def warm_up(self, bias_adu: float, n: int = 20, pipeline: Pipeline | None = None) -> None:
         """Run the open-loop frame path on a uniform frame before frames arrive (no state changes).
 
         The first calls of each numpy and BLAS kernel are slow (lazy set-up, cold code); without this
@@ -98,7 +98,7 @@ class FramePath:
         """
         frame = np.full(self.frame_shape, bias_adu + 1000.0, dtype=np.uint16)
         for _ in range(n):
-            self.pipeline.rehearse(frame)
+            (pipeline or self.pipeline).rehearse(frame)
 
     def check(self, sample: wire.Sample) -> wire.Reason | None:
         """Why a frame is rejected, or None."""

@@ -75,7 +75,7 @@ class Reporter:
         p = self.path
         c = p.pipeline.config
         return {"loop": p.loop_state, "frame": p.last_frame, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
-                **p.counts, "rejected": self.frames.rejects.as_dict(), "overruns": dict(p.latency.overruns)}
+                "controller": c.controller, **p.counts, "rejected": self.frames.rejects.as_dict(), "overruns": dict(p.latency.overruns)}
 
     def status(self) -> dict[str, Any]:
         """The whole state of the node: the loop, the law, rates, residuals, scheduling, latency."""
@@ -83,7 +83,10 @@ class Reporter:
         with p.lock:  # copies under the lock, percentiles after it
             c = p.pipeline.config
             stamps = p.latency.rows()[1]
-            status = {**self.loop(), "modal_gains": describe_modal_gains(c), "controller": c.controller,
+            describe = getattr(p.pipeline, "describe", None)
+            status = {**self.loop(), "modal_gains": describe_modal_gains(c), "law": dict(c.law),
+                      "modal_gains_factors": None if c.modal_gains is None else list(c.modal_gains[:c.n_modes]),
+                      "law_state": describe() if callable(describe) else None,
                       "reconstructor": c.reconstructor.value, "superseded": self.frames.superseded,
                       "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
                       "frames_polled": self.frames.polled,

@@ -24,7 +24,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-NODES = ("recorder", "dm", "slm", "wfs", "sci", "rtc", "clock", "hub")
+NODES = ("recorder", "dm", "slm", "wfs", "sci", "policy", "rtc", "clock", "hub")
 VALID_DAYS = 825
 
 
@@ -127,6 +127,10 @@ def access_control(root: str, identities: Iterable[str]) -> dict:
         rules.append({"id": rid, "messages": ["put", "delete"], "flows": ["ingress"], "permission": "deny",
                       "key_exprs": [f"{root}/{stream}"]})
         policies.append({"rules": [rid], "subjects": [f"cn-{n}" for n in names if n != owner]})
+    # the learning hook's actions reach the DM: only the policy node may answer them
+    rules.append({"id": "answer-policy", "messages": ["declare_queryable", "reply"], "flows": ["ingress"],
+                  "permission": "deny", "key_exprs": [f"{root}/policy/**"]})
+    policies.append({"rules": ["answer-policy"], "subjects": [f"cn-{n}" for n in names if n != "policy"]})
     rules.append({"id": "control", "messages": ["query"], "flows": ["ingress"], "permission": "deny",
                   "key_exprs": [f"{root}/*/control/**"]})
     policies.append({"rules": ["control"], "subjects": [f"cn-{n}" for n in names

@@ -18,6 +18,7 @@ from threadpoolctl import threadpool_limits
 from devices.config import Sensor
 from devices.first_stage import FirstStage
 from rtc import kernels
+from rtc.controllers import NAMES
 from rtc.reconstructors import ReconstructorKind
 from rtc.transport import wire
 
@@ -131,6 +132,13 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
         bare = lambda: kernels.bare_leaky_integrator(v, cm, u, y, 0.99)  # noqa: E731
         items["rtc_step_over_bare_kernel"] = interleaved_ratio(lambda: pipe.react(frame), bare, repeats)
         items["rtc_step_int8_over_bare_kernel"] = interleaved_ratio(lambda: qp.react(frame), bare, repeats)
+        # every named law's critical path and its whole step (rtc/controllers.py; the predictive law predicting)
+        for name in NAMES:
+            law = {"warmup": 1} if name == "predictive" else {}
+            lp = make_pipeline(cfg.with_changes(loop={"controller": name, "law": law}), cal, bench.wfs.detector.bias_adu)
+            lp.close()
+            items[f"law_{name}_react_1thread"] = time_us(lambda: lp.react(frame), repeats * 3)
+            items[f"law_{name}_step_1thread"] = time_us(lambda: lp.step(frame), repeats * 3)
     pipe.open()
     pipe.close()
     loop = LockstepLoop(bench, pipe, cfg.loop.rate_hz)

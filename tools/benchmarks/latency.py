@@ -166,7 +166,8 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
     """
     stop = stop or threading.Event()
     out: dict[str, Any] = {"clock": "realtime (wall clock)", "duration_s": duration_s, "warmup_s": warmup_s,
-                           "cpus": os.cpu_count(), "budget_us": cfg.runtime.rtc.budget.model_dump(), "rates": {}}
+                           "cpus": os.cpu_count(), "budget_us": cfg.runtime.rtc.budget.model_dump(),
+                           "controller": cfg.loop.controller, "law": dict(cfg.loop.law), "rates": {}}
     if jitter_probe_s > 0:
         log(f"machine wake-up jitter, {jitter_probe_s:g} s with no node running")
         out["machine_jitter"] = measure_wakeups(jitter_probe_s, rt_priority=cfg.runtime.sched.rt_priority,

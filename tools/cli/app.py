@@ -323,6 +323,65 @@ for _campaign in CAMPAIGNS.values():
 experiment_app.command(ALL)(campaign_command(ALL, "Every campaign of the paper, one after the other."))
 
 
+@experiment_app.command("controllers")
+def experiment_controllers(
+    json_out: Optional[str] = JSON_OUT,
+    summary_out: Optional[Path] = typer.Option(None, "--summary", help="write the per-setting, per-law mean ± std "
+                                               "over the seeds to this JSON file"),
+    settings: Optional[str] = typer.Option(None, "--settings", help="comma-separated, among: 10 m/s, 24 m/s, "
+                                           "34 m/s, Δmag 4.5 (default: all four)"),
+    laws: Optional[str] = typer.Option(None, "--laws", help="comma-separated, among: integrator, modal-gains, "
+                                       "predictive, policy (default: all; the integrator always runs)"),
+    seeds: Optional[str] = typer.Option("1", "--seeds", help="seeds of the turbulence and noise, e.g. 1-3"),
+    seconds: float = typer.Option(3.0, help="bench seconds of open loop and of closed loop per run", min=0.1),
+    scan_fraction: float = typer.Option(0.4, help="the integrator's gain x leak scan runs this fraction of "
+                                        "--seconds", min=0.05, max=1.0),
+    settle: float = typer.Option(0.3, help="bench seconds after closing the loop that are not analysed", min=0),
+    config: Optional[Path] = typer.Option(None, help="TOML bench configuration the settings apply to"),
+    jobs: int = typer.Option(DEFAULT_JOBS, "--jobs", "-j", min=1, help="(setting, seed) units at once, a process "
+                             "each (the same numbers)"),
+) -> None:
+    """Every control law on the same turbulence: the integrator at its best gain and leak, optimised modal
+    gains, the predictive law, the learning hook's example policy; contrast, WFE, per-mode gains."""
+    from tools.experiments.controllers import LAWS, run_controllers, setting_names, summarise
+
+    try:
+        base = load_config(config)
+    except ConfigError as exc:
+        fail(str(exc))
+    chosen = [s.strip() for s in settings.split(",")] if settings else setting_names()
+    law_list = ["integrator", *[x.strip() for x in laws.split(",") if x.strip() != "integrator"]] if laws else list(LAWS)
+    with progress_bar(console) as bar:
+        try:
+            rows = run_controllers(base, chosen, parse_seeds(seeds) or [1], seconds=seconds, settle_s=settle,
+                                   scan_fraction=scan_fraction, laws=law_list, jobs=jobs,
+                                   progress=StageProgress(bar), stop=stop_on_signals())
+        except ValueError as exc:
+            fail(str(exc))
+        except RuntimeError as exc:
+            fail(str(exc), code=1)
+    summary = summarise(rows)
+    t = Table(title=f"control laws: {seconds:g} bench s per phase; contrast at 5 λ/D, mean over the seeds",
+              caption="× integ.: the best integrator's CL contrast / the law's (> 1: deeper); above floor: with the "
+              "flat-SLM floor subtracted from both")
+    for col in ("setting", "law", "best integ. g/leak", "opened", "WFE CL", "C3 CL", "C5 CL", "C10 CL",
+                "× integ. 5", "× integ. 5 above floor", "floor 5"):
+        t.add_column(col, justify="left" if col in ("setting", "law") else "right")
+    for e in summary:
+        t.add_row(e["setting"], e["law"], ",".join(e["best_integrator"]), f"{e['opened']}/{len(e['seeds'])}",
+                  f"{e['wfe_cl']['mean']:.2e}", f"{e['cl_3']['mean']:.2e}", f"{e['cl_5']['mean']:.2e}",
+                  f"{e['cl_10']['mean']:.2e}",
+                  f"{e['gain_vs_integrator_5']['mean']:.2f} ± {e['gain_vs_integrator_5']['std']:.2f}",
+                  f"{e['gain_vs_integrator_5_above_floor']['mean']:.2f} ± "
+                  f"{e['gain_vs_integrator_5_above_floor']['std']:.2f}", f"{e['floor_5']['mean']:.2e}")
+    print_wide(t, 170)
+    if summary_out is not None:
+        summary_out.write_text(json.dumps(summary, indent=1) + "\n")
+        console.print(f"wrote {summary_out}")
+    if json_out is not None:
+        write_json(json_out, rows)
+
+
 @experiment_app.command("capture")
 def experiment_capture(
     json_out: Optional[str] = JSON_OUT,

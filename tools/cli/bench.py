@@ -82,7 +82,7 @@ def up(config: Optional[Path] = CONFIG,
         raise typer.Exit(EXIT_INTERRUPTED)
 
 
-def node(name: str = typer.Argument(..., help="recorder, dm, slm, wfs, sci, rtc or clock"),
+def node(name: str = typer.Argument(..., help="recorder, dm, slm, wfs, sci, policy, rtc or clock"),
          config: Optional[Path] = CONFIG, port: Optional[int] = PORT, root: str = ROOT,
          zenoh_config: Optional[Path] = ZENOH,
          calibration: Optional[Path] = typer.Option(None, "--calibration", help="calibration FITS file"),
@@ -131,11 +131,25 @@ def bench_latency(json_out: Optional[str] = JSON_OUT,
                   floor: bool = typer.Option(True, help="measure the floor (cold bare MVM, local-link hop) and "
                                              "report every rate as ratios to it"),
                   monitor: bool = typer.Option(False, "--monitor", help="run ghost monitor and headless Chromium on "
-                                               "its page beside each rate (a user watching the bench)")) -> None:
+                                               "its page beside each rate (a user watching the bench)"),
+                  controller: Optional[str] = typer.Option(None, "--controller", help="the control law timed "
+                                                           "(rtc/controllers.py's names or 'module:Class')"),
+                  law: Optional[list[str]] = typer.Option(None, "--law", help="a parameter of the law, KEY=VALUE "
+                                                          "(repeat it)")) -> None:
     """The bench in real time at 350 Hz, 1 kHz and 5 kHz: latency per stage, rate, drops, memory."""
+    from pydantic import ValidationError
+
+    from tools.assembly.config import describe_validation_error
     from tools.benchmarks.latency import run_latency_bench
+    from tools.cli.control import parse_law
 
     cfg = bench_config(config, port=port)
+    if controller is not None or law:
+        try:
+            cfg = cfg.with_changes(loop={"controller": controller or cfg.loop.controller,
+                                         "law": parse_law(law) if law else {}})
+        except ValidationError as exc:
+            fail(describe_validation_error(exc, {"loop.controller": "--controller", "loop.law": "--law"}))
     if monitor:
         from tools.benchmarks.monitor_load import CHROMIUM
 

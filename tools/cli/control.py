@@ -57,6 +57,28 @@ def read_modal_gains(spec: str) -> list[float] | None:
 SET_TIMEOUT_S = 20.0
 
 
+def parse_law(items: list[str]) -> dict[str, float | int | bool | str]:
+    """``["order=6", "remote=true", "policy=pkg:Cls"]`` -> the ``loop.law`` table (numbers and booleans typed)."""
+    out: dict[str, float | int | bool | str] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            fail(f"--law {item!r}: expected KEY=VALUE")
+        text = text.strip()
+        value: float | int | bool | str = text
+        if text.lower() in ("true", "false"):
+            value = text.lower() == "true"
+        else:
+            for kind in (int, float):
+                try:
+                    value = kind(text)
+                    break
+                except ValueError:
+                    pass
+        out[key.strip()] = value
+    return out
+
+
 @loop_app.command("set")
 def loop_set(gain: Optional[float] = typer.Option(None, "--gain"), leak: Optional[float] = typer.Option(None, "--leak"),
              modes: Optional[int] = typer.Option(None, "--modes", help="controlled KL modes"),
@@ -65,18 +87,67 @@ def loop_set(gain: Optional[float] = typer.Option(None, "--gain"), leak: Optiona
                  "more; .npy or numbers separated by spaces, commas or lines), or 'none' to drop them"),
              reconstructor: Optional[ReconstructorKind] = typer.Option(
                  None, "--reconstructor", help="ZWFS reconstruction before the MVM (rtc/reconstructors.py)"),
+             controller: Optional[str] = typer.Option(
+                 None, "--controller", help="another control law: integrator, averaging, modal-integrator, "
+                 "predictive, policy, or 'module:Class' (a closed loop is reclosed with it at once)"),
+             law: Optional[list[str]] = typer.Option(
+                 None, "--law", help="a parameter of the law, KEY=VALUE (repeat it; e.g. --law order=6)"),
              port: Optional[int] = PORT, root: str = ROOT, zenoh_config: Optional[Path] = ZENOH) -> None:
-    """Change gain, leak, controlled modes, per-mode gains and the reconstructor while running; bad values are refused."""
+    """Change gain, leak, controlled modes, per-mode gains, the reconstructor or the control law while running;
+    bad values are refused."""
     request: dict = {k: v for k, v in (("gain", gain), ("leak", leak), ("n_modes", modes)) if v is not None}
+    if controller is not None:
+        request["controller"] = controller
+    if law:
+        request["law"] = parse_law(law)
     if reconstructor is not None:
         request["reconstructor"] = reconstructor.value
     if modal_gains is not None:
         request["modal_gains"] = read_modal_gains(modal_gains)
     if not request:
-        fail("nothing to set: give --gain, --leak, --modes, --modal-gains and/or --reconstructor")
+        fail("nothing to set: give --gain, --leak, --modes, --modal-gains, --reconstructor, --controller or --law")
     with client(port, root, zenoh_config) as (s, t):
         # a new number of modes or reconstructor compiles two pseudo-inverses: seconds on a loaded 2-core machine
         print(json.dumps(ask(s, t.control("rtc", "set"), request, timeout_s=SET_TIMEOUT_S)))
+
+
+@loop_app.command("optimise")
+def loop_optimise(
+        out: Path = typer.Option(Path("modal-gains.txt"), "--out", help="the per-mode gain factors written (one per "
+                                 "line; ghost loop set --modal-gains and loop.modal_gains read them)"),
+        recording: Optional[Path] = typer.Option(None, "--recording", help="take the telemetry from this recording "
+                                                 "(its last consecutive frames of one loop state) instead of live"),
+        seconds: float = typer.Option(6.0, "--seconds", help="live: seconds of telemetry taken", min=0.5),
+        frames: int = typer.Option(4096, "--frames", help="at most this many frames used", min=256),
+        apply: bool = typer.Option(False, "--apply", help="live: set the gains on the running loop"),
+        port: Optional[int] = PORT, root: str = ROOT, zenoh_config: Optional[Path] = ZENOH) -> None:
+    """Optimised modal gains (Gendron & Léna 1994) from the loop's own per-mode residual, open or closed loop."""
+    from tools.ops import modal_gains as mg
+
+    if recording is not None and apply:
+        fail("--apply sets the gains on a running bench; with --recording, set them with ghost loop set --modal-gains")
+    try:
+        if recording is not None:
+            tel = mg.from_recording(recording, frames)
+        else:
+            with client(port, root, zenoh_config) as (s, t):
+                status = ask(s, t.control("rtc", "status"), {})
+                console.print(f"taking {seconds:g} s of rtc/residual ({status['loop']} loop, gain {status['gain']})")
+                tel = mg.from_live(s, t, seconds, status, stop_on_signals())
+                after = ask(s, t.control("rtc", "status"), {})
+                if any(after.get(k) != status.get(k) for k in ("loop", "gain", "leak", "modal_gains_factors")):
+                    fail("the loop's state or settings changed while the telemetry was taken; run it again", 1)
+        result, factors = mg.optimise_telemetry(tel)
+    except (ValueError, KeyError) as exc:
+        fail(str(exc), 1)
+    mg.write_factors(out, factors)
+    summary = mg.describe(tel, result, factors)
+    summary["out"] = str(out)
+    if apply:
+        with client(port, root, zenoh_config) as (s, t):
+            summary["applied"] = ask(s, t.control("rtc", "set"), {"modal_gains": factors.tolist()},
+                                     timeout_s=SET_TIMEOUT_S)
+    print(json.dumps(summary))
 
 
 @loop_app.command("status")
