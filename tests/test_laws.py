@@ -25,9 +25,11 @@ def toy(cls: type[Pipeline], **loop: object) -> tuple[Pipeline, np.ndarray, np.n
     return cls(np.ones(N_PIX, bool), np.ones(N_PIX), im, m2c, np.full(N_ACT, 0.5), cfg), im, m2c
 
 
-def run_plant(pipe: Pipeline, im: np.ndarray, m2c: np.ndarray, phi: np.ndarray, close_at: int) -> np.ndarray:
-    """The toy bench with one frame of delay: frame k sees ``phi_k`` plus the DM of step k-1. Returns the
-    true modal residual of every frame."""
+def run_plant(pipe: Pipeline, im: np.ndarray, m2c: np.ndarray, phi: np.ndarray, close_at: int,
+              seen: np.ndarray | float = 1.0, events: list | None = None) -> np.ndarray:
+    """The toy bench with one frame of delay: frame k sees ``phi_k`` plus the DM of step k-1 (each mode of the
+    DM times ``seen``: the sensor's response to it, 1 as calibrated). Returns the true modal residual of every
+    frame; the pipeline's events go to ``events``."""
     applied = pipe.commands.copy()
     out = []
     for k, p in enumerate(phi):
@@ -35,7 +37,10 @@ def run_plant(pipe: Pipeline, im: np.ndarray, m2c: np.ndarray, phi: np.ndarray, 
             pipe.close()
         a = np.linalg.lstsq(m2c, applied - 0.5, rcond=None)[0]
         out.append(p + a)
-        applied = pipe.step((1.0 + im @ (p + a)).astype(np.float32)).commands.copy()
+        result = pipe.step((1.0 + im @ (p + seen * a)).astype(np.float32))
+        if result.event and events is not None:
+            events.append((k, result.event))
+        applied = result.commands.copy()
     return np.array(out)
 
 
@@ -64,6 +69,30 @@ def test_the_predictive_law_learns_predictable_turbulence_and_beats_the_integrat
     assert rms_pred < 0.05 * rms_int, (rms_pred, rms_int)
     pred.open(reset=True)  # opening keeps what it learned
     assert pred.learned == 3000
+
+
+def test_the_predictive_laws_guard_hands_a_mode_the_sensor_barely_sees_back_to_the_integrator() -> None:
+    """A mode the sensor sees at 2 % of its calibrated response (the ZWFS at 34 m/s, docs/results.md): the
+    POL estimate keeps the DM's own offset in it and the predictor re-applies it, so its command grows until
+    the loop opens; the guard hands the loop back to the integrator (which the leak keeps stable) first."""
+    k = np.arange(1500)[:, None]
+    phi = 0.01 * np.sin(2 * np.pi * k * np.linspace(0.01, 0.06, N_MODES)[None, :] + np.arange(N_MODES))
+    seen = np.array([1.0] * (N_MODES - 1) + [0.02])
+    law = {"order": 4, "warmup": 300, "refit_modes": 2}
+    runs = {}
+    for name, fallback in (("unguarded", 1e9), ("guarded", 2.0)):
+        pred, im, m2c = toy(PredictiveLaw, gain=0.5, leak=0.99, controller="predictive",
+                            law={**law, "fallback": fallback})
+        events: list = []
+        residual = run_plant(pred, im, m2c, phi, 200, seen=seen, events=events)
+        runs[name] = (pred, events, residual)
+    pred, events, _ = runs["unguarded"]
+    assert [e for _, e in events if "command RMS" in e] and not pred.closed and pred.fallbacks == 0
+    pred, events, residual = runs["guarded"]
+    assert events == [] and pred.closed and pred.describe()["fell_back"] and pred.fallbacks == 1
+    assert np.sqrt(np.mean(residual[-300:] ** 2)) < np.sqrt(np.mean(phi ** 2))  # still correcting
+    pred.open(reset=True)  # a new closing tries the prediction again
+    assert not pred.fell_back and pred.fallbacks == 1
 
 
 def test_the_predictive_law_is_the_integrator_until_warmed_up() -> None:

@@ -160,7 +160,9 @@ def test_a_polling_queue_catches_samples_due_and_still_takes_late_ones(sessions,
     _, session = sessions
     key = keys.key("wfs", "frame", root=f"t{uuid.uuid4().hex[:10]}")
     addr = local_link.link_address(1, key)
-    period_ns, lead_ns = 50_000_000, 15_000_000
+    # windows wide enough for a loaded machine: a sample up to 40 ms late is still caught polling, and the
+    # late one comes 60 ms after its window closed (a 15 ms window missed on-time samples under a CPU hog)
+    period_ns, lead_ns = 100_000_000, 40_000_000
     idle_calls = []
     decodes: list[int] = []  # the check runs on every decode, rehearsals included
     got: list[int] = []
@@ -172,7 +174,7 @@ def test_a_polling_queue_catches_samples_due_and_still_takes_late_ones(sessions,
     try:
         t0 = time.monotonic()
         for f in range(6):
-            late = 0.05 if f == 4 else 0.0  # past due + lead: the poll gives up, the receive blocks
+            late = 0.1 if f == 4 else 0.0  # past due + lead: the poll gives up, the receive blocks
             target = t0 + f * period_ns / 1e9 + late
             time.sleep(max(0.0, target - time.monotonic()))
             payload, att = wire.encode(frame, f, 0, 0)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -92,6 +93,17 @@ def edit(path: Path, **endpoints: list[str]) -> Path:
     return path
 
 
+def signal_group(p: subprocess.Popen, sig: int) -> None:
+    """``sig`` to ``p``'s process group, or to ``p`` alone if it leads none (any more)."""
+    try:
+        os.killpg(p.pid, sig)
+    except ProcessLookupError:
+        try:
+            p.send_signal(sig)
+        except ProcessLookupError:
+            pass
+
+
 AGENT = """
 import json, sys, time
 from rtc.transport import bus
@@ -157,7 +169,7 @@ def test_the_loop_closes_across_namespaces_and_the_hub_refuses_what_it_must(tmp_
         # the operator's session, in its namespace: one process answering the test's questions line by line
         agent = subprocess.Popen(in_ns(spaces.names["op"], sys.executable, "-c", AGENT, str(files["operator-alice"]),
                                        opts.root), cwd=REPO, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True)
+                                 stderr=subprocess.PIPE, text=True, start_new_session=True)
         procs.append(agent)
 
         def ask(*question: str) -> object:
@@ -184,7 +196,8 @@ def test_the_loop_closes_across_namespaces_and_the_hub_refuses_what_it_must(tmp_
         before = ask("query", f"{opts.root}/dm/state")["received"]
         script = ("import sys, time, numpy as np; from rtc.transport import bus; "
                   "s = bus.open_session(bus.BusConfig(config_file=sys.argv[1])); "
-                  "p = bus.Publisher.declare(s, sys.argv[2]); time.sleep(1.0); "
+                  "p = bus.Publisher.declare(s, sys.argv[2]); "
+                  "assert p.wait_matched(30.0), 'the DM subscriber never became known'; "
                   "[p.put(np.full(492, 0.5, np.float32), 10**9 + k, 0, 0) or time.sleep(0.01) for k in range(50)]; "
                   "time.sleep(1.0); s.close()")
         forged = subprocess.run(in_ns(spaces.names["dev"], sys.executable, "-c", script, str(files["wfs"]),
@@ -194,8 +207,14 @@ def test_the_loop_closes_across_namespaces_and_the_hub_refuses_what_it_must(tmp_
         after = ask("query", f"{opts.root}/dm/state")["received"]
         assert after == before, (before, after)
         # both refusals counted by the hub, per identity, action and key (and logged: below)
-        refusals = {(r["identity"], r["action"], r["key"]): r["refused"]
+        # (the hub reads the refusals from its router's log pipe: on a loaded machine it counts them a little
+        # after the client is done)
+        def counted() -> dict:
+            return {(r["identity"], r["action"], r["key"]): r["refused"]
                     for r in ask("query", f"{opts.root}/hub/refusals")["by_kind"]}
+
+        wait_until(lambda: counted().get(("wfs", "put", f"{opts.root}/dm/command"), 0) >= 50, 30.0, 0.25)
+        refusals = counted()
         assert refusals.get(("wfs", "put", f"{opts.root}/dm/command")) == 50, refusals
         assert refusals.get(("wfs", "query", f"{opts.root}/rtc/control/open"), 0) >= 1, refusals
         assert not any(who == "operator-alice" or who == "rtc" for who, _, _ in refusals), refusals
@@ -213,17 +232,14 @@ def test_the_loop_closes_across_namespaces_and_the_hub_refuses_what_it_must(tmp_
         listening = subprocess.run(["ss", "-Hltn", f"sport = :{PORT}"], capture_output=True, text=True).stdout
         assert listening.strip() == "", listening
     finally:
-        for p in procs:
+        for p in procs:  # each leads its own process group (start_new_session)
             if p.poll() is None:
-                try:
-                    os.killpg(p.pid, 15)
-                except ProcessLookupError:
-                    pass
+                signal_group(p, signal.SIGTERM)
         for p in procs:
             try:
                 p.wait(15)
             except subprocess.TimeoutExpired:
-                os.killpg(p.pid, 9)
+                signal_group(p, signal.SIGKILL)
                 p.wait(5)
         spaces.remove()
     remaining = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout

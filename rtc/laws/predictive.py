@@ -24,6 +24,20 @@ refit takes ``n_modes / refit_modes`` frames. Until ``warmup`` frames are
 learned the law is the leaky integrator (``loop.gain``, ``loop.leak``), so
 a loop closed before the predictor has data still corrects.
 
+A guard keeps the loop where the integrator would hold it. For the first
+``reference`` frames after each closing the law is the integrator, and the
+mean modal residual power and command power (``|m|^2``, ``|a|^2``) of the
+second half of them are the reference; then the prediction takes over, and
+if either power (averaged over 25 frames) ever exceeds ``fallback`` times
+its reference, the law falls back to the integrator until the loop is
+opened again (counted in ``fallbacks``; ``describe()``). The guard is there
+because the POL reconstruction below can be wrong: measured at 34 m/s, an
+unguarded predictor opened every loop the integrator held, though the same
+runs with a sensor linear in the DM held; its residual stayed below the
+integrator's while its command power grew 80-fold in some 300 frames, in
+directions the ZWFS barely sees (docs/results.md, "Control laws"). So the
+command is what the guard must watch.
+
 The POL reconstruction assumes the sensor reads the DM's modal offset with
 the calibrated interaction matrix, i.e. a linear, calibrated sensor: the
 ZWFS in closed loop. An optical gain below 1 leaves a share of the DM's
@@ -39,6 +53,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from rtc.laws.modal import ModalLaw
 
 
+GUARD_FRAMES = 25  # the guard's average of the residual power while predicting
+
+
 class PredictiveParams(BaseModel):
     """``loop.law`` of the predictive law."""
 
@@ -50,6 +67,10 @@ class PredictiveParams(BaseModel):
     warmup: int = Field(700, ge=1, description="frames learned before the predictor replaces the integrator")
     refit_modes: int = Field(35, ge=1, description="modes whose filter is re-solved per frame")
     gain: float = Field(1.0, gt=0.0, le=1.5, description="fraction of the predicted turbulence corrected")
+    reference: int = Field(100, ge=2, description="closed-loop frames of the integrator after each closing, "
+                           "whose residual power is the guard's reference")
+    fallback: float = Field(2.0, gt=1.0, description="back to the integrator when the residual or command power "
+                            "exceeds this times its reference")
 
 
 @njit(nogil=True, cache=True)
@@ -140,13 +161,22 @@ class PredictiveLaw(ModalLaw):
         self._m = np.zeros(n_modes, np.float32)
         self.learned = 0  # frames in the normal equations
         self._next_fit = 0
+        self._closed_frames = 0  # since the last closing
+        # the guard's reference, the integrator's mean residual and command powers after closing, and those
+        # powers while predicting, averaged over GUARD_FRAMES
+        self._ref_power = np.zeros(2)
+        self._power = np.zeros(2)
+        self.fell_back = False
+        self.fallbacks = 0
 
     def open(self, reset: bool = True) -> None:
         """Open the loop; the predictor keeps what it learned (only a new number of modes starts it again)."""
-        hist, rr, rb, w, learned = self._hist, self._rr, self._rb, self._w, self.learned
+        hist, rr, rb, w, learned, fallbacks = self._hist, self._rr, self._rb, self._w, self.learned, self.fallbacks
         super().open(reset)
         if hist.shape[0] == self.config.n_modes:
             self._hist, self._rr, self._rb, self._w, self.learned = hist, rr, rb, w, learned
+        self.fallbacks = fallbacks
+        self._closed_frames, self._ref_power, self._power, self.fell_back = 0, np.zeros(2), np.zeros(2), False
 
     def control(self, ym: np.ndarray, closed: bool) -> np.ndarray | None:
         prm = self.params
@@ -158,11 +188,23 @@ class PredictiveLaw(ModalLaw):
         self._refit()
         if not closed:
             return None
-        if self.learned < prm.warmup:
-            a = self._a * self.leak
-            a -= ym
-            return a
-        return self._pred * np.float32(-prm.gain)
+        self._closed_frames += 1
+        power = np.array((np.dot(m, m), np.dot(self._a, self._a)))  # the residual's, the command's
+        half = prm.reference // 2
+        if self._closed_frames <= prm.reference:  # the integrator, and the guard's reference
+            if self._closed_frames > half:
+                self._ref_power += power / (prm.reference - half)
+        elif self.learned >= prm.warmup and not self.fell_back:
+            if self._closed_frames == prm.reference + 1:
+                self._power[:] = power
+            self._power += (power - self._power) / GUARD_FRAMES
+            if np.all(self._power <= prm.fallback * self._ref_power):
+                return self._pred * np.float32(-prm.gain)
+            self.fell_back = True
+            self.fallbacks += 1
+        a = self._a * self.leak
+        a -= ym
+        return a
 
     def _refit(self) -> None:
         """Re-solve the filters of the next ``refit_modes`` modes (bounded work per frame)."""
@@ -177,5 +219,8 @@ class PredictiveLaw(ModalLaw):
     def describe(self) -> dict:
         """What the law has learned, in brief (for status and recordings)."""
         w = self._w
-        return {"learned_frames": int(self.learned), "predicting": bool(self.learned >= self.params.warmup),
+        predicting = (self.learned >= self.params.warmup and self._closed_frames > self.params.reference
+                      and not self.fell_back)
+        return {"learned_frames": int(self.learned), "predicting": bool(predicting), "fell_back": self.fell_back,
+                "fallbacks": int(self.fallbacks),
                 "filter_sum_mean": float(w.sum(axis=1).mean()) if w.size else 0.0}

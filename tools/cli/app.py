@@ -363,12 +363,13 @@ def experiment_controllers(
     summary = summarise(rows)
     t = Table(title=f"control laws: {seconds:g} bench s per phase; contrast at 5 λ/D, mean over the seeds",
               caption="× integ.: the best integrator's CL contrast / the law's (> 1: deeper); above floor: with the "
-              "flat-SLM floor subtracted from both")
+              "flat-SLM floor subtracted from both; opened (fell back): loops that opened themselves (that a law's "
+              "guard handed back to the integrator)")
     for col in ("setting", "law", "best integ. g/leak", "opened", "WFE CL", "C3 CL", "C5 CL", "C10 CL",
                 "× integ. 5", "× integ. 5 above floor", "floor 5"):
         t.add_column(col, justify="left" if col in ("setting", "law") else "right")
     for e in summary:
-        t.add_row(e["setting"], e["law"], ",".join(e["best_integrator"]), f"{e['opened']}/{len(e['seeds'])}",
+        t.add_row(e["setting"], e["law"], ",".join(e["best_integrator"]), f"{e['opened']}/{len(e['seeds'])}" + (f" ({e['fell_back']})" if e.get("fell_back") else ""),
                   f"{e['wfe_cl']['mean']:.2e}", f"{e['cl_3']['mean']:.2e}", f"{e['cl_5']['mean']:.2e}",
                   f"{e['cl_10']['mean']:.2e}",
                   f"{e['gain_vs_integrator_5']['mean']:.2f} ± {e['gain_vs_integrator_5']['std']:.2f}",

@@ -68,7 +68,8 @@ def _law_row(res: ExperimentResult, floor: dict[str, float]) -> dict[str, Any]:
             "rejection": {"min": float(np.min(rejection)), "median": float(np.median(rejection)),
                           "max": float(np.max(rejection))},
             "controller": res.config.loop.controller, "law": dict(res.config.loop.law),
-            "gain": res.config.loop.gain, "leak": res.config.loop.leak, "seconds": res.seconds}
+            "gain": res.config.loop.gain, "leak": res.config.loop.leak, "seconds": res.seconds,
+            "law_state": res.law_state}
 
 
 def run_unit(base: BenchConfig, setting: str, seed: int, seconds: float, settle_s: float,
@@ -188,6 +189,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             entry = {"setting": setting, "law": law, "seeds": [r["seed"] for r in mine], "opened":
                      sum(bool(x["loop_broken"]) for x, _ in per),
                      "opened_where_integrator_held": sum(bool(x["loop_broken"] and not i["loop_broken"]) for x, i in per),
+                     "fell_back": sum(bool((x.get("law_state") or {}).get("fell_back")) for x, _ in per),
                      "wfe_cl": _stats([x["wfe_cl"] for x, _ in per])}
             for sep in ("3", "5", "10"):
                 entry[f"cl_{sep}"] = _stats([x["contrast"][sep]["cl"] for x, _ in per])

@@ -47,6 +47,7 @@ class ExperimentResult:
     radius_lod: np.ndarray
     telemetry: dict = field(repr=False, default_factory=dict)
     image_floor: np.ndarray | None = None
+    law_state: dict | None = None  # the law's describe() at the end of the closed loop, if it has one
 
     @property
     def wfe_reduction(self) -> float:
@@ -131,6 +132,8 @@ def run_experiment(cfg: BenchConfig, seconds: float = 10.0, settle_s: float = 0.
     tel_settle = loop.run(n_settle, progress=stage("closing"))
     tel_cl = loop.run(n_ol, science=True, progress=stage("closed loop"))
     image_cl = bench.science.read_out()
+    describe = getattr(pipe, "describe", None)
+    law_state = describe() if callable(describe) else None
     events = tel_settle.events + tel_cl.events
     broken = any("loop opened" in e for _, e in events)
     image_floor = None
@@ -162,4 +165,5 @@ def run_experiment(cfg: BenchConfig, seconds: float = 10.0, settle_s: float = 0.
         radius_lod=bench.science.radius_lod,
         telemetry={"ol": ol, "settle": tel_settle.arrays(), "cl": cl},
         image_floor=image_floor,
+        law_state=law_state,
     )
