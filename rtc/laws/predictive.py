@@ -53,7 +53,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from rtc.laws.modal import ModalLaw
 
 
-GUARD_FRAMES = 25  # the guard's average of the residual power while predicting
+GUARD_FRAMES = 25  # the guard's average of the residual and command powers while predicting
 
 
 class PredictiveParams(BaseModel):
@@ -68,7 +68,7 @@ class PredictiveParams(BaseModel):
     refit_modes: int = Field(35, ge=1, description="modes whose filter is re-solved per frame")
     gain: float = Field(1.0, gt=0.0, le=1.5, description="fraction of the predicted turbulence corrected")
     reference: int = Field(100, ge=2, description="closed-loop frames of the integrator after each closing, "
-                           "whose residual power is the guard's reference")
+                           "whose residual and command powers are the guard's reference")
     fallback: float = Field(2.0, gt=1.0, description="back to the integrator when the residual or command power "
                             "exceeds this times its reference")
 
@@ -195,7 +195,7 @@ class PredictiveLaw(ModalLaw):
             if self._closed_frames > half:
                 self._ref_power += power / (prm.reference - half)
         elif self.learned >= prm.warmup and not self.fell_back:
-            if self._closed_frames == prm.reference + 1:
+            if not self._power.any():  # the first frame predicted
                 self._power[:] = power
             self._power += (power - self._power) / GUARD_FRAMES
             if np.all(self._power <= prm.fallback * self._ref_power):
