@@ -194,9 +194,11 @@ def test_the_loop_closes_across_namespaces_and_the_hub_refuses_what_it_must(tmp_
         assert ask("query", f"{opts.root}/rtc/control/open")["loop"] == "open"
         time.sleep(0.5)
         before = ask("query", f"{opts.root}/dm/state")["received"]
-        script = ("import sys, time, numpy as np; from rtc.transport import bus; "
+        # (BLOCK: every put leaves the forger's session; with the default DROP, a loaded machine drops some of
+        # them in the forger's own queue, and the hub cannot count what never reached it)
+        script = ("import sys, time, numpy as np, zenoh; from rtc.transport import bus; "
                   "s = bus.open_session(bus.BusConfig(config_file=sys.argv[1])); "
-                  "p = bus.Publisher.declare(s, sys.argv[2]); "
+                  "p = bus.Publisher.declare(s, sys.argv[2], congestion=zenoh.CongestionControl.BLOCK); "
                   "assert p.wait_matched(30.0), 'the DM subscriber never became known'; "
                   "[p.put(np.full(492, 0.5, np.float32), 10**9 + k, 0, 0) or time.sleep(0.01) for k in range(50)]; "
                   "time.sleep(1.0); s.close()")
