@@ -1,6 +1,7 @@
 """The loop's local link: Unix datagrams beside Zenoh, each sample handled once, nothing trusted."""
 from __future__ import annotations
 
+import sys
 import threading
 import time
 import uuid
@@ -192,6 +193,36 @@ def test_a_polling_queue_catches_samples_due_and_still_takes_late_ones(sessions,
         assert rehearsals == len(idle_calls)
     else:
         assert 0 < rehearsals <= len(idle_calls) // every
+
+
+def test_a_busy_wait_asks_the_link_without_releasing_the_gil() -> None:
+    """The polling queue's readiness check keeps the GIL (``recv`` with ``MSG_DONTWAIT`` does not).
+
+    A busy-wait that released and retook the GIL on every turn could hold off its process's other threads
+    for its whole window: it retakes the GIL before a woken thread runs. Holding it, the interpreter's
+    switch interval makes it give way. With a 2 s switch interval, a thread that keeps the GIL for
+    0.3 s holds a sleeping thread off until it stops.
+    """
+    receiver = local_link.LinkReceiver(address())
+    interval = sys.getswitchinterval()
+    woke: list[float] = []
+
+    def sleeper() -> None:
+        time.sleep(0.02)  # wakes while the main thread busy-waits
+        woke.append(time.monotonic())
+
+    sys.setswitchinterval(2.0)
+    try:
+        thread = threading.Thread(target=sleeper)
+        t0 = time.monotonic()
+        thread.start()
+        while time.monotonic() - t0 < 0.3:
+            assert not receiver.ready()
+        thread.join()
+    finally:
+        sys.setswitchinterval(interval)
+        receiver.close()
+    assert woke[0] - t0 >= 0.29, woke[0] - t0
 
 
 def test_a_poll_needs_a_rehearsal_interval() -> None:

@@ -356,7 +356,7 @@ class SampleQueue:
         give_up = due + poll.lead_ns
         idle, every = poll.idle, poll.rehearse_every
         n = 0
-        while (datagram := link.try_recv()) is None:
+        while not link.ready() or (datagram := link.try_recv()) is None:  # ready(): keeps the GIL
             if time.time_ns() > give_up:
                 return link.recv()
             idle()
