@@ -32,9 +32,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import multiprocessing
 import threading
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +43,7 @@ from rtc.reconstructors import ReconstructorKind
 from tools.assembly.config import BenchConfig
 from tools.experiments.experiment import ExperimentResult, run_experiment
 from tools.experiments.rows import Row, make_row
+from tools.experiments.workers import run_in_workers
 
 log = logging.getLogger(__name__)
 
@@ -167,26 +166,14 @@ class _Runner:
         todo = {k: v for k, v in todo.items() if k not in self.memo}
         if not todo:
             return
-        # forkserver: workers do not inherit the caller's threads (a progress bar, BLAS) or their locks
-        pool = ProcessPoolExecutor(max_workers=jobs, initializer=_single_threaded,
-                                   mp_context=multiprocessing.get_context("forkserver"))
-        pending = {pool.submit(_run_stripped, cfg, phase_s, self.settle_s): key for key, (cfg, phase_s) in todo.items()}
-        try:
-            while pending:
-                done, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                if self.stop is not None and self.stop.is_set():
-                    raise RuntimeError("interrupted")
-                for fut in done:
-                    self.memo[pending.pop(fut)] = fut.result()
-                    if self.progress is not None:
-                        self.progress("prepared runs", len(todo) - len(pending), len(todo))
-        except BaseException:
-            # stop the workers now rather than after their current run (shutdown alone waits for it)
-            for proc in list(getattr(pool, "_processes", {}).values()):
-                proc.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
-        pool.shutdown(wait=True)
+
+        def done(key: Any, res: ExperimentResult) -> None:
+            self.memo[key] = res
+            if self.progress is not None:
+                self.progress("prepared runs", sum(k in self.memo for k in todo), len(todo))
+
+        run_in_workers({key: (_run_stripped, (cfg, phase_s, self.settle_s)) for key, (cfg, phase_s) in todo.items()},
+                       jobs, done, self.stop)
 
     def run(self, cfg: BenchConfig, phase_s: float) -> ExperimentResult:
         key = (cfg.model_dump_json(), phase_s)
@@ -204,12 +191,6 @@ class _Runner:
         if self.progress is not None:
             self.progress("configurations", self.done, self.total)
         return self.memo[key]
-
-
-def _single_threaded() -> None:
-    """A worker's BLAS runs one thread (two pools fighting over 2 cores cost 10-100x)."""
-    from threadpoolctl import threadpool_limits
-    threadpool_limits(limits=1)
 
 
 def _run_stripped(cfg: BenchConfig, phase_s: float, settle_s: float) -> ExperimentResult:

@@ -27,10 +27,8 @@ process each.
 """
 from __future__ import annotations
 
-import multiprocessing
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any
 
 import numpy as np
@@ -40,6 +38,7 @@ from rtc.laws.modal_gains import optimise
 
 from tools.assembly.config import BenchConfig
 from tools.experiments.experiment import SEPARATIONS_LOD, ExperimentResult, run_experiment
+from tools.experiments.workers import run_in_workers
 
 Progress = Callable[[str, int, int], None]
 SETTINGS: tuple[tuple[str, dict], ...] = (
@@ -124,11 +123,6 @@ def run_unit(base: BenchConfig, setting: str, seed: int, seconds: float, settle_
             "best": {"gain": best["gain"], "leak": best["leak"], "held": bool(held)}, "floor": floor, "laws": rows}
 
 
-def _single_threaded() -> None:
-    from threadpoolctl import threadpool_limits
-    threadpool_limits(limits=1)
-
-
 def run_controllers(base: BenchConfig, settings: Sequence[str], seeds: Sequence[int], seconds: float = DEFAULT_SECONDS,
                     settle_s: float = 0.3, scan_fraction: float = SCAN_FRACTION, laws: Sequence[str] = LAWS,
                     jobs: int = 1, progress: Progress | None = None,
@@ -150,26 +144,15 @@ def run_controllers(base: BenchConfig, settings: Sequence[str], seeds: Sequence[
             if progress is not None:
                 progress("settings x seeds", k + 1, len(units))
         return out
-    pool = ProcessPoolExecutor(max_workers=jobs, initializer=_single_threaded,
-                               mp_context=multiprocessing.get_context("forkserver"))
-    pending = {pool.submit(run_unit, base, s, seed, seconds, settle_s, scan_fraction, laws): (s, seed)
-               for s, seed in units}
     results: dict[tuple[str, int], dict] = {}
-    try:
-        while pending:
-            done, _ = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-            if stop is not None and stop.is_set():
-                raise RuntimeError("interrupted")
-            for fut in done:
-                results[pending.pop(fut)] = fut.result()
-                if progress is not None:
-                    progress("settings x seeds", len(results), len(units))
-    except BaseException:
-        for proc in list(getattr(pool, "_processes", {}).values()):
-            proc.terminate()
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
+
+    def done(unit: Any, row: dict) -> None:
+        results[unit] = row
+        if progress is not None:
+            progress("settings x seeds", len(results), len(units))
+
+    run_in_workers({(s, seed): (run_unit, (base, s, seed, seconds, settle_s, scan_fraction, laws)) for s, seed in units},
+                   jobs, done, stop)
     return [results[u] for u in units]
 
 
