@@ -13,6 +13,7 @@ import uuid
 from pathlib import Path
 
 from rtc.transport import bus
+from tools.assembly import memtrace
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = """
@@ -28,11 +29,14 @@ cube_seconds = 0.5
 
 
 def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
+    """With ``--trace-memory``: every Python node writes tracemalloc snapshots, and the result compares them."""
     config = tmp_path / "small.toml"
     config.write_text(SMALL)
+    traces = tmp_path / "traces"
     argv = [sys.executable, "-m", "tools.cli.app", "bench", "soak", "--duration", "12", "--interval", "4",
             "--rate", "100", "--config", str(config), "--port", str(bus.free_loopback_port()),
-            "--root", f"soak{uuid.uuid4().hex[:8]}", "--rows", str(tmp_path / "rows.jsonl"), "--json", "-"]
+            "--root", f"soak{uuid.uuid4().hex[:8]}", "--rows", str(tmp_path / "rows.jsonl"),
+            "--trace-memory", str(traces), "--json", "-"]
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=300,
                           env={**os.environ, "COLUMNS": "200"})
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -48,3 +52,10 @@ def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
     summary = out["summary"]
     assert summary["intervals"] == 3 and summary["restarts"] == {}
     assert set(summary["rss_growth_mb_after_warmup"]) >= nodes
+    for node in nodes:
+        traced = out["traced"][node]
+        assert traced is not None, (node, sorted(p.name for p in traces.iterdir()))
+        assert all(name.startswith(f"{node}.{traced['pid']}-") for name in traced["snapshots"])
+        assert isinstance(traced["traced_growth_mb"], float)
+        assert all(s["where"] and s["grew_kb"] > 0 for s in traced["sites"])
+    assert memtrace.ENV not in os.environ  # the soak left the caller's environment as it was

@@ -24,7 +24,7 @@ from rtc.transport.bus import NODE_RUNTIME, BusConfig
 from rtc.transport.runtime import cube_frames, isolates_rtc, use_linear_camera
 from rtc.transport.sched import cpu_plan, pin_process, set_idle, set_nice
 from rtc.transport.shell import Node, NodeContext, Shell, run_node
-from tools.assembly import build
+from tools.assembly import build, memtrace
 from tools.assembly.config import BenchConfig, ConfigError
 from tools.assembly.toml_out import dumps
 
@@ -182,6 +182,11 @@ def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
+        tracer = memtrace.start_from_env(name)
+    except (ValueError, OSError) as exc:
+        print(f"ghost node {name}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
         critical = name in CRITICAL_NODES
         run_node(FACTORIES[name](cfg), ctx, stop, bus_priority=sched.bus_priority if critical else 0,
                  cpu_latency_us=sched.cpu_latency_us if critical else -1)
@@ -192,4 +197,7 @@ def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -
         traceback.print_exc()
         print(f"ghost node {name}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if tracer is not None:
+            tracer.stop()
     return 0

@@ -11,11 +11,14 @@ worst interval.
 """
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from rtc.transport import bus
+from tools.assembly import memtrace
 from tools.assembly.config import BenchConfig
 from tools.ops.up import BenchRun, Progress, UpOptions
 
@@ -26,12 +29,35 @@ def _ask(run: BenchRun, verb: str) -> dict[str, Any]:
 
 def run_soak(cfg: BenchConfig, duration_s: float, interval_s: float, stop: Any, *, root: str = "ghostsoak",
              record: Any = None, log: Callable[[str], None] = print, progress: Progress | None = None,
-             on_row: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+             on_row: Callable[[dict[str, Any]], None] | None = None,
+             trace_memory: Path | None = None) -> dict[str, Any]:
     """Run the bench closed for ``duration_s``; one row per ``interval_s`` (see the module docstring).
 
     ``on_row`` gets each row as it is measured (``ghost bench soak`` appends it to a file at once, so an
-    interrupted or crashed soak keeps what it measured)."""
+    interrupted or crashed soak keeps what it measured). ``trace_memory``: every node traces its
+    allocations into this directory, a snapshot per interval (:mod:`tools.assembly.memtrace`), and the
+    result's ``traced`` gives each node's growth from its first snapshot to its last, by allocation site."""
     c = cfg.with_changes(runtime={"clock": "realtime"})
+    before = os.environ.get(memtrace.ENV)
+    if trace_memory is not None:  # the nodes inherit it
+        os.environ[memtrace.ENV] = memtrace.env_value(Path(trace_memory).resolve(), interval_s)
+    try:
+        out = _soak(c, cfg, duration_s, interval_s, stop, root, record, log, progress, on_row)
+    finally:
+        if trace_memory is not None:
+            if before is None:
+                os.environ.pop(memtrace.ENV, None)
+            else:
+                os.environ[memtrace.ENV] = before
+    if trace_memory is not None:
+        names = out["rows"][0]["rss_mb"] if out["rows"] else {}
+        out["traced"] = {name: memtrace.growth(Path(trace_memory), name) for name in names}
+    return out
+
+
+def _soak(c: BenchConfig, cfg: BenchConfig, duration_s: float, interval_s: float, stop: Any, root: str, record: Any,
+          log: Callable[[str], None], progress: Progress | None,
+          on_row: Callable[[dict[str, Any]], None] | None) -> dict[str, Any]:
     opts = UpOptions(c, duration_s=None, loop="closed", root=root, record=record)
     rows: list[dict[str, Any]] = []
     with BenchRun(opts, log, progress) as run:

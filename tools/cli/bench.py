@@ -181,6 +181,9 @@ def bench_soak(duration: float = typer.Option(3600.0, "--duration", min=1.0, hel
                                                      "(about 16 MB/s at 350 Hz, mostly the SLM phase)"),
                rows_out: Optional[Path] = typer.Option(None, "--rows", help="append each interval's row to this "
                                                        "JSON-lines file as it is measured"),
+               trace_memory: Optional[Path] = typer.Option(
+                   None, "--trace-memory", help="every node traces its Python allocations and writes a snapshot "
+                   "per interval into this directory; the result names the sites that grew (slows the nodes)"),
                json_out: Optional[str] = JSON_OUT) -> None:
     """The bench closed for a long time: per interval, each node's memory and CPU, the RTC's frames, drops,
     overruns and latency, DM watchdog trips and restarts; then memory growth per node."""
@@ -196,12 +199,20 @@ def bench_soak(duration: float = typer.Option(3600.0, "--duration", min=1.0, hel
 
     with progress_bar(console, transient=True) as bar:
         out = run_soak(cfg, duration, interval, stop, root=root, record=record, log=console.log,
-                       progress=StageProgress(bar), on_row=keep)
+                       progress=StageProgress(bar), on_row=keep, trace_memory=trace_memory)
     for r in out["rows"]:
         rss = " ".join(f"{n} {v:.0f}" for n, v in r["rss_mb"].items() if v is not None)
         console.print(f"{r['t_s']:7.1f} s  {r['loop']:6s} frames {r['frames']} missed {r['missed']} overruns "
                       f"{r['overruns']} compute p99 {r['compute_us']['p99_us']} us  frame->DM p99 "
                       f"{r['frame_to_dm_us']['p99_us']} us  watchdog {r['dm_watchdog']}  RSS MB: {rss}")
+    for name, traced in (out.get("traced") or {}).items():
+        if traced is None:
+            console.print(f"{name}: no traced growth (not a Python node, or fewer than two snapshots after the first interval)")
+            continue
+        console.print(f"{name}: traced Python memory {traced['traced_growth_mb']:+.3f} MB from {traced['snapshots'][0]}"
+                      f" to {traced['snapshots'][1]}")
+        for site in traced["sites"][:5]:
+            console.print(f"    {site['grew_kb']:+9.1f} kB {site['count_diff']:+7d} blocks  {site['where']}")
     text = json.dumps(out, indent=2, default=str)
     if json_out != "-":  # a benchmark prints its JSON; --json - prints it once
         print(text)
