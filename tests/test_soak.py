@@ -47,6 +47,7 @@ def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
     for r in rows:
         assert nodes <= set(r["rss_mb"]) and all(r["rss_mb"][n] > 10 for n in nodes), r["rss_mb"]
         assert r["frames"] > 0.5 * 100 * 4 and r["compute_us"]["p50_us"] is not None
+        assert all(r["malloc_trim"][n]["period_s"] == 10.0 for n in nodes), r["malloc_trim"]
     kept = [json.loads(line) for line in (tmp_path / "rows.jsonl").read_text().splitlines()]
     assert kept == json.loads(json.dumps(rows))  # each row on disk as it was measured
     summary = out["summary"]

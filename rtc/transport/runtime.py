@@ -221,6 +221,8 @@ class RuntimeConfig(_Frozen):
     sci: SciNodeConfig = SciNodeConfig()
     supervisor: SupervisorConfig = SupervisorConfig()
     sched: SchedConfig = SchedConfig()
+    malloc_trim_s: float = Field(10.0, ge=0.0, description="every this many seconds each node hands its freed "
+                                 "heap memory back to the system (glibc malloc_trim; 0: never)")
 
 
 def cube_frames(runtime: RuntimeConfig, slm_rate_hz: float) -> int:

@@ -28,7 +28,7 @@ from typing import Any, Protocol
 
 import zenoh
 
-from rtc.transport import bus, keys, local_link, sched, wire
+from rtc.transport import bus, keys, local_link, memory, sched, wire
 from rtc.transport.inputs import LatestSample, PulledLink, SampleQueue
 from rtc.transport.runtime import Clock, RuntimeConfig
 
@@ -238,22 +238,28 @@ def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, s
     shell.cpu_latency = cpu_latency
     node: Node | None = None
     token = None
+    trimmer: memory.Trimmer | None = None
     try:
         node = factory(ctx, shell)
         gc.freeze()  # and so does the node (no collection here: its queues already run)
+        trimmer = memory.Trimmer(ctx.runtime.malloc_trim_s, node.name)
         # on a thread of the node's, not Zenoh's: a node's state may wait for a lock its loop thread holds
         # while that thread publishes (rtc.node.frame_path)
         queries = shell.worker(f"{node.name}-queries")
         # the config answer also names every queryable of the node (``ghost topic list``)
         shell.serve(ctx.topics.config(node.name), lambda _k, _r: {**node.describe(), "serves": sorted(shell.served)},
                     worker=queries)
-        shell.serve(ctx.topics.state(node.name), lambda _k, _r: node.state(), worker=queries)
+        shell.serve(ctx.topics.state(node.name), lambda _k, _r: {**node.state(), "malloc_trim": trimmer.describe()},
+                    worker=queries)
         token = bus.announce(session, node.name, ctx.root)
         log.info("node %s up", node.name)
         node.run(stop)
     finally:
         if token is not None:
             token.undeclare()
+        if trimmer is not None:
+            trimmer.close()
+            log.info("malloc_trim: %s", trimmer.describe())
         if node is not None:
             node.close()
         shell.close()

@@ -71,8 +71,10 @@ def _soak(c: BenchConfig, cfg: BenchConfig, duration_s: float, interval_s: float
                 break
             status = _ask(run, "status")
             _ask(run, "reset")  # the next interval's counters and latency from zero
+            # the states first: a node's first reply is part of its warm-up, not growth
+            states = run.states(list(run.pids()))
             usage = run.usage()
-            dm = run.states(["dm"]).get("dm", {})
+            dm = states.get("dm", {})
             restarts = {name: node.restarts for name, node in run.supervisor.nodes.items()}
             lat = status.get("latency") or {}
             rows.append({
@@ -84,7 +86,8 @@ def _soak(c: BenchConfig, cfg: BenchConfig, duration_s: float, interval_s: float
                 "frame_to_dm_us": {q: lat.get("frame_to_dm", {}).get(q) for q in ("p50_us", "p99_us", "max_us")},
                 "dm_watchdog": dm.get("watchdog"), "restarts": restarts,
                 "rss_mb": {name: u["rss_mb"] for name, u in usage.items()},
-                "cpu_s": {name: u["cpu_s"] for name, u in usage.items()}})
+                "cpu_s": {name: u["cpu_s"] for name, u in usage.items()},
+                "malloc_trim": {name: st.get("malloc_trim") for name, st in states.items()}})
             if on_row is not None:
                 on_row(rows[-1])
             if progress is not None:
