@@ -28,7 +28,7 @@ demo: $(STAMP)
 
 test: $(TEST_STAMP)
 	sh deploy/install-test-deps.sh
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 bench: $(STAMP)
 	$(BIN)/ghost bench core
