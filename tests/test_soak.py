@@ -47,12 +47,14 @@ def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
     for r in rows:
         assert nodes <= set(r["rss_mb"]) and all(r["rss_mb"][n] > 10 for n in nodes), r["rss_mb"]
         assert r["frames"] > 0.5 * 100 * 4 and r["compute_us"]["p50_us"] is not None
-        assert all(r["malloc_trim"][n]["period_s"] == 10.0 for n in nodes), r["malloc_trim"]
+        # a node busy writing its tracemalloc snapshot may not answer its state in time: None in that row
+        assert all(r["malloc_trim"][n] is None or r["malloc_trim"][n]["period_s"] == 10.0 for n in nodes)
     kept = [json.loads(line) for line in (tmp_path / "rows.jsonl").read_text().splitlines()]
     assert kept == json.loads(json.dumps(rows))  # each row on disk as it was measured
     summary = out["summary"]
     assert summary["intervals"] == 3 and summary["restarts"] == {}
     assert set(summary["rss_growth_mb_after_warmup"]) >= nodes
+    assert all(any(r["malloc_trim"][n] for r in rows) for n in nodes), [r["malloc_trim"] for r in rows]
     for node in nodes:
         traced = out["traced"][node]
         assert traced is not None, (node, sorted(p.name for p in traces.iterdir()))
