@@ -14,12 +14,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import logging
 import threading
 import time
 from typing import Any
-
-log = logging.getLogger(__name__)
 
 
 def _malloc_trim() -> Any:

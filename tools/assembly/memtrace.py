@@ -110,7 +110,7 @@ def growth(directory: Path, name: str, top: int = 8, first: int = 0) -> dict[str
         return None
     a, b = tracemalloc.Snapshot.load(str(paths[0])), tracemalloc.Snapshot.load(str(paths[-1]))
     stats = b.compare_to(a, "traceback")
-    total = sum(s.size for s in b.statistics("filename")) - sum(s.size for s in a.statistics("filename"))
+    total = sum(t.size for t in b.traces) - sum(t.size for t in a.traces)
     sites = [Site(" < ".join(f"{Path(f.filename).name}:{f.lineno}" for f in reversed(list(s.traceback))),
                   round(s.size_diff / 1024, 1), s.count_diff)
              for s in sorted(stats, key=lambda s: -s.size_diff)[:top] if s.size_diff > 0]
