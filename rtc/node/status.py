@@ -91,6 +91,7 @@ class Reporter:
                       "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
                       "frames_polled": self.frames.polled,
                       "rate_hz": rate_since(p.counts["frames"], p.t0_ns),
+                      "counted_s": (time.time_ns() - p.t0_ns) / 1e9,  # since the counters' last reset
                       "wfe_ol": p.stats.ol.mean, "wfe_cl": p.stats.cl.mean,
                       "n_ol": p.stats.ol.n, "n_cl": p.stats.cl.n,
                       "budget_us": self.settings.budget.model_dump(),

@@ -79,7 +79,8 @@ def _soak(c: BenchConfig, cfg: BenchConfig, duration_s: float, interval_s: float
             lat = status.get("latency") or {}
             rows.append({
                 "t_s": round(time.monotonic() - t0, 1), "loop": status.get("loop"),
-                "frames": status.get("frames"), "missed": status.get("missed"), "stale": status.get("stale"),
+                "frames": status.get("frames"), "counted_s": status.get("counted_s"),
+                "missed": status.get("missed"), "stale": status.get("stale"),
                 "overruns": status.get("overruns"), "rejected": status.get("rejected"),
                 "divergences": status.get("divergences"),
                 "compute_us": {q: lat.get("compute", {}).get(q) for q in ("p50_us", "p99_us", "max_us")},
@@ -100,6 +101,16 @@ def _soak(c: BenchConfig, cfg: BenchConfig, duration_s: float, interval_s: float
             "summary": summarise(rows, cfg.loop.rate_hz, interval_s)}
 
 
+def handled_fraction(row: dict[str, Any], rate_hz: float, interval_s: float) -> float:
+    """The row's frames over the frames due in the RTC's own counting window (reset to status).
+
+    That window is shorter than ``interval_s`` by the time the soak spent reading the nodes' states and
+    memory after the reset (a node busy writing a memory snapshot can hold that up by seconds); rows
+    from before the RTC reported it fall back to ``interval_s``."""
+    window_s = row.get("counted_s") or interval_s
+    return row["frames"] / (rate_hz * window_s)
+
+
 def summarise(rows: list[dict[str, Any]], rate_hz: float, interval_s: float) -> dict[str, Any]:
     """Memory growth per node after the first interval (the warm-up), restarts, the worst interval."""
     if not rows:
@@ -107,8 +118,7 @@ def summarise(rows: list[dict[str, Any]], rate_hz: float, interval_s: float) -> 
     first, last = rows[0], rows[-1]
     growth = {name: (None if last["rss_mb"].get(name) is None or first["rss_mb"].get(name) is None
                      else last["rss_mb"][name] - first["rss_mb"][name]) for name in first["rss_mb"]}
-    expected = rate_hz * interval_s
-    handled = [r["frames"] / expected for r in rows if isinstance(r.get("frames"), int)]
+    handled = [handled_fraction(r, rate_hz, interval_s) for r in rows if isinstance(r.get("frames"), int)]
     p99 = [r["compute_us"]["p99_us"] for r in rows if r["compute_us"].get("p99_us") is not None]
     return {"intervals": len(rows), "rss_growth_mb_after_warmup": growth,
             "restarts": {name: n for name, n in last["restarts"].items() if n},
