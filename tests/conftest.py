@@ -5,7 +5,6 @@ import os
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_limits
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -14,7 +13,9 @@ def _isolated_cache(tmp_path_factory):
     path = tmp_path_factory.mktemp("ghost-cache")
     old = os.environ.get("GHOST_CACHE_DIR")
     os.environ["GHOST_CACHE_DIR"] = str(path)
-    with threadpool_limits(limits=1):
+    from tools.assembly.blas import blas_threads
+
+    with blas_threads(1):
         yield path
     if old is None:
         os.environ.pop("GHOST_CACHE_DIR", None)

@@ -103,9 +103,8 @@ def test_calibration_fits_round_trip_and_clear_errors(tmp_path, calibration):
 def test_a_calibration_does_not_depend_on_the_callers_blas_threads(default_config, calibration):
     """Two BLAS threads once gave another calibration under the same cache key (the Poisson draws follow
     the expected images, whose last bits depend on the summation order): generation runs one thread."""
-    from threadpoolctl import threadpool_limits
-
+    from tools.assembly.blas import blas_threads
     from tools.assembly.build import calibrate
-    with threadpool_limits(limits=2):  # the suite runs one thread (conftest), as ``calibration`` was made
+    with blas_threads(2):  # the suite runs one thread (conftest), as ``calibration`` was made
         two = calibrate(default_config, use_cache=False)
     assert np.array_equal(two.zonal_im, calibration.zonal_im) and np.array_equal(two.flat, calibration.flat)

@@ -7,6 +7,7 @@ import time
 
 import pytest
 
+from tools.assembly.blas import threads_in_use
 from tools.experiments.workers import run_in_workers
 
 
@@ -28,3 +29,11 @@ def test_a_stop_terminates_the_running_workers_at_once() -> None:
     with pytest.raises(RuntimeError, match="interrupted"):
         run_in_workers({i: (time.sleep, (60.0,)) for i in range(2)}, 2, lambda k, v: None, stop)
     assert time.monotonic() - t0 < 30.0  # the workers' 60 s calls were cut short
+
+
+def test_a_worker_runs_one_blas_thread_in_numpy_s_and_scipy_s_blas_alike() -> None:
+    """The limit is set before the worker imports numpy or scipy: it must still cover the BLAS they load."""
+    got: dict[int, dict[str, int]] = {}
+    run_in_workers({i: (threads_in_use, ()) for i in range(2)}, 2, got.__setitem__)
+    for libs in got.values():
+        assert len(libs) >= 2 and set(libs.values()) == {1}, libs  # numpy's OpenBLAS and scipy's

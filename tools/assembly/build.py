@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from tools.assembly.blas import blas_threads
 
 from calibration.fits import load_calibration
 from calibration.kl import make_kl_basis
@@ -173,7 +173,7 @@ def calibrate(cfg: BenchConfig, bench: OpticalBench | None = None, progress: Pro
     c = cfg.calibration
     m2c = dm_kl_m2c(cfg, use_cache)
     wfs = bench.wfs if bench is not None else wfs_camera(cfg)
-    with threadpool_limits(limits=1):  # what the cached entry is made from: the same whatever the caller's threads
+    with blas_threads(1):  # what the cached entry is made from: the same whatever the caller's threads
         reference = reference_signal(cfg, wfs)
 
     def make() -> dict[str, np.ndarray]:

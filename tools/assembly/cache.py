@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from tools.assembly.blas import blas_threads
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ def cached_arrays(kind: str, params: dict, make: Callable[[], dict[str, np.ndarr
     read a half-written entry.
     """
     if not use_cache:
-        with threadpool_limits(limits=1):
+        with blas_threads(1):
             return make()
     root = cache_dir()
     key = cache_key(kind, params)
@@ -59,7 +59,7 @@ def cached_arrays(kind: str, params: dict, make: Callable[[], dict[str, np.ndarr
     # one BLAS thread, whatever the caller's setting: an entry must not depend on it (a calibration's
     # Poisson draws follow its expected images, and a summation order that moves one by 1e-16 can
     # change which numbers a draw consumes, so two threads gave another, equally valid, calibration)
-    with threadpool_limits(limits=1):
+    with blas_threads(1):
         arrays = make()
     root.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=root, suffix=".npz.tmp")

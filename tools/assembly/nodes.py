@@ -156,12 +156,12 @@ def node_context(cfg: BenchConfig, bus: BusConfig, root: str, calibration: Path 
 
 def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -> int:
     """Run node ``name`` of the bench ``cfg`` until SIGTERM/SIGINT; return the process exit code."""
-    from threadpoolctl import threadpool_limits
+    from tools.assembly.blas import blas_threads
 
     if name not in FACTORIES:
         print(f"ghost node: unknown node {name!r}; one of {', '.join(START_ORDER)}", file=sys.stderr)
         return 2
-    threadpool_limits(limits=threads)
+    blas_threads(threads)
     os.environ.setdefault("ZENOH_RUNTIME", NODE_RUNTIME)  # read when the session opens; the user's wins
     sched = cfg.runtime.sched
     cpus = cpu_plan(name, isolates_rtc(sched, cfg.loop.rate_hz), sched.rtc_cpu)

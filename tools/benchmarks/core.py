@@ -13,7 +13,6 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from devices.config import Sensor
 from devices.first_stage import FirstStage
@@ -22,6 +21,7 @@ from rtc.controllers import NAMES
 from rtc.reconstructors import ReconstructorKind
 from rtc.transport import wire
 
+from tools.assembly.blas import blas_threads
 from tools.assembly.build import build_bench, calibrate, make_pipeline, residual_cube
 from tools.assembly.config import BenchConfig
 from tools.assembly.lockstep import LockstepLoop
@@ -94,7 +94,7 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
     pipe.close()
     shape = f"{int(cal.valid.sum())} px -> {cal.flat.size} commands, {pipe.n_modes} modes"
     for threads in (1, 2):
-        with threadpool_limits(limits=threads):
+        with blas_threads(threads):
             # critical path (last pixel -> DM commands), closed loop
             items[f"rtc_step_{threads}thread"] = {**time_us(lambda: pipe.react(frame), repeats * 3), "shape": shape}
             # the same plus per-mode telemetry and the safety test
@@ -108,7 +108,7 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
         wire.has_nonfinite(sample.array)
         pipe.react(sample.array)
 
-    with threadpool_limits(limits=1):
+    with blas_threads(1):
         # the critical path with each ZWFS reconstructor (loop.reconstructor)
         for kind in ReconstructorKind:
             rp = make_pipeline(cfg.with_changes(loop={"reconstructor": kind.value}), cal, bench.wfs.detector.bias_adu)
@@ -121,8 +121,7 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
         items["rtc_step_1thread_int8"] = time_us(lambda: qp.react(frame), repeats * 3)
         cm = pipe._control.cm_act
         v, u, y = np.ones(cm.shape[1], np.float32), np.zeros(cm.shape[0], np.float32), np.zeros(cm.shape[0], np.float32)
-        kernels.bare_leaky_integrator(v, cm, u, y, 0.99)  # loads SciPy's BLAS (numba's np.dot): one thread too
-        threadpool_limits(limits=1)
+        kernels.bare_leaky_integrator(v, cm, u, y, 0.99)  # compiled; its np.dot is SciPy's BLAS, limited above
         items["bare_leaky_integrator_1thread"] = {
             **time_us(lambda: kernels.bare_leaky_integrator(v, cm, u, y, 0.99), repeats * 3), "shape": shape}
         items["rtc_frame_path_1thread"] = time_us(frame_path, repeats * 3)

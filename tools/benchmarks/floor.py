@@ -21,10 +21,10 @@ import time
 from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from rtc import kernels
 from rtc.transport.local_link import LinkReceiver, LinkSender
+from tools.assembly.blas import blas_threads
 
 SHAPE = (492, 1018)  # the default bench: actuators x valid pixels
 COLD_PAUSE_S = 1.0 / 350.0
@@ -41,8 +41,8 @@ def cold_mvm(n: int = 400, shape: tuple[int, int] = SHAPE, pause_s: float = COLD
     m = rng.normal(0, 1e-3, shape).astype(np.float32)
     v = rng.random(shape[1], dtype=np.float32)
     u, y = np.zeros(shape[0], np.float32), np.zeros(shape[0], np.float32)
-    kernels.bare_leaky_integrator(v, m, u, y, 0.99)  # compiled, and SciPy's BLAS (numba's np.dot) loaded
-    threadpool_limits(limits=1)  # that BLAS too: one thread, as pyRTC runs it
+    blas_threads(1)  # numba's np.dot is SciPy's BLAS: one thread, as pyRTC runs it
+    kernels.bare_leaky_integrator(v, m, u, y, 0.99)  # compiled
     out = np.empty(n)
     for i in range(n):
         time.sleep(pause_s)

@@ -61,9 +61,9 @@ DEFAULT_JOBS = max(1, min(2, os.cpu_count() or 1))
 
 def limit_threads(n: int) -> None:
     """BLAS threads per process (1 by default: on 2 cores, pools fighting cost 10-100x)."""
-    from threadpoolctl import threadpool_limits
+    from tools.assembly.blas import blas_threads
 
-    threadpool_limits(limits=n)
+    blas_threads(n)
 
 
 OPTION_NAMES = {"turbulence.wind_ms": "--wind", "turbulence.seeing_arcsec": "--seeing", "source.dmag": "--dmag",

@@ -10,8 +10,8 @@ from typing import Any
 
 def single_threaded() -> None:
     """A worker's BLAS runs one thread (two pools fighting over 2 cores cost 10-100x)."""
-    from threadpoolctl import threadpool_limits
-    threadpool_limits(limits=1)
+    from tools.assembly.blas import blas_threads
+    blas_threads(1)
 
 
 def run_in_workers(calls: Mapping[Hashable, tuple[Callable[..., Any], tuple[Any, ...]]], jobs: int,
