@@ -193,3 +193,24 @@ def test_the_seeds_option_parses_ranges_and_refuses_nonsense():
     assert parse_seeds("1-3,7") == [1, 2, 3, 7] and parse_seeds(None) is None
     result = CliRunner().invoke(app, ["experiment", "wind", "--seeds", "one"])
     assert result.exit_code != 0 and "1,2,3 or 1-3" in result.output
+
+
+def test_controllers_experiment_hands_law_parameters_to_the_predictive_run_only(monkeypatch) -> None:
+    from tools.experiments import controllers
+    from tools.experiments.controllers import run_controllers
+    monkeypatch.setattr(controllers, "SCAN_GAINS", (0.5,))  # a one-point scan: the same code path
+    monkeypatch.setattr(controllers, "SCAN_LEAKS", (0.99,))
+    rows = run_controllers(BenchConfig(), ["10 m/s"], [1], seconds=TINY, settle_s=SETTLE, scan_fraction=1.0,
+                           laws=["integrator", "predictive"], law_params={"predictive": {"dither": 0.1}})
+    laws = rows[0]["laws"]
+    assert laws["predictive"]["controller"] == "predictive" and laws["predictive"]["law"] == {"dither": 0.1}
+    assert laws["integrator"]["law"] == {} and "optical_gain" in laws["predictive"]["law_state"]
+    with pytest.raises(ValueError, match="dither"):
+        run_controllers(BenchConfig(), ["10 m/s"], [1], laws=["predictive"], law_params={"predictive": {"dither": 2}})
+    with pytest.raises(ValueError, match="only predictive and policy"):
+        run_controllers(BenchConfig(), ["10 m/s"], [1], law_params={"integrator": {"gain": 1}})
+
+
+def test_controllers_cli_refuses_a_malformed_law_parameter() -> None:
+    result = CliRunner().invoke(app, ["experiment", "controllers", "--law-param", "dither=0.1"])
+    assert result.exit_code == 2 and "LAW.KEY=VALUE" in result.output

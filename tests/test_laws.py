@@ -16,20 +16,25 @@ from rtc.pipeline import Pipeline
 N_PIX, N_MODES, N_ACT = 40, 6, 10
 
 
-def toy(cls: type[Pipeline], **loop: object) -> tuple[Pipeline, np.ndarray, np.ndarray]:
-    """A linear sensor (``N_PIX`` pixels) of ``N_MODES`` modes and a DM of ``N_ACT`` actuators."""
+def toy(cls: type[Pipeline], flux_free: bool = False, **loop: object) -> tuple[Pipeline, np.ndarray, np.ndarray]:
+    """A linear sensor (``N_PIX`` pixels) of ``N_MODES`` modes and a DM of ``N_ACT`` actuators. ``flux_free``:
+    no mode changes the total flux (as in the ZWFS, which moves light between pixels), so the pipeline's flux
+    normalisation does not couple the modes."""
     rng = np.random.default_rng(1)
     im = rng.normal(size=(N_PIX, N_MODES))
+    if flux_free:
+        im -= im.mean(axis=0)
     m2c = rng.normal(size=(N_ACT, N_MODES)) * 0.01
     cfg = LoopConfig(**{"gain": 0.5, "leak": 1.0, "n_modes": N_MODES, **loop})
     return cls(np.ones(N_PIX, bool), np.ones(N_PIX), im, m2c, np.full(N_ACT, 0.5), cfg), im, m2c
 
 
 def run_plant(pipe: Pipeline, im: np.ndarray, m2c: np.ndarray, phi: np.ndarray, close_at: int,
-              seen: np.ndarray | float = 1.0, events: list | None = None) -> np.ndarray:
+              seen: np.ndarray | float = 1.0, events: list | None = None,
+              optical_gain: np.ndarray | float = 1.0) -> np.ndarray:
     """The toy bench with one frame of delay: frame k sees ``phi_k`` plus the DM of step k-1 (each mode of the
-    DM times ``seen``: the sensor's response to it, 1 as calibrated). Returns the true modal residual of every
-    frame; the pipeline's events go to ``events``."""
+    DM times ``seen``: the sensor's response to it, 1 as calibrated), each mode of the sum read times
+    ``optical_gain``. Returns the true modal residual of every frame; the pipeline's events go to ``events``."""
     applied = pipe.commands.copy()
     out = []
     for k, p in enumerate(phi):
@@ -37,7 +42,7 @@ def run_plant(pipe: Pipeline, im: np.ndarray, m2c: np.ndarray, phi: np.ndarray, 
             pipe.close()
         a = np.linalg.lstsq(m2c, applied - 0.5, rcond=None)[0]
         out.append(p + a)
-        result = pipe.step((1.0 + im @ (p + seen * a)).astype(np.float32))
+        result = pipe.step((1.0 + im @ (optical_gain * (p + seen * a))).astype(np.float32))
         if result.event and events is not None:
             events.append((k, result.event))
         applied = result.commands.copy()
@@ -93,6 +98,27 @@ def test_the_predictive_laws_guard_hands_a_mode_the_sensor_barely_sees_back_to_t
     assert np.sqrt(np.mean(residual[-300:] ** 2)) < np.sqrt(np.mean(phi ** 2))  # still correcting
     pred.open(reset=True)  # a new closing tries the prediction again
     assert not pred.fell_back and pred.fallbacks == 1
+
+
+def test_the_predictive_laws_dither_measures_each_bins_optical_gain() -> None:
+    """The sensor reads each mode times its optical gain, 1 in the first three modes and 0.4 in the last three
+    (the ZWFS's response shrinking with the residual): a dither of 0.3 of the residual measures both groups'
+    gains, and the law stays closed and corrects; without a dither the gain is taken as 1."""
+    k = np.arange(4000)[:, None]
+    noise = np.random.default_rng(5).normal(scale=0.001, size=(4000, N_MODES))
+    phi = 0.01 * np.sin(2 * np.pi * k * np.linspace(0.01, 0.06, N_MODES)[None, :] + np.arange(N_MODES)) + noise
+    g = np.array([1.0] * 3 + [0.4] * 3)
+    law = {"order": 4, "warmup": 500, "refit_modes": 2, "gain_bins": 2, "gain_memory": 2000}
+    pred, im, m2c = toy(PredictiveLaw, True, gain=0.5, leak=0.99, controller="predictive",
+                        law={**law, "dither": 0.3})
+    residual = run_plant(pred, im, m2c, phi, 200, optical_gain=g)
+    state = pred.describe()
+    np.testing.assert_allclose(state["optical_gain"], [1.0, 0.4], rtol=0.15)  # its noise: 1/(0.3 sqrt(3 x 2000))
+    assert pred.closed and state["predicting"]
+    assert np.sqrt(np.mean(residual[-1000:] ** 2)) < 0.3 * np.sqrt(np.mean(phi ** 2))
+    plain, _, _ = toy(PredictiveLaw, True, gain=0.5, leak=0.99, controller="predictive", law=law)
+    run_plant(plain, im, m2c, phi[:600], 200, optical_gain=g)
+    assert plain.describe()["optical_gain"] == [1.0, 1.0]
 
 
 def test_the_predictive_law_is_the_integrator_until_warmed_up() -> None:

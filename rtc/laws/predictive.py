@@ -39,10 +39,26 @@ directions the ZWFS barely sees (docs/results.md, "Control laws"). So the
 command is what the guard must watch.
 
 The POL reconstruction assumes the sensor reads the DM's modal offset with
-the calibrated interaction matrix, i.e. a linear, calibrated sensor: the
-ZWFS in closed loop. An optical gain below 1 leaves a share of the DM's
-offset in the POL estimate, which the predictor then partly re-applies (it
-converges like an integrator of that gain).
+the calibrated interaction matrix, i.e. a linear, calibrated sensor. The
+ZWFS in closed loop is not: its reference wave, and so its response, shrinks
+with the residual (its optical gain ``g`` < 1, N'Diaye et al. 2013), it reads
+``m = g (phi + a)``, and ``m - a`` keeps ``(1 - g) a`` of the DM's own offset,
+which the predictor then re-applies.
+
+With ``dither`` > 0 the law measures ``g`` in closed loop, as optical gains
+of pyramid sensors are tracked on sky with probe signals (Deo et al. 2019,
+A&A 629 A107), and reconstructs ``phi = m / g - a``. Every closed-loop
+command carries a dither ``d``: on each mode, a random sign (seeded, so runs
+repeat) times ``dither`` times that mode's RMS residual. The sign is white,
+so the law's own command, computed from earlier frames, is uncorrelated
+with the dither now on the DM, and so is the turbulence: the dither is an
+instrument, and ``g = <m . d> / <a . d>``, with ``a`` the offset on the DM
+(dither included), summed over the last ``gain_memory`` frames and over the
+modes of each of ``gain_bins`` groups of consecutive modes (one gain per
+group: a mode alone is too noisy). The dither adds about ``dither**2`` of
+the residual power; the integrator's state leaves it out (it would
+integrate it). On the bench it did not pay for itself, so it is off by
+default (docs/results.md, "Control laws").
 """
 from __future__ import annotations
 
@@ -54,6 +70,9 @@ from rtc.laws.modal import ModalLaw
 
 
 GUARD_FRAMES = 25  # the guard's average of the residual and command powers while predicting
+DITHER_SEED = 20  # the seed of the dither's signs (the same signs in every run: runs repeat)
+GAIN_MIN_FRAMES = 50  # dithered frames before the optical-gain estimate replaces 1
+GAIN_RANGE = (0.05, 2.0)  # the estimate is clipped to this range
 
 
 class PredictiveParams(BaseModel):
@@ -71,6 +90,10 @@ class PredictiveParams(BaseModel):
                            "whose residual and command powers are the guard's reference")
     fallback: float = Field(2.0, gt=1.0, description="back to the integrator when the residual or command power "
                             "exceeds this times its reference")
+    dither: float = Field(0.0, ge=0.0, le=0.5, description="closed-loop dither, times each mode's RMS residual, "
+                          "that measures the sensor's optical gain (0: none, the gain is taken as 1)")
+    gain_memory: int = Field(1000, ge=10, description="frames of the optical-gain estimate's memory")
+    gain_bins: int = Field(7, ge=1, description="groups of consecutive modes, one optical gain each")
 
 
 @njit(nogil=True, cache=True)
@@ -168,13 +191,27 @@ class PredictiveLaw(ModalLaw):
         self._power = np.zeros(2)
         self.fell_back = False
         self.fallbacks = 0
+        # the optical-gain tracking (``dither``): the signs, the dither on the DM now and next, each mode's
+        # residual power, the instrument's sums <m . d> and <a . d>, and the estimate
+        self._signs = np.random.default_rng(DITHER_SEED)
+        self._coin = np.zeros(n_modes, np.float32)
+        self._d = np.zeros(n_modes, np.float32)
+        self._m2 = np.zeros(n_modes, np.float32)
+        self._pol = np.zeros(n_modes, np.float32)
+        bins = min(self.params.gain_bins, n_modes)
+        self._bin_starts = np.linspace(0, n_modes, bins + 1).astype(np.int64)[:-1]
+        self._gain_sums = np.zeros((2, bins))
+        self._dithered = 0
+        self.optical_gain = np.ones(n_modes, np.float32)  # per mode, the estimate of its bin
 
     def open(self, reset: bool = True) -> None:
         """Open the loop; the predictor keeps what it learned (only a new number of modes starts it again)."""
         hist, rr, rb, w, learned, fallbacks = self._hist, self._rr, self._rb, self._w, self.learned, self.fallbacks
+        og, og_sums, dithered, m2 = self.optical_gain, self._gain_sums, self._dithered, self._m2
         super().open(reset)
         if hist.shape[0] == self.config.n_modes:
             self._hist, self._rr, self._rb, self._w, self.learned = hist, rr, rb, w, learned
+            self.optical_gain, self._gain_sums, self._dithered, self._m2 = og, og_sums, dithered, m2
         self.fallbacks = fallbacks
         self._closed_frames, self._ref_power, self._power, self.fell_back = 0, np.zeros(2), np.zeros(2), False
 
@@ -182,12 +219,24 @@ class PredictiveLaw(ModalLaw):
         prm = self.params
         m = self._m
         np.divide(ym, self._control.gains, out=m)  # the modal residual itself
+        pol_m = m
+        if prm.dither > 0.0:
+            if closed:
+                self._track_gain(m)
+            else:
+                self._d[:] = 0.0  # the DM is at the flat: no dither on it
+            pol_m = np.divide(m, self.optical_gain, out=self._pol)
         learn = self.learned >= prm.order  # the history holds real values from here
-        learn_and_predict(m, self._a, self._hist, self._rr, self._rb, self._w, prm.forget, learn, self._pred)
+        learn_and_predict(pol_m, self._a, self._hist, self._rr, self._rb, self._w, prm.forget, learn, self._pred)
         self.learned += 1
         self._refit()
         if not closed:
             return None
+        return self._dithered_command(self._command(m, ym))
+
+    def _command(self, m: np.ndarray, ym: np.ndarray) -> np.ndarray:
+        """This frame's modal command, before the dither: the integrator, or the prediction once trusted."""
+        prm = self.params
         self._closed_frames += 1
         power = np.array((np.dot(m, m), np.dot(self._a, self._a)))  # the residual's, the command's
         half = prm.reference // 2
@@ -202,8 +251,40 @@ class PredictiveLaw(ModalLaw):
                 return self._pred * np.float32(-prm.gain)
             self.fell_back = True
             self.fallbacks += 1
-        a = self._a * self.leak
+        a = self._a - self._d  # the integrator's state, without the dither on the DM now
+        a *= self.leak
         a -= ym
+        return a
+
+    def _track_gain(self, m: np.ndarray) -> None:
+        """One closed-loop frame of the optical-gain estimate: the residual ``m`` was read with the dither
+        ``self._d`` in the offset ``self._a`` on the DM."""
+        keep = 1.0 - 1.0 / self.params.gain_memory
+        if not self._m2.any():
+            self._m2[:] = m * m
+        else:
+            self._m2 += (1.0 - keep) * (m * m - self._m2)
+        if self._d.any():
+            self._gain_sums *= keep
+            self._gain_sums[0] += np.add.reduceat(m * self._d, self._bin_starts)
+            self._gain_sums[1] += np.add.reduceat(self._a * self._d, self._bin_starts)
+            self._dithered += 1
+            num, den = self._gain_sums
+            if self._dithered >= GAIN_MIN_FRAMES and np.all(den > 0.0):
+                per_bin = np.clip(num / den, *GAIN_RANGE)
+                self.optical_gain[:] = np.repeat(per_bin, np.diff(np.append(self._bin_starts, m.size)))
+
+    def _dithered_command(self, a: np.ndarray) -> np.ndarray:
+        """The command plus the next dither (kept: it is on the DM during the next frame)."""
+        if self.params.dither <= 0.0:
+            return a
+        np.sqrt(self._m2, out=self._d)
+        self._d /= self.optical_gain  # the residual's RMS, not the reading's
+        self._d *= np.float32(self.params.dither)
+        self._signs.random(dtype=np.float32, out=self._coin)
+        self._coin -= np.float32(0.5)
+        np.copysign(self._d, self._coin, out=self._d)
+        a += self._d
         return a
 
     def _refit(self) -> None:
@@ -222,5 +303,6 @@ class PredictiveLaw(ModalLaw):
         predicting = (self.learned >= self.params.warmup and self._closed_frames > self.params.reference
                       and not self.fell_back)
         return {"learned_frames": int(self.learned), "predicting": bool(predicting), "fell_back": self.fell_back,
-                "fallbacks": int(self.fallbacks),
+                "fallbacks": int(self.fallbacks), "optical_gain": [round(float(g), 4) for g in
+                                                                     self.optical_gain[self._bin_starts]],
                 "filter_sum_mean": float(w.sum(axis=1).mean()) if w.size else 0.0}

@@ -132,12 +132,15 @@ def run_core_bench(repeats: int = 300, residual_seconds: float = 10.0, memory: b
         items["rtc_step_over_bare_kernel"] = interleaved_ratio(lambda: pipe.react(frame), bare, repeats)
         items["rtc_step_int8_over_bare_kernel"] = interleaved_ratio(lambda: qp.react(frame), bare, repeats)
         # every named law's critical path and its whole step (rtc/controllers.py; the predictive law predicting)
-        for name in NAMES:
-            law = {"warmup": 1} if name == "predictive" else {}
-            lp = make_pipeline(cfg.with_changes(loop={"controller": name, "law": law}), cal, bench.wfs.detector.bias_adu)
+        # (and the predictive law with its optical-gain dither)
+        runs = [(name, name, {"warmup": 1} if name == "predictive" else {}) for name in NAMES]
+        runs.append(("predictive_dithered", "predictive", {"warmup": 1, "dither": 0.1}))
+        for label, name, law in runs:
+            lp = make_pipeline(cfg.with_changes(loop={"controller": name, "law": law}), cal,
+                               bench.wfs.detector.bias_adu)
             lp.close()
-            items[f"law_{name}_react_1thread"] = time_us(lambda: lp.react(frame), repeats * 3)
-            items[f"law_{name}_step_1thread"] = time_us(lambda: lp.step(frame), repeats * 3)
+            items[f"law_{label}_react_1thread"] = time_us(lambda: lp.react(frame), repeats * 3)
+            items[f"law_{label}_step_1thread"] = time_us(lambda: lp.step(frame), repeats * 3)
     pipe.open()
     pipe.close()
     loop = LockstepLoop(bench, pipe, cfg.loop.rate_hz)

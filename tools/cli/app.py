@@ -340,9 +340,12 @@ def experiment_controllers(
     config: Optional[Path] = typer.Option(None, help="TOML bench configuration the settings apply to"),
     jobs: int = typer.Option(DEFAULT_JOBS, "--jobs", "-j", min=1, help="(setting, seed) units at once, a process "
                              "each (the same numbers)"),
+    law_param: Optional[list[str]] = typer.Option(None, "--law-param", help="LAW.KEY=VALUE, a parameter of the "
+                                                  "predictive or policy law (repeatable), e.g. predictive.dither=0.1"),
 ) -> None:
     """Every control law on the same turbulence: the integrator at its best gain and leak, optimised modal
     gains, the predictive law, the learning hook's example policy; contrast, WFE, per-mode gains."""
+    from tools.cli.control import parse_law
     from tools.experiments.controllers import LAWS, run_controllers, setting_names, summarise
 
     try:
@@ -351,11 +354,17 @@ def experiment_controllers(
         fail(str(exc))
     chosen = [s.strip() for s in settings.split(",")] if settings else setting_names()
     law_list = ["integrator", *[x.strip() for x in laws.split(",") if x.strip() != "integrator"]] if laws else list(LAWS)
+    law_params: dict[str, dict] = {}
+    for item in law_param or []:
+        name, dot, rest = item.partition(".")
+        if not (dot and "=" in rest and name.strip()):
+            fail(f"--law-param {item!r}: expected LAW.KEY=VALUE, e.g. predictive.dither=0.1")
+        law_params.setdefault(name.strip(), {}).update(parse_law([rest]))
     with progress_bar(console) as bar:
         try:
             rows = run_controllers(base, chosen, parse_seeds(seeds) or [1], seconds=seconds, settle_s=settle,
                                    scan_fraction=scan_fraction, laws=law_list, jobs=jobs,
-                                   progress=StageProgress(bar), stop=stop_on_signals())
+                                   progress=StageProgress(bar), stop=stop_on_signals(), law_params=law_params)
         except ValueError as exc:
             fail(str(exc))
         except RuntimeError as exc:

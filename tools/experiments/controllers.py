@@ -28,12 +28,14 @@ process each.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from devices.science import annulus_contrast
+from rtc.config import LoopConfig
 from rtc.laws.modal_gains import optimise
 
 from tools.assembly.config import BenchConfig
@@ -50,6 +52,7 @@ SETTINGS: tuple[tuple[str, dict], ...] = (
 SCAN_GAINS = (0.3, 0.5, 0.8, 1.0)
 SCAN_LEAKS = (0.99, 0.999)
 LAWS = ("integrator", "modal-gains", "predictive", "policy")
+TUNABLE = ("predictive", "policy")  # the laws whose loop.law --law-param sets
 DEFAULT_SECONDS = 3.0
 SCAN_FRACTION = 0.4
 
@@ -72,8 +75,10 @@ def _law_row(res: ExperimentResult, floor: dict[str, float]) -> dict[str, Any]:
 
 
 def run_unit(base: BenchConfig, setting: str, seed: int, seconds: float, settle_s: float,
-             scan_fraction: float, laws: Sequence[str] = LAWS, progress: Progress | None = None) -> dict[str, Any]:
-    """Every law of ``laws`` on one setting and seed (module docstring); the JSON row."""
+             scan_fraction: float, laws: Sequence[str] = LAWS, progress: Progress | None = None,
+             law_params: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, Any]:
+    """Every law of ``laws`` on one setting and seed (module docstring); the JSON row. ``law_params``: the
+    ``loop.law`` of the predictive and the policy law, by name (default: their defaults)."""
     changes = dict(SETTINGS)[setting]
     cfg = base.with_changes(**changes).with_changes(seed=seed)
     steps = len(SCAN_GAINS) * len(SCAN_LEAKS) + len(laws)
@@ -113,9 +118,9 @@ def run_unit(base: BenchConfig, setting: str, seed: int, seconds: float, settle_
                               "predicted_residual_ratio": float(mg.residual_opt.sum() / mg.residual_now.sum())}
         rows["modal-gains"] = row
         tick("modal gains")
-    for law, loop in (("predictive", {"controller": "predictive", "law": {}}),
-                      ("policy", {"controller": "policy", "law": {}})):
+    for law in ("predictive", "policy"):
         if law in laws:
+            loop = {"controller": law, "law": dict((law_params or {}).get(law, {}))}
             rows[law] = _law_row(run_experiment(best_cfg.with_changes(loop=loop), seconds=seconds,
                                                 settle_s=settle_s), floor)
             tick(law)
@@ -126,7 +131,8 @@ def run_unit(base: BenchConfig, setting: str, seed: int, seconds: float, settle_
 def run_controllers(base: BenchConfig, settings: Sequence[str], seeds: Sequence[int], seconds: float = DEFAULT_SECONDS,
                     settle_s: float = 0.3, scan_fraction: float = SCAN_FRACTION, laws: Sequence[str] = LAWS,
                     jobs: int = 1, progress: Progress | None = None,
-                    stop: threading.Event | None = None) -> list[dict[str, Any]]:
+                    stop: threading.Event | None = None,
+                    law_params: Mapping[str, Mapping[str, Any]] | None = None) -> list[dict[str, Any]]:
     """:func:`run_unit` for every setting and seed, ``jobs`` at a time; the rows in setting, seed order."""
     unknown = [s for s in settings if s not in dict(SETTINGS)]
     if unknown:
@@ -134,13 +140,23 @@ def run_controllers(base: BenchConfig, settings: Sequence[str], seeds: Sequence[
     bad = [law for law in laws if law not in LAWS]
     if bad:
         raise ValueError(f"unknown law {bad[0]!r}; choose among {', '.join(LAWS)}")
+    odd = [name for name in (law_params or {}) if name not in TUNABLE]
+    if odd:
+        raise ValueError(f"no parameters for law {odd[0]!r}; only {' and '.join(TUNABLE)} take them")
+    law_params = {name: dict(p) for name, p in (law_params or {}).items()}
+    for name, params in law_params.items():  # refused here, before any worker starts
+        try:
+            LoopConfig(controller=name, law=params)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            raise ValueError(f"{name} law: {first['msg']} ({', '.join(map(str, first['loc']))})") from None
     units = [(s, seed) for s in settings for seed in seeds]
     if jobs <= 1:
         out = []
         for k, (s, seed) in enumerate(units):
             if stop is not None and stop.is_set():
                 raise RuntimeError("interrupted")
-            out.append(run_unit(base, s, seed, seconds, settle_s, scan_fraction, laws, progress))
+            out.append(run_unit(base, s, seed, seconds, settle_s, scan_fraction, laws, progress, law_params))
             if progress is not None:
                 progress("settings x seeds", k + 1, len(units))
         return out
@@ -151,7 +167,8 @@ def run_controllers(base: BenchConfig, settings: Sequence[str], seeds: Sequence[
         if progress is not None:
             progress("settings x seeds", len(results), len(units))
 
-    run_in_workers({(s, seed): (run_unit, (base, s, seed, seconds, settle_s, scan_fraction, laws)) for s, seed in units},
+    run_in_workers({(s, seed): (run_unit, (base, s, seed, seconds, settle_s, scan_fraction, laws, None, law_params))
+                    for s, seed in units},
                    jobs, done, stop)
     return [results[u] for u in units]
 
