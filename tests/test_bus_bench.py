@@ -368,6 +368,10 @@ def test_out_of_range_control_requests_are_refused_and_nothing_half_applied(live
     assert control(live, "status")["reconstructor"] == "arcsin"
     assert control(live, "set", {"gain": 0.4, "reconstructor": "linear"})["gain"] == 0.4
     ensure_closed(live)
+    # the DM learns of the closing from the RTC's event, after the close request returned: wait for it (and
+    # close again if the loop opened itself meanwhile, as a loaded machine's loop may)
+    assert wait_until(lambda: bus.query_json(live.session, live.topics.state("dm"))["loop_closed"]
+                      or ensure_closed(live), 10.0)
     with pytest.raises(bus.RemoteError, match="driving the DM"):
         bus.query_json(live.session, live.topics.control("dm", "flat"), {})
     with pytest.raises(bus.RemoteError, match="open it first"):
