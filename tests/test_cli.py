@@ -55,13 +55,20 @@ def test_usage_errors_exit_2(args: list[str]) -> None:
     assert result.exit_code == 2, (args, result.output)
 
 
-@pytest.mark.parametrize("args", [["status", "--interval", "0.2"], ["loop", "open"], ["node", "list"],
-                                  ["topic", "list", "--window", "0.2"], ["topic", "hz", "wfs/frame", "--duration", "1"],
-                                  ["node", "info", "rtc"], ["record", "/tmp/never-written.mcap", "--duration", "1"]])
-def test_no_bench_answered_exits_3_in_every_verb(args: list[str]) -> None:
-    result = ghost_here(*args, *nowhere())
-    assert result.exit_code == 3, (args, result.output)
-    assert "bench" in result.output or "answered" in result.output or "alive" in result.output
+NO_BENCH_VERBS = (["status", "--interval", "0.2"], ["loop", "open"], ["node", "list"],
+                  ["topic", "list", "--window", "0.2"], ["topic", "hz", "wfs/frame", "--duration", "1"],
+                  ["node", "info", "rtc"], ["record", "/tmp/never-written.mcap", "--duration", "1"])
+
+
+def test_no_bench_answered_exits_3_in_every_verb() -> None:
+    """Every verb at once, a process each on a port and root of its own: each waits out its own timeout."""
+    procs = [(args, subprocess.Popen([sys.executable, "-m", "tools.cli.app", *args, *nowhere()], cwd=REPO,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env={**os.environ, "COLUMNS": "200"})) for args in NO_BENCH_VERBS]
+    for args, proc in procs:
+        output, _ = proc.communicate(timeout=90)
+        assert proc.returncode == 3, (args, output)
+        assert "bench" in output or "answered" in output or "alive" in output, (args, output)
 
 
 def test_a_runtime_error_exits_1(tmp_path: Path) -> None:
