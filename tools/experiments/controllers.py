@@ -35,7 +35,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from devices.science import annulus_contrast
-from rtc.config import LoopConfig
+from rtc.config import LoopConfig, describe_validation_error
 from rtc.laws.modal_gains import optimise
 
 from tools.assembly.config import BenchConfig
@@ -148,8 +148,7 @@ def run_controllers(base: BenchConfig, settings: Sequence[str], seeds: Sequence[
         try:
             LoopConfig(controller=name, law=params)
         except ValidationError as exc:
-            first = exc.errors()[0]
-            raise ValueError(f"{name} law: {first['msg']} ({', '.join(map(str, first['loc']))})") from None
+            raise ValueError(f"{name} law: {describe_validation_error(exc)}") from None
     units = [(s, seed) for s in settings for seed in seeds]
     if jobs <= 1:
         out = []
