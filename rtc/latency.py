@@ -19,8 +19,6 @@ whose commands are not published (open loop) has no ``command`` and
 """
 from __future__ import annotations
 
-from collections import OrderedDict
-
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -37,7 +35,7 @@ STAGES: dict[str, tuple[str, str]] = {
     "readout_to_dm": ("readout", "applied"),
 }
 PERCENTILES = (50.0, 99.0, 99.9)
-_MAX_PENDING = 4096
+_SLOTS = 4096  # frames whose commands await their applied stamp: the last this many, by frame % _SLOTS
 
 
 
@@ -92,7 +90,9 @@ class LatencyLog:
         self.capacity = capacity
         self._frames = np.full(capacity, -1, dtype=np.int64)
         self._t = np.zeros((capacity, len(STAMPS)), dtype=np.int64)
-        self._pending: OrderedDict[int, int] = OrderedDict()
+        # the row of a frame whose commands await their applied stamp, at slot frame % _SLOTS (-1: none)
+        self._slot_frame = np.full(_SLOTS, -1, dtype=np.int64)
+        self._slot_row = np.zeros(_SLOTS, dtype=np.int64)
         self.n_recorded = 0
         self.overruns = {"compute": 0, "chain": 0}
         self.worst_us = {"compute": 0.0, "chain": 0.0}
@@ -101,7 +101,7 @@ class LatencyLog:
         """Forget every frame and zero the counters."""
         self._frames[:] = -1
         self._t[:] = 0
-        self._pending.clear()
+        self._slot_frame[:] = -1
         self.n_recorded = 0
         self.overruns = {"compute": 0, "chain": 0}
         self.worst_us = {"compute": 0.0, "chain": 0.0}
@@ -110,16 +110,13 @@ class LatencyLog:
                compute: int, command: int = 0) -> bool:
         """Stamps of one processed frame (``command`` = 0 if none was published); True on overrun."""
         row = self.n_recorded % self.capacity
-        old = int(self._frames[row])
-        if old >= 0 and self._pending.get(old) == row:
-            del self._pending[old]
-        self._frames[row] = frame
+        self._frames[row] = frame  # a slot still naming this row's old frame no longer matches it
         self._t[row] = (exposure, readout, wfs_publish, receive, compute, command, 0)
         self.n_recorded += 1
         if command:
-            self._pending[frame] = row
-            if len(self._pending) > _MAX_PENDING:
-                self._pending.popitem(last=False)
+            slot = frame % _SLOTS
+            self._slot_frame[slot] = frame
+            self._slot_row[slot] = row
         compute_us = (compute - receive) / 1e3
         self.worst_us["compute"] = max(self.worst_us["compute"], compute_us)
         if compute_us > self.budget.compute_us:
@@ -129,16 +126,30 @@ class LatencyLog:
 
     def applied(self, frame: int, t_applied: int) -> bool | None:
         """The DM applied the commands of ``frame``; None if unknown, else True on a chain overrun."""
-        row = self._pending.pop(frame, None)
-        if row is None:
-            return None
-        self._t[row, _COL["applied"]] = t_applied
-        chain_us = (t_applied - self._t[row, _COL["wfs_publish"]]) / 1e3
-        self.worst_us["chain"] = max(self.worst_us["chain"], chain_us)
-        if self.budget.chain_us is not None and chain_us > self.budget.chain_us:
-            self.overruns["chain"] += 1
-            return True
-        return False
+        known, over = self.applied_many(np.array([frame], np.int64), np.array([t_applied], np.int64))
+        return None if not known else over > 0
+
+    def applied_many(self, frames: np.ndarray, t_applied: np.ndarray) -> tuple[int, int]:
+        """The DM applied the commands of ``frames`` (int64, >= 0) at ``t_applied``; the first stamp of a frame
+        counts, unknown frames are ignored. Returns (frames known, chain overruns among them)."""
+        if frames.size > 1:  # a frame twice (the RTC re-sent its commands): its first stamp
+            frames, first = np.unique(frames, return_index=True)
+            t_applied = t_applied[first]
+        slots = frames % _SLOTS
+        known = self._slot_frame[slots] == frames
+        rows = self._slot_row[slots[known]]
+        current = self._frames[rows] == frames[known]  # the ring has not reused the row since
+        rows, slots = rows[current], slots[known][current]
+        if rows.size == 0:
+            return 0, 0
+        self._slot_frame[slots] = -1
+        t = t_applied[known][current]
+        self._t[rows, _COL["applied"]] = t
+        chain_us = (t - self._t[rows, _COL["wfs_publish"]]) / 1e3
+        self.worst_us["chain"] = max(self.worst_us["chain"], float(chain_us.max()))
+        over = 0 if self.budget.chain_us is None else int(np.count_nonzero(chain_us > self.budget.chain_us))
+        self.overruns["chain"] += over
+        return int(rows.size), over
 
     def rows(self, last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(frames, stamps) of the last ``last`` recorded frames (all kept if None), oldest first."""

@@ -33,7 +33,7 @@ from rtc.pipeline import Pipeline
 from rtc.telemetry import LoopStats
 from rtc.transport import bus, wire
 from rtc.transport.runtime import RtcNodeConfig
-from rtc.transport.shell import RTC_LOCAL_FRAME0, is_loop_frame
+from rtc.transport.shell import CALIBRATION_FRAME0, RTC_LOCAL_FRAME0
 
 FRAME_DTYPES = (np.dtype("<u2"), np.dtype("<f4"))
 Event = Callable[..., None]
@@ -163,13 +163,13 @@ class FramePath:
         """Publish commands no frame caused (loop opened, calibration pokes) with this frame counter."""
         return self._command.put(commands, frame, 0, 0, time.time_ns())
 
-    def on_dm_state(self, sample: wire.Sample | None, reason: Any) -> None:
-        """A DM state: the applied stamp of a loop command closes its latency chain."""
-        if sample is not None:
-            self.last_dm_state_ns = time.time_ns()
-        if sample is not None and is_loop_frame(sample.frame):
-            with self.latency_lock:  # not the frame lock: this runs on Zenoh's thread (see ``latency_lock``)
-                self.latency.applied(sample.frame, sample.t_aux_ns)
+    def on_dm_states(self, frames: np.ndarray, t_applied: np.ndarray) -> None:
+        """DM states (frame counters and applied stamps, ``bus.subscribe_stamps``): the applied stamp of a
+        loop command closes its latency chain."""
+        self.last_dm_state_ns = time.time_ns()
+        loop = (frames >= 0) & (frames < CALIBRATION_FRAME0)  # is_loop_frame
+        with self.latency_lock:  # not the frame lock: this runs on Zenoh's thread (see ``latency_lock``)
+            self.latency.applied_many(frames[loop], t_applied[loop])
 
     def reset(self) -> None:
         """Counters and latency back to zero (the caller holds :attr:`lock`; reject counts are cumulative)."""

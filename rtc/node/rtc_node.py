@@ -88,7 +88,7 @@ class RtcNode:
         self.reporter = Reporter(self.path, self.control, frames, self.settings, ctx.rate_hz, telemetry, latency,
                                  self._event, lambda: {"bus_sched": shell.bus_sched,
                                                        "cpu_latency": shell.cpu_latency})
-        shell.subscribe(t.dm_state, self.path.on_dm_state)
+        shell.subscribe_stamps(t.dm_state, self.path.on_dm_states)
         # the verbs' thread runs below the loop and Zenoh's threads, above every ordinary thread: on a
         # full CPU an ordinary thread waited for a CPU far longer than the change took (docs/performance.md)
         worker = shell.worker("rtc-control", priority=max(0, ctx.runtime.sched.bus_priority - 1))

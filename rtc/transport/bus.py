@@ -40,7 +40,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from rtc.transport import keys, sched, wire
+from rtc.transport import keys, native, sched, wire
 from rtc.transport.local_link import LinkSender
 
 log = logging.getLogger(__name__)
@@ -296,6 +296,8 @@ class Publisher:
     def __init__(self, publisher: zenoh.Publisher, link: LinkSender | None = None, batch_ns: int = 0) -> None:
         self._pub = publisher
         self.link = link
+        # the link's datagrams are written and sent in compiled code (rtc.transport.native)
+        self._outbox = None if link is None else native.LinkOutbox(link.fileno(), link.address)
         self.batch = Batch(publisher, batch_ns) if link is not None and batch_ns > 0 else None
         self._matched = threading.Event()
         self._listener: Any = None
@@ -326,6 +328,20 @@ class Publisher:
     def put(self, array: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int,
             t_aux_ns: int = 0) -> int:
         """Encode and publish an array; return its ``t_publish_ns`` stamp."""
+        outbox = self._outbox
+        code = None if outbox is None else wire.DTYPE_CODES.get(array.dtype)
+        if code is not None and array.flags.c_contiguous and array.ndim <= wire.MAX_NDIM:
+            sent, t_publish_ns, length = outbox.send(array, code, frame, t_exposure_ns, t_readout_ns, t_aux_ns)
+            payload, attachment = outbox.encoded(length)
+            if sent:
+                self.link.sent += 1
+            if (sent or self.link.send(attachment, payload)) and self.batch is not None:  # not sent: the socket says why
+                self.batch.add(payload, attachment, t_publish_ns)
+                return t_publish_ns
+            if self.batch is not None:
+                self.batch.flush()  # the stream stays in order
+            self._pub.put(payload, attachment=attachment)
+            return t_publish_ns
         t_publish_ns = time.time_ns()
         payload, attachment = wire.encode(array, frame, t_exposure_ns, t_readout_ns,
                                           t_publish_ns, t_aux_ns)
@@ -429,6 +445,40 @@ def subscribe(
         counter.count(exc.reason)
         log.debug("rejected sample on %s: %s", key_expr, exc)
         _call(callback, counter, None, exc.reason)
+
+    return Subscription(session.declare_subscriber(key, on_sample), counter)
+
+
+def subscribe_stamps(
+    session: zenoh.Session,
+    key: str,
+    callback: Callable[[np.ndarray, np.ndarray], None],
+    *,
+    rejects: wire.RejectCounter | None = None,
+) -> Subscription:
+    """Subscribe to when a stream's samples happened: their frame counters and ``t_aux`` stamps only.
+
+    For a node that needs the stamps of a fast stream, not its arrays (the RTC closes each frame's latency
+    chain with the DM state's applied stamp): the headers of each message (one sample or a batch) are read
+    and checked in compiled code (:func:`rtc.transport.native.stamps`), the payloads never decoded.
+    ``callback(frames, t_aux)`` is called once per message with two int64 arrays (frame counters as the
+    int64 of their bits); malformed messages are counted, not passed on.
+    """
+    counter = rejects if rejects is not None else wire.RejectCounter()
+
+    def on_sample(zs: zenoh.Sample) -> None:
+        if zs.kind != zenoh.SampleKind.PUT or zs.attachment is None:
+            if zs.kind == zenoh.SampleKind.PUT:
+                counter.count(wire.Reason.BAD_HEADER)
+            return
+        header = np.frombuffer(zs.attachment.to_bytes(), np.uint8)
+        k = header.size // wire.HEADER_SIZE
+        frames, t_aux = np.empty(k, np.int64), np.empty(k, np.int64)
+        n = native.stamps(header, len(zs.payload), frames, t_aux)
+        if n < 0:
+            counter.count(native.REASONS[-1 - n])
+            return
+        _call(callback, counter, frames, t_aux)
 
     return Subscription(session.declare_subscriber(key, on_sample), counter)
 

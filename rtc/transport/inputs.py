@@ -15,9 +15,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import zenoh
 
-from rtc.transport import bus, local_link, sched, wire
+from rtc.transport import bus, local_link, native, sched, wire
 
 log = logging.getLogger(__name__)
 BUS_DRAIN_S = 0.02  # a linked queue whose link is silent this long takes Zenoh's own samples
@@ -84,9 +85,11 @@ class PulledLink:
         self.superseded = self.via_link = self.via_bus = 0
         self._claims = local_link.Claims()
         self._link: local_link.LinkReceiver | None = None
+        self._inbox: native.LinkInbox | None = None
         if link is not None:
             try:
                 self._link = local_link.LinkReceiver(link)
+                self._inbox = native.LinkInbox(self._link.fileno(), expect, reject_nonfinite, key)
             except local_link.LinkBusy as exc:
                 log.warning("%s: %s comes by Zenoh only", exc, key)
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
@@ -111,14 +114,34 @@ class PulledLink:
         self.sample = sample
         return True
 
+    def _take_link(self, inbox: native.LinkInbox) -> int:
+        """Every datagram the link queued, checked in compiled code; how many good ones were newer."""
+        _received, n_ids, good, row, _t, _woken = inbox.take(False)
+        if _received == 0:
+            return 0
+        for reason in inbox.rejected():
+            self.rejects.count(reason)
+        kept = None if row < 0 else inbox.kept_identity()
+        fresh = False
+        for i in range(n_ids):
+            identity = native.identity(inbox.ids, i)
+            new = self._claims.claim_identity(identity)
+            if identity == kept:
+                fresh = new
+        if kept is None or not fresh:
+            return 0
+        if self.sample is not None and kept[1] <= self.sample.t_publish_ns:
+            self.superseded += good
+            return 0
+        self.sample = inbox.sample(row)
+        self.via_link += good
+        return good
+
     def latest(self) -> wire.Sample | None:
         """The newest good sample so far (None before the first)."""
         newer = 0
-        if self._link is not None:
-            while (datagram := self._link.try_recv()) is not None:
-                if datagram and self._take(*local_link.split(datagram)):
-                    self.via_link += 1
-                    newer += 1
+        if self._inbox is not None:
+            newer = self._take_link(self._inbox)
         while (zs := self._sub.try_recv()) is not None:
             if zs.kind != zenoh.SampleKind.PUT:
                 continue
@@ -224,7 +247,7 @@ class SampleQueue:
         self.session, self.key, self._handle = session, key, handle
         self._poll = poll
         self._due_ns = 0  # when the link's next sample is due (polling), 0: not known
-        self._last_datagram: bytes | None = None
+        self._last_datagram: np.ndarray | None = None  # polling: the last good datagram, rehearsed
         self.polled = 0
         self._realtime = realtime
         self.policy = "other"
@@ -238,9 +261,11 @@ class SampleQueue:
         self._claims = local_link.Claims()
         self._link_t_publish = 0  # publish stamp of the newest sample the link brought
         self._link: local_link.LinkReceiver | None = None
+        self._inbox: native.LinkInbox | None = None
         if link is not None:
             try:
                 self._link = local_link.LinkReceiver(link, timeout_s=BUS_DRAIN_S)
+                self._inbox = native.LinkInbox(self._link.fileno(), expect, reject_nonfinite, key)
             except local_link.LinkBusy as exc:
                 log.warning("%s: %s comes by Zenoh only", exc, key)
         # without a link Zenoh's thread always takes samples as they come; with one, only while it is silent
@@ -344,61 +369,73 @@ class SampleQueue:
             with self._lock:
                 self._take_bus(zs, t_zs)
 
-    def _next_datagram(self, link: local_link.LinkReceiver) -> bytes | None:
-        """The link's next datagram: blocking, or by :class:`Poll` around the time it is due."""
+    def _next(self, link: local_link.LinkReceiver, inbox: native.LinkInbox) -> tuple:
+        """The link's next datagrams (:func:`rtc.transport.native.take`): blocking, or by :class:`Poll`
+        around the time they are due."""
         poll, due = self._poll, self._due_ns
         if poll is None or due == 0:
-            return link.recv()  # None when the link was silent for BUS_DRAIN_S
+            return inbox.take(True)  # nothing received when the link was silent for BUS_DRAIN_S
         self._due_ns = 0
         wait_ns = due - poll.lead_ns - time.time_ns()
         if wait_ns > 0 and select.select((link,), (), (), wait_ns / 1e9)[0]:
-            return link.try_recv()
+            return inbox.take(False)
         give_up = due + poll.lead_ns
         idle, every = poll.idle, poll.rehearse_every
         n = 0
-        while not link.ready() or (datagram := link.try_recv()) is None:  # ready(): keeps the GIL
+        while not link.ready() or (taken := inbox.take(False))[0] == 0:  # ready(): keeps the GIL
             if time.time_ns() > give_up:
-                return link.recv()
+                return inbox.take(True)
             idle()
             n += 1
             if n % every == 0:
                 self._rehearse()
         self.polled += 1
-        return datagram
+        return taken
 
     def _rehearse(self) -> None:
-        """Split, identify and decode the last good datagram again, discarding the result.
+        """Check the last good datagram again, make its sample and check that, discarding the results.
 
         Code not run for a frame period runs several times slower (its
         instructions and data leave the caches); rehearsed, the real frame's
-        decoding finds them there (docs/performance.md).
-        The datagram decoded before, so it decodes again: no reject is counted.
+        checks find them there (docs/performance.md).
         """
-        if self._last_datagram is not None:
-            payload, att = local_link.split(self._last_datagram)
-            wire.identity(att)
-            self._decode(payload, att, self.key)
+        if self._last_datagram is not None and self._inbox is not None:
+            sample = self._inbox.rehearse(self._last_datagram)
+            if sample is not None and self._check is not None:
+                self._check(sample)
+
+    def _claim_link(self, inbox: native.LinkInbox, n_ids: int, row: int) -> bool:
+        """Claim every datagram's identity; whether the kept one (``row``) was not claimed before."""
+        kept = None if row < 0 else inbox.kept_identity()
+        fresh = False
+        for i in range(n_ids):
+            identity = native.identity(inbox.ids, i)
+            if self._claims.claim_identity(identity) and identity == kept:
+                fresh = True
+        return fresh
 
     def _run_link(self, link: local_link.LinkReceiver) -> None:
         self._start_thread()
+        inbox = self._inbox
+        assert inbox is not None
         while True:
-            datagram = self._next_datagram(link)
-            t_dg = time.time_ns()
+            received, n_ids, good, row, t_receive, _woken = self._next(link, inbox)
             if self._stop.is_set():
                 return
             with self._lock:
-                newest, t_receive, good = None, 0, 0
-                while datagram is not None:
-                    if datagram:  # empty: a wake-up
-                        payload, att = local_link.split(datagram)
-                        if self._claims.claim(att):
-                            sample = self._decode(payload, att, self.key)
-                            if sample is not None:
-                                self._last_datagram = datagram
-                                good += 1
-                                newest, t_receive = sample, t_dg
-                    datagram = link.try_recv()
-                    t_dg = time.time_ns()
+                newest = None
+                if received:
+                    for reason in inbox.rejected():
+                        self.rejects.count(reason)
+                    if row >= 0 and self._claim_link(inbox, n_ids, row):
+                        sample = inbox.sample(row)
+                        reason = self._check(sample) if self._check is not None else None
+                        if reason is not None:
+                            self.rejects.count(reason)
+                        else:
+                            newest = sample
+                            if self._poll is not None:
+                                self._last_datagram = inbox.datagram(row)
                 if newest is not None:
                     self._by_bus.clear()
                     if self._poll is not None:

@@ -77,6 +77,10 @@ class LinkSender:
         self.sent += 1
         return True
 
+    def fileno(self) -> int:
+        """The socket's descriptor (for ``rtc.transport.native``)."""
+        return self._sock.fileno()
+
     def close(self) -> None:
         self._sock.close()
 
@@ -171,8 +175,10 @@ class Claims:
         A header of the wrong size has no identity: always True (the decoder rejects it).
         """
         identity = wire.identity(attachment)
-        if identity is None:
-            return True
+        return True if identity is None else self.claim_identity(identity)
+
+    def claim_identity(self, identity: tuple[int, int]) -> bool:
+        """:meth:`claim` by the identity itself (``(frame, t_publish_ns)``, e.g. from ``native.take``)."""
         if identity in self._seen:
             return False
         self._seen[identity] = None

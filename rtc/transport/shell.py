@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import numpy as np
 import zenoh
 
 from rtc.transport import bus, keys, local_link, memory, sched, wire
@@ -158,6 +159,11 @@ class Shell:
 
     def subscribe(self, key: str, callback: bus.SampleCallback, **kwargs: Any) -> bus.Subscription:
         sub = bus.subscribe(self.session, key, callback, **kwargs)
+        self._handles.append(sub)
+        return sub
+
+    def subscribe_stamps(self, key: str, callback: Callable[[np.ndarray, np.ndarray], None]) -> bus.Subscription:
+        sub = bus.subscribe_stamps(self.session, key, callback)
         self._handles.append(sub)
         return sub
 
