@@ -37,8 +37,10 @@ from typing import Any
 import numpy as np
 
 from devices.dm import DeformableMirror, apply_to_grid
+from devices.nodes.dm_native import ST_LAST_COMMAND_NS, ST_FRAME, ST_APPLIED, ST_CLIPPED_ACTUATORS, \
+    ST_CLIPPED_COMMANDS, ST_LOCAL, ST_POLLED, ST_RECEIVED, ST_SUPERSEDED, DmNativePath
 from rtc.transport import bus, inputs, sched, wire
-from rtc.transport.inputs import Poll
+from rtc.transport.inputs import Poll, SampleQueue
 from rtc.transport.runtime import SafeState
 from rtc.transport.shell import DM_LOCAL_FRAME0, NodeContext, Shell, rate_since
 
@@ -105,9 +107,19 @@ class DmNode:
         # the RTC's publish stamp against this host's clock: across hosts, clocks synchronised (NTP, PTP)
         # well within ``watchdog_ms``.
         self._max_age_ns = None if ctx.lockstep else int(self.settings.watchdog_ms * 1e6)
-        self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
-                                     reject_nonfinite=True, check=self._fresh,
-                                     realtime=ctx.runtime.sched.rt_priority, link=True, poll=self._poll())
+        self._native: DmNativePath | None = None
+        self._commands: SampleQueue | None = None
+        if shell.links:  # real time on one host: the command path in compiled code (devices.nodes.dm_native)
+            period_ns = int(1e9 / ctx.rate_hz)
+            self._native = shell.track(DmNativePath(
+                shell.session, t.dm_command, shell.link_address(t.dm_command), self._state, self.dm.n_act,
+                self._cells, self.dm.layout.shape, self._max_age_ns or 0, period_ns,
+                poll_lead_ns(ctx.runtime.sched.dm_poll_us, period_ns), shell.batch_ns,
+                ctx.runtime.sched.rt_priority))
+        else:
+            self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
+                                         reject_nonfinite=True, check=self._fresh,
+                                         realtime=ctx.runtime.sched.rt_priority, link=True, poll=self._poll())
         shell.subscribe_json(t.rtc_events, self._on_rtc_event)
         shell.serve(t.control("dm", "flat"), self._control("flat", lambda: self.flat))
         shell.serve(t.control("dm", "zero"), self._control("zero", lambda: self.zero))
@@ -153,6 +165,9 @@ class DmNode:
     def apply_local(self, commands: np.ndarray) -> None:
         """Apply a state the RTC did not command (start, control, watchdog): a DM-local frame."""
         self._local_frames += 1
+        if self._native is not None:  # on the command thread, which alone applies
+            self._native.apply_local(np.asarray(commands, np.float32), DM_LOCAL_FRAME0 + self._local_frames)
+            return
         self.apply(commands, DM_LOCAL_FRAME0 + self._local_frames, 0, 0)
 
     def _fresh(self, sample: wire.Sample) -> wire.Reason | None:
@@ -181,9 +196,15 @@ class DmNode:
         elif msg.value.get("event") == "loop_opened":
             self.loop_closed = False
 
+    def _last_command(self) -> int:
+        """When the last command was received (ns), by either path."""
+        if self._native is not None:
+            return int(self._native.st[ST_LAST_COMMAND_NS])
+        return self._last_command_ns
+
     def _driven(self) -> bool:
         recent_ns = max(5e8, 2e6 * self.settings.watchdog_ms)
-        return self.loop_closed and time.time_ns() - self._last_command_ns < recent_ns
+        return self.loop_closed and time.time_ns() - self._last_command() < recent_ns
 
     def _control(self, verb: str, target: Callable[[], np.ndarray]):
         def handler(_key: str, _request: Any) -> dict[str, Any]:
@@ -219,7 +240,7 @@ class DmNode:
         timeout_ns = self.settings.watchdog_ms * 1e6
         tripped_at = -1
         while not stop.wait(self.settings.watchdog_ms / 4e3):
-            last = max(self._last_command_ns, self._closed_at_ns)
+            last = max(self._last_command(), self._closed_at_ns)
             silence = time.time_ns() - last
             if self.loop_closed and last and silence > timeout_ns and tripped_at != last:
                 tripped_at = last
@@ -230,15 +251,34 @@ class DmNode:
                 "watchdog_ms": self.settings.watchdog_ms, "safe_state": self.settings.safe_state.value,
                 "flat_from": self.flat_from}
 
+    def applied_frame(self) -> int:
+        """The frame counter of the state on the mirror."""
+        return int(self._native.st[ST_FRAME]) if self._native is not None else self.frame
+
     def state(self) -> dict[str, Any]:
-        with self._lock:
-            commands = self.commands.tolist()
-        return {**self.counts, "rejected": self._commands.rejects.as_dict(),
-                "superseded": self._commands.superseded, "frame": self.frame,
-                "commands_polled": self._commands.polled,
-                "commands_via": {"link": self._commands.via_link, "zenoh": self._commands.via_bus},
-                "command_sched": self._commands.policy, "bus_sched": self.shell.bus_sched, "cpus": sched.cpus(),
-                "loop_closed": self.loop_closed, "rate_hz": rate_since(self.counts["applied"], self.t0_ns),
+        n = self._native
+        if n is not None:
+            st = n.st.tolist()
+            commands = n.commands.tolist()
+            counts = {"received": st[ST_RECEIVED], "applied": st[ST_APPLIED],
+                      "clipped_commands": st[ST_CLIPPED_COMMANDS], "clipped_actuators": st[ST_CLIPPED_ACTUATORS],
+                      "watchdog": self.counts["watchdog"]}
+            queue = {"rejected": n.rejected(), "superseded": st[ST_SUPERSEDED], "frame": st[ST_FRAME],
+                     "commands_polled": st[ST_POLLED],
+                     "commands_via": {"link": st[ST_APPLIED] - st[ST_LOCAL] - n.via_bus, "zenoh": n.via_bus},
+                     "command_sched": n.policy, "command_path": "compiled",
+                     "states_published": {"messages": n.ring.messages, "samples": n.ring.samples,
+                                          "dropped": n.ring.dropped}}
+        else:
+            q = self._commands
+            with self._lock:
+                commands = self.commands.tolist()
+            counts = dict(self.counts)
+            queue = {"rejected": q.rejects.as_dict(), "superseded": q.superseded, "frame": self.frame,
+                     "commands_polled": q.polled, "commands_via": {"link": q.via_link, "zenoh": q.via_bus},
+                     "command_sched": q.policy, "command_path": "python"}
+        return {**counts, **queue, "bus_sched": self.shell.bus_sched, "cpus": sched.cpus(),
+                "loop_closed": self.loop_closed, "rate_hz": rate_since(counts["applied"], self.t0_ns),
                 "commands": commands}
 
     def close(self) -> None:

@@ -325,6 +325,11 @@ class Publisher:
         """Key expression published to."""
         return str(self._pub.key_expr)
 
+    @property
+    def zenoh(self) -> zenoh.Publisher:
+        """The Zenoh publisher itself (for a sender whose Zenoh copies go another way, ``native.Ring``)."""
+        return self._pub
+
     def put(self, array: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int,
             t_aux_ns: int = 0) -> int:
         """Encode and publish an array; return its ``t_publish_ns`` stamp."""

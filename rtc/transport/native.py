@@ -23,19 +23,26 @@ stays the definition of the format, and tests hold the two equal.
 """
 from __future__ import annotations
 
+import logging
 import math
+import os
 import socket
+import threading
+import time
 
 import numpy as np
 from numba import njit, types
 
 from rtc.transport import wire
 
+log = logging.getLogger(__name__)
+
 # libc by symbol name (linked when the code loads, so the compiled functions can be cached); pointers as intp
 _recv = types.ExternalFunction("recv", types.intp(types.int32, types.intp, types.uintp, types.int32))
 _sendto = types.ExternalFunction("sendto", types.intp(types.int32, types.intp, types.uintp, types.int32,
                                                       types.intp, types.uint32))
 _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
+_ppoll = types.ExternalFunction("ppoll", types.int32(types.intp, types.uint64, types.intp, types.intp))
 
 MSG_DONTWAIT = 0x40
 CLOCK_REALTIME = 0
@@ -53,7 +60,7 @@ GOOD = -1
 ITEMSIZE = np.zeros(256, np.int64)
 for _dt, _code in wire.DTYPE_CODES.items():
     ITEMSIZE[_code] = _dt.itemsize
-_F4 = wire.DTYPE_CODES[np.dtype("<f4")]
+F4 = _F4 = wire.DTYPE_CODES[np.dtype("<f4")]
 _C8 = wire.DTYPE_CODES[np.dtype("<c8")]
 _F8 = wire.DTYPE_CODES[np.dtype("<f8")]
 _MAGIC = np.frombuffer(wire.MAGIC, np.uint8).copy()
@@ -69,6 +76,32 @@ def now_ns(ts: np.ndarray) -> int:
     """``time.time_ns()`` (CLOCK_REALTIME) into and from the int64 pair ``ts``."""
     _clock_gettime(CLOCK_REALTIME, ts.ctypes.data)
     return ts[0] * 1_000_000_000 + ts[1]
+
+
+@njit(nogil=True, cache=True)
+def _poll_fd(fd: int, timeout_ns: int) -> bool:
+    """Whether socket ``fd`` has a datagram queued, waiting up to ``timeout_ns`` (0: just ask; -1: no limit)."""
+    pfd = np.zeros(1, np.int64)  # struct pollfd {int fd; short events; short revents}: POLLIN = 1
+    pfd[0] = np.int64(fd) | (np.int64(1) << 32)
+    spec = np.zeros(2, np.int64)
+    if timeout_ns >= 0:
+        spec[0] = timeout_ns // 1_000_000_000
+        spec[1] = timeout_ns % 1_000_000_000
+    n = _ppoll(pfd.ctypes.data, 1, spec.ctypes.data if timeout_ns >= 0 else 0, 0)
+    return n > 0 and ((pfd[0] >> 48) & 1) == 1
+
+
+@njit(nogil=True, cache=True)
+def readable(fd: int) -> bool:
+    """Whether socket ``fd`` has a datagram queued (no wait)."""
+    return _poll_fd(fd, 0)
+
+
+@njit(nogil=True, cache=True)
+def wait_readable(fd: int, until_ns: int, ts: np.ndarray) -> bool:
+    """Wait until socket ``fd`` has a datagram or the wall clock reaches ``until_ns``; whether one came."""
+    left = until_ns - now_ns(ts)
+    return _poll_fd(fd, left) if left > 0 else readable(fd)
 
 
 @njit(nogil=True, cache=True)
@@ -396,3 +429,104 @@ class LinkOutbox:
     def encoded(self, length: int) -> tuple[bytes, bytes]:
         """``(payload, attachment)`` of the datagram last written (for the Zenoh copy)."""
         return self.out[HEADER:length].tobytes(), self.out[:HEADER].tobytes()
+
+
+# --- the Zenoh copies of a stream sent in compiled code: a ring the sender writes, a thread that publishes it
+
+RING_SEQ, RING_SIGNALLED, RING_T_FIRST = 0, 1, 2  # Ring.ctl: samples put, put when last signalled, first since
+
+
+@njit(nogil=True, cache=True)
+def ring_put(slots: np.ndarray, lengths: np.ndarray, ctl: np.ndarray, src: np.ndarray, n: int, window_ns: int,
+             t_ns: int, signal_fd: int, signal_address: np.ndarray) -> None:
+    """Copy the datagram ``src[:n]`` into the ring's next slot, then wake its publisher (an empty datagram
+    to ``signal_address``) if ``window_ns`` is 0 or the first sample since the last wake is that old."""
+    seq = ctl[RING_SEQ]
+    slot = seq % slots.shape[0]
+    slots[slot, :n] = src[:n]
+    lengths[slot] = n
+    if ctl[RING_SIGNALLED] == seq:  # the first since the last wake
+        ctl[RING_T_FIRST] = t_ns
+    ctl[RING_SEQ] = seq + 1  # x86: the slot's bytes are visible before the count (stores are not reordered)
+    if window_ns == 0 or t_ns - ctl[RING_T_FIRST] >= window_ns:
+        ctl[RING_SIGNALLED] = seq + 1
+        _sendto(signal_fd, src.ctypes.data, 0, MSG_DONTWAIT, signal_address.ctypes.data, signal_address.size)
+
+
+class Ring:
+    """The Zenoh copies of one linked stream, written by compiled code and published by a thread of its own.
+
+    The compiled sender puts each datagram it sent on the link into a slot (:func:`ring_put`) and, once per
+    ``window_ns`` (every sample when 0, as :class:`rtc.transport.bus.Batch` does below two frames per
+    window), wakes the publisher with an empty datagram on a socket of the ring's own. The publisher
+    (:meth:`run`) publishes what was put since its last turn as one batch message (one sample: a message of
+    its own), and on its own every ``window_ns`` or 20 ms, what a stream that went quiet left. Samples the
+    publisher fell more than ``len(slots)`` behind on are lost and counted in ``dropped``.
+    """
+
+    def __init__(self, publish, name: str, slot_bytes: int, window_ns: int, slots: int = 256) -> None:
+        self.publish, self.name, self.window_ns = publish, name, window_ns
+        self.slots = np.zeros((slots, slot_bytes), np.uint8)
+        self.lengths = np.zeros(slots, np.int64)
+        self.ctl = np.zeros(4, np.int64)
+        self.messages = self.samples = self.dropped = 0
+        self._done = 0
+        address = f"\0ghost-ring:{os.getpid()}:{id(self)}:{name}".encode()
+        self._wake = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self._wake.bind(address)
+        timeout = max(window_ns / 1e9, 0.02)
+        self._wake.settimeout(timeout)
+        self.signal_fd = self._wake.fileno()  # sending to its own address from this socket
+        self.signal_address = sockaddr(address)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self.run, name=f"ring {name}", daemon=True)
+        self._thread.start()
+
+    def run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._wake.recv(1)
+                quiet_ns = 0
+            except (TimeoutError, OSError):
+                quiet_ns = self.window_ns
+            if self._stop.is_set():
+                break
+            try:
+                self.flush(quiet_ns)
+            except Exception:  # noqa: BLE001 - a closed publisher must not end the thread's loop
+                log.debug("ring %s: publishing failed", self.name, exc_info=True)
+        self.flush()
+
+    def flush(self, quiet_ns: int = 0) -> None:
+        """Publish what was put and not yet published (``quiet_ns``: only if its first is that old)."""
+        seq = int(self.ctl[RING_SEQ])
+        if seq == self._done or quiet_ns and time.time_ns() - int(self.ctl[RING_T_FIRST]) < quiet_ns:
+            return
+        k = len(self.slots)
+        start = max(self._done, seq - k)
+        items = []
+        for s in range(start, seq):
+            slot = s % k
+            n = int(self.lengths[slot])
+            items.append((self.slots[slot, HEADER:n].tobytes(), self.slots[slot, :HEADER].tobytes()))
+        overwritten = max(0, int(self.ctl[RING_SEQ]) - k - start)  # put again while being copied
+        self.dropped += start - self._done + overwritten
+        items = items[overwritten:]
+        self._done = seq
+        if not items:
+            return
+        self.messages += 1
+        self.samples += len(items)
+        if len(items) == 1:
+            self.publish(items[0][0], items[0][1])
+        else:
+            self.publish(*wire.encode_batch(items))
+
+    def close(self) -> None:
+        self._stop.set()
+        try:
+            self._wake.sendto(b"", self.signal_address[2:].tobytes())
+        except OSError:
+            pass
+        self._thread.join(2.0)
+        self._wake.close()

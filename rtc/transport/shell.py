@@ -126,6 +126,15 @@ class Shell:
     def _link_address(self, key: str) -> bytes:
         return local_link.link_address(self.ctx.runtime.bus.port, key)
 
+    def link_address(self, key: str) -> bytes:
+        """The local-link address of ``key`` on this bench (for a consumer that binds it itself)."""
+        return self._link_address(key)
+
+    def track(self, handle: Any) -> Any:
+        """Close ``handle`` (anything with ``close()``) with the shell; returns it."""
+        self._handles.append(handle)
+        return handle
+
     def publisher(self, key: str, lossless: bool = False, link: bool = False) -> bus.Publisher:
         """Loop data drops when congested in real time; lockstep and ``lossless`` streams block.
 

@@ -1,0 +1,303 @@
+"""The DM driver's command path in compiled code: from the link's datagram to the applied state, no Python.
+
+In real time on one host (the local link), every command goes through
+:func:`serve`, one compiled loop on the DM's command thread that holds no
+GIL: it waits for the link's datagrams (busy-waiting around the time the
+next one is due, as :class:`rtc.transport.inputs.Poll` describes, where
+``runtime.sched.dm_poll_us`` allows), checks each as
+:func:`rtc.transport.wire.decode` does, refuses a stale one, applies the
+newest (``devices.dm.apply_to_grid``), sends the applied state to the WFS
+camera's link and puts it on the state's :class:`rtc.transport.native.Ring`,
+whose thread publishes the Zenoh copies. Everything else stays Python and
+reaches the loop through the same socket, so one thread alone ever applies:
+
+* commands that only Zenoh brings (another host, a test's injection) are
+  forwarded by :class:`DmNativePath`'s Zenoh thread as datagrams (the
+  copies of what the link brought are dropped by identity first);
+* states the RTC did not command (start, ``dm flat``, the watchdog) go into
+  a mailbox, and an empty datagram wakes the loop to apply them.
+
+Counters live in the int64 array ``st`` (``ST_*``), read by the node's state query.
+"""
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+
+import numpy as np
+import zenoh
+from numba import njit
+
+from devices.dm import apply_to_grid
+from rtc.transport import bus, local_link, native, wire
+
+log = logging.getLogger(__name__)
+
+# st: the loop's state and counters
+(ST_FLIP, ST_FRAME, ST_LAST_T_PUB, ST_LAST_COMMAND_NS, ST_RECEIVED, ST_APPLIED, ST_CLIPPED_COMMANDS,
+ ST_CLIPPED_ACTUATORS, ST_SUPERSEDED, ST_POLLED, ST_DUE_NS, ST_LOCAL) = range(12)
+ST_LEN = 12
+# mailbox: a state to apply that no command caused
+MB_FLAG, MB_FRAME = 0, 1
+# rejects: native.REASONS, then the stale ones
+REJECT_REASONS = (*native.REASONS, wire.Reason.STALE)
+_STALE = len(native.REASONS)
+# serve()'s return: why it came back
+STOPPED, SILENT = 0, 1
+IDS = 64  # identities of the last datagrams, for the Zenoh thread's claims
+
+
+@njit(nogil=True, cache=True)
+def _publish_state(frame: int, t_command: int, t_receive: int, grid: np.ndarray, state_shape: np.ndarray,
+                   out: np.ndarray, out_fd: int, out_address: np.ndarray, ring_slots: np.ndarray,
+                   ring_lengths: np.ndarray, ring_ctl: np.ndarray, window_ns: int, signal_fd: int,
+                   signal_address: np.ndarray, ts: np.ndarray) -> None:
+    """The applied state as a datagram: to the WFS camera's link, and onto the Zenoh copies' ring."""
+    t_applied = native.now_ns(ts)
+    _sent, t_pub, n = native.send(out_fd, out_address, out, grid.view(np.uint8), native.F4, state_shape, frame,
+                                  t_command, t_receive, t_applied, ts)
+    native.ring_put(ring_slots, ring_lengths, ring_ctl, out, n, window_ns, t_pub, signal_fd, signal_address)
+
+
+@njit(nogil=True, cache=True)
+def apply_local(mailbox: np.ndarray, commands: np.ndarray, cells: np.ndarray, applied: np.ndarray,
+                grid: np.ndarray, st: np.ndarray, state_shape: np.ndarray, out: np.ndarray, out_fd: int,
+                out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
+                window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray) -> None:
+    """Apply the mailbox's ``commands`` (a state no command caused) and publish it."""
+    flip = 1 - st[ST_FLIP]
+    apply_to_grid(commands, cells, applied[flip], grid)
+    st[ST_FLIP] = flip
+    st[ST_FRAME] = mailbox[MB_FRAME]
+    st[ST_LOCAL] += 1
+    st[ST_APPLIED] += 1
+    _publish_state(mailbox[MB_FRAME], 0, 0, grid, state_shape, out, out_fd, out_address, ring_slots,
+                   ring_lengths, ring_ctl, window_ns, signal_fd, signal_address, ts)
+    mailbox[MB_FLAG] = 0
+
+
+@njit(nogil=True, cache=True)
+def serve(fd: int, rows: np.ndarray, want_shape: np.ndarray, rejects: np.ndarray, ids: np.ndarray,
+          id_ring: np.ndarray, meta: np.ndarray, max_age_ns: int, period_ns: int, lead_ns: int, cells: np.ndarray,
+          applied: np.ndarray, grid: np.ndarray, scratch: np.ndarray, st: np.ndarray, state_shape: np.ndarray,
+          out: np.ndarray, out_fd: int, out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray,
+          ring_ctl: np.ndarray, window_ns: int, signal_fd: int, signal_address: np.ndarray,
+          mailbox: np.ndarray, mailbox_commands: np.ndarray, stop: np.ndarray, ts: np.ndarray) -> int:
+    """The command loop, until ``stop[0]`` is set (:data:`STOPPED`) or the link is silent for the socket's
+    receive timeout (:data:`SILENT`)."""
+    n_act = applied.shape[1]
+    while stop[0] == 0:
+        block = True
+        polled = False
+        due = st[ST_DUE_NS]
+        if lead_ns > 0 and due > 0:  # busy-wait around the due time, rehearsing the apply meanwhile
+            st[ST_DUE_NS] = 0
+            native.wait_readable(fd, due - lead_ns, ts)
+            give_up = due + lead_ns
+            while not native.readable(fd) and native.now_ns(ts) < give_up and mailbox[MB_FLAG] == 0:
+                apply_to_grid(applied[st[ST_FLIP]], cells, scratch, scratch)
+            polled = native.readable(fd)
+            block = not polled
+        received, n_ids, good, kept, t_receive, _woken = native.take(fd, rows, block, native.F4, want_shape, True,
+                                                                     ts, rejects, ids, meta)
+        for i in range(n_ids):
+            slot = (st[ST_RECEIVED] + i) % id_ring.shape[0]
+            id_ring[slot, 0] = ids[i, 0]
+            id_ring[slot, 1] = ids[i, 1]
+        st[ST_RECEIVED] += received
+        if mailbox[MB_FLAG] == 1:
+            apply_local(mailbox, mailbox_commands, cells, applied, grid, st, state_shape, out, out_fd, out_address,
+                        ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd, signal_address, ts)
+        if received == 0 and not _woken:
+            return SILENT
+        if kept < 0:
+            continue
+        t_pub = meta[native.META_T_PUB]
+        if max_age_ns > 0 and native.now_ns(ts) - t_pub > max_age_ns:
+            rejects[_STALE] += 1
+            continue
+        if t_pub <= st[ST_LAST_T_PUB]:  # older than the command applied (a copy, or its datagram came late)
+            st[ST_SUPERSEDED] += good
+            continue
+        st[ST_SUPERSEDED] += good - 1
+        if polled:
+            st[ST_POLLED] += 1
+        if period_ns > 0:
+            st[ST_DUE_NS] = t_receive + period_ns
+        row = rows[kept]
+        commands = row[native.HEADER:native.HEADER + 4 * n_act].view(np.float32)
+        flip = 1 - st[ST_FLIP]
+        n_clipped = apply_to_grid(commands, cells, applied[flip], grid)
+        st[ST_FLIP] = flip
+        frame = meta[native.META_FRAME]
+        st[ST_FRAME] = frame
+        st[ST_LAST_T_PUB] = t_pub
+        st[ST_LAST_COMMAND_NS] = t_receive
+        st[ST_APPLIED] += 1
+        if n_clipped:
+            st[ST_CLIPPED_COMMANDS] += 1
+            st[ST_CLIPPED_ACTUATORS] += n_clipped
+        _publish_state(frame, t_pub, t_receive, grid, state_shape, out, out_fd, out_address, ring_slots,
+                       ring_lengths, ring_ctl, window_ns, signal_fd, signal_address, ts)
+    return STOPPED
+
+
+class DmNativePath:
+    """The DM's command path (:func:`serve`) on a thread of its own, with its Zenoh side.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    command_key, command_link : str, bytes
+        The commands' key and the link address this process binds.
+    state_publisher : rtc.transport.bus.Publisher
+        The DM state's publisher (its link goes to the WFS camera; its Zenoh copies go from the ring).
+    n_act, cells, state_shape :
+        The actuators, their cells in the published map, the map's shape.
+    max_age_ns : int
+        Commands published longer ago are refused as stale (0: no limit).
+    period_ns, lead_ns : int
+        Busy-wait from ``lead_ns`` before each command is due (``lead_ns`` 0: block).
+    window_ns : int
+        The Zenoh copies' batch window (0: one message per state).
+    realtime : int
+        ``SCHED_FIFO`` priority of the command thread.
+    """
+
+    def __init__(self, session: zenoh.Session, command_key: str, command_link: bytes, state_publisher, n_act: int,
+                 cells: np.ndarray, state_shape: tuple[int, int], max_age_ns: int, period_ns: int, lead_ns: int,
+                 window_ns: int, realtime: int, start_thread=None) -> None:
+        from rtc.transport import sched  # noqa: PLC0415 - the node's scheduling helpers
+        self._sched = sched
+        self.key = command_key
+        self._link = local_link.LinkReceiver(command_link, timeout_s=0.02)
+        self._forward = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self._address = command_link
+        self.rows = np.zeros((2, 1 << 16), np.uint8)
+        _code, self.want_shape = native.want(("<f4", (n_act,)))
+        self.rejects = np.zeros(len(REJECT_REASONS), np.int64)
+        self.bus_rejects = wire.RejectCounter()  # batches Zenoh brought that do not split
+        self.ids = np.zeros((IDS, 2), np.int64)
+        self.id_ring = np.full((IDS, 2), -1, np.int64)
+        self.meta = np.zeros(native.META_LEN, np.int64)
+        self.cells = np.asarray(cells, np.int64)
+        self.applied = np.zeros((2, n_act), np.float32)
+        self.grid = np.zeros(int(np.prod(state_shape)), np.float32)
+        self.scratch = np.zeros(max(n_act, self.grid.size), np.float32)
+        self.st = np.zeros(ST_LEN, np.int64)
+        self.state_shape = np.zeros(1 + wire.MAX_NDIM, np.int64)
+        self.state_shape[0] = 2
+        self.state_shape[1:3] = state_shape
+        link = state_publisher.link
+        self._state_link_fd = link.fileno() if link is not None else -1
+        self._state_address = native.sockaddr(link.address if link is not None else b"\0ghost-none")
+        self.out = np.zeros(native.HEADER + 4 * self.grid.size, np.uint8)
+        zpub = state_publisher.zenoh
+        self.ring = native.Ring(lambda p, a: zpub.put(p, attachment=a), "dm/state", self.out.size, window_ns)
+        self.window_ns = window_ns
+        self.mailbox = np.zeros(4, np.int64)
+        self.mailbox_commands = np.zeros(n_act, np.float32)
+        self._mailbox_lock = threading.Lock()
+        self.stop = np.zeros(1, np.int64)
+        self.ts = np.zeros(2, np.int64)
+        self._ts_local = np.zeros(2, np.int64)
+        self.max_age_ns, self.period_ns, self.lead_ns = max_age_ns, period_ns, lead_ns
+        self.realtime = realtime
+        self.policy = "other"
+        self.via_bus = 0
+        self._running = threading.Event()
+        self._session = session
+        self._sub = session.declare_subscriber(command_key, zenoh.handlers.RingChannel(256))
+        self.stop[0] = 1
+        self._serve()  # compiled (or loaded from the cache) here, before a caller waits on the thread
+        self.stop[0] = 0
+        self._threads = [threading.Thread(target=self._run, name=f"link {command_key}", daemon=True),
+                         threading.Thread(target=self._run_bus, name=f"queue {command_key}", daemon=True)]
+        for thread in self._threads:
+            thread.start()
+
+    # --- the command thread
+    def _run(self) -> None:
+        if self.realtime:
+            self._sched.set_realtime(self.realtime)
+        self.policy = self._sched.policy()
+        self._running.set()
+        while self.stop[0] == 0:
+            self._serve()
+
+    def _serve(self) -> int:
+        return serve(self._link.fileno(), self.rows, self.want_shape, self.rejects, self.ids, self.id_ring,
+                     self.meta, self.max_age_ns, self.period_ns, self.lead_ns, self.cells, self.applied, self.grid,
+                     self.scratch, self.st, self.state_shape, self.out, self._state_link_fd, self._state_address,
+                     self.ring.slots, self.ring.lengths, self.ring.ctl, self.window_ns, self.ring.signal_fd,
+                     self.ring.signal_address, self.mailbox, self.mailbox_commands, self.stop, self.ts)
+
+    # --- Zenoh's copies, and commands only Zenoh brings
+    def _run_bus(self) -> None:
+        while self.stop[0] == 0:
+            zs = self._sub.recv()
+            if self.stop[0]:
+                return
+            if zs.kind != zenoh.SampleKind.PUT or bus.is_wake(zs):
+                continue
+            att = zs.attachment
+            try:
+                parts = wire.split(zs.payload.to_bytes(), None if att is None else att.to_bytes())
+            except wire.WireError as exc:
+                self.bus_rejects.count(exc.reason)
+                continue
+            seen = {native.identity(self.id_ring, i) for i in range(IDS)}
+            for payload, header in parts:
+                if header is not None and wire.identity(header) in seen:
+                    continue  # the link brought it
+                try:
+                    self._forward.sendto((header or b"") + bytes(payload), self._address)
+                    self.via_bus += 1
+                except OSError:
+                    log.debug("could not forward a command from Zenoh", exc_info=True)
+
+    # --- states no command caused
+    def apply_local(self, commands: np.ndarray, frame: int, timeout_s: float = 2.0) -> None:
+        """Apply ``commands`` with the DM-local ``frame`` on the command thread (before it runs: here)."""
+        with self._mailbox_lock:
+            self.mailbox_commands[:] = commands
+            self.mailbox[MB_FRAME] = frame
+            self.mailbox[MB_FLAG] = 1
+            if not self._running.is_set():
+                apply_local(self.mailbox, self.mailbox_commands, self.cells, self.applied, self.grid, self.st,
+                            self.state_shape, self.out, self._state_link_fd, self._state_address, self.ring.slots,
+                            self.ring.lengths, self.ring.ctl, self.window_ns, self.ring.signal_fd,
+                            self.ring.signal_address, self._ts_local)
+                return
+            self._link.wake()
+            deadline = time.monotonic() + timeout_s
+            while self.mailbox[MB_FLAG] and time.monotonic() < deadline:
+                time.sleep(0.0002)
+            if self.mailbox[MB_FLAG]:
+                raise TimeoutError("the DM's command thread did not apply the state")
+
+    # --- what the node's state query reads
+    @property
+    def commands(self) -> np.ndarray:
+        return self.applied[int(self.st[ST_FLIP])].copy()
+
+    def rejected(self) -> dict[str, int]:
+        counts = self.bus_rejects.as_dict()
+        for reason, n in zip(REJECT_REASONS, self.rejects.tolist()):
+            if n:
+                counts[reason.value] = counts.get(reason.value, 0) + n
+        return counts
+
+    def close(self) -> None:
+        self.stop[0] = 1
+        self._link.wake()
+        bus.wake_receiver(self._session, self.key)
+        for thread in self._threads:
+            thread.join(2.0)
+        if not any(thread.is_alive() for thread in self._threads):
+            self._sub.undeclare()
+        self.ring.close()
+        self._link.close()
+        self._forward.close()
