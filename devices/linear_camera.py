@@ -135,6 +135,11 @@ class LinearisedCamera:
     def n_act(self) -> int:
         return self._im.shape[1]
 
+    @property
+    def float32(self) -> bool:
+        """Whether the frames use the float32 interaction matrix (not its int8 rows)."""
+        return self._q is None
+
     def reference(self, phase_rad: np.ndarray, commands: np.ndarray) -> LinearReference:
         """Physical noiseless image of ``phase_rad``, made with the DM at ``commands``."""
         e0 = np.asarray(self.wfs.expected(phase_rad), dtype=np.float64)

@@ -38,7 +38,7 @@ import numpy as np
 
 from devices.dm import DeformableMirror, apply_to_grid
 from devices.nodes.dm_native import ST_LAST_COMMAND_NS, ST_FRAME, ST_APPLIED, ST_CLIPPED_ACTUATORS, \
-    ST_CLIPPED_COMMANDS, ST_LOCAL, ST_POLLED, ST_RECEIVED, ST_SUPERSEDED, DmNativePath
+    ST_CLIPPED_COMMANDS, ST_POLLED, ST_RECEIVED, ST_SUPERSEDED, ST_VIA_BUS, ST_VIA_LINK, DmNativePath
 from rtc.transport import bus, inputs, sched, wire
 from rtc.transport.inputs import Poll, SampleQueue
 from rtc.transport.runtime import SafeState
@@ -265,7 +265,7 @@ class DmNode:
                       "watchdog": self.counts["watchdog"]}
             queue = {"rejected": n.rejected(), "superseded": st[ST_SUPERSEDED], "frame": st[ST_FRAME],
                      "commands_polled": st[ST_POLLED],
-                     "commands_via": {"link": st[ST_APPLIED] - st[ST_LOCAL] - n.via_bus, "zenoh": n.via_bus},
+                     "commands_via": {"link": st[ST_VIA_LINK], "zenoh": st[ST_VIA_BUS]},
                      "command_sched": n.policy, "command_path": "compiled",
                      "states_published": {"messages": n.ring.messages, "samples": n.ring.samples,
                                           "dropped": n.ring.dropped}}

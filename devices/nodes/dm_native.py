@@ -21,8 +21,6 @@ Counters live in the int64 array ``st`` (``ST_*``), read by the node's state que
 """
 from __future__ import annotations
 
-import logging
-import socket
 import threading
 import time
 
@@ -31,14 +29,13 @@ import zenoh
 from numba import njit
 
 from devices.dm import apply_to_grid
-from rtc.transport import bus, local_link, native, wire
-
-log = logging.getLogger(__name__)
+from rtc.transport import local_link, native, wire
 
 # st: the loop's state and counters
 (ST_FLIP, ST_FRAME, ST_LAST_T_PUB, ST_LAST_COMMAND_NS, ST_RECEIVED, ST_APPLIED, ST_CLIPPED_COMMANDS,
- ST_CLIPPED_ACTUATORS, ST_SUPERSEDED, ST_POLLED, ST_DUE_NS, ST_LOCAL) = range(12)
-ST_LEN = 12
+ ST_CLIPPED_ACTUATORS, ST_SUPERSEDED, ST_POLLED, ST_DUE_NS, ST_LOCAL, ST_VIA_LINK, ST_VIA_BUS, ST_IDS) = range(15)
+ST_LEN = 15
+SILENCE_NS = 20_000_000  # serve() comes back to Python after this long with nothing on either socket
 # mailbox: a state to apply that no command caused
 MB_FLAG, MB_FRAME = 0, 1
 # rejects: native.REASONS, then the stale ones
@@ -56,9 +53,11 @@ def _publish_state(frame: int, t_command: int, t_receive: int, grid: np.ndarray,
                    signal_address: np.ndarray, ts: np.ndarray) -> None:
     """The applied state as a datagram: to the WFS camera's link, and onto the Zenoh copies' ring."""
     t_applied = native.now_ns(ts)
-    _sent, t_pub, n = native.send(out_fd, out_address, out, grid.view(np.uint8), native.F4, state_shape, frame,
-                                  t_command, t_receive, t_applied, ts)
-    native.ring_put(ring_slots, ring_lengths, ring_ctl, out, n, window_ns, t_pub, signal_fd, signal_address)
+    sent, t_pub, n = native.send(out_fd, out_address, out, grid.view(np.uint8), native.F4, state_shape, frame,
+                                 t_command, t_receive, t_applied, ts)
+    # the Zenoh copy: in the window's batch, or at once where the link did not deliver the state
+    native.ring_put(ring_slots, ring_lengths, ring_ctl, out, n, window_ns if sent else 0, t_pub, signal_fd,
+                    signal_address)
 
 
 @njit(nogil=True, cache=True)
@@ -79,17 +78,64 @@ def apply_local(mailbox: np.ndarray, commands: np.ndarray, cells: np.ndarray, ap
 
 
 @njit(nogil=True, cache=True)
-def serve(fd: int, rows: np.ndarray, want_shape: np.ndarray, rejects: np.ndarray, ids: np.ndarray,
-          id_ring: np.ndarray, meta: np.ndarray, max_age_ns: int, period_ns: int, lead_ns: int, cells: np.ndarray,
-          applied: np.ndarray, grid: np.ndarray, scratch: np.ndarray, st: np.ndarray, state_shape: np.ndarray,
-          out: np.ndarray, out_fd: int, out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray,
-          ring_ctl: np.ndarray, window_ns: int, signal_fd: int, signal_address: np.ndarray,
-          mailbox: np.ndarray, mailbox_commands: np.ndarray, stop: np.ndarray, ts: np.ndarray) -> int:
-    """The command loop, until ``stop[0]`` is set (:data:`STOPPED`) or the link is silent for the socket's
-    receive timeout (:data:`SILENT`)."""
+def _note_ids(ids: np.ndarray, n_ids: int, id_ring: np.ndarray, st: np.ndarray) -> None:
+    for i in range(n_ids):
+        slot = st[ST_IDS] % id_ring.shape[0]
+        id_ring[slot, 0] = ids[i, 0]
+        id_ring[slot, 1] = ids[i, 1]
+        st[ST_IDS] += 1
+
+
+@njit(nogil=True, cache=True)
+def _apply(rows: np.ndarray, kept: int, good: int, meta: np.ndarray, t_receive: int, polled: bool, via: int,
+           rejects: np.ndarray, max_age_ns: int, period_ns: int, cells: np.ndarray, applied: np.ndarray,
+           grid: np.ndarray, st: np.ndarray, state_shape: np.ndarray, out: np.ndarray, out_fd: int,
+           out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
+           window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray) -> None:
+    """The kept command of one socket: refused if stale, superseded if not newer than the one applied, else
+    applied, its state sent and put on the ring; ``via`` counts where it came from (``ST_VIA_*``)."""
+    t_pub = meta[native.META_T_PUB]
+    if max_age_ns > 0 and native.now_ns(ts) - t_pub > max_age_ns:
+        rejects[_STALE] += 1
+        st[ST_SUPERSEDED] += good - 1
+        return
+    if t_pub <= st[ST_LAST_T_PUB]:  # older than the command applied (a copy, or its datagram came late)
+        st[ST_SUPERSEDED] += good
+        return
+    st[ST_SUPERSEDED] += good - 1
+    st[via] += 1
+    if polled:
+        st[ST_POLLED] += 1
+    if period_ns > 0:
+        st[ST_DUE_NS] = t_receive + period_ns
     n_act = applied.shape[1]
+    commands = rows[kept, native.HEADER:native.HEADER + 4 * n_act].view(np.float32)
+    flip = 1 - st[ST_FLIP]
+    n_clipped = apply_to_grid(commands, cells, applied[flip], grid)
+    st[ST_FLIP] = flip
+    frame = meta[native.META_FRAME]
+    st[ST_FRAME] = frame
+    st[ST_LAST_T_PUB] = t_pub
+    st[ST_LAST_COMMAND_NS] = t_receive
+    st[ST_APPLIED] += 1
+    if n_clipped:
+        st[ST_CLIPPED_COMMANDS] += 1
+        st[ST_CLIPPED_ACTUATORS] += n_clipped
+    _publish_state(frame, t_pub, t_receive, grid, state_shape, out, out_fd, out_address, ring_slots, ring_lengths,
+                   ring_ctl, window_ns, signal_fd, signal_address, ts)
+
+
+@njit(nogil=True, cache=True)
+def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, want_shape: np.ndarray,
+          rejects: np.ndarray, ids: np.ndarray, id_ring: np.ndarray, meta: np.ndarray, fwd_meta: np.ndarray,
+          max_age_ns: int, period_ns: int, lead_ns: int, cells: np.ndarray, applied: np.ndarray, grid: np.ndarray,
+          scratch: np.ndarray, st: np.ndarray, state_shape: np.ndarray, out: np.ndarray, out_fd: int,
+          out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
+          window_ns: int, signal_fd: int, signal_address: np.ndarray, mailbox: np.ndarray,
+          mailbox_commands: np.ndarray, stop: np.ndarray, ts: np.ndarray) -> int:
+    """The command loop, until ``stop[0]`` is set (:data:`STOPPED`) or neither socket brings anything for
+    :data:`SILENCE_NS` (:data:`SILENT`). ``fd``: the link's socket; ``fwd_fd``: the Zenoh forwarder's."""
     while stop[0] == 0:
-        block = True
         polled = False
         due = st[ST_DUE_NS]
         if lead_ns > 0 and due > 0:  # busy-wait around the due time, rehearsing the apply meanwhile
@@ -99,48 +145,26 @@ def serve(fd: int, rows: np.ndarray, want_shape: np.ndarray, rejects: np.ndarray
             while not native.readable(fd) and native.now_ns(ts) < give_up and mailbox[MB_FLAG] == 0:
                 apply_to_grid(applied[st[ST_FLIP]], cells, scratch, scratch)
             polled = native.readable(fd)
-            block = not polled
-        received, n_ids, good, kept, t_receive, _woken = native.take(fd, rows, block, native.F4, want_shape, True,
+        if not polled and not native.wait_either(fd, fwd_fd, SILENCE_NS) and mailbox[MB_FLAG] == 0:
+            return SILENT
+        received, n_ids, good, kept, t_receive, _woken = native.take(fd, rows, False, native.F4, want_shape, True,
                                                                      ts, rejects, ids, meta)
-        for i in range(n_ids):
-            slot = (st[ST_RECEIVED] + i) % id_ring.shape[0]
-            id_ring[slot, 0] = ids[i, 0]
-            id_ring[slot, 1] = ids[i, 1]
-        st[ST_RECEIVED] += received
+        _note_ids(ids, n_ids, id_ring, st)
+        fwd, n_ids, fwd_good, fwd_kept, fwd_t, _w = native.take(fwd_fd, fwd_rows, False, native.F4, want_shape, True,
+                                                                ts, rejects, ids, fwd_meta)
+        _note_ids(ids, n_ids, id_ring, st)
+        st[ST_RECEIVED] += received + fwd
         if mailbox[MB_FLAG] == 1:
             apply_local(mailbox, mailbox_commands, cells, applied, grid, st, state_shape, out, out_fd, out_address,
                         ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd, signal_address, ts)
-        if received == 0 and not _woken:
-            return SILENT
-        if kept < 0:
-            continue
-        t_pub = meta[native.META_T_PUB]
-        if max_age_ns > 0 and native.now_ns(ts) - t_pub > max_age_ns:
-            rejects[_STALE] += 1
-            continue
-        if t_pub <= st[ST_LAST_T_PUB]:  # older than the command applied (a copy, or its datagram came late)
-            st[ST_SUPERSEDED] += good
-            continue
-        st[ST_SUPERSEDED] += good - 1
-        if polled:
-            st[ST_POLLED] += 1
-        if period_ns > 0:
-            st[ST_DUE_NS] = t_receive + period_ns
-        row = rows[kept]
-        commands = row[native.HEADER:native.HEADER + 4 * n_act].view(np.float32)
-        flip = 1 - st[ST_FLIP]
-        n_clipped = apply_to_grid(commands, cells, applied[flip], grid)
-        st[ST_FLIP] = flip
-        frame = meta[native.META_FRAME]
-        st[ST_FRAME] = frame
-        st[ST_LAST_T_PUB] = t_pub
-        st[ST_LAST_COMMAND_NS] = t_receive
-        st[ST_APPLIED] += 1
-        if n_clipped:
-            st[ST_CLIPPED_COMMANDS] += 1
-            st[ST_CLIPPED_ACTUATORS] += n_clipped
-        _publish_state(frame, t_pub, t_receive, grid, state_shape, out, out_fd, out_address, ring_slots,
-                       ring_lengths, ring_ctl, window_ns, signal_fd, signal_address, ts)
+        if kept >= 0:
+            _apply(rows, kept, good, meta, t_receive, polled, ST_VIA_LINK, rejects, max_age_ns, period_ns, cells,
+                   applied, grid, st, state_shape, out, out_fd, out_address, ring_slots, ring_lengths, ring_ctl,
+                   window_ns, signal_fd, signal_address, ts)
+        if fwd_kept >= 0:
+            _apply(fwd_rows, fwd_kept, fwd_good, fwd_meta, fwd_t, False, ST_VIA_BUS, rejects, max_age_ns, period_ns,
+                   cells, applied, grid, st, state_shape, out, out_fd, out_address, ring_slots, ring_lengths,
+                   ring_ctl, window_ns, signal_fd, signal_address, ts)
     return STOPPED
 
 
@@ -173,15 +197,14 @@ class DmNativePath:
         self._sched = sched
         self.key = command_key
         self._link = local_link.LinkReceiver(command_link, timeout_s=0.02)
-        self._forward = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-        self._address = command_link
         self.rows = np.zeros((2, 1 << 16), np.uint8)
+        self.fwd_rows = np.zeros((2, 1 << 16), np.uint8)
         _code, self.want_shape = native.want(("<f4", (n_act,)))
         self.rejects = np.zeros(len(REJECT_REASONS), np.int64)
-        self.bus_rejects = wire.RejectCounter()  # batches Zenoh brought that do not split
         self.ids = np.zeros((IDS, 2), np.int64)
         self.id_ring = np.full((IDS, 2), -1, np.int64)
         self.meta = np.zeros(native.META_LEN, np.int64)
+        self.fwd_meta = np.zeros(native.META_LEN, np.int64)
         self.cells = np.asarray(cells, np.int64)
         self.applied = np.zeros((2, n_act), np.float32)
         self.grid = np.zeros(int(np.prod(state_shape)), np.float32)
@@ -206,17 +229,13 @@ class DmNativePath:
         self.max_age_ns, self.period_ns, self.lead_ns = max_age_ns, period_ns, lead_ns
         self.realtime = realtime
         self.policy = "other"
-        self.via_bus = 0
         self._running = threading.Event()
-        self._session = session
-        self._sub = session.declare_subscriber(command_key, zenoh.handlers.RingChannel(256))
+        self.bus = native.Forwarder(session, command_key, command_link, self.id_ring)  # what only Zenoh brings
         self.stop[0] = 1
         self._serve()  # compiled (or loaded from the cache) here, before a caller waits on the thread
         self.stop[0] = 0
-        self._threads = [threading.Thread(target=self._run, name=f"link {command_key}", daemon=True),
-                         threading.Thread(target=self._run_bus, name=f"queue {command_key}", daemon=True)]
-        for thread in self._threads:
-            thread.start()
+        self._thread = threading.Thread(target=self._run, name=f"link {command_key}", daemon=True)
+        self._thread.start()
 
     # --- the command thread
     def _run(self) -> None:
@@ -228,35 +247,11 @@ class DmNativePath:
             self._serve()
 
     def _serve(self) -> int:
-        return serve(self._link.fileno(), self.rows, self.want_shape, self.rejects, self.ids, self.id_ring,
-                     self.meta, self.max_age_ns, self.period_ns, self.lead_ns, self.cells, self.applied, self.grid,
+        return serve(self._link.fileno(), self.bus.inbox.fileno(), self.rows, self.fwd_rows, self.want_shape,
+                     self.rejects, self.ids, self.id_ring, self.meta, self.fwd_meta, self.max_age_ns, self.period_ns, self.lead_ns, self.cells, self.applied, self.grid,
                      self.scratch, self.st, self.state_shape, self.out, self._state_link_fd, self._state_address,
                      self.ring.slots, self.ring.lengths, self.ring.ctl, self.window_ns, self.ring.signal_fd,
                      self.ring.signal_address, self.mailbox, self.mailbox_commands, self.stop, self.ts)
-
-    # --- Zenoh's copies, and commands only Zenoh brings
-    def _run_bus(self) -> None:
-        while self.stop[0] == 0:
-            zs = self._sub.recv()
-            if self.stop[0]:
-                return
-            if zs.kind != zenoh.SampleKind.PUT or bus.is_wake(zs):
-                continue
-            att = zs.attachment
-            try:
-                parts = wire.split(zs.payload.to_bytes(), None if att is None else att.to_bytes())
-            except wire.WireError as exc:
-                self.bus_rejects.count(exc.reason)
-                continue
-            seen = {native.identity(self.id_ring, i) for i in range(IDS)}
-            for payload, header in parts:
-                if header is not None and wire.identity(header) in seen:
-                    continue  # the link brought it
-                try:
-                    self._forward.sendto((header or b"") + bytes(payload), self._address)
-                    self.via_bus += 1
-                except OSError:
-                    log.debug("could not forward a command from Zenoh", exc_info=True)
 
     # --- states no command caused
     def apply_local(self, commands: np.ndarray, frame: int, timeout_s: float = 2.0) -> None:
@@ -280,11 +275,16 @@ class DmNativePath:
 
     # --- what the node's state query reads
     @property
+    def via_bus(self) -> int:
+        """Commands applied that only Zenoh brought (forwarded to the command thread)."""
+        return int(self.st[ST_VIA_BUS])
+
+    @property
     def commands(self) -> np.ndarray:
         return self.applied[int(self.st[ST_FLIP])].copy()
 
     def rejected(self) -> dict[str, int]:
-        counts = self.bus_rejects.as_dict()
+        counts = self.bus.rejects.as_dict()
         for reason, n in zip(REJECT_REASONS, self.rejects.tolist()):
             if n:
                 counts[reason.value] = counts.get(reason.value, 0) + n
@@ -293,11 +293,7 @@ class DmNativePath:
     def close(self) -> None:
         self.stop[0] = 1
         self._link.wake()
-        bus.wake_receiver(self._session, self.key)
-        for thread in self._threads:
-            thread.join(2.0)
-        if not any(thread.is_alive() for thread in self._threads):
-            self._sub.undeclare()
+        self._thread.join(2.0)
+        self.bus.close()
         self.ring.close()
         self._link.close()
-        self._forward.close()

@@ -41,6 +41,7 @@ from devices.bench import OpticalPath, WavefrontSensorCamera
 from devices.dm import DeformableMirror
 from devices.linear_camera import LinearisedCamera, LinearReference
 from devices.nodes.dm_state import dm_state_now
+from devices.nodes.wfs_native import ST_DM_FRAME, ST_PUBLISHED, ST_SKIPPED, ST_SUPERSEDED, ST_VIA_LINK, WfsNativePath
 from rtc.transport import sched, wire
 from rtc.transport.inputs import PulledLink
 from rtc.transport.shell import NodeContext, Pacer, Shell, rate_since
@@ -103,8 +104,16 @@ class WfsNode:
         side = self.dm.n_side
         dm_expect = ("<f4", (side, side))
         self._dm_in: PulledLink | None = None
+        self._native: WfsNativePath | None = None
         if ctx.lockstep:  # lockstep waits for the very state a tick names: every one, in order
             shell.subscribe(t.dm_state, self._on_dm, expect=dm_expect, reject_nonfinite=True)
+        elif shell.links and linear is not None and linear.gaussian_noise and linear.float32:
+            # real time on one host, the linear camera: the exposure path in compiled code (wfs_native)
+            self._native = shell.track(WfsNativePath(
+                shell.session, t.dm_state, shell.link_address(t.dm_state), self._pub, linear,
+                np.flatnonzero(self.dm.layout), self.dm.layout.shape, self._dm[1], self.rate_hz,
+                self._pacer.epoch_ns, shell.batch_ns))
+            self._native.warm_up()
         else:  # the state as each exposure starts: by the local link, read by the exposure thread itself
             self._dm_in = shell.pulled(t.dm_state, expect=dm_expect, reject_nonfinite=True)
         if ctx.lockstep:
@@ -139,8 +148,10 @@ class WfsNode:
     def _make_reference(self) -> None:
         with self._ref_lock:  # the DM model's surface buffer is not shared between threads
             _, opd = self._slm
-            _, commands = self._dm
+            commands = self._dm[1] if self._native is None else self._native.current_commands()
             self._ref = self.linear.reference(self._phase(opd, commands), commands)
+            if self._native is not None:
+                self._native.set_reference(self._ref)
             self.references += 1
 
     def expose(self, k: int) -> None:
@@ -192,10 +203,15 @@ class WfsNode:
                 self.expose(k)
             return
         if self.linear is not None:
+            if self._native is not None:
+                self._make_reference()  # the first exposure's
             threading.Thread(target=self._reference_worker, args=(stop,), name="wfs-reference",
                              daemon=True).start()
         sched.set_realtime(self.ctx.runtime.sched.rt_priority)  # the exposure clock
         self.policy = sched.policy()
+        if self._native is not None:
+            self._native.run(self.rng, stop)
+            return
         while (k := self._pacer.wait(stop)) is not None:
             self.expose(k)
 
@@ -208,13 +224,25 @@ class WfsNode:
                 "clock": self.ctx.runtime.clock.value}
 
     def state(self) -> dict[str, Any]:
-        return {"published": self.published, "rate_hz": rate_since(self.published, self.t0_ns),
-                "skipped": self._pacer.skipped, "references": self.references,
-                "slm_frame": self._slm[0], "dm_frame": self._dm[0], "exposure_sched": self.policy,
-                "bus_sched": self.shell.bus_sched,
-                **({"dm_states_via": {"link": self._dm_in.via_link, "zenoh": self._dm_in.via_bus,
-                                      "superseded": self._dm_in.superseded,
-                                      "rejected": self._dm_in.rejects.total}} if self._dm_in is not None else {})}
+        n = self._native
+        if n is not None:
+            st = n.st.tolist()
+            published, skipped, dm_frame = st[ST_PUBLISHED], st[ST_SKIPPED], st[ST_DM_FRAME]
+            via = {"dm_states_via": {"link": st[ST_VIA_LINK], "zenoh": n.via_bus,
+                                     "superseded": st[ST_SUPERSEDED], "rejected": sum(n.rejected().values())},
+                   "exposure_path": "compiled",
+                   "frames_published": {"messages": n.ring.messages, "samples": n.ring.samples,
+                                        "dropped": n.ring.dropped}}
+        else:
+            published, skipped, dm_frame = self.published, self._pacer.skipped, self._dm[0]
+            via = {"exposure_path": "python"}
+            if self._dm_in is not None:
+                via["dm_states_via"] = {"link": self._dm_in.via_link, "zenoh": self._dm_in.via_bus,
+                                        "superseded": self._dm_in.superseded, "rejected": self._dm_in.rejects.total}
+        return {"published": published, "rate_hz": rate_since(published, self.t0_ns),
+                "skipped": skipped, "references": self.references,
+                "slm_frame": self._slm[0], "dm_frame": dm_frame, "exposure_sched": self.policy,
+                "bus_sched": self.shell.bus_sched, **via}
 
     def close(self) -> None:
         pass

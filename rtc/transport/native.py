@@ -61,6 +61,7 @@ ITEMSIZE = np.zeros(256, np.int64)
 for _dt, _code in wire.DTYPE_CODES.items():
     ITEMSIZE[_code] = _dt.itemsize
 F4 = _F4 = wire.DTYPE_CODES[np.dtype("<f4")]
+U2 = wire.DTYPE_CODES[np.dtype("<u2")]
 _C8 = wire.DTYPE_CODES[np.dtype("<c8")]
 _F8 = wire.DTYPE_CODES[np.dtype("<f8")]
 _MAGIC = np.frombuffer(wire.MAGIC, np.uint8).copy()
@@ -89,6 +90,18 @@ def _poll_fd(fd: int, timeout_ns: int) -> bool:
         spec[1] = timeout_ns % 1_000_000_000
     n = _ppoll(pfd.ctypes.data, 1, spec.ctypes.data if timeout_ns >= 0 else 0, 0)
     return n > 0 and ((pfd[0] >> 48) & 1) == 1
+
+
+@njit(nogil=True, cache=True)
+def wait_either(fd_a: int, fd_b: int, timeout_ns: int) -> bool:
+    """Wait up to ``timeout_ns`` until socket ``fd_a`` or ``fd_b`` has a datagram queued; whether one has."""
+    pfd = np.zeros(2, np.int64)
+    pfd[0] = np.int64(fd_a) | (np.int64(1) << 32)
+    pfd[1] = np.int64(fd_b) | (np.int64(1) << 32)
+    spec = np.zeros(2, np.int64)
+    spec[0] = timeout_ns // 1_000_000_000
+    spec[1] = timeout_ns % 1_000_000_000
+    return _ppoll(pfd.ctypes.data, 2, spec.ctypes.data, 0) > 0
 
 
 @njit(nogil=True, cache=True)
@@ -279,14 +292,9 @@ def read_meta(b: np.ndarray, n: int, meta: np.ndarray) -> None:
 
 
 @njit(nogil=True, cache=True)
-def send(fd: int, address: np.ndarray, out: np.ndarray, payload: np.ndarray, code: int, shape: np.ndarray,
-         frame: int, t_exposure_ns: int, t_readout_ns: int, t_aux_ns: int, ts: np.ndarray) -> tuple:
-    """Write a sample (header, then ``payload``'s bytes) into ``out`` and send it to ``address``.
-
-    ``shape``: ndim, then the dimensions. The publish stamp is taken just before the send.
-    Returns ``(sent, t_publish_ns, length)``; ``sent`` is False when the datagram did not go (no consumer
-    bound, a full queue: the caller asks the socket why).
-    """
+def write_header(out: np.ndarray, code: int, shape: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int,
+                 t_publish_ns: int, t_aux_ns: int) -> None:
+    """The 64-byte wire header into ``out[:64]`` (``shape``: ndim, then the dimensions)."""
     ndim = shape[0]
     for i in range(4):
         out[i] = _MAGIC[i]
@@ -296,16 +304,35 @@ def send(fd: int, address: np.ndarray, out: np.ndarray, payload: np.ndarray, cod
     out[7] = ndim
     for d in range(4):
         _put_u32(out, 8 + 4 * d, shape[1 + d] if d < ndim else 0)
-    n = payload.size
-    out[HEADER:HEADER + n] = payload
     _put_i64(out, 24, frame)
     _put_i64(out, 32, t_exposure_ns)
     _put_i64(out, 40, t_readout_ns)
+    _put_i64(out, 48, t_publish_ns)
     _put_i64(out, 56, t_aux_ns)
+
+
+@njit(nogil=True, cache=True)
+def send_in_place(fd: int, address: np.ndarray, out: np.ndarray, n_payload: int, code: int, shape: np.ndarray,
+                  frame: int, t_exposure_ns: int, t_readout_ns: int, t_aux_ns: int, ts: np.ndarray) -> tuple:
+    """Send the payload already in ``out[64:64 + n_payload]`` with its header written now, to ``address``.
+
+    The publish stamp is taken just before the send. Returns ``(sent, t_publish_ns, length)``; ``sent`` is
+    False when the datagram did not go (no consumer bound, a full queue: the caller asks the socket why).
+    """
     t_pub = now_ns(ts)
-    _put_i64(out, 48, t_pub)
-    sent = _sendto(fd, out.ctypes.data, HEADER + n, MSG_DONTWAIT, address.ctypes.data, address.size)
-    return sent == HEADER + n, t_pub, HEADER + n
+    write_header(out, code, shape, frame, t_exposure_ns, t_readout_ns, t_pub, t_aux_ns)
+    n = HEADER + n_payload
+    sent = _sendto(fd, out.ctypes.data, n, MSG_DONTWAIT, address.ctypes.data, address.size)
+    return sent == n, t_pub, n
+
+
+@njit(nogil=True, cache=True)
+def send(fd: int, address: np.ndarray, out: np.ndarray, payload: np.ndarray, code: int, shape: np.ndarray,
+         frame: int, t_exposure_ns: int, t_readout_ns: int, t_aux_ns: int, ts: np.ndarray) -> tuple:
+    """:func:`send_in_place` of ``payload``'s bytes, copied into ``out`` first."""
+    out[HEADER:HEADER + payload.size] = payload
+    return send_in_place(fd, address, out, payload.size, code, shape, frame, t_exposure_ns, t_readout_ns,
+                         t_aux_ns, ts)
 
 
 def signed(frame: int) -> int:
@@ -431,6 +458,28 @@ class LinkOutbox:
         return self.out[HEADER:length].tobytes(), self.out[:HEADER].tobytes()
 
 
+@njit(nogil=True, cache=True)
+def unseen(att: np.ndarray, id_ring: np.ndarray, out: np.ndarray) -> int:
+    """Which headers of a message (``att``: one or a batch) name a sample not in ``id_ring``; how many.
+
+    ``out[i]`` is set for each such header (a header cut short counts as unseen: its consumer rejects it).
+    """
+    k = (att.size + HEADER - 1) // HEADER
+    n = 0
+    for i in range(min(k, out.size)):
+        o = i * HEADER
+        seen = False
+        if o + HEADER <= att.size:
+            frame, t_pub = _i64(att, o + 24), _i64(att, o + 48)
+            for j in range(id_ring.shape[0]):
+                if id_ring[j, 0] == frame and id_ring[j, 1] == t_pub:
+                    seen = True
+                    break
+        out[i] = not seen
+        n += not seen
+    return n
+
+
 # --- the Zenoh copies of a stream sent in compiled code: a ring the sender writes, a thread that publishes it
 
 RING_SEQ, RING_SIGNALLED, RING_T_FIRST = 0, 1, 2  # Ring.ctl: samples put, put when last signalled, first since
@@ -530,3 +579,87 @@ class Ring:
             pass
         self._thread.join(2.0)
         self._wake.close()
+
+
+class Forwarder:
+    """Samples only Zenoh brings, forwarded as datagrams to a second socket of a compiled consumer's.
+
+    A compiled consumer (``devices.nodes.dm_native``, ``devices.nodes.wfs_native``) reads its link's
+    socket, where its producers on this host send, and :attr:`address`, bound here. Zenoh's copies of what
+    the link brought are dropped by identity (the consumer writes the identities it received into
+    ``id_ring``); anything else Zenoh brings (a producer on another host, a test's injection, or a copy
+    that came before its datagram was read) is forwarded as it came, so that the consumer checks and counts
+    it like the rest, and takes it only if it is newer than what it applied. Batches that do not split are
+    counted in ``rejects``.
+    """
+
+    def __init__(self, session, key: str, link: bytes, id_ring: np.ndarray, capacity: int = 256) -> None:
+        import zenoh  # noqa: PLC0415 - this module's compiled part needs no bus
+
+        from rtc.transport import bus  # noqa: PLC0415
+        self._zenoh, self._bus = zenoh, bus
+        self.session, self.key, self.id_ring = session, key, id_ring
+        self.address = link + b":zenoh"
+        self.rejects = wire.RejectCounter()
+        self.forwarded = 0
+        self._fresh = np.zeros(256, np.bool_)
+        self.inbox = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self.inbox.bind(self.address)  # the consumer reads it (fileno)
+        self.inbox.setblocking(False)
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"queue {key}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            zs = self._sub.recv()
+            if self._stop.is_set():
+                return
+            if zs.kind != self._zenoh.SampleKind.PUT or self._bus.is_wake(zs):
+                continue
+            att = None if zs.attachment is None else zs.attachment.to_bytes()
+            if att is not None and len(att) % HEADER == 0 and len(att) // HEADER <= len(self._fresh):
+                if unseen(np.frombuffer(att, np.uint8), self.id_ring, self._fresh) == 0:
+                    continue  # Zenoh's copies of what the link brought: the usual message, dropped unread
+            try:
+                parts = wire.split(zs.payload.to_bytes(), att)
+            except wire.WireError as exc:
+                self.rejects.count(exc.reason)
+                continue
+            seen = {identity(self.id_ring, i) for i in range(len(self.id_ring))}
+            for payload, header in parts:
+                if header is not None and wire.identity(header) in seen:
+                    continue  # the link brought it
+                try:
+                    self._sock.sendto((header or b"") + bytes(payload), self.address)
+                    self.forwarded += 1
+                except OSError:
+                    log.debug("could not forward a sample of %s", self.key, exc_info=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._bus.wake_receiver(self.session, self.key)
+        self._thread.join(2.0)
+        if not self._thread.is_alive():
+            self._sub.undeclare()
+        self._sock.close()
+        self.inbox.close()
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) every function here that Python calls, with the types it is called
+    with, on dummy data: a node does this before it starts, so that no first call compiles while it runs
+    (compiling holds the GIL for up to seconds)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+        s.setblocking(False)
+        inbox = LinkInbox(s.fileno(), ("<f4", (4,)), True, "warm-up", capacity=256)
+        inbox.take(False)
+        datagram = np.frombuffer(b"".join(wire.encode(np.zeros(4, np.float32), 0, 0, 0)[::-1]), np.uint8).copy()
+        inbox.rehearse(datagram)
+        out = LinkOutbox(s.fileno(), b"\0ghost-warm-up-nobody", capacity=256)
+        out.send(np.zeros(4, np.float32), F4, 0, 0, 0, 0)
+        stamps(datagram[:HEADER], 16, np.zeros(1, np.int64), np.zeros(1, np.int64))
+        unseen(datagram[:HEADER], np.zeros((1, 2), np.int64), np.zeros(1, np.bool_))
+        now_ns(np.zeros(2, np.int64))

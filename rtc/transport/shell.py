@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 import zenoh
 
-from rtc.transport import bus, keys, local_link, memory, sched, wire
+from rtc.transport import bus, keys, local_link, memory, native, sched, wire
 from rtc.transport.inputs import LatestSample, PulledLink, SampleQueue
 from rtc.transport.runtime import Clock, RuntimeConfig
 
@@ -242,6 +242,7 @@ def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, st
 
 def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
               bus_priority: int, cpu_latency: str) -> None:
+    native.warm_up()  # no compiled transport function compiles on its first call while the node runs
     session = bus.open_session(ctx.bus)
     raised = sched.set_threads_realtime(bus_priority)
     # what the imports built lives as long as the process: out of the collector's sight, so that a
