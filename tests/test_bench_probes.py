@@ -24,7 +24,7 @@ def test_ratios_are_the_rate_figures_over_the_floor():
 
 
 def test_transport_probe_counts_every_message_on_the_link_and_on_zenoh():
-    for kind, port in (("link", 7981), ("zenoh_ring", 7982)):
+    for kind, port in (("link", 7981), ("zenoh_ring", 7982), ("link_checked", 7983)):
         out = transport.measure(kind, rate_hz=500.0, seconds=0.4, port=port)
         assert out["messages"] == 200 and out["received"] >= 195, (kind, out)
         assert out["sender_cpu_us_per_msg"] > 0 and out["receiver_cpu_us_per_msg"] > 0

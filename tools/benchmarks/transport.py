@@ -13,7 +13,12 @@ microseconds per message on each side. The kinds:
 * ``zenoh_none``: Zenoh put with nobody subscribed (the publisher's cost
   alone);
 * ``link``: one local-link datagram (``rtc.transport.local_link``) to a
-  thread blocked on it.
+  thread blocked on it, which reads only its header's identity;
+* ``link_checked``: the loop's own hop: a real wire sample (a WFS frame of
+  that size, uint16) written and sent by the compiled sender
+  (``rtc.transport.native.LinkOutbox``), received and checked in full by
+  the compiled receiver (``LinkInbox.take``: header, size, dtype, shape),
+  then made into a ``Sample`` as the RTC's queue does.
 
 At 5 kHz the loop moves three streams (frame, command, DM state), each on
 the link and on Zenoh, so these costs times 15 000 per second are what the
@@ -26,7 +31,8 @@ import os
 import time
 from typing import Any
 
-KINDS = ("zenoh_callback", "zenoh_ring", "zenoh_none", "link")
+KINDS = ("zenoh_callback", "zenoh_ring", "zenoh_none", "link", "link_checked")
+LINKS = ("link", "link_checked")
 PAYLOAD_BYTES = 2592
 HEADER_BYTES = 64
 
@@ -56,7 +62,7 @@ def _receiver(kind: str, port: int, key: str, address: bytes, ready, done, resul
     from rtc.transport import local_link, wire
 
     got = [0]
-    session = None if kind == "link" else _session(port, listen=True)
+    session = None if kind in LINKS else _session(port, listen=True)
     threads = []
     if kind == "zenoh_callback":
         def on_sample(zs: zenoh.Sample) -> None:
@@ -87,6 +93,19 @@ def _receiver(kind: str, port: int, key: str, address: bytes, ready, done, resul
                     wire.identity(datagram[:HEADER_BYTES])
                     got[0] += 1
         threads.append(threading.Thread(target=receive, daemon=True))
+    elif kind == "link_checked":
+        from rtc.transport import native
+        rx = local_link.LinkReceiver(address, timeout_s=0.2)
+        inbox = native.LinkInbox(rx.fileno(), ("<u2", (PAYLOAD_BYTES // 2,)), False, key)
+        native.warm_up()
+
+        def receive_checked() -> None:
+            while not done.is_set():
+                received, _n, good, row, _t, _w = inbox.take(True)
+                if row >= 0:
+                    inbox.sample(row)
+                got[0] += good
+        threads.append(threading.Thread(target=receive_checked, daemon=True))
     for t in threads:
         t.start()
     cpu0 = _cpu_s()
@@ -114,16 +133,26 @@ def measure(kind: str, rate_hz: float = 5000.0, seconds: float = 3.0, port: int 
         child.start()
         if not ready.wait(30.0):
             raise RuntimeError(f"{kind}: the receiver did not start")
-    session = None if kind == "link" else _session(port, listen=kind == "zenoh_none")
-    sender = local_link.LinkSender(address) if kind == "link" else None
+    session = None if kind in LINKS else _session(port, listen=kind == "zenoh_none")
+    sender = local_link.LinkSender(address) if kind in LINKS else None
     publisher = None if session is None else session.declare_publisher(key)
+    outbox, frame = None, None
+    if kind == "link_checked":
+        import numpy as np
+
+        from rtc.transport import native
+        native.warm_up()
+        outbox = native.LinkOutbox(sender.fileno(), address)
+        frame = np.zeros(PAYLOAD_BYTES // 2, np.uint16)
     time.sleep(1.0)  # discovery
     payload, header = bytes(PAYLOAD_BYTES), bytes(HEADER_BYTES)
     n = int(rate_hz * seconds)
     period = 1.0 / rate_hz
     cpu0, t0 = _cpu_s(), time.perf_counter()
     for i in range(n):
-        if sender is not None:
+        if outbox is not None:
+            outbox.send(frame, native.U2, i, 0, 0, 0)
+        elif sender is not None:
             sender.send(header, payload)
         else:
             publisher.put(payload, attachment=header)
