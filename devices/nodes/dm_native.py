@@ -30,6 +30,7 @@ from numba import njit
 
 from devices.dm import apply_to_grid
 from rtc.transport import local_link, native, wire
+from rtc.transport.inputs import Forwarder
 
 # st: the loop's state and counters
 (ST_FLIP, ST_FRAME, ST_LAST_T_PUB, ST_LAST_COMMAND_NS, ST_RECEIVED, ST_APPLIED, ST_CLIPPED_COMMANDS,
@@ -230,7 +231,7 @@ class DmNativePath:
         self.realtime = realtime
         self.policy = "other"
         self._running = threading.Event()
-        self.bus = native.Forwarder(session, command_key, command_link, self.id_ring)  # what only Zenoh brings
+        self.bus = Forwarder(session, command_key, command_link, self.id_ring)  # what only Zenoh brings
         self.stop[0] = 1
         self._serve()  # compiled (or loaded from the cache) here, before a caller waits on the thread
         self.stop[0] = 0

@@ -12,7 +12,7 @@ copies. It returns to Python when the block of normals is used up (every
 ``devices.linear_camera.NORMAL_BLOCK`` frames), and then draws the next block with the camera's own
 generator, as the Python camera does. The reference worker (a Python thread) writes each new
 reference into the slot the loop does not read, then flips ``ref_ctl``. DM states only Zenoh brings
-are forwarded to the same socket (:class:`rtc.transport.native.Forwarder`).
+are forwarded to the same socket (:class:`rtc.transport.inputs.Forwarder`).
 """
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ from numba import njit, types
 from calibration.matrices import mvm_f32
 from devices.linear_camera import NORMAL_BLOCK, LinearisedCamera, LinearReference, expose_gaussian
 from rtc.transport import local_link, native, wire
+from rtc.transport.inputs import Forwarder
 
 _clock_nanosleep = types.ExternalFunction("clock_nanosleep", types.int32(types.int32, types.int32, types.intp,
                                                                          types.intp))
@@ -199,7 +200,7 @@ class WfsNativePath:
         self.stop = np.zeros(1, np.int64)
         self.ts, self.sleep_ts = np.zeros(2, np.int64), np.zeros(2, np.int64)
         self._ref_lock = threading.Lock()
-        self.bus = native.Forwarder(session, state_key, state_link, self.id_ring)  # what only Zenoh brings
+        self.bus = Forwarder(session, state_key, state_link, self.id_ring)  # what only Zenoh brings
 
     # --- the reference worker's side
     def current_commands(self) -> np.ndarray:

@@ -470,6 +470,7 @@ def subscribe_stamps(
     int64 of their bits); malformed messages are counted, not passed on.
     """
     counter = rejects if rejects is not None else wire.RejectCounter()
+    native.warm_up("stamps")
 
     def on_sample(zs: zenoh.Sample) -> None:
         if zs.kind != zenoh.SampleKind.PUT or zs.attachment is None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import select
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -246,6 +247,8 @@ class SampleQueue:
                  link: bytes | None = None, poll: Poll | None = None) -> None:
         self.session, self.key, self._handle = session, key, handle
         self._poll = poll
+        if poll is not None and link is not None:
+            native.warm_up("rehearse")
         self._due_ns = 0  # when the link's next sample is due (polling), 0: not known
         self._last_datagram: np.ndarray | None = None  # polling: the last good datagram, rehearsed
         self.polled = 0
@@ -460,3 +463,69 @@ class SampleQueue:
             self._sub.undeclare()
             if self._link is not None:
                 self._link.close()
+
+
+
+class Forwarder:
+    """Samples only Zenoh brings, forwarded as datagrams to a second socket of a compiled consumer's.
+
+    A compiled consumer (``devices.nodes.dm_native``, ``devices.nodes.wfs_native``, both ``rtc.transport.native``) reads its link's
+    socket, where its producers on this host send, and :attr:`address`, bound here. Zenoh's copies of what
+    the link brought are dropped by identity (the consumer writes the identities it received into
+    ``id_ring``); anything else Zenoh brings (a producer on another host, a test's injection, or a copy
+    that came before its datagram was read) is forwarded as it came, so that the consumer checks and counts
+    it like the rest, and takes it only if it is newer than what it applied. Batches that do not split are
+    counted in ``rejects``.
+    """
+
+    def __init__(self, session, key: str, link: bytes, id_ring: np.ndarray, capacity: int = 256) -> None:
+        self.session, self.key, self.id_ring = session, key, id_ring
+        self.address = link + b":zenoh"
+        self.rejects = wire.RejectCounter()
+        self.forwarded = 0
+        native.warm_up("unseen")
+        self._fresh = np.zeros(256, np.bool_)
+        self.inbox = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self.inbox.bind(self.address)  # the consumer reads it (fileno)
+        self.inbox.setblocking(False)
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"queue {key}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            zs = self._sub.recv()
+            if self._stop.is_set():
+                return
+            if zs.kind != zenoh.SampleKind.PUT or bus.is_wake(zs):
+                continue
+            att = None if zs.attachment is None else zs.attachment.to_bytes()
+            if att is not None and len(att) % wire.HEADER_SIZE == 0 and len(att) // wire.HEADER_SIZE <= len(self._fresh):
+                if native.unseen(np.frombuffer(att, np.uint8), self.id_ring, self._fresh) == 0:
+                    continue  # Zenoh's copies of what the link brought: the usual message, dropped unread
+            try:
+                parts = wire.split(zs.payload.to_bytes(), att)
+            except wire.WireError as exc:
+                self.rejects.count(exc.reason)
+                continue
+            seen = {native.identity(self.id_ring, i) for i in range(len(self.id_ring))}
+            for payload, header in parts:
+                if header is not None and wire.identity(header) in seen:
+                    continue  # the link brought it
+                try:
+                    self._sock.sendto((header or b"") + bytes(payload), self.address)
+                    self.forwarded += 1
+                except OSError:
+                    log.debug("could not forward a sample of %s", self.key, exc_info=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        bus.wake_receiver(self.session, self.key)
+        self._thread.join(2.0)
+        if not self._thread.is_alive():
+            self._sub.undeclare()
+        self._sock.close()
+        self.inbox.close()
+

@@ -581,85 +581,28 @@ class Ring:
         self._wake.close()
 
 
-class Forwarder:
-    """Samples only Zenoh brings, forwarded as datagrams to a second socket of a compiled consumer's.
-
-    A compiled consumer (``devices.nodes.dm_native``, ``devices.nodes.wfs_native``) reads its link's
-    socket, where its producers on this host send, and :attr:`address`, bound here. Zenoh's copies of what
-    the link brought are dropped by identity (the consumer writes the identities it received into
-    ``id_ring``); anything else Zenoh brings (a producer on another host, a test's injection, or a copy
-    that came before its datagram was read) is forwarded as it came, so that the consumer checks and counts
-    it like the rest, and takes it only if it is newer than what it applied. Batches that do not split are
-    counted in ``rejects``.
-    """
-
-    def __init__(self, session, key: str, link: bytes, id_ring: np.ndarray, capacity: int = 256) -> None:
-        import zenoh  # noqa: PLC0415 - this module's compiled part needs no bus
-
-        from rtc.transport import bus  # noqa: PLC0415
-        self._zenoh, self._bus = zenoh, bus
-        self.session, self.key, self.id_ring = session, key, id_ring
-        self.address = link + b":zenoh"
-        self.rejects = wire.RejectCounter()
-        self.forwarded = 0
-        self._fresh = np.zeros(256, np.bool_)
-        self.inbox = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-        self.inbox.bind(self.address)  # the consumer reads it (fileno)
-        self.inbox.setblocking(False)
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"queue {key}", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            zs = self._sub.recv()
-            if self._stop.is_set():
-                return
-            if zs.kind != self._zenoh.SampleKind.PUT or self._bus.is_wake(zs):
-                continue
-            att = None if zs.attachment is None else zs.attachment.to_bytes()
-            if att is not None and len(att) % HEADER == 0 and len(att) // HEADER <= len(self._fresh):
-                if unseen(np.frombuffer(att, np.uint8), self.id_ring, self._fresh) == 0:
-                    continue  # Zenoh's copies of what the link brought: the usual message, dropped unread
-            try:
-                parts = wire.split(zs.payload.to_bytes(), att)
-            except wire.WireError as exc:
-                self.rejects.count(exc.reason)
-                continue
-            seen = {identity(self.id_ring, i) for i in range(len(self.id_ring))}
-            for payload, header in parts:
-                if header is not None and wire.identity(header) in seen:
-                    continue  # the link brought it
-                try:
-                    self._sock.sendto((header or b"") + bytes(payload), self.address)
-                    self.forwarded += 1
-                except OSError:
-                    log.debug("could not forward a sample of %s", self.key, exc_info=True)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._bus.wake_receiver(self.session, self.key)
-        self._thread.join(2.0)
-        if not self._thread.is_alive():
-            self._sub.undeclare()
-        self._sock.close()
-        self.inbox.close()
+WARM_UP_PARTS = ("link", "rehearse", "stamps", "unseen")
 
 
-def warm_up() -> None:
-    """Compile (or load from numba's cache) every function here that Python calls, with the types it is called
-    with, on dummy data: a node does this before it starts, so that no first call compiles while it runs
-    (compiling holds the GIL for up to seconds)."""
+def warm_up(*parts: str) -> None:
+    """Compile (or load from numba's cache) the functions here that Python calls, with the types it calls
+    them with, on dummy data, so that no first call compiles while a loop runs (compiling holds the GIL for
+    up to seconds). ``parts`` (:data:`WARM_UP_PARTS`; none: all): ``link`` (:class:`LinkInbox.take`,
+    :class:`LinkOutbox.send`), ``rehearse`` (:meth:`LinkInbox.rehearse`), ``stamps``, ``unseen``. Each user
+    warms what it calls when it is built (loading one function from the cache takes milliseconds, seconds
+    under ``tracemalloc``)."""
+    parts = parts or WARM_UP_PARTS
+    datagram = np.frombuffer(b"".join(wire.encode(np.zeros(4, np.float32), 0, 0, 0)[::-1]), np.uint8).copy()
     with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
         s.setblocking(False)
         inbox = LinkInbox(s.fileno(), ("<f4", (4,)), True, "warm-up", capacity=256)
-        inbox.take(False)
-        datagram = np.frombuffer(b"".join(wire.encode(np.zeros(4, np.float32), 0, 0, 0)[::-1]), np.uint8).copy()
-        inbox.rehearse(datagram)
-        out = LinkOutbox(s.fileno(), b"\0ghost-warm-up-nobody", capacity=256)
-        out.send(np.zeros(4, np.float32), F4, 0, 0, 0, 0)
+        if "link" in parts:
+            inbox.take(False)
+            LinkOutbox(s.fileno(), b"\0ghost-warm-up-nobody", capacity=256).send(np.zeros(4, np.float32), F4, 0, 0,
+                                                                                 0, 0)
+        if "rehearse" in parts:
+            inbox.rehearse(datagram)
+    if "stamps" in parts:
         stamps(datagram[:HEADER], 16, np.zeros(1, np.int64), np.zeros(1, np.int64))
+    if "unseen" in parts:
         unseen(datagram[:HEADER], np.zeros((1, 2), np.int64), np.zeros(1, np.bool_))
-        now_ns(np.zeros(2, np.int64))

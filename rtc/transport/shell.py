@@ -228,8 +228,11 @@ class Shell:
 
 
 def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
-             bus_priority: int = 0, cpu_latency_us: int = -1) -> None:
+             bus_priority: int = 0, cpu_latency_us: int = -1, built: Callable[[], None] | None = None) -> None:
     """Open the session, build the node, announce it, run it until ``stop``, close everything.
+
+    ``built`` is called once the node is built, before it is announced (e.g. to start tracing what the
+    running node allocates, without its start-up).
 
     ``bus_priority`` > 0 puts zenoh's worker threads (started with the session) at ``SCHED_FIFO``
     of that priority where permitted; ``Shell.bus_sched`` says what they run at. ``cpu_latency_us``
@@ -237,12 +240,13 @@ def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, st
     ``Shell.cpu_latency`` says whether it holds).
     """
     with sched.CpuLatencyRequest(cpu_latency_us) as latency:
-        _run_node(factory, ctx, stop, bus_priority, latency.describe())
+        _run_node(factory, ctx, stop, bus_priority, latency.describe(), built)
 
 
 def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
-              bus_priority: int, cpu_latency: str) -> None:
-    native.warm_up()  # no compiled transport function compiles on its first call while the node runs
+              bus_priority: int, cpu_latency: str, built: Callable[[], None] | None = None) -> None:
+    if ctx.runtime.bus.local_link and not ctx.lockstep:
+        native.warm_up("link")  # the link's compiled path compiles here, not on its first call in the loop
     session = bus.open_session(ctx.bus)
     raised = sched.set_threads_realtime(bus_priority)
     # what the imports built lives as long as the process: out of the collector's sight, so that a
@@ -258,6 +262,8 @@ def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, s
     try:
         node = factory(ctx, shell)
         gc.freeze()  # and so does the node (no collection here: its queues already run)
+        if built is not None:
+            built()
         trimmer = memory.Trimmer(ctx.runtime.malloc_trim_s, node.name)
         # on a thread of the node's, not Zenoh's: a node's state may wait for a lock its loop thread holds
         # while that thread publishes (rtc.node.frame_path)

@@ -75,6 +75,14 @@ class Tracer:
         tracemalloc.stop()
 
 
+def check_env() -> None:
+    """Raise ``ValueError`` (malformed) or ``OSError`` (no directory can be made) if ``GHOST_TRACEMALLOC`` is
+    set and cannot be traced into: before the node starts, where :func:`start_from_env` starts tracing later."""
+    value = os.environ.get(ENV)
+    if value:
+        parse(value)[0].mkdir(parents=True, exist_ok=True)
+
+
 def start_from_env(name: str) -> Tracer | None:
     """A :class:`Tracer` for node ``name`` if ``GHOST_TRACEMALLOC`` asks for one."""
     value = os.environ.get(ENV)

@@ -182,14 +182,21 @@ def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        tracer = memtrace.start_from_env(name)
+        memtrace.check_env()
     except (ValueError, OSError) as exc:
         print(f"ghost node {name}: error: {exc}", file=sys.stderr)
         return 2
+    tracers: list[memtrace.Tracer] = []
+
+    def built() -> None:  # the running node's allocations are traced, not its start-up (loading compiled code)
+        tracer = memtrace.start_from_env(name)
+        if tracer is not None:
+            tracers.append(tracer)
+
     try:
         critical = name in CRITICAL_NODES
         run_node(FACTORIES[name](cfg), ctx, stop, bus_priority=sched.bus_priority if critical else 0,
-                 cpu_latency_us=sched.cpu_latency_us if critical else -1)
+                 cpu_latency_us=sched.cpu_latency_us if critical else -1, built=built)
     except (CalibrationFileError, ConfigError, FileNotFoundError) as exc:
         print(f"ghost node {name}: error: {exc}", file=sys.stderr)
         return 2
@@ -198,6 +205,6 @@ def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -
         print(f"ghost node {name}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     finally:
-        if tracer is not None:
+        for tracer in tracers:
             tracer.stop()
     return 0
