@@ -79,15 +79,6 @@ def apply_local(mailbox: np.ndarray, commands: np.ndarray, cells: np.ndarray, ap
 
 
 @njit(nogil=True, cache=True)
-def _note_ids(ids: np.ndarray, n_ids: int, id_ring: np.ndarray, st: np.ndarray) -> None:
-    for i in range(n_ids):
-        slot = st[ST_IDS] % id_ring.shape[0]
-        id_ring[slot, 0] = ids[i, 0]
-        id_ring[slot, 1] = ids[i, 1]
-        st[ST_IDS] += 1
-
-
-@njit(nogil=True, cache=True)
 def _apply(rows: np.ndarray, kept: int, good: int, meta: np.ndarray, t_receive: int, polled: bool, via: int,
            rejects: np.ndarray, max_age_ns: int, period_ns: int, cells: np.ndarray, applied: np.ndarray,
            grid: np.ndarray, st: np.ndarray, state_shape: np.ndarray, out: np.ndarray, out_fd: int,
@@ -150,10 +141,10 @@ def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, want_sha
             return SILENT
         received, n_ids, good, kept, t_receive, _woken = native.take(fd, rows, False, native.F4, want_shape, True,
                                                                      ts, rejects, ids, meta)
-        _note_ids(ids, n_ids, id_ring, st)
+        native.note_ids(ids, n_ids, id_ring, st, ST_IDS)
         fwd, n_ids, fwd_good, fwd_kept, fwd_t, _w = native.take(fwd_fd, fwd_rows, False, native.F4, want_shape, True,
                                                                 ts, rejects, ids, fwd_meta)
-        _note_ids(ids, n_ids, id_ring, st)
+        native.note_ids(ids, n_ids, id_ring, st, ST_IDS)
         st[ST_RECEIVED] += received + fwd
         if mailbox[MB_FLAG] == 1:
             apply_local(mailbox, mailbox_commands, cells, applied, grid, st, state_shape, out, out_fd, out_address,
@@ -285,11 +276,7 @@ class DmNativePath:
         return self.applied[int(self.st[ST_FLIP])].copy()
 
     def rejected(self) -> dict[str, int]:
-        counts = self.bus.rejects.as_dict()
-        for reason, n in zip(REJECT_REASONS, self.rejects.tolist()):
-            if n:
-                counts[reason.value] = counts.get(reason.value, 0) + n
-        return counts
+        return native.merged_rejects(REJECT_REASONS, self.rejects, self.bus.rejects)
 
     def close(self) -> None:
         self.stop[0] = 1

@@ -52,11 +52,7 @@ def _take_state(fd: int, rows: np.ndarray, dm_shape: np.ndarray, rejects: np.nda
     DM's commands (``via`` counts where it came from)."""
     received, n_ids, good, kept, _t, _woken = native.take(fd, rows, False, native.F4, dm_shape, True, ts, rejects,
                                                           ids, meta)
-    for i in range(n_ids):
-        slot = st[ST_IDS] % id_ring.shape[0]
-        id_ring[slot, 0] = ids[i, 0]
-        id_ring[slot, 1] = ids[i, 1]
-        st[ST_IDS] += 1
+    native.note_ids(ids, n_ids, id_ring, st, ST_IDS)
     st[ST_RECEIVED] += received
     if kept < 0:
         return
@@ -247,11 +243,7 @@ class WfsNativePath:
         self.stop[0] = 0
 
     def rejected(self) -> dict[str, int]:
-        counts = self.bus.rejects.as_dict()
-        for reason, n in zip(native.REASONS, self.rejects.tolist()):
-            if n:
-                counts[reason.value] = counts.get(reason.value, 0) + n
-        return counts
+        return native.merged_rejects(native.REASONS, self.rejects, self.bus.rejects)
 
     def close(self) -> None:
         self.stop[0] = 1

@@ -340,17 +340,12 @@ class Publisher:
             payload, attachment = outbox.encoded(length)
             if sent:
                 self.link.sent += 1
-            if (sent or self.link.send(attachment, payload)) and self.batch is not None:  # not sent: the socket says why
-                self.batch.add(payload, attachment, t_publish_ns)
-                return t_publish_ns
-            if self.batch is not None:
-                self.batch.flush()  # the stream stays in order
-            self._pub.put(payload, attachment=attachment)
-            return t_publish_ns
-        t_publish_ns = time.time_ns()
-        payload, attachment = wire.encode(array, frame, t_exposure_ns, t_readout_ns,
-                                          t_publish_ns, t_aux_ns)
-        if self.link is not None and self.link.send(attachment, payload) and self.batch is not None:
+            linked = sent or self.link.send(attachment, payload)  # not sent: the socket says why
+        else:
+            t_publish_ns = time.time_ns()
+            payload, attachment = wire.encode(array, frame, t_exposure_ns, t_readout_ns, t_publish_ns, t_aux_ns)
+            linked = self.link is not None and self.link.send(attachment, payload)
+        if linked and self.batch is not None:
             self.batch.add(payload, attachment, t_publish_ns)
             return t_publish_ns
         if self.batch is not None:

@@ -62,6 +62,18 @@ class LatestSample:
         self._sub.undeclare()
 
 
+def claim_taken(claims: local_link.Claims, inbox: native.LinkInbox, n_ids: int, row: int) -> bool:
+    """Claim the identity of every datagram the last ``inbox.take`` read; whether the one it kept (``row``,
+    -1: none) is claimed now (False: its Zenoh copy was handled first)."""
+    kept = None if row < 0 else inbox.kept_identity()
+    fresh = False
+    for i in range(n_ids):
+        identity = native.identity(inbox.ids, i)
+        if claims.claim_identity(identity) and identity == kept:
+            fresh = True
+    return fresh
+
+
 class PulledLink:
     """The newest sample of a linked stream, taken by the consumer's own thread when it needs it.
 
@@ -122,16 +134,9 @@ class PulledLink:
             return 0
         for reason in inbox.rejected():
             self.rejects.count(reason)
-        kept = None if row < 0 else inbox.kept_identity()
-        fresh = False
-        for i in range(n_ids):
-            identity = native.identity(inbox.ids, i)
-            new = self._claims.claim_identity(identity)
-            if identity == kept:
-                fresh = new
-        if kept is None or not fresh:
+        if not claim_taken(self._claims, inbox, n_ids, row):  # every identity is claimed, the kept one's first
             return 0
-        if self.sample is not None and kept[1] <= self.sample.t_publish_ns:
+        if self.sample is not None and inbox.kept_identity()[1] <= self.sample.t_publish_ns:
             self.superseded += good
             return 0
         self.sample = inbox.sample(row)
@@ -407,16 +412,6 @@ class SampleQueue:
             if sample is not None and self._check is not None:
                 self._check(sample)
 
-    def _claim_link(self, inbox: native.LinkInbox, n_ids: int, row: int) -> bool:
-        """Claim every datagram's identity; whether the kept one (``row``) was not claimed before."""
-        kept = None if row < 0 else inbox.kept_identity()
-        fresh = False
-        for i in range(n_ids):
-            identity = native.identity(inbox.ids, i)
-            if self._claims.claim_identity(identity) and identity == kept:
-                fresh = True
-        return fresh
-
     def _run_link(self, link: local_link.LinkReceiver) -> None:
         self._start_thread()
         inbox = self._inbox
@@ -430,7 +425,7 @@ class SampleQueue:
                 if received:
                     for reason in inbox.rejected():
                         self.rejects.count(reason)
-                    if row >= 0 and self._claim_link(inbox, n_ids, row):
+                    if claim_taken(self._claims, inbox, n_ids, row):
                         sample = inbox.sample(row)
                         reason = self._check(sample) if self._check is not None else None
                         if reason is not None:

@@ -280,6 +280,26 @@ def take(fd: int, rows: np.ndarray, block: bool, want_code: int, want_shape: np.
 
 
 @njit(nogil=True, cache=True)
+def note_ids(ids: np.ndarray, n_ids: int, id_ring: np.ndarray, counters: np.ndarray, at: int) -> None:
+    """The first ``n_ids`` identities of ``ids`` into the ring ``id_ring``, ``counters[at]`` counting them
+    all (for a :class:`rtc.transport.inputs.Forwarder`, which drops Zenoh's copies of what they name)."""
+    for i in range(n_ids):
+        slot = counters[at] % id_ring.shape[0]
+        id_ring[slot, 0] = ids[i, 0]
+        id_ring[slot, 1] = ids[i, 1]
+        counters[at] += 1
+
+
+def merged_rejects(reasons: tuple, counts: np.ndarray, counter: wire.RejectCounter) -> dict[str, int]:
+    """``counter``'s rejects by reason, plus compiled code's ``counts`` (by ``reasons`` index)."""
+    merged = counter.as_dict()
+    for reason, n in zip(reasons, counts.tolist()):
+        if n:
+            merged[reason.value] = merged.get(reason.value, 0) + n
+    return merged
+
+
+@njit(nogil=True, cache=True)
 def read_meta(b: np.ndarray, n: int, meta: np.ndarray) -> None:
     """The header of the (checked) datagram ``b[:n]`` into ``meta`` (``META_*``)."""
     meta[META_SIZE] = n - HEADER
