@@ -192,6 +192,28 @@ class FirstStageConfig(BaseModel):
         return float(sigma_rad * self.wfs_wavelength_m * 1e9 / (2 * np.pi))
 
 
+# the fields of FirstStageConfig its KL basis depends on (first_stage_kl)
+KL_FIELDS = ("diameter_m", "n_pix", "obstruction", "seeing_arcsec", "L0_m", "n_act", "coupling",
+             "min_energy_fraction", "n_modes")
+
+
+def first_stage_dm(config: FirstStageConfig) -> tuple[np.ndarray, DeformableMirror]:
+    """The pupil (bool) and the first stage's DM: the valid actuators of its square grid."""
+    pupil = circular_pupil(config.n_pix, config.obstruction).astype(bool)
+    full = DeformableMirror(square_layout(config.n_act), config.n_pix, coupling=config.coupling, stroke_nm=1.0, bias=0.0)
+    layout = full.to_grid(valid_actuators(full, pupil, config.min_energy_fraction), fill=False)
+    return pupil, DeformableMirror(layout, config.n_pix, coupling=config.coupling, stroke_nm=1.0, bias=0.0)
+
+
+def first_stage_kl(config: FirstStageConfig, influence: np.ndarray | None = None) -> KLBasis:
+    """The first stage's controlled KL basis, a function of :data:`KL_FIELDS` alone (a composition root can
+    keep it for every wind speed); ``influence`` (pupil pixels x actuators), if the caller has it."""
+    pupil, dm = first_stage_dm(config)
+    if influence is None:
+        influence = dm.influence_matrix(pupil)
+    return make_kl_basis(influence, pupil, config.pixel_scale_m, config.r0_m, config.L0_m, config.n_modes)
+
+
 class FirstStage:
     """Closed first-stage XAO loop producing residual OPD frames at the turbulence rate.
 
@@ -200,6 +222,8 @@ class FirstStage:
     config : FirstStageConfig
     rng : numpy.random.Generator
         Seeds the turbulence strip, its start offset and the WFS noise.
+    kl : KLBasis, optional
+        The controlled modes, :func:`first_stage_kl` of ``config`` (made here if not given).
 
     Attributes
     ----------
@@ -215,20 +239,17 @@ class FirstStage:
         Pseudo-inverse of ``modes_nm``: residual OPD -> modal coefficients (nm).
     """
 
-    def __init__(self, config: FirstStageConfig, rng: np.random.Generator) -> None:
+    def __init__(self, config: FirstStageConfig, rng: np.random.Generator, kl: KLBasis | None = None) -> None:
         self.config = config
         turb_rng, noise_rng = rng.spawn(2)
         self._noise_rng = noise_rng
-        self.pupil = circular_pupil(config.n_pix, config.obstruction).astype(bool)
-        full = DeformableMirror(
-            square_layout(config.n_act), config.n_pix, coupling=config.coupling, stroke_nm=1.0, bias=0.0
-        )
-        layout = full.to_grid(valid_actuators(full, self.pupil, config.min_energy_fraction), fill=False)
-        self.dm = DeformableMirror(layout, config.n_pix, coupling=config.coupling, stroke_nm=1.0, bias=0.0)
+        self.pupil, self.dm = first_stage_dm(config)
         influence = self.dm.influence_matrix(self.pupil)
-        self.kl: KLBasis = make_kl_basis(
-            influence, self.pupil, config.pixel_scale_m, config.r0_m, config.L0_m, config.n_modes
-        )
+        if kl is None:
+            kl = first_stage_kl(config, influence)
+        elif kl.m2c.shape != (self.dm.n_act, config.n_modes):
+            raise ValueError(f"KL basis of shape {kl.m2c.shape}, expected ({self.dm.n_act}, {config.n_modes})")
+        self.kl: KLBasis = kl
         modes = influence @ self.kl.m2c
         self.projector = np.linalg.solve(modes.T @ modes, modes.T).astype(np.float32)
         self.modes_nm = modes.astype(np.float32)

@@ -421,8 +421,10 @@ def test_a_replayed_bench_recording_shows_in_the_monitor(live: BenchRun, tmp_pat
         server = MonitorHttpServer(model, "127.0.0.1", bus.free_loopback_port()).start()
         assert wait_until(lambda: all(model.image(n) is not None for n in ("wfs", "dm", "sci"))
                           and model.snapshot()["rtc"]["loop"] is not None, 30.0)
-        snap = model.snapshot()
-        assert snap["streams"]["wfs"]["rate_hz"] > 50 and snap["residual"]["wfe"]
+        # the file starts with the DM's first state, seconds before the other nodes came up: the looped replay
+        # passes that gap once per turn, so the WFS stream's rate is asked for until a turn's frames play
+        assert wait_until(lambda: model.snapshot()["streams"]["wfs"]["rate_hz"] > 50, 30.0), model.snapshot()["streams"]
+        assert model.snapshot()["residual"]["wfe"]
         with urllib.request.urlopen(server.url + "api/image/sci.png", timeout=5) as reply:
             assert reply.read(8) == b"\x89PNG\r\n\x1a\n"
     finally:

@@ -16,13 +16,13 @@ import numpy as np
 from tools.assembly.blas import blas_threads
 
 from calibration.fits import load_calibration
-from calibration.kl import make_kl_basis
+from calibration.kl import KLBasis, make_kl_basis
 from calibration.reference import ReferenceKind, flat_intensity_reference, normalised
 from calibration.two_step import Calibration, two_step_calibration
 from devices.bench import OpticalBench, OpticalPath, WavefrontSensorCamera
 from devices.dm import DeformableMirror
 from devices.config import Sensor, make_dm, make_science, make_wfs, valid_actuators
-from devices.first_stage import FirstStage, FirstStageConfig
+from devices.first_stage import KL_FIELDS, FirstStage, FirstStageConfig, first_stage_kl
 from devices.science import ScienceCamera
 from devices.optics import circular_pupil
 from devices.slm import SLMPlayer
@@ -49,7 +49,7 @@ def residual_cube(turb: FirstStageConfig, n_frames: int, seed: int, use_cache: b
     """First-stage residual OPD cube (nm, float32, (n_frames, n, n)) at 2 kHz sky time."""
 
     def make() -> dict[str, np.ndarray]:
-        stage = FirstStage(turb, np.random.default_rng([seed, 7]))
+        stage = FirstStage(turb, np.random.default_rng([seed, 7]), first_stage_basis(turb, use_cache))
         out = np.zeros((n_frames, turb.n_pix, turb.n_pix), np.float32)
         for i, frame in enumerate(stage.iter_frames(n_frames)):
             out[i] = frame
@@ -59,6 +59,19 @@ def residual_cube(turb: FirstStageConfig, n_frames: int, seed: int, use_cache: b
 
     params = {"turbulence": turb.model_dump(), "n_frames": n_frames, "seed": seed, "version": CUBE_VERSION}
     return cached_arrays("cube", params, make, use_cache)["cube"]
+
+
+def first_stage_basis(turb: FirstStageConfig, use_cache: bool = True) -> KLBasis:
+    """The first stage's KL basis, kept in the cache by the fields it depends on (one for every wind speed,
+    Δmag, rate or seed of a geometry and seeing: most of a cube's set-up otherwise)."""
+
+    def make() -> dict[str, np.ndarray]:
+        kl = first_stage_kl(turb)
+        return {"m2c": kl.m2c, "variance": kl.variance}
+
+    params = {k: getattr(turb, k) for k in KL_FIELDS}
+    arrays = cached_arrays("first-stage-kl", params, make, use_cache)
+    return KLBasis(m2c=arrays["m2c"], variance=arrays["variance"])
 
 
 def dm_kl_m2c(cfg: BenchConfig, use_cache: bool = True) -> np.ndarray:

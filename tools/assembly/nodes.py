@@ -30,9 +30,13 @@ from tools.assembly.toml_out import dumps
 
 Factory = Callable[[NodeContext, Shell], Node]
 
-# start order: the recorder first (it sees everything), then the DM (its state is what the
-# cameras ask for), the light sources and cameras, the RTC; the lockstep clock last.
-START_ORDER = ("recorder", "dm", "slm", "wfs", "sci", "policy", "rtc", "clock")
+# start order, in waves (each wave's nodes start together, the next once they are all alive): the recorder
+# first (it sees everything), then the DM (its state is what the cameras ask for as they start), then the
+# light source, the cameras, the policy and the RTC, which wait for nothing of each other's at start-up
+# (a link whose consumer is not bound yet falls back to Zenoh; the RTC commands only once the loop closes);
+# the lockstep clock last.
+START_WAVES = (("recorder",), ("dm",), ("slm", "wfs", "sci", "policy", "rtc"), ("clock",))
+START_ORDER = tuple(name for wave in START_WAVES for name in wave)
 # stop order: the clock and the light first, then the camera, so every stream downstream just ends
 # (stopping a consumer first makes its publishers stall on the closing link: a gap in their streams)
 STOP_ORDER = ("clock", "slm", "wfs", "rtc", "policy", "sci", "dm", "recorder")

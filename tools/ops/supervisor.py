@@ -2,8 +2,8 @@
 
 Each node runs as ``python -m tools.cli.bench node NAME ...`` in its own
 process group, its output in ``<log_dir>/<name>.log``. ``start`` launches the
-nodes one after the other and waits for each liveliness token
-(``<root>/alive/<name>``); a node that dies afterwards is restarted at once
+nodes in waves: every node of a wave at once, the next wave once each of them
+announced its liveliness token (``<root>/alive/<name>``); a node that dies afterwards is restarted at once
 (``max_restarts`` times at most); ``stop`` sends SIGTERM to every group in
 reverse start order, then SIGKILL to what is left after ``grace_s``.
 """
@@ -128,14 +128,19 @@ class Supervisor:
         path = self.log_dir / f"{name}.log"
         return " | ".join(last_lines(path, n_lines)) or f"(no output; see {path})"
 
-    def start(self, specs: Sequence[tuple[str, list[str], bool]]) -> None:
-        """Start ``(name, argv, restart)`` nodes in order, each once the previous one is alive."""
-        for name, argv, restart in specs:
-            node = NodeProcess(name, list(argv), restart)
-            self.nodes[name] = node
-            self._spawn(node)
-            self._wait_alive(node, self.start_timeout_s)
-            log.info("node %s alive (pid %d)", name, node.pid)
+    def start(self, waves: Sequence[Sequence[tuple[str, list[str], bool]]]) -> None:
+        """Start ``(name, argv, restart)`` nodes wave by wave: a wave's nodes at once (their start-up, mostly
+        imports and building their device, runs in parallel), the next wave once every one of them is alive."""
+        for wave in waves:
+            started = []
+            for name, argv, restart in wave:
+                node = NodeProcess(name, list(argv), restart)
+                self.nodes[name] = node
+                self._spawn(node)
+                started.append(node)
+            for node in started:
+                self._wait_alive(node, self.start_timeout_s)
+                log.info("node %s alive (pid %d)", node.name, node.pid)
         if self._monitor is None:
             self._monitor = threading.Thread(target=self._watch, name="supervisor", daemon=True)
             self._monitor.start()

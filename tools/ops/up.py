@@ -28,7 +28,7 @@ from rtc.transport import bus, keys
 
 from tools.assembly.build import calibrate, residual_cube
 from tools.assembly.config import BenchConfig
-from tools.assembly.nodes import START_ORDER, STOP_ORDER, uses_policy_node
+from tools.assembly.nodes import START_ORDER, START_WAVES, STOP_ORDER, uses_policy_node
 from tools.ops.router import router_config
 from rtc.transport.runtime import Clock, cube_frames
 from tools.ops.supervisor import Supervisor
@@ -175,8 +175,9 @@ class BenchRun:
                                      on_event=self._on_supervisor_event)
         epoch_ns = time.time_ns()
         try:
-            self.supervisor.start([(n, self._argv(n, calibration, epoch_ns), n != "clock")
-                                   for n in self.node_names()])
+            names = self.node_names()
+            self.supervisor.start([[(n, self._argv(n, calibration, epoch_ns), n != "clock") for n in wave if n in names]
+                                   for wave in START_WAVES])
         except BaseException:
             self.__exit__(None, None, None)
             raise
