@@ -124,6 +124,31 @@ class LatencyLog:
             return True
         return False
 
+    def record_many(self, frames: np.ndarray, stamps: np.ndarray) -> int:
+        """:meth:`record` of several frames at once: ``frames`` (n,) int64, ``stamps`` (n, 6) int64 from
+        ``exposure`` to ``command``; returns how many were over the compute budget."""
+        n = frames.size
+        if n == 0:
+            return 0
+        if n > self.capacity:
+            frames, stamps = frames[-self.capacity:], stamps[-self.capacity:]
+            self.n_recorded += n - self.capacity
+            n = self.capacity
+        rows = (self.n_recorded + np.arange(n)) % self.capacity
+        self._frames[rows] = frames
+        self._t[rows, :6] = stamps
+        self._t[rows, 6] = 0
+        self.n_recorded += n
+        commanded = stamps[:, _COL["command"]] != 0
+        slots = frames[commanded] % _SLOTS
+        self._slot_frame[slots] = frames[commanded]
+        self._slot_row[slots] = rows[commanded]
+        compute_us = (stamps[:, _COL["compute"]] - stamps[:, _COL["receive"]]) / 1e3
+        self.worst_us["compute"] = max(self.worst_us["compute"], float(compute_us.max()))
+        over = int(np.count_nonzero(compute_us > self.budget.compute_us))
+        self.overruns["compute"] += over
+        return over
+
     def applied(self, frame: int, t_applied: int) -> bool | None:
         """The DM applied the commands of ``frame``; None if unknown, else True on a chain overrun."""
         known, over = self.applied_many(np.array([frame], np.int64), np.array([t_applied], np.int64))

@@ -121,7 +121,7 @@ class Pipeline:
         self._n_clipped = 0
         self._sig = np.zeros(self._index.size, dtype=np.float32)
         self._prime_row = 0
-        self._out = (np.empty_like(self.flat), np.empty_like(self.flat))  # commands, two in turn (no allocation)
+        self._out = np.empty((2, self.flat.size), np.float32)  # commands, two in turn (no allocation)
         self._flip = 0
         self.dark = False  # the last frame had no flux above the bias
         self._own_law = type(self).integrate is Pipeline.integrate
@@ -261,6 +261,34 @@ class Pipeline:
         if self.closed and not self.dark:
             self._commands = self.integrate(y)
         return self._commands
+
+    @property
+    def compiled(self) -> bool:
+        """Whether :meth:`react` is the compiled linear path alone (this class's law, the linear reconstructor),
+        which a compiled frame loop (``rtc.node.frame_native``) can run itself."""
+        return self._control.transform is None and self._own_law and type(self).react is Pipeline.react
+
+    def loop_parts(self) -> tuple:
+        """What a compiled frame loop runs ``rtc.kernels.react`` (or ``react_int8``) with, for the settings in
+        force, after the commands in force were copied into ``outs[1 - flip]`` (see :meth:`loop_done`):
+        ``(index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs, flip, dry)``,
+        ``scale`` empty for a float32 matrix, ``dry`` the (y, v, out) scratch of a rehearsal."""
+        m = self._control
+        current = self._out[1 - self._flip]
+        if self._commands is not current:
+            current[:] = self._commands
+            self._commands = current
+        scale = m.scale if m.scale is not None else np.zeros(0, np.float32)
+        return (self._index, self._sig, m.matrix, scale, m.cm_bias, m.cm_ref, self._n_valid, self._n_bias,
+                self._y, self._u, np.float32(m.leak), self.flat, self._out, self._flip, self._dry)
+
+    def loop_done(self, flip: int, n_clipped: int, dark: bool) -> None:
+        """After a compiled frame loop ran :meth:`loop_parts`: its buffer turn, the last frame's clipped
+        actuators and darkness; the commands in force are ``outs[1 - flip]``."""
+        self._flip = flip
+        self._commands = self._out[1 - flip]
+        self._n_clipped = n_clipped
+        self.dark = dark
 
     def _kernel(self, m: Control, frame: np.ndarray, v: np.ndarray, y: np.ndarray, out: np.ndarray,
                 closed: bool) -> int:

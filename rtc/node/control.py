@@ -226,7 +226,8 @@ class ControlVerbs:
     def _run_calibration(self, two_step: bool, out: Path) -> None:
         p = self.path
         measure = BusMeasure(p.send_now, self.calibration.valid, self._bias_adu)
-        p.measure = measure  # frames now go to the calibration, not the pipeline
+        with p.lock:  # frames now go to the calibration, not the pipeline (the compiled loop hands them over)
+            p.measure = measure
         try:
             self._event("calibration_started", two_step=two_step, out=str(out))
             cal = calibrate_bench(self._plan(), measure, self._session, self._topics, two_step,
@@ -248,5 +249,6 @@ class ControlVerbs:
             log.exception("calibration failed")
             self._event("calibration_failed", reason=f"{type(exc).__name__}: {exc}")
         finally:
-            p.measure = None
-            p.calibrating = False
+            with p.lock:
+                p.measure = None
+                p.calibrating = False

@@ -22,14 +22,16 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 
 from rtc.latency import LatencyLog
+from rtc.node import frame_native as fn
 from rtc.node.calibration import BusMeasure
-from rtc.pipeline import Pipeline
+from rtc.pipeline import Pipeline, StepResult
 from rtc.telemetry import LoopStats
 from rtc.transport import bus, wire
 from rtc.transport.runtime import RtcNodeConfig
@@ -37,6 +39,66 @@ from rtc.transport.shell import CALIBRATION_FRAME0, RTC_LOCAL_FRAME0
 
 FRAME_DTYPES = (np.dtype("<u2"), np.dtype("<f4"))
 Event = Callable[..., None]
+
+
+class FrameLock:
+    """The frame lock: reentrant; while the compiled frame loop holds it, another thread asking for it has
+    the loop come out first.
+
+    The compiled loop (``rtc.node.frame_native``) holds the lock while it serves, waiting for frames
+    included. A thread that takes the lock adds itself to :attr:`wanted`, which the loop reads between
+    frames, and :attr:`wake` interrupts the loop's wait; the loop then lets go and, before it takes the
+    lock again (:meth:`for_loop`), waits until nobody wants it. Without a compiled loop (:attr:`wake` None)
+    this is a plain reentrant lock.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._cv = threading.Condition(threading.Lock())
+        self.wanted = np.zeros(1, np.int64)
+        self.wake: Callable[[], None] | None = None
+        self._owner: int | None = None
+        self._depth = 0
+        self._asked = False
+
+    def __enter__(self) -> FrameLock:
+        me = threading.get_ident()
+        if self._owner == me:
+            self._depth += 1
+            return self
+        asked = self.wake is not None
+        if asked:
+            with self._cv:
+                self.wanted[0] += 1
+            self.wake()
+        self._lock.acquire()
+        self._owner, self._depth, self._asked = me, 1, asked
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._depth -= 1
+        if self._depth:
+            return
+        asked = self._asked
+        self._owner = None
+        self._lock.release()
+        if asked:
+            with self._cv:
+                self.wanted[0] -= 1
+                self._cv.notify_all()
+
+    @contextmanager
+    def for_loop(self) -> Iterator[None]:
+        """The compiled loop's way in: once nobody else wants the lock, take it without asking."""
+        with self._cv:
+            while self.wanted[0] > 0:
+                self._cv.wait(0.1)
+        self._lock.acquire()
+        self._owner, self._depth, self._asked = threading.get_ident(), 1, False
+        try:
+            yield
+        finally:
+            self.__exit__()
 
 
 class FramePath:
@@ -69,7 +131,8 @@ class FramePath:
         self.stats = LoopStats(int(round(settings.settle_s * rate_hz)))
         self.residual_every = max(1, int(round(rate_hz / settings.residual_max_hz)))
         self.counts = {"frames": 0, "commands": 0, "stale": 0, "missed": 0, "divergences": 0}
-        self.lock = threading.RLock()
+        self.lock = FrameLock()
+        self.native: Any = None  # the compiled frame loop (rtc.node.frame_native.RtcNativePath), once attached
         # the latency log's own lock, for the DM states that close its chains on Zenoh's receive thread:
         # that thread must never wait for the frame lock, which the frame thread holds while it publishes
         # on Zenoh (a publication that can need Zenoh's thread: with a slow subscriber the two held each
@@ -89,6 +152,14 @@ class FramePath:
     @property
     def loop_state(self) -> str:
         return "calibrating" if self.calibrating else ("closed" if self.pipeline.closed else "open")
+
+    @property
+    def frame_path(self) -> str:
+        """Which code handles the frames: ``compiled`` (``rtc.node.frame_native``), ``python``, or ``python
+        (handed over)`` by the compiled loop (a calibration, another law or reconstructor)."""
+        if self.native is None:
+            return "python"
+        return "compiled" if self.measure is None and self.pipeline.compiled else "python (handed over)"
 
     def warm_up(self, bias_adu: float, n: int = 20, pipeline: Pipeline | None = None) -> None:
         """Run the open-loop frame path on a uniform frame before frames arrive (no state changes).
@@ -139,20 +210,77 @@ class FramePath:
                 self.latency.record(f, sample.t_exposure_ns, sample.t_readout_ns, sample.t_publish_ns, t_receive,
                                     t_done, t_command)
             self.counts["frames"] += 1
-            if not reviewed:
-                return
-            self.stats.add(result.wfe, result.residual, result.closed)
-            self._residual.put(result.residual, f, sample.t_exposure_ns, sample.t_readout_ns, t_done)
-            if result.event:
-                self.counts["divergences"] += 1
-                self.last_divergence = {"frame": f, "reason": result.event}
-                self.stats.opened()
-                self._event("loop_opened", frame=f, reason=result.event, divergence=True)
+            if reviewed:
+                self._reviewed(result, f, sample.t_exposure_ns, sample.t_readout_ns, t_done)
+
+    def _reviewed(self, result: StepResult, f: int, t_exposure_ns: int, t_readout_ns: int, t_done: int) -> None:
+        """A reviewed frame's telemetry, residual and self-opening."""
+        self.stats.add(result.wfe, result.residual, result.closed)
+        self._residual.put(result.residual, f, t_exposure_ns, t_readout_ns, t_done)
+        if result.event:
+            self.counts["divergences"] += 1
+            self.last_divergence = {"frame": f, "reason": result.event}
+            self.stats.opened()
+            self._event("loop_opened", frame=f, reason=result.event, divergence=True)
 
     def send(self, commands: np.ndarray, sample: wire.Sample, t_done: int) -> int:
         """Publish the commands computed from ``sample``; returns the publish stamp."""
+        return self._send(commands, sample.frame, sample.t_exposure_ns, sample.t_readout_ns, t_done)
+
+    def _send(self, commands: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int, t_aux_ns: int) -> int:
         self.counts["commands"] += 1
-        return self._command.put(commands, sample.frame, sample.t_exposure_ns, sample.t_readout_ns, t_done)
+        if self.native is not None:  # one sender of the stream: the compiled loop's (the caller holds the lock)
+            return self.native.emit(commands, frame, t_exposure_ns, t_readout_ns, t_aux_ns)
+        return self._command.put(commands, frame, t_exposure_ns, t_readout_ns, t_aux_ns)
+
+    # --- the compiled frame loop (rtc.node.frame_native)
+    def attach(self, native: Any) -> None:
+        """Hand the frames to the compiled loop ``native``, which from now on drives :meth:`native_turn`."""
+        native.warm(self.pipeline.loop_parts(), self.residual_every)
+        self.native = native
+        self.lock.wake = native.wake
+        native.start(self.native_turn)
+
+    def native_turn(self, native: Any) -> None:
+        """One call of the compiled loop under the frame lock, then what it came back for."""
+        with self.lock.for_loop():
+            pipe = self.pipeline
+            handover = self.measure is not None or not pipe.compiled
+            closed = pipe.closed
+            st = native.st
+            st[fn.ST_CLOSED] = closed
+            st[fn.ST_LAST_FRAME] = self.last_frame
+            for name, at in fn.COUNTED.items():
+                st[at] = self.counts[name]
+            handled = int(st[fn.ST_FRAMES])
+            why = native.serve(pipe.loop_parts(), self.residual_every, handover, self.lock.wanted)
+            for name, at in fn.COUNTED.items():
+                self.counts[name] = int(st[at])
+            self.last_frame = int(st[fn.ST_LAST_FRAME])
+            if int(st[fn.ST_FRAMES]) != handled:
+                pipe.loop_done(int(st[fn.ST_FLIP]), int(st[fn.ST_CLIPPED]), bool(st[fn.ST_DARK]))
+            with self.latency_lock:
+                last = self.take_stamps()
+            if why == fn.HANDOVER:
+                self.on_frame(*native.handed_over())
+            elif why == fn.REVIEW and last is not None:
+                f, t_exposure_ns, t_readout_ns, t_done = last
+                result = pipe.review(pipe.commands, closed)
+                if result.event:
+                    self._send(result.commands, f, t_exposure_ns, t_readout_ns, time.time_ns())
+                self._reviewed(result, f, t_exposure_ns, t_readout_ns, t_done)
+
+    def take_stamps(self) -> tuple[int, int, int, int] | None:
+        """The compiled loop's new latency stamps into the log (the caller holds :attr:`latency_lock`); the
+        last frame's (frame, exposure, readout, compute) stamps, or None."""
+        if self.native is None:
+            return None
+        frames, stamps = self.native.new_stamps()
+        if frames.size == 0:
+            return None
+        self.latency.record_many(frames, stamps)
+        last = stamps[-1]
+        return int(frames[-1]), int(last[0]), int(last[1]), int(last[4])
 
     def local_frame(self) -> int:
         """The next frame counter of a command no WFS frame caused (``RTC_LOCAL_FRAME0`` + n)."""
@@ -161,7 +289,10 @@ class FramePath:
 
     def send_now(self, commands: np.ndarray, frame: int) -> int:
         """Publish commands no frame caused (loop opened, calibration pokes) with this frame counter."""
-        return self._command.put(commands, frame, 0, 0, time.time_ns())
+        if self.native is None:
+            return self._command.put(commands, frame, 0, 0, time.time_ns())
+        with self.lock:  # the compiled loop is the stream's one sender: it is out while this one sends
+            return self.native.emit(commands, frame, 0, 0, time.time_ns())
 
     def on_dm_states(self, frames: np.ndarray, t_applied: np.ndarray) -> None:
         """DM states (frame counters and applied stamps, ``bus.subscribe_stamps``): the applied stamp of a
@@ -169,6 +300,7 @@ class FramePath:
         self.last_dm_state_ns = time.time_ns()
         loop = (frames >= 0) & (frames < CALIBRATION_FRAME0)  # is_loop_frame
         with self.latency_lock:  # not the frame lock: this runs on Zenoh's thread (see ``latency_lock``)
+            self.take_stamps()  # the compiled loop's frames, whose commands these may be
             self.latency.applied_many(frames[loop], t_applied[loop])
 
     def reset(self) -> None:

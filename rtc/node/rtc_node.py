@@ -30,11 +30,12 @@ from typing import Any
 from calibration.two_step import Calibration
 from rtc.node.calibration import BusCalibrationPlan
 from rtc.node.control import ControlVerbs, PipelineFor
+from rtc.node.frame_native import RtcNativePath
 from rtc.node.frame_path import FramePath
 from rtc.node.status import Reporter
 from rtc.pipeline import Pipeline
 from rtc.transport import sched
-from rtc.transport.inputs import Poll, poll_lead_ns
+from rtc.transport.inputs import poll_lead_ns
 from rtc.transport.runtime import isolates_rtc
 from rtc.transport.shell import NodeContext, Shell
 
@@ -83,8 +84,16 @@ class RtcNode:
         self.control = ControlVerbs(self.path, self._event, shell.session, t, calibration, calibration_source,
                                     pipeline_for, plan, bias_adu, two_step, on_reset=lambda: self.reporter.reset())
         self.path.warm_up(bias_adu)
-        frames = shell.queue(t.wfs_frame, self.path.on_frame, reject_nonfinite=True, check=self.path.check,
-                             realtime=ctx.runtime.sched.rt_priority, link=True, poll=self._poll())
+        native = None
+        if shell.links:  # real time on one host: the frame path in compiled code (rtc.node.frame_native)
+            period_ns = int(1e9 / ctx.rate_hz)
+            native = frames = shell.track(RtcNativePath(
+                shell.session, t.wfs_frame, shell.link_address(t.wfs_frame), command, frame_shape,
+                int(calibration.flat.size), period_ns, self._poll_lead_ns(), shell.batch_ns,
+                ctx.runtime.sched.rt_priority))
+        else:
+            frames = shell.queue(t.wfs_frame, self.path.on_frame, reject_nonfinite=True, check=self.path.check,
+                                 realtime=ctx.runtime.sched.rt_priority)  # lockstep, or no local link
         self.reporter = Reporter(self.path, self.control, frames, self.settings, ctx.rate_hz, telemetry, latency,
                                  self._event, lambda: {"bus_sched": shell.bus_sched,
                                                        "cpu_latency": shell.cpu_latency})
@@ -106,16 +115,16 @@ class RtcNode:
         # the status takes the frame lock: answered on a thread of its own, never on Zenoh's (frame_path)
         shell.serve(t.control("rtc", "status"), lambda _k, _req: self.reporter.status(),
                     worker=shell.worker("rtc-status", priority=max(0, ctx.runtime.sched.bus_priority - 1)))
+        if native is not None:
+            self.path.attach(native)
 
-    def _poll(self) -> Poll | None:
-        """Busy-wait for frames (``runtime.sched.rtc_poll_us``) only in real time, on a CPU of its own."""
+    def _poll_lead_ns(self) -> int:
+        """How long before a frame is due the frame thread busy-waits (``runtime.sched.rtc_poll_us``): only in
+        real time, on a CPU of its own; 0: it blocks."""
         sched_cfg = self.ctx.runtime.sched
         own_cpu = isolates_rtc(sched_cfg, self.ctx.rate_hz) and len(sched.affinity()) == 1
-        period_ns = int(1e9 / self.ctx.rate_hz)
-        lead_ns = poll_lead_ns(sched_cfg.rtc_poll_us, period_ns, POLL_MAX_LEAD)
-        if self.ctx.lockstep or not self.shell.links or lead_ns == 0 or not own_cpu:
-            return None
-        return Poll(period_ns, lead_ns, lambda: self.path.pipeline.prime())
+        lead_ns = poll_lead_ns(sched_cfg.rtc_poll_us, int(1e9 / self.ctx.rate_hz), POLL_MAX_LEAD)
+        return lead_ns if not self.ctx.lockstep and self.shell.links and own_cpu else 0
 
     def _event(self, name: str, **fields: Any) -> None:
         self._events.put_json({"event": name, "t_publish_ns": time.time_ns(), **fields})

@@ -38,7 +38,7 @@ class Reporter:
         The loop.
     control : ControlVerbs
         The calibration in force.
-    frames : SampleQueue
+    frames : SampleQueue or rtc.node.frame_native.RtcNativePath
         The WFS frames' queue (superseded, rejects, which way they came).
     settings : RtcNodeConfig
         ``runtime.rtc``: the budget.
@@ -89,7 +89,7 @@ class Reporter:
                       "law_state": describe() if callable(describe) else None,
                       "reconstructor": c.reconstructor.value, "superseded": self.frames.superseded,
                       "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
-                      "frames_polled": self.frames.polled,
+                      "frames_polled": self.frames.polled, "frame_path": p.frame_path,
                       "rate_hz": rate_since(p.counts["frames"], p.t0_ns),
                       "counted_s": (time.time_ns() - p.t0_ns) / 1e9,  # since the counters' last reset
                       "wfe_ol": p.stats.ol.mean, "wfe_cl": p.stats.cl.mean,

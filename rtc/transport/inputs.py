@@ -507,10 +507,13 @@ class Forwarder:
                 continue
             seen = {native.identity(self.id_ring, i) for i in range(len(self.id_ring))}
             for payload, header in parts:
-                if header is not None and wire.identity(header) in seen:
+                if header is None or len(header) != wire.HEADER_SIZE:
+                    self.rejects.count(wire.Reason.BAD_HEADER)  # as wire.decode finds it (no header to forward)
+                    continue
+                if wire.identity(header) in seen:
                     continue  # the link brought it
                 try:
-                    self._sock.sendto((header or b"") + bytes(payload), self.address)
+                    self._sock.sendto(header + bytes(payload), self.address)
                     self.forwarded += 1
                 except OSError:
                     log.debug("could not forward a sample of %s", self.key, exc_info=True)

@@ -1,0 +1,435 @@
+"""The RTC's frame path in compiled code: from the WFS frame's datagram to the DM command sent, no Python.
+
+In real time on one host (the local link), with the leaky integrator and
+the linear reconstructor (:attr:`rtc.pipeline.Pipeline.compiled`), every
+WFS frame goes through :func:`serve`, one compiled loop on the RTC's frame
+thread that holds no GIL. It waits for the link's datagrams (busy-waiting
+around the time the next one is due where ``runtime.sched.rtc_poll_us`` and
+a CPU of its own allow, rehearsing the frame path on the last frame
+meanwhile), checks each as the Python queue does (the wire checks, NaN,
+then the frame's shape and dtype), takes the newest, refuses a stale one,
+runs ``rtc.kernels.react``, sends the commands to the DM's link, puts
+their Zenoh copy on a :class:`rtc.transport.native.Ring`, and writes the
+frame's latency stamps into a ring of its own. What stays Python runs
+between two calls of :func:`serve`, which comes back:
+
+* after a frame to review (every ``n``-th above ``runtime.rtc.residual_max_hz``):
+  the telemetry, the safety test (a trip opens the loop and sends the
+  flat), the residual's publication, off the critical path as before;
+* when another thread asks for the frame lock (``FrameLock``): a control
+  verb, the status, the telemetry; the loop's state is theirs until they
+  let go;
+* with every frame, while the Python path has to take them (a calibration
+  over the bus, another control law or reconstructor: ``handover``);
+* after :data:`SILENCE_NS` without a datagram, and when stopped.
+
+Frames only Zenoh brings (another host, a test's injection) come to the
+loop's second socket, forwarded by a :class:`rtc.transport.inputs.Forwarder`.
+Counters live in the int64 array ``st`` (``ST_*``).
+"""
+from __future__ import annotations
+
+import socket
+import threading
+
+import numpy as np
+from numba import njit
+
+from rtc import kernels
+from rtc.transport import local_link, native, sched, wire
+from rtc.transport.inputs import Forwarder
+
+(ST_LAST_FRAME, ST_LAST_T_PUB, ST_FLIP, ST_CLOSED, ST_CLIPPED, ST_DARK, ST_FRAMES, ST_COMMANDS, ST_STALE,
+ ST_MISSED, ST_SUPERSEDED, ST_RECEIVED, ST_VIA_LINK, ST_VIA_BUS, ST_POLLED, ST_DUE_NS, ST_IDS, ST_STAMPS,
+ ST_KEPT, ST_LAST_CODE, ST_LAST_SIZE, ST_T_KEPT) = range(22)
+ST_LEN = 22
+SILENCE_NS = 20_000_000  # serve() comes back to Python after this long with nothing on either socket
+COUNTED = {"frames": ST_FRAMES, "commands": ST_COMMANDS, "stale": ST_STALE, "missed": ST_MISSED}  # FramePath.counts
+STAMP_COLS = 7  # frame, then exposure, readout, wfs_publish, receive, compute, command (rtc.latency.STAMPS)
+# rejects: native.REASONS (the wire's, then NaN), shape and dtype are among them
+REJECT_REASONS = native.REASONS
+_SHAPE, _DTYPE = native.REASONS.index(wire.Reason.SHAPE_MISMATCH), native.REASONS.index(wire.Reason.DTYPE_MISMATCH)
+# serve()'s return: why it came back
+STOPPED, SILENT, REVIEW, WANTED, HANDOVER = range(5)
+IDS = 64  # identities of the last datagrams, for the Zenoh forwarder's claims
+
+
+@njit(nogil=True, cache=True)
+def emit(commands: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int, t_aux_ns: int, out: np.ndarray,
+         dm_fd: int, dm_address: np.ndarray, shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray,
+         ring_ctl: np.ndarray, window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray) -> int:
+    """Send ``commands`` to the DM's link and put their Zenoh copy on the ring; returns the publish stamp."""
+    sent, t_pub, n = native.send(dm_fd, dm_address, out, commands.view(np.uint8), native.F4, shape, frame,
+                                 t_exposure_ns, t_readout_ns, t_aux_ns, ts)
+    # the Zenoh copy: in the window's batch, or at once where the link did not deliver the commands
+    native.ring_put(ring_slots, ring_lengths, ring_ctl, out, n, window_ns if sent else 0, t_pub, signal_fd,
+                    signal_address)
+    return t_pub
+
+
+@njit(nogil=True, cache=True)
+def _react(row: np.ndarray, code: int, size: int, index: np.ndarray, v: np.ndarray, matrix: np.ndarray,
+           scale: np.ndarray, cm_bias: np.ndarray, cm_ref: np.ndarray, n_valid: float, n_bias: float, y: np.ndarray,
+           u: np.ndarray, leak: float, flat: np.ndarray, out: np.ndarray, closed: bool) -> int:
+    """``rtc.kernels.react`` (``react_int8`` with row scales) on the frame in ``row`` (uint16 or float32)."""
+    body = row[native.HEADER:native.HEADER + size]
+    if code == native.U2:
+        frame16 = body.view(np.uint16)
+        if scale.size:
+            return kernels.react_int8(frame16, index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u,
+                                      leak, flat, out, closed)
+        return kernels.react(frame16, index, v, matrix, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, out,
+                             closed)
+    frame32 = body.view(np.float32)
+    if scale.size:
+        return kernels.react_int8(frame32, index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak,
+                                  flat, out, closed)
+    return kernels.react(frame32, index, v, matrix, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, out, closed)
+
+
+@njit(nogil=True, cache=True)
+def _seen(meta: np.ndarray, id_ring: np.ndarray) -> bool:
+    """Whether the kept datagram (``meta``) is one the link brought (its identity is in ``id_ring``)."""
+    frame, t_pub = meta[native.META_FRAME], meta[native.META_T_PUB]
+    for j in range(id_ring.shape[0]):
+        if id_ring[j, 0] == frame and id_ring[j, 1] == t_pub:
+            return True
+    return False
+
+
+@njit(nogil=True, cache=True)
+def _frame_ok(row: np.ndarray, frame_shape: np.ndarray, rejects: np.ndarray) -> bool:
+    """The frame path's own checks after the wire's (``FramePath.check``): the shape, then the dtype."""
+    ndim = np.int64(row[7])
+    ok = ndim == frame_shape[0]
+    if ok:
+        for d in range(ndim):
+            if native._u32(row, 8 + 4 * d) != frame_shape[1 + d]:
+                ok = False
+    if not ok:
+        rejects[_SHAPE] += 1
+        return False
+    code = np.int64(row[6])
+    if code != native.U2 and code != native.F4:
+        rejects[_DTYPE] += 1
+        return False
+    return True
+
+
+@njit(nogil=True, cache=True)
+def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: int, polled: bool,
+            period_ns: int, review_every: int, index: np.ndarray, v: np.ndarray, matrix: np.ndarray,
+            scale: np.ndarray, cm_bias: np.ndarray, cm_ref: np.ndarray, n_valid: float, n_bias: float,
+            y: np.ndarray, u: np.ndarray, leak: float, flat: np.ndarray, outs: np.ndarray, last: np.ndarray,
+            st: np.ndarray, stamps: np.ndarray, cmd_out: np.ndarray, dm_fd: int, dm_address: np.ndarray,
+            cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
+            window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray) -> bool:
+    """One kept frame, as ``FramePath.on_frame`` handles it in real time; whether it is one to review."""
+    frame = meta[native.META_FRAME]
+    t_pub = meta[native.META_T_PUB]
+    if frame == st[ST_LAST_FRAME] and t_pub == st[ST_LAST_T_PUB]:  # a copy of the frame handled (both ways)
+        st[ST_SUPERSEDED] += good
+        return False
+    st[ST_SUPERSEDED] += good - 1
+    if frame <= st[ST_LAST_FRAME]:
+        st[ST_STALE] += 1
+        return False
+    if st[ST_LAST_FRAME] >= 0:
+        st[ST_MISSED] += frame - st[ST_LAST_FRAME] - 1
+    st[ST_LAST_FRAME] = frame
+    st[ST_LAST_T_PUB] = t_pub
+    st[via] += 1
+    if polled:
+        st[ST_POLLED] += 1
+    if period_ns > 0:
+        st[ST_DUE_NS] = t_receive + period_ns
+    code = meta[native.META_CODE]
+    size = meta[native.META_SIZE]
+    closed = st[ST_CLOSED] == 1
+    flip = st[ST_FLIP]
+    n = _react(row, code, size, index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat,
+               outs[flip], closed)
+    t_done = native.now_ns(ts)
+    st[ST_DARK] = n < 0
+    if closed and n >= 0:
+        st[ST_CLIPPED] = n
+        flip = 1 - flip
+        st[ST_FLIP] = flip
+    t_command = 0
+    if closed:  # the commands in force: the new ones, or those held (a dark frame)
+        t_command = emit(outs[1 - flip], frame, meta[native.META_T_EXP], meta[native.META_T_READ], t_done,
+                         cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns,
+                         signal_fd, signal_address, ts)
+        st[ST_COMMANDS] += 1
+    k = st[ST_STAMPS] % stamps.shape[0]
+    stamps[k, 0] = frame
+    stamps[k, 1] = meta[native.META_T_EXP]
+    stamps[k, 2] = meta[native.META_T_READ]
+    stamps[k, 3] = t_pub
+    stamps[k, 4] = t_receive
+    stamps[k, 5] = t_done
+    stamps[k, 6] = t_command
+    st[ST_STAMPS] += 1  # x86: the row is visible before the count (stores are not reordered)
+    st[ST_FRAMES] += 1
+    n_bytes = native.HEADER + size  # kept for the rehearsals while polling
+    last[:n_bytes] = row[:n_bytes]
+    st[ST_LAST_CODE] = code
+    st[ST_LAST_SIZE] = size
+    return frame % review_every == 0
+
+
+@njit(nogil=True, cache=True)
+def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, any_shape: np.ndarray,
+          frame_shape: np.ndarray, rejects: np.ndarray, ids: np.ndarray, id_ring: np.ndarray, meta: np.ndarray,
+          fwd_meta: np.ndarray, period_ns: int, lead_ns: int, review_every: int, handover: bool,
+          index: np.ndarray, v: np.ndarray, matrix: np.ndarray, scale: np.ndarray, cm_bias: np.ndarray,
+          cm_ref: np.ndarray, n_valid: float, n_bias: float, y: np.ndarray, u: np.ndarray, leak: float,
+          flat: np.ndarray, outs: np.ndarray, dry_y: np.ndarray, dry_v: np.ndarray, dry_out: np.ndarray,
+          last: np.ndarray, st: np.ndarray, stamps: np.ndarray, cmd_out: np.ndarray, dm_fd: int,
+          dm_address: np.ndarray, cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray,
+          ring_ctl: np.ndarray, window_ns: int, signal_fd: int, signal_address: np.ndarray, wanted: np.ndarray,
+          stop: np.ndarray, ts: np.ndarray) -> int:
+    """The frame loop, until it has something for Python (the module docstring; the return says what).
+
+    ``fd``: the link's socket; ``fwd_fd``: the Zenoh forwarder's. With ``handover`` every kept frame comes
+    back (:data:`HANDOVER`, its row in ``st[ST_KEPT]``: 0, 1 of ``rows``, 2, 3 of ``fwd_rows``; when it was
+    received in ``st[ST_T_KEPT]``) unhandled.
+    """
+    while stop[0] == 0 and wanted[0] == 0:
+        polled = False
+        due = st[ST_DUE_NS]
+        if lead_ns > 0 and due > 0 and not handover:  # busy-wait around the due time, rehearsing meanwhile
+            st[ST_DUE_NS] = 0
+            native.wait_readable(fd, due - lead_ns, ts)
+            give_up = due + lead_ns
+            while not native.readable(fd) and native.now_ns(ts) < give_up and wanted[0] == 0:
+                if st[ST_LAST_SIZE] > 0:
+                    _react(last, st[ST_LAST_CODE], st[ST_LAST_SIZE], index, dry_v, matrix, scale, cm_bias, cm_ref,
+                           n_valid, n_bias, dry_y, u, leak, flat, dry_out, False)
+            polled = native.readable(fd)
+        if not polled and not native.wait_either(fd, fwd_fd, SILENCE_NS):
+            return SILENT
+        received, n_ids, good, kept, t_receive, _woken = native.take(fd, rows, False, 0, any_shape, True, ts,
+                                                                     rejects, ids, meta)
+        native.note_ids(ids, n_ids, id_ring, st, ST_IDS)
+        fwd, fwd_ids, fwd_good, fwd_kept, fwd_t, _w = native.take(fwd_fd, fwd_rows, False, 0, any_shape, True, ts,
+                                                                  rejects, ids, fwd_meta)
+        st[ST_RECEIVED] += received + fwd
+        if fwd_kept >= 0 and _seen(fwd_meta, id_ring):  # a late Zenoh copy of a frame the link brought
+            st[ST_SUPERSEDED] += fwd_good
+            fwd_kept = -1
+        native.note_ids(ids, fwd_ids, id_ring, st, ST_IDS)
+        if kept >= 0 and not _frame_ok(rows[kept], frame_shape, rejects):
+            kept = -1
+        if fwd_kept >= 0 and not _frame_ok(fwd_rows[fwd_kept], frame_shape, rejects):
+            fwd_kept = -1
+        if handover and (kept >= 0 or fwd_kept >= 0):
+            st[ST_KEPT] = kept if kept >= 0 else 2 + fwd_kept
+            st[ST_SUPERSEDED] += max(good, 0) + max(fwd_good, 0) - 1
+            st[ST_T_KEPT] = t_receive if kept >= 0 else fwd_t
+            return HANDOVER
+        review = False
+        if kept >= 0:
+            review = _handle(rows[kept], good, meta, t_receive, ST_VIA_LINK, polled, period_ns, review_every,
+                             index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs,
+                             last, st, stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths,
+                             ring_ctl, window_ns, signal_fd, signal_address, ts)
+        if fwd_kept >= 0:
+            review = _handle(fwd_rows[fwd_kept], fwd_good, fwd_meta, fwd_t, ST_VIA_BUS, False, period_ns,
+                             review_every, index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak,
+                             flat, outs, last, st, stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots,
+                             ring_lengths, ring_ctl, window_ns, signal_fd, signal_address, ts) or review
+        if review:
+            return REVIEW
+    return STOPPED if stop[0] != 0 else WANTED
+
+
+class Rejects:
+    """The frames' reject counts as :class:`rtc.transport.wire.RejectCounter` reports them: the compiled
+    loop's and the forwarder's together."""
+
+    def __init__(self, counts: np.ndarray, forwarder: wire.RejectCounter) -> None:
+        self._counts, self._forwarder = counts, forwarder
+
+    def as_dict(self) -> dict[str, int]:
+        return native.merged_rejects(REJECT_REASONS, self._counts, self._forwarder)
+
+    @property
+    def total(self) -> int:
+        return int(self._counts.sum()) + self._forwarder.total
+
+
+class RtcNativePath:
+    """The RTC's frame path (:func:`serve`) on a thread of its own, with its Zenoh side.
+
+    It answers what the Reporter asks a :class:`rtc.transport.inputs.SampleQueue` (``rejects``,
+    ``superseded``, ``via_link``, ``via_bus``, ``polled``, ``policy``). :meth:`start` begins serving
+    ``path`` (``rtc.node.frame_path.FramePath``), which it drives: ``path.native_turn`` runs between two
+    calls of :func:`serve`.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    frame_key, frame_link : str, bytes
+        The WFS frames' key and the link address this process binds.
+    command : rtc.transport.bus.Publisher
+        ``dm/command`` (its link goes to the DM; its Zenoh copies go from the ring).
+    frame_shape : tuple of int
+    n_act : int
+    period_ns, lead_ns : int
+        Busy-wait from ``lead_ns`` before each frame is due (``lead_ns`` 0: block).
+    window_ns : int
+        The Zenoh copies' batch window (0: one message per command).
+    realtime : int
+        ``SCHED_FIFO`` priority of the frame thread.
+    stamp_rows : int
+        Frames' latency stamps kept until Python takes them.
+    """
+
+    def __init__(self, session, frame_key: str, frame_link: bytes, command, frame_shape: tuple[int, ...],
+                 n_act: int, period_ns: int, lead_ns: int, window_ns: int, realtime: int,
+                 stamp_rows: int = 8192) -> None:
+        self.key = frame_key
+        self._link = local_link.LinkReceiver(frame_link, timeout_s=0.02)
+        self._waker = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self.rows = np.zeros((2, 1 << 16), np.uint8)
+        self.fwd_rows = np.zeros((2, 1 << 16), np.uint8)
+        self.any_shape = native.want(None)[1]
+        self.frame_shape = native.want(("<u2", tuple(frame_shape)))[1]
+        self.counts = np.zeros(len(REJECT_REASONS), np.int64)
+        self.ids = np.zeros((IDS, 2), np.int64)
+        self.id_ring = np.full((IDS, 2), -1, np.int64)
+        self.meta = np.zeros(native.META_LEN, np.int64)
+        self.fwd_meta = np.zeros(native.META_LEN, np.int64)
+        self.last = np.zeros(1 << 16, np.uint8)
+        self.st = np.zeros(ST_LEN, np.int64)
+        self.st[ST_LAST_FRAME] = -1
+        self.stamps = np.zeros((stamp_rows, STAMP_COLS), np.int64)
+        self.taken = 0  # stamp rows Python took (FramePath, under its latency lock)
+        link = command.link
+        self._dm_fd = link.fileno() if link is not None else -1
+        self._dm_address = native.sockaddr(link.address if link is not None else b"\0ghost-none")
+        self.cmd_shape = np.zeros(1 + wire.MAX_NDIM, np.int64)
+        self.cmd_shape[0], self.cmd_shape[1] = 1, n_act
+        self.cmd_out = np.zeros(native.HEADER + 4 * n_act, np.uint8)
+        zpub = command.zenoh
+        self.ring = native.Ring(lambda p, a: zpub.put(p, attachment=a), "dm/command", self.cmd_out.size, window_ns)
+        self.window_ns = window_ns
+        self.stop = np.zeros(1, np.int64)
+        self.ts = np.zeros(2, np.int64)
+        self._ts_python = np.zeros(2, np.int64)
+        self.period_ns, self.lead_ns, self.realtime = period_ns, lead_ns, realtime
+        self.policy = "other"
+        self.bus = Forwarder(session, frame_key, frame_link, self.id_ring)  # what only Zenoh brings
+        self.rejects = Rejects(self.counts, self.bus.rejects)
+        self._thread: threading.Thread | None = None
+
+    # --- what the Reporter reads
+    @property
+    def superseded(self) -> int:
+        return int(self.st[ST_SUPERSEDED])
+
+    @property
+    def via_link(self) -> int:
+        return int(self.st[ST_VIA_LINK])
+
+    @property
+    def via_bus(self) -> int:
+        return int(self.st[ST_VIA_BUS])
+
+    @property
+    def polled(self) -> int:
+        return int(self.st[ST_POLLED])
+
+    @property
+    def linked(self) -> bool:
+        return True
+
+    def wake(self) -> None:
+        """Interrupt :func:`serve`'s wait: an empty datagram on the link, never waiting (a full queue wakes it
+        as well)."""
+        try:
+            self._waker.sendto(b"", socket.MSG_DONTWAIT, self._link.address)
+        except OSError:
+            pass
+
+    # --- the frame thread
+    def start(self, turn) -> None:
+        """Serve on a thread of its own; ``turn(self)`` runs :func:`serve` once and what follows it."""
+        def run() -> None:
+            if self.realtime:
+                sched.set_realtime(self.realtime)
+            self.policy = sched.policy()
+            while self.stop[0] == 0:
+                turn(self)
+
+        self._thread = threading.Thread(target=run, name=f"link {self.key}", daemon=True)
+        self._thread.start()
+
+    def warm(self, parts: tuple, review_every: int) -> None:
+        """Compile (or load from numba's cache) :func:`serve` and :func:`emit` for these ``parts`` before frames
+        come: stopped, :func:`serve` returns at once; :func:`emit` sends to nobody and puts on no ring."""
+        self.stop[0] = 1
+        self.serve(parts, review_every, False, np.zeros(1, np.int64))
+        self.stop[0] = 0
+        slots, lengths, ctl = np.zeros((1, self.cmd_out.size), np.uint8), np.zeros(1, np.int64), np.zeros(4, np.int64)
+        emit(np.zeros(self.cmd_shape[1], np.float32), 0, 0, 0, 0, np.zeros_like(self.cmd_out), -1,
+             native.sockaddr(b"\0ghost-warm-up-nobody"), self.cmd_shape, slots, lengths, ctl, 0, -1,
+             native.sockaddr(b"\0ghost-warm-up-nobody"), self._ts_python)
+
+    def serve(self, parts: tuple, review_every: int, handover: bool, wanted: np.ndarray) -> int:
+        """:func:`serve` with ``parts`` (``Pipeline.loop_parts``)."""
+        (index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs, flip, dry) = parts
+        self.st[ST_FLIP] = flip
+        return serve(self._link.fileno(), self.bus.inbox.fileno(), self.rows, self.fwd_rows, self.any_shape,
+                     self.frame_shape, self.counts, self.ids, self.id_ring, self.meta, self.fwd_meta,
+                     self.period_ns, self.lead_ns, review_every, handover, index, v, matrix, scale, cm_bias, cm_ref,
+                     n_valid, n_bias, y, u, leak, flat, outs, dry[0], dry[1], dry[2], self.last, self.st,
+                     self.stamps, self.cmd_out, self._dm_fd, self._dm_address, self.cmd_shape, self.ring.slots,
+                     self.ring.lengths, self.ring.ctl, self.window_ns, self.ring.signal_fd,
+                     self.ring.signal_address, wanted, self.stop, self.ts)
+
+    def handed_over(self) -> tuple[wire.Sample, int]:
+        """The frame :func:`serve` handed over, and when it was received."""
+        kept = int(self.st[ST_KEPT])
+        rows, meta = (self.rows, self.meta) if kept < 2 else (self.fwd_rows, self.fwd_meta)
+        m = meta.tolist()
+        dt = wire.CODE_DTYPES[m[native.META_CODE]]
+        ndim = m[native.META_NDIM]
+        body = rows[kept % 2, native.HEADER:native.HEADER + m[native.META_SIZE]]
+        array = body.view(dt).reshape(m[native.META_SHAPE:native.META_SHAPE + ndim]).copy()
+        sample = wire.Sample(array, native.unsigned(m[native.META_FRAME]), m[native.META_T_EXP],
+                             m[native.META_T_READ], m[native.META_T_PUB], m[native.META_T_AUX], self.key)
+        if kept < 2:
+            self.st[ST_VIA_LINK] += 1
+        else:
+            self.st[ST_VIA_BUS] += 1
+        return sample, int(self.st[ST_T_KEPT])
+
+    def emit(self, commands: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int, t_aux_ns: int) -> int:
+        """Send commands from Python (the caller holds the frame lock: the loop is out of :func:`serve`)."""
+        c = np.ascontiguousarray(commands, np.float32)
+        return emit(c, native.signed(frame), t_exposure_ns, t_readout_ns, t_aux_ns, self.cmd_out, self._dm_fd,
+                    self._dm_address, self.cmd_shape, self.ring.slots, self.ring.lengths, self.ring.ctl,
+                    self.window_ns, self.ring.signal_fd, self.ring.signal_address, self._ts_python)
+
+    def new_stamps(self) -> tuple[np.ndarray, np.ndarray]:
+        """(frames, stamps (n, 6)) of the frames handled since the last call (the caller holds the latency lock)."""
+        end = int(self.st[ST_STAMPS])
+        cap = self.stamps.shape[0]
+        start = max(self.taken, end - cap)
+        self.taken = end
+        if start == end:
+            return np.zeros(0, np.int64), np.zeros((0, STAMP_COLS - 1), np.int64)
+        rows = self.stamps[np.arange(start, end) % cap]
+        return rows[:, 0].copy(), rows[:, 1:].copy()
+
+    def close(self) -> None:
+        self.stop[0] = 1
+        self._link.wake()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self.bus.close()
+        self.ring.close()
+        self._link.close()
+        self._waker.close()

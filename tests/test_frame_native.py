@@ -1,0 +1,224 @@
+"""The RTC's compiled frame path (rtc.node.frame_native): what the Python frame path did, frame for frame.
+
+A bench's RTC runs it in real time (tests/test_bus_bench.py, tests/test_faults.py); here each rule is
+checked on its own, between a test's WFS camera (the frames' link and Zenoh) and a test's DM (the
+commands' link): the commands bit for bit against ``Pipeline.react``, the latency stamps, the review
+(residual, safety), every reject, stale frames and Zenoh's copies, the hand-over to Python while a
+calibration takes the frames, and the frame lock given up between frames.
+"""
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from rtc.latency import STAMPS
+from rtc.node.frame_native import RtcNativePath
+from rtc.node.frame_path import FramePath
+from rtc.transport import bus, keys, local_link, wire
+from rtc.transport.runtime import RtcNodeConfig
+from tools.assembly.build import make_pipeline
+from waiting import wait_until
+
+RATE_HZ = 350.0
+WAIT_S = 10.0  # CI-safe: a frame takes microseconds
+
+
+class Rig:
+    """A compiled RTC frame path between a test's WFS camera and a test's DM."""
+
+    def __init__(self, sessions, cfg, calibration, bias: float, residual_max_hz: float = 1000.0) -> None:
+        self.a, self.b = sessions
+        root = f"t{uuid.uuid4().hex[:10]}"
+        self.frame_key = keys.key("wfs", "frame", root=root)
+        self.command_key = keys.key("dm", "command", root=root)
+        self.frame_link = local_link.link_address(1, self.frame_key)
+        self.dm = local_link.LinkReceiver(local_link.link_address(1, self.command_key), timeout_s=1.0)
+        self.command = bus.Publisher.declare(self.a, self.command_key, link=local_link.LinkSender(
+            local_link.link_address(1, self.command_key)))
+        self.residual = bus.Publisher.declare(self.a, keys.key("rtc", "residual", root=root))
+        self.events: list[tuple[str, dict]] = []
+        self.pipeline = make_pipeline(cfg, calibration, bias)
+        self.reference = make_pipeline(cfg, calibration, bias)  # the Python path, run on the same frames
+        self.shape = tuple(calibration.valid.shape)
+        settings = RtcNodeConfig(residual_max_hz=residual_max_hz)
+        self.path = FramePath(self.pipeline, self.shape, RATE_HZ, settings, False, self.command, self.residual,
+                              lambda name, **f: self.events.append((name, f)))
+        self.native = RtcNativePath(self.a, self.frame_key, self.frame_link, self.command, self.shape,
+                                    int(calibration.flat.size), 0, 0, 0, 0)
+        self.path.attach(self.native)
+        self.wfs = local_link.LinkSender(self.frame_link)
+        self.zenoh_wfs = bus.Publisher.declare(self.b, self.frame_key)
+        self.rng = np.random.default_rng(5)
+        self.bias = bias
+
+    def frame(self) -> np.ndarray:
+        return (self.bias + self.rng.uniform(500, 1500, self.shape)).astype(np.uint16)
+
+    def send(self, frame: np.ndarray, counter: int, link: bool = True, t_publish_ns: int | None = None) -> bytes:
+        payload, attachment = wire.encode(frame, counter, 1, 2, t_publish_ns)
+        if link:
+            assert self.wfs.send(attachment, payload)
+        else:
+            self.zenoh_wfs.put_encoded(payload, attachment)
+        return attachment
+
+    def command_out(self) -> wire.Sample:
+        datagram = self.dm.recv()
+        assert datagram is not None, "no command on the DM's link"
+        payload, attachment = local_link.split(datagram)
+        return wire.decode(payload, attachment, ("<f4", (self.pipeline.flat.size,)))
+
+    def close_loop(self) -> None:
+        with self.path.lock:
+            self.pipeline.close(open_loop_level=1.0)
+        self.reference.close(open_loop_level=1.0)
+
+    def close(self) -> None:
+        self.native.close()
+        for h in (self.zenoh_wfs, self.wfs, self.command, self.residual, self.dm):
+            h.close()
+
+
+@pytest.fixture()
+def rig(sessions, default_config, calibration, static_bench):
+    r = Rig(sessions, default_config, calibration, static_bench.wfs.detector.bias_adu)
+    yield r
+    r.close()
+
+
+def counting_reviews(pipeline) -> list:
+    """Record every review of ``pipeline`` (its telemetry and safety test) as (was_closed, wfe)."""
+    seen, review = [], pipeline.review
+
+    def counted(commands, was_closed):
+        result = review(commands, was_closed)
+        seen.append((was_closed, result.wfe))
+        return result
+
+    pipeline.review = counted
+    return seen
+
+
+def test_closed_loop_commands_are_the_python_paths_bit_for_bit_with_their_stamps(rig: Rig) -> None:
+    reviews = counting_reviews(rig.pipeline)
+    rig.close_loop()
+    for k in range(40):
+        frame = rig.frame()
+        attachment = rig.send(frame, k)
+        command = rig.command_out()
+        expected = rig.reference.react(frame)
+        assert command.frame == k
+        np.testing.assert_array_equal(command.array, expected)
+        t_wfs = wire.decode(frame.tobytes(), attachment).t_publish_ns
+        assert command.t_exposure_ns == 1 and command.t_readout_ns == 2  # the frame's, carried over
+        assert t_wfs < command.t_aux_ns <= command.t_publish_ns  # received, commands ready, sent
+    assert wait_until(lambda: rig.path.counts["frames"] == 40, WAIT_S)
+    with rig.path.lock:
+        assert rig.path.counts["commands"] == 40 and rig.path.last_frame == 39
+        np.testing.assert_array_equal(rig.pipeline.commands, rig.reference.commands)
+        np.testing.assert_array_equal(rig.pipeline.offset, rig.reference.offset)
+        with rig.path.latency_lock:
+            rig.path.take_stamps()
+            frames, stamps = rig.path.latency.rows()
+    assert frames.tolist() == list(range(40))
+    col = {name: i for i, name in enumerate(STAMPS)}
+    assert (stamps[:, col["receive"]] <= stamps[:, col["compute"]]).all()
+    assert (stamps[:, col["compute"]] <= stamps[:, col["command"]]).all()
+    # every frame was reviewed (350 Hz, under residual_max_hz), closed, with the Python path's residual
+    assert len(reviews) == 40 and all(closed for closed, _ in reviews)
+    assert reviews[-1][1] == pytest.approx(rig.reference.telemetry()[1], rel=1e-6)
+
+
+def test_open_loop_sends_nothing_and_reviews_every_frame(rig: Rig) -> None:
+    reviews = counting_reviews(rig.pipeline)
+    for k in range(5):  # one at a time: of frames queued together, only the newest is handled
+        rig.send(rig.frame(), k)
+        assert wait_until(lambda: len(reviews) == k + 1, WAIT_S)
+    assert not any(closed for closed, _ in reviews)
+    assert rig.dm.try_recv() is None and rig.path.counts["commands"] == 0
+
+
+def test_bad_frames_are_counted_by_reason_and_never_reach_the_dm(rig: Rig) -> None:
+    rig.close_loop()
+    good = rig.frame()
+    nan = good.astype(np.float32)
+    nan[3, 3] = np.nan
+    bad = [lambda: rig.send(good[:-1], 0),                                # shape
+           lambda: rig.send(good.astype(np.float64), 1),                  # dtype
+           lambda: rig.send(nan, 2),                                      # NaN
+           lambda: rig.wfs.send(b"GHST", b"\0" * 6),                      # shorter than a header
+           lambda: rig.zenoh_wfs.put_encoded(b"\0" * 100, b"GHST" + b"\0" * 10)]  # a header cut short, by Zenoh
+    for k, send in enumerate(bad):  # one at a time: of frames queued together, only the newest is checked whole
+        send()
+        assert wait_until(lambda: rig.native.rejects.total == k + 1, WAIT_S), rig.native.rejects.as_dict()
+    assert rig.native.rejects.as_dict() == {"shape_mismatch": 1, "dtype_mismatch": 1, "nonfinite": 1,
+                                            "bad_header": 2}
+    assert rig.native.rejects.total == 5
+    assert rig.dm.try_recv() is None and rig.path.counts["frames"] == 0
+
+
+def test_stale_frames_and_zenoh_copies_are_counted_and_zenoh_only_frames_handled(rig: Rig) -> None:
+    rig.close_loop()
+    first = rig.frame()
+    rig.send(first, 10)
+    assert rig.command_out().frame == 10
+    rig.send(rig.frame(), 9)                                 # older counter: stale
+    assert wait_until(lambda: rig.path.counts["stale"] == 1, WAIT_S)
+    zenoh_only = rig.frame()
+    rig.send(zenoh_only, 12, link=False)                     # another host's camera: Zenoh only
+    command = rig.command_out()
+    assert command.frame == 12 and rig.native.via_bus == 1 and rig.path.counts["missed"] == 1
+    np.testing.assert_array_equal(command.array, (rig.reference.react(first), rig.reference.react(zenoh_only))[1])
+
+
+def test_a_calibration_takes_the_frames_in_python(rig: Rig) -> None:
+    taken: list[int] = []
+
+    class Measure:
+        def on_frame(self, sample: wire.Sample) -> None:
+            taken.append(sample.frame)
+
+    with rig.path.lock:
+        rig.path.measure = Measure()
+    for k in range(3):
+        rig.send(rig.frame(), k)
+    assert wait_until(lambda: len(taken) == 3, WAIT_S)
+    assert taken == [0, 1, 2] and rig.path.counts["frames"] == 0
+    with rig.path.lock:
+        rig.path.measure = None
+    rig.send(rig.frame(), 3)
+    assert wait_until(lambda: rig.path.counts["frames"] == 1, WAIT_S)
+
+
+def test_the_frame_lock_is_given_up_between_frames(rig: Rig) -> None:
+    """The loop holds the lock while it waits for frames; a thread asking for it gets it, frames or none."""
+    stop = threading.Event()
+
+    def camera() -> None:
+        k = 0
+        while not stop.is_set():
+            rig.send(rig.frame(), k)
+            k += 1
+            time.sleep(0.002)
+
+    thread = threading.Thread(target=camera, daemon=True)
+    thread.start()
+    try:
+        for _ in range(20):
+            t0 = time.monotonic()
+            with rig.path.lock:
+                n = rig.path.counts["frames"]
+            assert time.monotonic() - t0 < 1.0
+            time.sleep(0.01)
+        assert wait_until(lambda: rig.path.counts["frames"] > n, WAIT_S)
+    finally:
+        stop.set()
+        thread.join(2.0)
+    t0 = time.monotonic()
+    with rig.path.lock:  # and with no frames at all
+        pass
+    assert time.monotonic() - t0 < 1.0
