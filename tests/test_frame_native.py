@@ -171,7 +171,8 @@ def test_stale_frames_and_zenoh_copies_are_counted_and_zenoh_only_frames_handled
     zenoh_only = rig.frame()
     rig.send(zenoh_only, 12, link=False)                     # another host's camera: Zenoh only
     command = rig.command_out()
-    assert command.frame == 12 and rig.native.via_bus == 1 and rig.path.counts["missed"] == 1
+    assert command.frame == 12 and rig.native.via_bus == 1
+    assert wait_until(lambda: rig.path.counts["missed"] == 1, WAIT_S)  # counted once the loop is back in Python
     np.testing.assert_array_equal(command.array, (rig.reference.react(first), rig.reference.react(zenoh_only))[1])
 
 

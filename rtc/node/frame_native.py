@@ -51,7 +51,11 @@ REJECT_REASONS = native.REASONS
 _SHAPE, _DTYPE = native.REASONS.index(wire.Reason.SHAPE_MISMATCH), native.REASONS.index(wire.Reason.DTYPE_MISMATCH)
 # serve()'s return: why it came back
 STOPPED, SILENT, REVIEW, WANTED, HANDOVER = range(5)
-IDS = 64  # identities of the last datagrams, for the Zenoh forwarder's claims
+IDS = 64  # identities noted per read of a socket
+# identities of the last frames the link brought, which the Zenoh forwarder drops the copies of: at 5 kHz,
+# with the copies in 2 ms batches and a forwarder thread held up on a full machine, copies came more than
+# 64 frames late, and each one forwarded cost the loop a check
+ID_RING = 1024
 
 
 @njit(nogil=True, cache=True)
@@ -131,6 +135,9 @@ def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: i
         st[ST_SUPERSEDED] += good
         return False
     st[ST_SUPERSEDED] += good - 1
+    if via == ST_VIA_BUS and t_pub <= st[ST_LAST_T_PUB]:  # a Zenoh copy older than the frame handled
+        st[ST_SUPERSEDED] += 1
+        return False
     if frame <= st[ST_LAST_FRAME]:
         st[ST_STALE] += 1
         return False
@@ -298,7 +305,7 @@ class RtcNativePath:
         self.frame_shape = native.want(("<u2", tuple(frame_shape)))[1]
         self.counts = np.zeros(len(REJECT_REASONS), np.int64)
         self.ids = np.zeros((IDS, 2), np.int64)
-        self.id_ring = np.full((IDS, 2), -1, np.int64)
+        self.id_ring = np.full((ID_RING, 2), -1, np.int64)
         self.meta = np.zeros(native.META_LEN, np.int64)
         self.fwd_meta = np.zeros(native.META_LEN, np.int64)
         self.last = np.zeros(1 << 16, np.uint8)

@@ -497,20 +497,21 @@ class Forwarder:
             if zs.kind != zenoh.SampleKind.PUT or bus.is_wake(zs):
                 continue
             att = None if zs.attachment is None else zs.attachment.to_bytes()
+            fresh = None  # per sample of the message: not brought by the link (None: all, unchecked)
             if att is not None and len(att) % wire.HEADER_SIZE == 0 and len(att) // wire.HEADER_SIZE <= len(self._fresh):
                 if native.unseen(np.frombuffer(att, np.uint8), self.id_ring, self._fresh) == 0:
                     continue  # Zenoh's copies of what the link brought: the usual message, dropped unread
+                fresh = self._fresh
             try:
                 parts = wire.split(zs.payload.to_bytes(), att)
             except wire.WireError as exc:
                 self.rejects.count(exc.reason)
                 continue
-            seen = {native.identity(self.id_ring, i) for i in range(len(self.id_ring))}
-            for payload, header in parts:
+            for i, (payload, header) in enumerate(parts):
                 if header is None or len(header) != wire.HEADER_SIZE:
                     self.rejects.count(wire.Reason.BAD_HEADER)  # as wire.decode finds it (no header to forward)
                     continue
-                if wire.identity(header) in seen:
+                if fresh is not None and not fresh[i]:
                     continue  # the link brought it
                 try:
                     self._sock.sendto(header + bytes(payload), self.address)
