@@ -23,6 +23,7 @@ import time
 import urllib.error
 import urllib.request
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -477,7 +478,14 @@ def test_topic_list_hz_node_info_record_and_cat_on_the_running_bench(live: Bench
     from tools.ops.introspect import stream_keys
 
     where = ["--port", str(live.cfg.runtime.bus.port), "--root", live.opts.root]
-    listed = ghost_cli("topic", "list", "--window", "1.5", "--json", "-", *where)
+    path = tmp_path / "joined.mcap"
+    # four observers of the bench at once, each a process of its own (as four users' terminals would be)
+    with ThreadPoolExecutor(4) as pool:
+        listed, hz, info, record = pool.map(lambda args: ghost_cli(*args), [
+            ("topic", "list", "--window", "1.5", "--json", "-", *where),
+            ("topic", "hz", "wfs/frame", "--duration", "4", "--json", "-", *where),
+            ("node", "info", "rtc", "--json", "-", *where),
+            ("record", str(path), "--duration", "2", "-t", "wfs/frame", "-t", "rtc/telemetry", *where)])
     assert listed.returncode == 0, listed.stderr
     rows = {(r["key"], r["what"]): r for r in json.loads(listed.stdout)}
     topics = keys.Topics(live.opts.root)
@@ -486,18 +494,14 @@ def test_topic_list_hz_node_info_record_and_cat_on_the_running_bench(live: Bench
     assert (topics.control("rtc", "open"), "queryable") in rows and (topics.alive("rtc"), "liveliness") in rows
     assert rows[(topics.dm_command, "stream")]["node"] == "rtc"
 
-    hz = ghost_cli("topic", "hz", "wfs/frame", "--duration", "4", "--json", "-", *where)
     assert hz.returncode == 0, hz.stderr
     rate = json.loads(hz.stdout[hz.stdout.index("{"):])  # after the once-a-second lines
     assert rate["key"] == topics.wfs_frame and abs(rate["rate_hz"] - RATE_HZ) < 0.1 * RATE_HZ, rate
 
-    info = ghost_cli("node", "info", "rtc", "--json", "-", *where)
     assert info.returncode == 0, info.stderr
     node = json.loads(info.stdout)
     assert node["alive"] and topics.control("rtc", "set") in node["config"]["serves"] and "loop" in node["state"]
 
-    path = tmp_path / "joined.mcap"
-    record = ghost_cli("record", str(path), "--duration", "2", "-t", "wfs/frame", "-t", "rtc/telemetry", *where)
     assert record.returncode == 0, record.stderr
     summary = ghost_cli("info", str(path), "--json", "-")
     assert summary.returncode == 0, summary.stderr
