@@ -404,7 +404,9 @@ def test_the_control_law_is_switched_live_and_reclosed(live: BenchRun) -> None:
     # the prediction took over after its reference frames (and may have handed back to the integrator since:
     # a loaded machine misses frames, which the guard can take for a diverging prediction)
     assert wait_until(lambda: (lambda s: s.get("predicting") or s.get("fallbacks", 0) > 0)(
-        control(live, "status")["law_state"] or {}), CONTROL_TIMEOUT_S, period_s=0.2), control(live, "status")["law_state"]
+        control(live, "status")["law_state"] or {}), CONTROL_TIMEOUT_S, period_s=0.2), (
+        {k: control(live, "status")[k] for k in ("law_state", "loop", "last_divergence", "frame_path")},
+        [e for e in live.rtc_events if e.get("event") in ("loop_opened", "loop_closed")][-3:])
     status = control(live, "status")
     assert status["law"] == {"warmup": 50, "order": 3} and status["loop"] in ("closed", "open")
     changed = [e for e in live.rtc_events if e.get("event") == "config_changed" and e.get("controller") == "predictive"]

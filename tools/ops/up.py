@@ -55,10 +55,14 @@ class UpOptions:
 
 
 def prepare(cfg: BenchConfig, run_dir: Path, calibration: Path | None, progress: Progress | None = None) -> Path:
-    """Warm the cube cache for the SLM node and provide the calibration file of the run."""
+    """Warm the cube cache for the SLM node and provide the calibration file of the run.
+
+    A given calibration file is read first: a missing or corrupt one is a clear error before the cube
+    (seconds of work on a cold cache) is made."""
+    if calibration is not None:
+        load_calibration(calibration)
     residual_cube(cfg.turbulence, cube_frames(cfg.runtime, cfg.slm.rate_hz), cfg.seed, progress=progress)
     if calibration is not None:
-        load_calibration(calibration)  # a missing or corrupt file is a clear error here
         return Path(calibration).resolve()
     cal = calibrate(cfg, progress=progress)
     return save_calibration(run_dir / "calibration.fits", cal)
