@@ -268,9 +268,13 @@ def live(tmp_path_factory):
 
     Gain 0.4: on a CI machine shared with other jobs the loop delay can reach several frames, past
     the stability limit of gain 0.8; these tests are about the plumbing, not the loop's performance.
+    The DM's watchdog at 300 ms (100 ms by default), as for the plumbing benches of ``benches.py``: in
+    two full runs of the suite, the law switched live to a Python law (predictive) held the loop's
+    commands back for longer than 100 ms, and the DM's safe state opened the loop (docs/performance.md).
     """
     tmp = tmp_path_factory.mktemp("live")
-    cfg = bench_config("realtime", gain=0.4, rtc={"budget": {"compute_us": 1.0, "chain_us": 1e6}})
+    cfg = bench_config("realtime", gain=0.4, rtc={"budget": {"compute_us": 1.0, "chain_us": 1e6}},
+                       dm={"watchdog_ms": 300.0})
     root = unique_root()
     opts = UpOptions(cfg, duration_s=60, loop="closed", record=tmp / "live.mcap", root=root, run_dir=tmp / "run")
     with BenchRun(opts, log=lambda m: None) as run:

@@ -185,9 +185,9 @@ def test_a_calibration_takes_the_frames_in_python(rig: Rig) -> None:
 
     with rig.path.lock:
         rig.path.measure = Measure()
-    for k in range(3):
+    for k in range(3):  # one at a time: of frames queued together, only the newest is handed over
         rig.send(rig.frame(), k)
-    assert wait_until(lambda: len(taken) == 3, WAIT_S)
+        assert wait_until(lambda: len(taken) == k + 1, WAIT_S)
     assert taken == [0, 1, 2] and rig.path.counts["frames"] == 0
     with rig.path.lock:
         rig.path.measure = None

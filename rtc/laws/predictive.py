@@ -204,6 +204,16 @@ class PredictiveLaw(ModalLaw):
         self._dithered = 0
         self.optical_gain = np.ones(n_modes, np.float32)  # per mode, the estimate of its bin
 
+    def rehearse(self, frame: np.ndarray) -> None:
+        """:meth:`ModalLaw.rehearse`, then the predictor's compiled kernels on copies of its state: a first
+        call on the loop's thread compiled them, or loaded them from numba's cache, holding the GIL for
+        longer than the DM's watchdog (a live switch to this law opened the loop so, in CI)."""
+        super().rehearse(frame)
+        hist, rr, rb, w = self._hist.copy(), self._rr.copy(), self._rb.copy(), self._w.copy()
+        learn_and_predict(self._m.copy(), self._a.copy(), hist, rr, rb, w, self.params.forget, True,
+                          self._pred.copy())
+        refit(rr, rb, w, 0, min(1, w.shape[0]), self.params.ridge)
+
     def open(self, reset: bool = True) -> None:
         """Open the loop; the predictor keeps what it learned (only a new number of modes starts it again)."""
         hist, rr, rb, w, learned, fallbacks = self._hist, self._rr, self._rb, self._w, self.learned, self.fallbacks
