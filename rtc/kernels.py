@@ -51,16 +51,6 @@ def gather(frame: np.ndarray, index: np.ndarray, out: np.ndarray) -> float:
 
 
 @njit(nogil=True, cache=True)
-def touch(matrix: np.ndarray, start: int, stop: int) -> float:
-    """Read rows ``start:stop`` of ``matrix`` (keeps them in the CPU's caches); returns their sum."""
-    acc = 0.0
-    for r in range(start, min(stop, matrix.shape[0])):
-        for j in range(matrix.shape[1]):
-            acc += matrix[r, j]
-    return acc
-
-
-@njit(nogil=True, cache=True)
 def finish(y: np.ndarray, k: float, cm_bias: np.ndarray, cm_ref: np.ndarray, u: np.ndarray, leak: float,
            flat: np.ndarray, out: np.ndarray, closed: bool) -> int:
     """``y <- k (y - cm_bias) - cm_ref``; closed loop: ``u <- leak u - y``, ``out = clip(flat + u, 0, 1)``.

@@ -34,7 +34,6 @@ from rtc.kernels import MatrixStorage
 from rtc.reconstructors import PixelPhase, ZwfsTerms, pixel_phase
 from rtc.safety import DivergenceDetector
 
-PRIME_ROWS = 41  # command-matrix rows per ``prime`` call without a rehearsal: ~170 kB, a few microseconds
 
 
 def command_matrix(modal_im: np.ndarray, n_modes: int, rcond: float = 1e-4) -> np.ndarray:
@@ -120,12 +119,10 @@ class Pipeline:
         self._commands = self.flat.copy()
         self._n_clipped = 0
         self._sig = np.zeros(self._index.size, dtype=np.float32)
-        self._prime_row = 0
         self._out = np.empty((2, self.flat.size), np.float32)  # commands, two in turn (no allocation)
         self._flip = 0
         self.dark = False  # the last frame had no flux above the bias
         self._own_law = type(self).integrate is Pipeline.integrate
-        self._last_frame: np.ndarray | None = None  # what ``prime`` rehearses on
         self._dry = (np.empty_like(self._y), np.empty_like(self._sig), np.empty_like(self.flat))
         self._n_valid = float(self._index.size)
         self._n_bias = self._n_valid * float(self.bias)
@@ -247,7 +244,7 @@ class Pipeline:
         """
         m = self._control
         if m.transform is None and self._own_law:
-            self._last_frame = frame = frame.reshape(-1)
+            frame = frame.reshape(-1)
             out = self._out[self._flip]
             closed = self.closed
             n = self._kernel(m, frame, self._sig, self._y, out, closed)
@@ -347,27 +344,6 @@ class Pipeline:
         else:
             self._n_clipped = 0
         return commands
-
-    def prime(self) -> None:
-        """Rehearse the frame path on the last frame, or read the next block of the matrix (no state changes).
-
-        Called over and over while the RTC busy-waits for a frame. Code and data not used for a frame
-        period run several times slower on this kind of machine (they leave the caches), and keeping the
-        matrix alone hot left the rest cold (docs/performance.md): so the compiled linear path runs whole
-        on the last frame, in open loop, into scratch buffers; another law or reconstructor has the
-        matrix read, a block of rows per call.
-        """
-        m = self._control
-        last = self._last_frame
-        if last is not None and m.transform is None and self._own_law:
-            y, v, out = self._dry
-            self._kernel(m, last, v, y, out, False)
-            return
-        cm = m.matrix
-        i = self._prime_row if self._prime_row < cm.shape[0] else 0
-        j = i + PRIME_ROWS
-        kernels.touch(cm, i, j)
-        self._prime_row = j
 
     def rehearse(self, frame: np.ndarray) -> None:
         """The open-loop frame path and telemetry on ``frame``, changing no state of the law (the RTC

@@ -177,22 +177,6 @@ def test_linear_camera_kernel_noise_has_the_poisson_and_read_variance():
         assert np.array_equal(lin.expose(ref, c, rng_a), one_by_one.expose(ref, c, rng_b))
 
 
-def test_prime_rehearses_without_changing_any_state():
-    """``prime`` (the RTC's busy-wait) runs the kernel on the last frame into scratch: nothing moves."""
-    pipe, valid, ref = bench_like()
-    pipe.close()
-    fs = frames(valid, ref, 100.0, 2, np.random.default_rng(15))
-    pipe.react(fs[0])
-    state = [a.copy() for a in (pipe.offset, pipe.commands, pipe._y, pipe._sig)]
-    for _ in range(5):
-        pipe.prime()
-    assert all(np.array_equal(a, b) for a, b in zip(state, (pipe.offset, pipe.commands, pipe._y, pipe._sig)))
-    twin, _, _ = bench_like()
-    twin.close()
-    twin.react(fs[0])
-    np.testing.assert_array_equal(pipe.react(fs[1]), twin.react(fs[1]))
-
-
 def test_the_dm_apply_clips_counts_and_maps_in_one_pass():
     from devices.dm import DeformableMirror, apply_to_grid, bmc492_layout
 

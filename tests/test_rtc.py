@@ -155,18 +155,3 @@ def test_react_equals_the_matrix_product_on_the_signal():
     u = pipe.react(frame) - 0.5
     expected = -(m2c * 0.4) @ np.linalg.pinv(im) @ s
     assert np.allclose(u, expected, rtol=1e-4, atol=1e-7)
-
-
-def test_priming_the_command_matrix_changes_nothing():
-    """``prime`` (called while the RTC busy-waits) reads the matrix; the commands stay bit for bit."""
-    frames = [frame_for(np.array([0.1, -0.1, 0.05, -0.05, 0.02, -0.02]) * (k + 1) / 4) * 1000 + 37
-              for k in range(4)]
-    plain, _, _ = toy_pipeline(gain=0.4, bias=37.0)
-    primed, _, _ = toy_pipeline(gain=0.4, bias=37.0)
-    plain.close()
-    primed.close()
-    for frame in frames:
-        for _ in range(30):  # more calls than the matrix has blocks: it wraps around
-            primed.prime()
-        assert np.array_equal(primed.react(frame), plain.react(frame))
-    assert primed.telemetry()[1] == plain.telemetry()[1]

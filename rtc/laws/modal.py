@@ -143,16 +143,6 @@ class ModalLaw(Pipeline):
             self._a[:] = 0.0
             self.reset_law(self.config.n_modes)
 
-    def prime(self) -> None:
-        """Keep the two matrices in the caches while waiting for a frame (a block of rows per call)."""
-        m = self._control
-        i = self._prime_row if self._prime_row < m.modal.shape[0] + m.m2c_n.shape[0] else 0
-        if i < m.modal.shape[0]:
-            kernels.touch(m.modal, i, i + 41)
-        else:
-            kernels.touch(m.m2c_n, i - m.modal.shape[0], i - m.modal.shape[0] + 82)
-        self._prime_row = i + 41
-
 
 class ModalIntegrator(ModalLaw):
     """The leaky integrator written as a modal law: ``a <- leak a - g m``.

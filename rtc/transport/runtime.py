@@ -164,8 +164,8 @@ class SchedConfig(_Frozen):
     else evicts the command matrix from that CPU's caches (a real RTC has
     cores of its own); see :class:`Isolation`. There its frame thread
     busy-waits for each frame from ``rtc_poll_us`` before it is due
-    (:class:`rtc.transport.inputs.Poll`), reading the command matrix and rehearsing the
-    frame's decoding meanwhile, as polling RTC cores do: on this kind of
+    (``rtc.node.frame_native``), running the frame kernel on the last frame into scratch
+    buffers meanwhile, as polling RTC cores do: on this kind of
     virtual machine, code and data left alone for one frame period come back
     several times slower (the CPU's caches are shared with the host's other
     work). The DM's command thread does the same from ``dm_poll_us`` before
