@@ -205,11 +205,13 @@ def first_stage_dm(config: FirstStageConfig) -> tuple[np.ndarray, DeformableMirr
     return pupil, DeformableMirror(layout, config.n_pix, coupling=config.coupling, stroke_nm=1.0, bias=0.0)
 
 
-def first_stage_kl(config: FirstStageConfig, influence: np.ndarray | None = None) -> KLBasis:
+def first_stage_kl(config: FirstStageConfig, pupil: np.ndarray | None = None,
+                   influence: np.ndarray | None = None) -> KLBasis:
     """The first stage's controlled KL basis, a function of :data:`KL_FIELDS` alone (a composition root can
-    keep it for every wind speed); ``influence`` (pupil pixels x actuators), if the caller has it."""
-    pupil, dm = first_stage_dm(config)
-    if influence is None:
+    keep it for every wind speed); ``pupil`` and ``influence`` (pupil pixels x actuators), if the caller
+    has them (:func:`first_stage_dm`)."""
+    if pupil is None or influence is None:
+        pupil, dm = first_stage_dm(config)
         influence = dm.influence_matrix(pupil)
     return make_kl_basis(influence, pupil, config.pixel_scale_m, config.r0_m, config.L0_m, config.n_modes)
 
@@ -246,7 +248,7 @@ class FirstStage:
         self.pupil, self.dm = first_stage_dm(config)
         influence = self.dm.influence_matrix(self.pupil)
         if kl is None:
-            kl = first_stage_kl(config, influence)
+            kl = first_stage_kl(config, self.pupil, influence)
         elif kl.m2c.shape != (self.dm.n_act, config.n_modes):
             raise ValueError(f"KL basis of shape {kl.m2c.shape}, expected ({self.dm.n_act}, {config.n_modes})")
         self.kl: KLBasis = kl

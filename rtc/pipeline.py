@@ -34,6 +34,7 @@ from rtc.kernels import MatrixStorage
 from rtc.reconstructors import PixelPhase, ZwfsTerms, pixel_phase
 from rtc.safety import DivergenceDetector
 
+_NO_SCALE = np.zeros(0, np.float32)  # the row scales of a float32 matrix (Pipeline.loop_parts): none
 
 
 def command_matrix(modal_im: np.ndarray, n_modes: int, rcond: float = 1e-4) -> np.ndarray:
@@ -275,7 +276,7 @@ class Pipeline:
         if self._commands is not current:
             current[:] = self._commands
             self._commands = current
-        scale = m.scale if m.scale is not None else np.zeros(0, np.float32)
+        scale = m.scale if m.scale is not None else _NO_SCALE
         return (self._index, self._sig, m.matrix, scale, m.cm_bias, m.cm_ref, self._n_valid, self._n_bias,
                 self._y, self._u, np.float32(m.leak), self.flat, self._out, self._flip, self._dry)
 

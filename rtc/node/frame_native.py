@@ -29,7 +29,6 @@ Counters live in the int64 array ``st`` (``ST_*``).
 """
 from __future__ import annotations
 
-import socket
 import threading
 
 import numpy as np
@@ -298,7 +297,6 @@ class RtcNativePath:
                  stamp_rows: int = 8192) -> None:
         self.key = frame_key
         self._link = local_link.LinkReceiver(frame_link, timeout_s=0.02)
-        self._waker = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
         self.rows = np.zeros((2, 1 << 16), np.uint8)
         self.fwd_rows = np.zeros((2, 1 << 16), np.uint8)
         self.any_shape = native.want(None)[1]
@@ -353,12 +351,8 @@ class RtcNativePath:
         return True
 
     def wake(self) -> None:
-        """Interrupt :func:`serve`'s wait: an empty datagram on the link, never waiting (a full queue wakes it
-        as well)."""
-        try:
-            self._waker.sendto(b"", socket.MSG_DONTWAIT, self._link.address)
-        except OSError:
-            pass
+        """Interrupt :func:`serve`'s wait (an empty datagram on the link)."""
+        self._link.wake()
 
     # --- the frame thread
     def start(self, turn) -> None:
@@ -400,13 +394,7 @@ class RtcNativePath:
         """The frame :func:`serve` handed over, and when it was received."""
         kept = int(self.st[ST_KEPT])
         rows, meta = (self.rows, self.meta) if kept < 2 else (self.fwd_rows, self.fwd_meta)
-        m = meta.tolist()
-        dt = wire.CODE_DTYPES[m[native.META_CODE]]
-        ndim = m[native.META_NDIM]
-        body = rows[kept % 2, native.HEADER:native.HEADER + m[native.META_SIZE]]
-        array = body.view(dt).reshape(m[native.META_SHAPE:native.META_SHAPE + ndim]).copy()
-        sample = wire.Sample(array, native.unsigned(m[native.META_FRAME]), m[native.META_T_EXP],
-                             m[native.META_T_READ], m[native.META_T_PUB], m[native.META_T_AUX], self.key)
+        sample = native.sample_of(rows[kept % 2], meta, self.key)
         if kept < 2:
             self.st[ST_VIA_LINK] += 1
         else:
@@ -439,4 +427,3 @@ class RtcNativePath:
         self.bus.close()
         self.ring.close()
         self._link.close()
-        self._waker.close()

@@ -203,15 +203,21 @@ class FramePath:
                 if was_closed:
                     t_command = self.send(commands, sample, t_done)
                 if reviewed:  # above residual_max_hz: every n-th frame
-                    result = self.pipeline.review(commands, was_closed)
-                    if result.event:
-                        self.send(result.commands, sample, time.time_ns())
+                    result = self._review(commands, was_closed, f, sample.t_exposure_ns, sample.t_readout_ns)
             with self.latency_lock:
                 self.latency.record(f, sample.t_exposure_ns, sample.t_readout_ns, sample.t_publish_ns, t_receive,
                                     t_done, t_command)
             self.counts["frames"] += 1
             if reviewed:
                 self._reviewed(result, f, sample.t_exposure_ns, sample.t_readout_ns, t_done)
+
+    def _review(self, commands: np.ndarray, was_closed: bool, f: int, t_exposure_ns: int,
+                t_readout_ns: int) -> StepResult:
+        """The telemetry and the safety test after the command is out; a trip's flat is sent at once."""
+        result = self.pipeline.review(commands, was_closed)
+        if result.event:
+            self._send(result.commands, f, t_exposure_ns, t_readout_ns, time.time_ns())
+        return result
 
     def _reviewed(self, result: StepResult, f: int, t_exposure_ns: int, t_readout_ns: int, t_done: int) -> None:
         """A reviewed frame's telemetry, residual and self-opening."""
@@ -265,10 +271,8 @@ class FramePath:
                 self.on_frame(*native.handed_over())
             elif why == fn.REVIEW and last is not None:
                 f, t_exposure_ns, t_readout_ns, t_done = last
-                result = pipe.review(pipe.commands, closed)
-                if result.event:
-                    self._send(result.commands, f, t_exposure_ns, t_readout_ns, time.time_ns())
-                self._reviewed(result, f, t_exposure_ns, t_readout_ns, t_done)
+                self._reviewed(self._review(pipe.commands, closed, f, t_exposure_ns, t_readout_ns), f,
+                               t_exposure_ns, t_readout_ns, t_done)
 
     def take_stamps(self) -> tuple[int, int, int, int] | None:
         """The compiled loop's new latency stamps into the log (the caller holds :attr:`latency_lock`); the

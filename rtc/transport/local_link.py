@@ -141,10 +141,11 @@ class LinkReceiver:
         return self._sock.fileno()
 
     def wake(self) -> None:
-        """Wake a thread blocked in :meth:`recv` with an empty datagram."""
+        """Wake a thread blocked in :meth:`recv` with an empty datagram; never waits (a full queue wakes it
+        as well)."""
         with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
             try:
-                s.sendto(b"", self.address)
+                s.sendto(b"", socket.MSG_DONTWAIT, self.address)
             except OSError:
                 log.debug("could not wake %r", self.address, exc_info=True)
 

@@ -440,12 +440,17 @@ class LinkInbox:
         return self._sample(datagram, self._scratch)
 
     def _sample(self, b: np.ndarray, meta: np.ndarray) -> wire.Sample:
-        m = meta.tolist()
-        ndim = m[META_NDIM]
-        dt = wire.CODE_DTYPES[m[META_CODE]]
-        array = b[HEADER:HEADER + m[META_SIZE]].view(dt).reshape(m[META_SHAPE:META_SHAPE + ndim]).copy()
-        return wire.Sample(array, unsigned(m[META_FRAME]), m[META_T_EXP], m[META_T_READ], m[META_T_PUB], m[META_T_AUX],
-                           self.key)
+        return sample_of(b, meta, self.key)
+
+
+def sample_of(b: np.ndarray, meta: np.ndarray, key: str) -> wire.Sample:
+    """The checked datagram ``b`` (its header decoded in ``meta``, :func:`read_meta`) as a
+    :class:`rtc.transport.wire.Sample` with its own copy of the array (the buffers are reused)."""
+    m = meta.tolist()
+    ndim = m[META_NDIM]
+    dt = wire.CODE_DTYPES[m[META_CODE]]
+    array = b[HEADER:HEADER + m[META_SIZE]].view(dt).reshape(m[META_SHAPE:META_SHAPE + ndim]).copy()
+    return wire.Sample(array, unsigned(m[META_FRAME]), m[META_T_EXP], m[META_T_READ], m[META_T_PUB], m[META_T_AUX], key)
 
 
 class LinkOutbox:
