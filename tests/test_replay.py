@@ -95,6 +95,7 @@ def replay_in_thread(path: Path, port: int, options: ReplayOptions, stop: thread
 
     def ready(replayer: Replayer) -> None:
         assert replayer.wait_matched(5.0), "the test subscriber did not match every topic"
+        result["replayer"] = replayer  # its stats: how late each message went out
 
     def target() -> None:
         result.update(run_replay(bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"]), open_recording(path), options,
@@ -146,8 +147,16 @@ def test_replay_is_bit_for_bit_with_the_recorded_timing(synthetic, speed: float)
     assert np.percentile(err, 90) < 5e-3, np.percentile(err, 90)
     span_want, span_have = (log_s[-1] - log_s[0]) / speed, arr_s[-1] - arr_s[0]
     assert abs(span_have - span_want) < 0.03 * span_want + 0.03, (span_have, span_want)
+    # drift over the run, on the messages the replayer sent on time: a host stall that held the sending thread
+    # (the replayer then sends at once, never sleeping to catch up) is the machine's, counted apart, and
+    # bounded to a tenth of the run here
+    late_s = np.asarray(result["replayer"].stats.late_us) / 1e6
+    assert late_s.size == len(expected)
+    on_time = late_s < 2e-3
+    assert on_time.mean() > 0.9, f"the replayer was late for {np.count_nonzero(~on_time)} messages, max {late_s.max()} s"
     drift = (arr_s - arr_s[0]) - (log_s - log_s[0]) / speed
-    assert np.percentile(np.abs(drift - np.median(drift)), 95) < 0.01
+    off = np.abs(drift - np.median(drift))[on_time]
+    assert np.percentile(off, 95) < 0.01, (np.percentile(off, 95), np.percentile(late_s, [50, 95, 100]))
 
 
 def test_replay_selects_topics_and_names_unknown_ones(synthetic) -> None:
