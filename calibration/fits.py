@@ -4,7 +4,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from astropy.io import fits
 
 from calibration.two_step import Calibration
 
@@ -23,6 +22,8 @@ def _card(key: str) -> str:
 def save_calibration(path: str | Path, cal: Calibration) -> Path:
     """Write ``cal`` to ``path`` (one image HDU per product, metadata in the primary header)."""
     path = Path(path)
+    from astropy.io import fits  # astropy loads when a file is read or written, not in every node
+
     primary = fits.PrimaryHDU()
     h = primary.header
     h["GHOSTCAL"] = (FORMAT_VERSION, "ghost calibration format version")
@@ -44,6 +45,8 @@ def load_calibration(path: str | Path) -> Calibration:
     path = Path(path)
     if not path.is_file():
         raise CalibrationFileError(f"calibration file not found: {path}")
+    from astropy.io import fits
+
     try:
         with fits.open(path, memmap=False) as hdul:
             h = hdul[0].header

@@ -9,7 +9,6 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy.linalg import hadamard
 
 Measure = Callable[[np.ndarray], np.ndarray]
 
@@ -21,6 +20,8 @@ def hadamard_patterns(n_act: int) -> np.ndarray:
     ``P.T @ P = N I``, so the zonal IM is recovered exactly from the
     pattern IM (Kasper et al. 2004).
     """
+    from scipy.linalg import hadamard  # scipy.linalg loads for a calibration, not in every node
+
     n = 1 << int(np.ceil(np.log2(n_act)))
     return hadamard(n)[:, :n_act].astype(np.float64)
 

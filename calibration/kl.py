@@ -14,9 +14,9 @@ modes ``B @ m2c`` are orthonormal on the pupil (unit RMS, zero mean).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import gamma
 
 import numpy as np
-from scipy.special import gamma, kv
 
 
 def von_karman_covariance(r_m: np.ndarray, r0_m: float, L0_m: float) -> np.ndarray:
@@ -25,6 +25,8 @@ def von_karman_covariance(r_m: np.ndarray, r0_m: float, L0_m: float) -> np.ndarr
     B(r) = c (L0/r0)^(5/3) x^(5/6) K_5/6(x), x = 2 pi r / L0, with
     c = (24/5 Gamma(6/5))^(5/6) Gamma(11/6) / (2^(5/6) pi^(8/3)).
     """
+    from scipy.special import kv  # scipy.special loads here, not in every process that imports this module
+
     c = (24 / 5 * gamma(6 / 5)) ** (5 / 6) * gamma(11 / 6) / (2 ** (5 / 6) * np.pi ** (8 / 3))
     x = 2 * np.pi * np.asarray(r_m, dtype=np.float64) / L0_m
     out = np.empty_like(x)

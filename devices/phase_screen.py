@@ -24,10 +24,9 @@ which the turbulence moves (0 deg = +x = increasing column index, 90 deg = +y
 from __future__ import annotations
 
 from collections.abc import Sequence
+from math import gamma
 
 import numpy as np
-from scipy import fft, ndimage
-from scipy.special import gamma
 
 from calibration.kl import von_karman_covariance
 
@@ -93,6 +92,8 @@ def make_phase_screen(
         Fried parameter at 500 nm and outer scale (m).
     rng : numpy.random.Generator
     """
+    from scipy import fft  # scipy loads where screens are made, not in every process importing the configs
+
     n_rows, n_cols = shape
     f_rows = fft.fftfreq(n_rows, pixel_scale_m)
     f_cols = fft.fftfreq(n_cols, pixel_scale_m)
@@ -108,6 +109,8 @@ def make_phase_screen(
 
 def strip_shape(pixel_scale_m: float, L0_m: float, length_m: float, min_width_px: int) -> tuple[int, int]:
     """(n_rows, n_cols) of a strip ``length_m`` long and max(2 L0, min_width_px) wide, FFT-friendly."""
+    from scipy import fft
+
     n_cols = fft.next_fast_len(int(np.ceil(length_m / pixel_scale_m)))
     n_rows = fft.next_fast_len(max(int(np.ceil(2.0 * L0_m / pixel_scale_m)), min_width_px))
     return n_rows, max(n_cols, n_rows)
@@ -168,6 +171,9 @@ class FrozenFlowLayer:
         self.wind_ms = wind_ms
         self.wind_dir_deg = wind_dir_deg
         self.mask = np.ones((n_pix, n_pix), bool) if mask is None else np.asarray(mask, dtype=bool)
+        from scipy import ndimage
+
+        self._map = ndimage.map_coordinates
         self._coeffs = ndimage.spline_filter(screen_nm, order=3, mode="grid-wrap")
         start = rng.uniform(0.0, 1.0, 2) * np.array(self.shape)
         theta = np.deg2rad(wind_dir_deg)
@@ -184,7 +190,7 @@ class FrozenFlowLayer:
         """OPD (nm) on the masked pupil pixels at sky time ``t_s`` (s), shape (n_masked,)."""
         shift = (self._velocity_px_s * t_s) % self.shape[1]
         np.subtract(self._base[1], shift, out=self._coords[1])
-        return ndimage.map_coordinates(
+        return self._map(
             self._coeffs, self._coords, order=3, mode="grid-wrap", prefilter=False, output=out
         )
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.fft as sfft
 
 from devices.detector import Detector
 from devices.optics import circular_pupil
@@ -107,6 +106,8 @@ class PyramidWFS:
         return e.reshape(n, b, n, b).mean(axis=(1, 3))
 
     def _raw_intensity(self, phase_rad: np.ndarray) -> np.ndarray:
+        import scipy.fft as sfft  # loads on first use: processes that never make a PWFS frame skip it
+
         o = self.optics
         n, N = o.n_pix_pupil, o.fft_size
         pad = np.zeros((N, N), dtype=self._ctype)
