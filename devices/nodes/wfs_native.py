@@ -8,9 +8,13 @@ for each exposure's deadline on the wall clock (skipping and counting the ones i
 (``devices.linear_camera``: the first-order response to the DM's change, then photon and read noise
 with the standard normals of :meth:`WfsNativePath.refill`), writes it straight into its datagram,
 sends it to the RTC's link and puts it on the frame's :class:`rtc.transport.native.Ring` for the Zenoh
-copies. It returns to Python when the block of normals is used up (every
-``devices.linear_camera.NORMAL_BLOCK`` frames), and then draws the next block with the camera's own
-generator, as the Python camera does. The reference worker (a Python thread) writes each new
+copies. The standard normals come in blocks of ``devices.linear_camera.NORMAL_BLOCK`` frames, drawn
+with the camera's own generator in the Python camera's order by a thread of their own
+(:meth:`WfsNativePath.run`) into the one of :data:`Z_BLOCKS` slots the loop does not read, at a
+normal priority: drawing a block takes about ten frames' worth of one core's time, which on the
+exposure thread would hold the camera's CPU at the loop threads' real-time priority, so the DM's
+command thread on that CPU had waited behind it. The loop comes back to Python only when no drawn
+block is ready (counted, and drawn there). The reference worker (a Python thread) writes each new
 reference into the slot the loop does not read, then flips ``ref_ctl``. DM states only Zenoh brings
 are forwarded to the same socket (:class:`rtc.transport.inputs.Forwarder`).
 """
@@ -32,9 +36,11 @@ TIMER_ABSTIME = 1
 
 # st: the loop's state and counters
 (ST_LAST, ST_SKIPPED, ST_PUBLISHED, ST_FLIP, ST_DM_FRAME, ST_DM_T_PUB, ST_VIA_LINK, ST_SUPERSEDED, ST_RECEIVED,
- ST_Z_NEXT, ST_VIA_BUS, ST_IDS) = range(12)
-ST_LEN = 12
+ ST_Z_NEXT, ST_VIA_BUS, ST_Z_USED, ST_Z_FILLED, ST_Z_LATE, ST_IDS) = range(15)
+ST_LEN = 15
 IDS = 64
+Z_BLOCKS = 2  # blocks of normals: the one the loop reads, the one being drawn
+NORMALS_NICE = 0  # the normals' thread: behind the loop and the bus threads, ahead of the reference worker
 
 
 @njit(nogil=True, cache=True)
@@ -82,12 +88,19 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
                   out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
                   window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray,
                   sleep_ts: np.ndarray) -> int:
-    """Expose frames until the normals in ``z`` are used up or ``stop[0]`` is set; how many it exposed."""
+    """Expose frames until no block of normals in ``z`` (``Z_BLOCKS``, ``NORMAL_BLOCK``, n_pix) is ready or
+    ``stop[0]`` is set; how many it exposed. Block ``st[ST_Z_USED] % Z_BLOCKS`` is read from row
+    ``st[ST_Z_NEXT]``; blocks up to ``st[ST_Z_FILLED]`` are drawn."""
     n_pix = e0.shape[1]
     n_act = commands.shape[1]
     pixels = out[native.HEADER:native.HEADER + 2 * n_pix].view(np.uint16)
     exposed = 0
-    while stop[0] == 0 and st[ST_Z_NEXT] < z.shape[0]:
+    while stop[0] == 0:
+        if st[ST_Z_NEXT] >= z.shape[1]:  # this block is used up: the next one, if drawn
+            st[ST_Z_USED] += 1
+            st[ST_Z_NEXT] = 0
+        if st[ST_Z_USED] >= st[ST_Z_FILLED]:
+            break
         now = native.now_ns(ts)
         passed = (now - epoch_ns) // period_ns
         last = st[ST_LAST]
@@ -113,7 +126,7 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
         for a in range(n_act):
             dc[a] = c[a] - c0[r, a]
         mvm_f32(im, dc, de)
-        expose_gaussian(e0[r], index, de, scale[r], z[st[ST_Z_NEXT]], photon_noise, read_noise_e, gain_e_per_adu,
+        expose_gaussian(e0[r], index, de, scale[r], z[st[ST_Z_USED] % z.shape[0], st[ST_Z_NEXT]], photon_noise, read_noise_e, gain_e_per_adu,
                         bias_adu, full_scale_adu, pixels)
         st[ST_Z_NEXT] += 1
         t_readout = native.now_ns(ts)
@@ -177,11 +190,11 @@ class WfsNativePath:
         self.scale = np.zeros(2, np.float32)
         self.dc = np.empty(n_act, np.float32)
         self.de = np.empty(linear._index.size, np.float32)
-        self.z = np.empty((NORMAL_BLOCK, n_pix), np.float32)
+        self.z = np.empty((Z_BLOCKS, NORMAL_BLOCK, n_pix), np.float32)
         self.st = np.zeros(ST_LEN, np.int64)
         self.st[ST_LAST] = -1
         self.st[ST_DM_FRAME] = -1
-        self.st[ST_Z_NEXT] = NORMAL_BLOCK  # no block drawn yet
+        self._z_lock = threading.Lock()  # one block drawn at a time, in the generator's order
         self.frame_shape = np.zeros(1 + wire.MAX_NDIM, np.int64)
         self.frame_shape[0] = len(shape)
         self.frame_shape[1:1 + len(shape)] = shape
@@ -213,19 +226,44 @@ class WfsNativePath:
             self.ref_ctl[0] = slot
             self.ref_ctl[1] += 1
 
-    # --- the exposure thread
-    def refill(self, rng: np.random.Generator) -> None:
-        """The next block of standard normals, from the camera's generator (numpy's sampler)."""
-        rng.standard_normal(dtype=np.float32, out=self.z)
-        self.st[ST_Z_NEXT] = 0
+    # --- the normals
+    def refill(self, rng: np.random.Generator, ahead: int = Z_BLOCKS) -> bool:
+        """Draw the next block of standard normals from the camera's generator (numpy's sampler, which lets
+        go of the GIL) into a slot the loop does not read, unless ``ahead`` blocks are drawn and unread
+        already (then False)."""
+        with self._z_lock:
+            filled = int(self.st[ST_Z_FILLED])
+            if filled - int(self.st[ST_Z_USED]) >= ahead:
+                return False
+            rng.standard_normal(dtype=np.float32, out=self.z[filled % Z_BLOCKS])
+            self.st[ST_Z_FILLED] = filled + 1  # after the block: the loop reads it from now on
+            return True
 
-    def run(self, rng: np.random.Generator, stop) -> None:
-        """Expose until ``stop`` (a threading.Event) is set."""
+    def _draw_normals(self, rng: np.random.Generator, stop) -> None:
+        from rtc.transport import sched
+
+        sched.set_normal(NORMALS_NICE)  # started by the exposure thread: not at its real-time priority
+        pause_s = NORMAL_BLOCK * self.period_ns / 1e9 / 4
         while not stop.is_set():
-            if self.st[ST_Z_NEXT] >= len(self.z):
-                self.refill(rng)
-            self._expose()
-        self.stop[0] = 1
+            while self.refill(rng):
+                pass
+            stop.wait(pause_s)
+
+    # --- the exposure thread
+    def run(self, rng: np.random.Generator, stop) -> None:
+        """Expose until ``stop`` (a threading.Event) is set; the normals are drawn on a thread of their own."""
+        self.refill(rng)
+        drawer = threading.Thread(target=self._draw_normals, args=(rng, stop), name="wfs-normals", daemon=True)
+        drawer.start()
+        try:
+            while not stop.is_set():
+                if self.st[ST_Z_USED] >= self.st[ST_Z_FILLED]:  # the drawer is behind: draw here
+                    self.st[ST_Z_LATE] += 1
+                    self.refill(rng, ahead=1)
+                self._expose()
+        finally:
+            self.stop[0] = 1
+            drawer.join(5.0)
 
     def _expose(self) -> int:
         return expose_frames(self.stop, self.period_ns, self.epoch_ns, self.st, self._link.fileno(),
