@@ -248,6 +248,7 @@ class WfsNativePath:
             while self.refill(rng):
                 pass
             stop.wait(pause_s)
+        self.stop[0] = 1  # the exposure loop, which no longer comes back for normals, hears the stop
 
     # --- the exposure thread
     def run(self, rng: np.random.Generator, stop) -> None:
