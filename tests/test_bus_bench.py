@@ -274,7 +274,7 @@ def live(tmp_path_factory):
     """
     tmp = tmp_path_factory.mktemp("live")
     cfg = bench_config("realtime", gain=0.4, rtc={"budget": {"compute_us": 1.0, "chain_us": 1e6}},
-                       dm={"watchdog_ms": 300.0})
+                       dm={"watchdog_ms": 300.0}, sched={"dm_poll_us": 400})  # the DM's busy-wait, tested below
     root = unique_root()
     opts = UpOptions(cfg, duration_s=60, loop="closed", record=tmp / "live.mcap", root=root, run_dir=tmp / "run")
     with BenchRun(opts, log=lambda m: None) as run:
@@ -344,7 +344,7 @@ def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> 
     via, dm_via = status["frames_via"], dm["commands_via"]
     assert via["link"] > 0.9 * (via["link"] + via["zenoh"]), via
     assert dm_via["link"] > 0.9 * (dm_via["link"] + dm_via["zenoh"]), dm_via
-    # the DM busy-waits for each command (runtime.sched.dm_poll_us): commands are caught polling
+    # the DM busy-waits for each command (runtime.sched.dm_poll_us, on here): commands are caught polling
     # (how many: ghost bench latency's dm_commands_polled, as for the RTC above)
     assert dm["commands_polled"] > 0, (dm["commands_polled"], dm_via)
 

@@ -168,9 +168,11 @@ class SchedConfig(_Frozen):
     buffers meanwhile, as polling RTC cores do: on this kind of
     virtual machine, code and data left alone for one frame period come back
     several times slower (the CPU's caches are shared with the host's other
-    work). The DM's command thread does the same from ``dm_poll_us`` before
+    work). The DM's command thread can do the same from ``dm_poll_us`` before
     each command is due, for at most 30 % of a period since its CPU is shared
-    (:data:`devices.nodes.dm.POLL_MAX_LEAD`).
+    (:data:`devices.nodes.dm.POLL_MAX_LEAD`); it is off by default: on two
+    cores the CPU it burns is the one the other devices and the recorder need,
+    and the DM stage's tail is as short without it (docs/performance.md).
 
     While the rtc, dm and wfs nodes run they hold the machine's CPU wake-up
     latency limit at ``cpu_latency_us`` (``/dev/cpu_dma_latency``, root
@@ -181,9 +183,11 @@ class SchedConfig(_Frozen):
 
     With ``recorder_idle`` the recorder runs ``SCHED_IDLE`` on every CPU,
     the RTC's included: it takes only CPU time no other thread of the
-    machine wants, so it never delays a loop thread, and it uses the idle
-    time of the RTC's CPU, where an isolated RTC leaves most of it
-    (docs/performance.md).
+    machine wants, and it uses the idle time an isolated RTC leaves on its
+    CPU. Off by default (the recorder then runs at ``background_nice`` on the
+    CPUs of the other nodes): since the RTC's frame path is compiled, a
+    recorder on the RTC's CPU made the frames' transport p99 several times
+    longer (docs/performance.md).
     """
 
     rt_priority: int = Field(10, ge=0, le=99, description="SCHED_FIFO priority of the loop threads; 0 = off")
@@ -199,14 +203,15 @@ class SchedConfig(_Frozen):
                              description="RTC isolated: busy-wait for each WFS frame from this long before "
                                          "it is due (at most 40 % of a period), keeping the command "
                                          "matrix in cache; 0 = block")
-    dm_poll_us: int = Field(400, ge=0, le=100_000,
+    dm_poll_us: int = Field(0, ge=0, le=100_000,
                             description="busy-wait for each DM command from this long before it is due (at "
                                         "most 30 % of a period, none if that is under 200 us, i.e. above "
                                         "1.5 kHz: the DM shares its CPU); 0 = block")
     critical_nice: int = Field(-10, ge=-20, le=0, description="nice of the rtc, dm and wfs processes")
     background_nice: int = Field(10, ge=0, le=19, description="nice of the recorder and sci processes")
-    recorder_idle: bool = Field(True, description="the recorder runs SCHED_IDLE on every CPU, the RTC's "
-                                                  "included: only on CPU time no other thread wants")
+    recorder_idle: bool = Field(False, description="the recorder runs SCHED_IDLE on every CPU, the RTC's "
+                                                   "included: only on CPU time no other thread wants (off: at "
+                                                   "background_nice, beside the other nodes)")
 
 
 class RuntimeConfig(_Frozen):
