@@ -1,7 +1,6 @@
 """The loop's local link: Unix datagrams beside Zenoh, each sample handled once, nothing trusted."""
 from __future__ import annotations
 
-import sys
 import threading
 import time
 import uuid
@@ -11,7 +10,7 @@ import pytest
 import zenoh
 
 from rtc.transport import bus, keys, local_link, wire
-from rtc.transport.inputs import REHEARSE_EVERY, Poll, SampleQueue
+from rtc.transport.inputs import SampleQueue
 from waiting import wait_until
 
 
@@ -150,84 +149,6 @@ def test_a_linked_queue_whose_link_is_silent_takes_zenoh_as_it_comes(sessions) -
         linked.close()
         queue.close()
     assert got == [1, 2, 3, 4, 5, 6] and queue.via_link == 1 and queue.via_bus == 5
-
-
-@pytest.mark.parametrize("every", [REHEARSE_EVERY, 1])
-def test_a_polling_queue_catches_samples_due_and_still_takes_late_ones(sessions, every: int) -> None:
-    """Busy-waiting (Poll): samples on time are caught polling, a late one by the blocking receive.
-
-    Every ``every``-th idle call decodes the last datagram again (the DM rehearses at every call).
-    """
-    _, session = sessions
-    key = keys.key("wfs", "frame", root=f"t{uuid.uuid4().hex[:10]}")
-    addr = local_link.link_address(1, key)
-    # windows wide enough for a loaded machine: a sample up to 40 ms late is still caught polling, and the
-    # late one comes 60 ms after its window closed (a 15 ms window missed on-time samples under a CPU hog)
-    period_ns, lead_ns = 100_000_000, 40_000_000
-    idle_calls = []
-    decodes: list[int] = []  # the check runs on every decode, rehearsals included
-    got: list[int] = []
-    queue = SampleQueue(session, key, lambda s, t: got.append(s.frame), expect=("<u2", (4, 4)), link=addr,
-                        check=lambda s: decodes.append(s.frame) and None,
-                        poll=Poll(period_ns, lead_ns, lambda: idle_calls.append(1), rehearse_every=every))
-    sender = local_link.LinkSender(addr)
-    frame = np.zeros((4, 4), np.uint16)
-    try:
-        t0 = time.monotonic()
-        for f in range(6):
-            late = 0.1 if f == 4 else 0.0  # past due + lead: the poll gives up, the receive blocks
-            target = t0 + f * period_ns / 1e9 + late
-            time.sleep(max(0.0, target - time.monotonic()))
-            payload, att = wire.encode(frame, f, 0, 0)
-            assert sender.send(att, payload)
-            assert wait_until(lambda: len(got) == f + 1, 2.0, 0.001)
-    finally:
-        sender.close()
-        queue.close()
-    assert got == list(range(6))
-    # 1-3 come on time; 0 has no due time, 4 is late and 5 is sent at once after it (already queued)
-    assert 2 <= queue.polled <= 3, queue.polled
-    assert idle_calls and queue.rejects.total == 0  # the rehearsed decodes count no reject
-    rehearsals = len(decodes) - len(got)
-    if every == 1:
-        assert rehearsals == len(idle_calls)
-    else:
-        assert 0 < rehearsals <= len(idle_calls) // every
-
-
-def test_a_busy_wait_asks_the_link_without_releasing_the_gil() -> None:
-    """The polling queue's readiness check keeps the GIL (``recv`` with ``MSG_DONTWAIT`` does not).
-
-    A busy-wait that released and retook the GIL on every turn could hold off its process's other threads
-    for its whole window: it retakes the GIL before a woken thread runs. Holding it, the interpreter's
-    switch interval makes it give way. With a 2 s switch interval, a thread that keeps the GIL for
-    0.3 s holds a sleeping thread off until it stops.
-    """
-    receiver = local_link.LinkReceiver(address())
-    interval = sys.getswitchinterval()
-    woke: list[float] = []
-
-    def sleeper() -> None:
-        time.sleep(0.02)  # wakes while the main thread busy-waits
-        woke.append(time.monotonic())
-
-    sys.setswitchinterval(2.0)
-    try:
-        thread = threading.Thread(target=sleeper)
-        t0 = time.monotonic()
-        thread.start()
-        while time.monotonic() - t0 < 0.3:
-            assert not receiver.ready()
-        thread.join()
-    finally:
-        sys.setswitchinterval(interval)
-        receiver.close()
-    assert woke[0] - t0 >= 0.29, woke[0] - t0
-
-
-def test_a_poll_needs_a_rehearsal_interval() -> None:
-    with pytest.raises(ValueError, match="rehearse_every"):
-        Poll(1_000_000, 100_000, lambda: None, rehearse_every=0)
 
 
 def test_the_dm_busy_waits_only_where_its_window_can_catch_a_command() -> None:

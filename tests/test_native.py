@@ -104,8 +104,6 @@ def test_a_take_keeps_the_last_good_datagram_and_counts_the_rest(link) -> None:
     assert inbox.rejected() == []  # taken once
     sample = inbox.sample(row)
     assert sample.frame == 4 and np.array_equal(sample.array, good[::-1])
-    rehearsed = inbox.rehearse(inbox.datagram(row))
-    assert rehearsed is not None and rehearsed.frame == 4 and inbox.rejected() == []
     assert inbox.take(True)[:4] == (0, 0, 0, -1)  # nothing more: the socket's timeout ends the wait
     assert inbox.take(False)[:4] == (0, 0, 0, -1)
 

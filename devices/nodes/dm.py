@@ -40,7 +40,7 @@ from devices.dm import DeformableMirror, apply_to_grid
 from devices.nodes.dm_native import ST_LAST_COMMAND_NS, ST_FRAME, ST_APPLIED, ST_CLIPPED_ACTUATORS, \
     ST_CLIPPED_COMMANDS, ST_POLLED, ST_RECEIVED, ST_SUPERSEDED, ST_VIA_BUS, ST_VIA_LINK, DmNativePath
 from rtc.transport import bus, inputs, sched, wire
-from rtc.transport.inputs import Poll, SampleQueue
+from rtc.transport.inputs import SampleQueue
 from rtc.transport.runtime import SafeState
 from rtc.transport.shell import DM_LOCAL_FRAME0, NodeContext, Shell, rate_since
 
@@ -119,27 +119,13 @@ class DmNode:
         else:
             self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
                                          reject_nonfinite=True, check=self._fresh,
-                                         realtime=ctx.runtime.sched.rt_priority, link=True, poll=self._poll())
+                                         realtime=ctx.runtime.sched.rt_priority, link=True)
         shell.subscribe_json(t.rtc_events, self._on_rtc_event)
         shell.serve(t.control("dm", "flat"), self._control("flat", lambda: self.flat))
         shell.serve(t.control("dm", "zero"), self._control("zero", lambda: self.zero))
         shell.serve(t.control("dm", "set_flat"), self._set_flat)
         self._loop_state_from_rtc()
         self.apply_local(self.commands)
-
-    def _poll(self) -> Poll | None:
-        """Busy-wait for commands (``runtime.sched.dm_poll_us``) in real time, on a local link.
-
-        Each idle turn decodes the last command again and applies the current one to scratch buffers, so that the real
-        command finds its code and data in the CPU's caches (docs/performance.md).
-        """
-        period_ns = int(1e9 / self.ctx.rate_hz)
-        lead_ns = poll_lead_ns(self.ctx.runtime.sched.dm_poll_us, period_ns)
-        if self.ctx.lockstep or not self.shell.links or lead_ns == 0:
-            return None
-        dry_applied, dry_grid = np.empty(self.dm.n_act, np.float32), np.zeros_like(self._grid)
-        return Poll(period_ns, lead_ns, lambda: apply_to_grid(self.commands, self._cells, dry_applied, dry_grid),
-                    rehearse_every=1)
 
     def _loop_state_from_rtc(self) -> None:
         try:

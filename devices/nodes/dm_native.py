@@ -3,8 +3,8 @@
 In real time on one host (the local link), every command goes through
 :func:`serve`, one compiled loop on the DM's command thread that holds no
 GIL: it waits for the link's datagrams (busy-waiting around the time the
-next one is due, as :class:`rtc.transport.inputs.Poll` describes, where
-``runtime.sched.dm_poll_us`` allows), checks each as
+next one is due where ``runtime.sched.dm_poll_us`` allows, rehearsing the
+apply on scratch buffers meanwhile), checks each as
 :func:`rtc.transport.wire.decode` does, refuses a stale one, applies the
 newest (``devices.dm.apply_to_grid``), sends the applied state to the WFS
 camera's link and puts it on the state's :class:`rtc.transport.native.Ring`,

@@ -8,12 +8,10 @@ from the key's local link (:mod:`rtc.transport.local_link`).
 from __future__ import annotations
 
 import logging
-import select
 import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,7 +21,6 @@ from rtc.transport import bus, local_link, native, sched, wire
 
 log = logging.getLogger(__name__)
 BUS_DRAIN_S = 0.02  # a linked queue whose link is silent this long takes Zenoh's own samples
-REHEARSE_EVERY = 4  # busy-waiting (Poll): by default, decode the last datagram again every n-th idle call
 
 
 class LatestSample:
@@ -173,33 +170,10 @@ class PulledLink:
 Check = Callable[[wire.Sample], "wire.Reason | None"]
 
 
-@dataclass(frozen=True)
-class Poll:
-    """Busy-wait on a link for samples due every ``period_ns`` (a real RTC's polling core).
-
-    After a sample, the link thread blocks until ``lead_ns`` before the next
-    one is due, then polls the socket until a datagram comes or ``2 *
-    lead_ns`` have passed, then blocks again. Between polls it calls ``idle``
-    (a few microseconds of work that keeps the handler's data in the CPU's
-    caches) and, every ``rehearse_every`` calls, decodes the last datagram
-    again (:meth:`SampleQueue._rehearse`). For that window nothing else of
-    the thread's priority or lower runs on its CPU: the RTC polls on a CPU of
-    its own, the DM for a shorter window on a shared one.
-    """
-
-    period_ns: int
-    lead_ns: int
-    idle: Callable[[], None]
-    rehearse_every: int = REHEARSE_EVERY
-
-    def __post_init__(self) -> None:
-        if self.rehearse_every < 1:
-            raise ValueError(f"rehearse_every must be >= 1, got {self.rehearse_every}")
-
-
 def poll_lead_ns(poll_us: int, period_ns: int, max_fraction: float, min_lead_us: int = 0) -> int:
-    """A :class:`Poll`'s ``lead_ns``: ``poll_us``, at most ``max_fraction`` of a period; 0 (block) if
-    that is 0 or under ``min_lead_us``."""
+    """How long before a sample is due a compiled frame path busy-waits for it (``rtc.node.frame_native``,
+    ``devices.nodes.dm_native``): ``poll_us``, at most ``max_fraction`` of a period; 0 (block) if that is
+    0 or under ``min_lead_us``."""
     lead_ns = min(poll_us * 1000, int(max_fraction * period_ns))
     return lead_ns if lead_ns > 0 and lead_ns >= min_lead_us * 1000 else 0
 
@@ -241,22 +215,14 @@ class SampleQueue:
     link : bytes, optional
         Local-link address to consume as well; if another process holds it,
         the queue logs a warning and takes the key from Zenoh only.
-    poll : Poll, optional
-        Busy-wait for the link's next sample (:class:`Poll`); ``polled``
-        counts the samples caught so.
     """
 
     def __init__(self, session: zenoh.Session, key: str, handle: Callable[[wire.Sample, int], None], *,
                  expect: tuple[Any, tuple[int, ...]] | None = None, reject_nonfinite: bool = False,
                  check: Check | None = None, capacity: int = 256, realtime: int = 0,
-                 link: bytes | None = None, poll: Poll | None = None) -> None:
+                 link: bytes | None = None) -> None:
         self.session, self.key, self._handle = session, key, handle
-        self._poll = poll
-        if poll is not None and link is not None:
-            native.warm_up("rehearse")
-        self._due_ns = 0  # when the link's next sample is due (polling), 0: not known
-        self._last_datagram: np.ndarray | None = None  # polling: the last good datagram, rehearsed
-        self.polled = 0
+        self.polled = 0  # samples caught busy-waiting: a Python queue blocks (the compiled paths poll)
         self._realtime = realtime
         self.policy = "other"
         self._expect, self._nonfinite, self._check = expect, reject_nonfinite, check
@@ -377,47 +343,12 @@ class SampleQueue:
             with self._lock:
                 self._take_bus(zs, t_zs)
 
-    def _next(self, link: local_link.LinkReceiver, inbox: native.LinkInbox) -> tuple:
-        """The link's next datagrams (:func:`rtc.transport.native.take`): blocking, or by :class:`Poll`
-        around the time they are due."""
-        poll, due = self._poll, self._due_ns
-        if poll is None or due == 0:
-            return inbox.take(True)  # nothing received when the link was silent for BUS_DRAIN_S
-        self._due_ns = 0
-        wait_ns = due - poll.lead_ns - time.time_ns()
-        if wait_ns > 0 and select.select((link,), (), (), wait_ns / 1e9)[0]:
-            return inbox.take(False)
-        give_up = due + poll.lead_ns
-        idle, every = poll.idle, poll.rehearse_every
-        n = 0
-        while not link.ready() or (taken := inbox.take(False))[0] == 0:  # ready(): keeps the GIL
-            if time.time_ns() > give_up:
-                return inbox.take(True)
-            idle()
-            n += 1
-            if n % every == 0:
-                self._rehearse()
-        self.polled += 1
-        return taken
-
-    def _rehearse(self) -> None:
-        """Check the last good datagram again, make its sample and check that, discarding the results.
-
-        Code not run for a frame period runs several times slower (its
-        instructions and data leave the caches); rehearsed, the real frame's
-        checks find them there (docs/performance.md).
-        """
-        if self._last_datagram is not None and self._inbox is not None:
-            sample = self._inbox.rehearse(self._last_datagram)
-            if sample is not None and self._check is not None:
-                self._check(sample)
-
     def _run_link(self, link: local_link.LinkReceiver) -> None:
         self._start_thread()
         inbox = self._inbox
         assert inbox is not None
         while True:
-            received, n_ids, good, row, t_receive, _woken = self._next(link, inbox)
+            received, n_ids, good, row, t_receive, _woken = inbox.take(True)  # nothing if silent BUS_DRAIN_S
             if self._stop.is_set():
                 return
             with self._lock:
@@ -432,12 +363,8 @@ class SampleQueue:
                             self.rejects.count(reason)
                         else:
                             newest = sample
-                            if self._poll is not None:
-                                self._last_datagram = inbox.datagram(row)
                 if newest is not None:
                     self._by_bus.clear()
-                    if self._poll is not None:
-                        self._due_ns = t_receive + self._poll.period_ns
                     self._link_t_publish = newest.t_publish_ns
                     self.via_link += 1
                     self._deliver(newest, t_receive, good - 1)

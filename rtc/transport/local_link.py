@@ -22,10 +22,8 @@ Zenoh sample: the link is a faster path, not a trusted one.
 """
 from __future__ import annotations
 
-import ctypes
 import errno
 import logging
-import select
 import socket
 import struct
 from collections import OrderedDict
@@ -36,16 +34,6 @@ log = logging.getLogger(__name__)
 
 MAX_DATAGRAM = 1 << 16  # receive buffer; larger samples (none on the loop's path) go by Zenoh only
 _UNREACHABLE = (errno.ECONNREFUSED, errno.ENOENT)
-
-
-class _PollFd(ctypes.Structure):
-    _fields_ = [("fd", ctypes.c_int), ("events", ctypes.c_short), ("revents", ctypes.c_short)]
-
-
-# poll(2) through ctypes.PyDLL: the call keeps the GIL (a socket's recv or select.select releases and retakes it)
-_poll = ctypes.PyDLL(None).poll
-_poll.argtypes = (ctypes.POINTER(_PollFd), ctypes.c_ulong, ctypes.c_int)
-_poll.restype = ctypes.c_int
 
 
 def link_address(port: int, key: str) -> bytes:
@@ -109,7 +97,6 @@ class LinkReceiver:
             if exc.errno == errno.EADDRINUSE:
                 raise LinkBusy(f"another process consumes {address[1:].decode()!r}") from None
             raise
-        self._pollfd = ctypes.pointer(_PollFd(self._sock.fileno(), select.POLLIN, 0))
 
     def recv(self) -> bytes | None:
         """Block for the next datagram (an empty one is :meth:`wake`'s); None after ``timeout_s``."""
@@ -124,17 +111,6 @@ class LinkReceiver:
             return self._sock.recv(MAX_DATAGRAM, socket.MSG_DONTWAIT)
         except BlockingIOError:
             return None
-
-    def ready(self) -> bool:
-        """Whether a datagram is queued, asked without releasing the GIL.
-
-        A busy-wait that released the GIL on every turn (as ``recv`` with ``MSG_DONTWAIT`` does) would retake
-        it before a thread woken to take it can run, and so hold off the process's other threads for the whole
-        wait: a woken thread's timed wait restarts on every release, so CPython's switch interval never expires
-        (docs/performance.md). Holding it, the busy-wait is an ordinary CPU-bound thread that the interpreter
-        makes give way every switch interval.
-        """
-        return _poll(self._pollfd, 1, 0) > 0
 
     def fileno(self) -> int:
         """The socket's descriptor (for ``select``)."""

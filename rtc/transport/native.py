@@ -404,7 +404,6 @@ class LinkInbox:
         self.rejects = np.zeros(len(REASONS), np.int64)
         self.ids = np.zeros((max_ids, 2), np.int64)
         self.meta = np.zeros(META_LEN, np.int64)
-        self._scratch = np.zeros(META_LEN, np.int64)
 
     def kept_identity(self) -> tuple[int, int]:
         """The identity of the sample the last :meth:`take` kept."""
@@ -423,21 +422,6 @@ class LinkInbox:
     def sample(self, row: int) -> wire.Sample:
         """The sample kept in ``row`` by the last :meth:`take`."""
         return self._sample(self.rows[row], self.meta)
-
-    def datagram(self, row: int) -> np.ndarray:
-        """A copy of the datagram kept in ``row`` by the last :meth:`take` (header, then payload)."""
-        return self.rows[row, :HEADER + int(self.meta[META_SIZE])].copy()
-
-    def rehearse(self, datagram: np.ndarray) -> wire.Sample | None:
-        """Check a datagram again and make its sample, as :meth:`take` and :meth:`sample` did (None: rejected).
-
-        For a busy-waiting consumer (``rtc.transport.inputs.Poll``): the real sample then finds this code and
-        its data in the CPU's caches. Counts nothing.
-        """
-        if check(datagram, datagram.size, self.code, self.shape, self.nonfinite) != GOOD:
-            return None
-        read_meta(datagram, datagram.size, self._scratch)
-        return self._sample(datagram, self._scratch)
 
     def _sample(self, b: np.ndarray, meta: np.ndarray) -> wire.Sample:
         return sample_of(b, meta, self.key)
@@ -606,14 +590,14 @@ class Ring:
         self._wake.close()
 
 
-WARM_UP_PARTS = ("link", "rehearse", "stamps", "unseen")
+WARM_UP_PARTS = ("link", "stamps", "unseen")
 
 
 def warm_up(*parts: str) -> None:
     """Compile (or load from numba's cache) the functions here that Python calls, with the types it calls
     them with, on dummy data, so that no first call compiles while a loop runs (compiling holds the GIL for
     up to seconds). ``parts`` (:data:`WARM_UP_PARTS`; none: all): ``link`` (:class:`LinkInbox.take`,
-    :class:`LinkOutbox.send`), ``rehearse`` (:meth:`LinkInbox.rehearse`), ``stamps``, ``unseen``. Each user
+    :class:`LinkOutbox.send`), ``stamps``, ``unseen``. Each user
     warms what it calls when it is built (loading one function from the cache takes milliseconds, seconds
     under ``tracemalloc``)."""
     parts = parts or WARM_UP_PARTS
@@ -625,8 +609,6 @@ def warm_up(*parts: str) -> None:
             inbox.take(False)
             LinkOutbox(s.fileno(), b"\0ghost-warm-up-nobody", capacity=256).send(np.zeros(4, np.float32), F4, 0, 0,
                                                                                  0, 0)
-        if "rehearse" in parts:
-            inbox.rehearse(datagram)
     if "stamps" in parts:
         stamps(datagram[:HEADER], 16, np.zeros(1, np.int64), np.zeros(1, np.int64))
     if "unseen" in parts:
