@@ -5,6 +5,7 @@ on the link with the stamps a frame carries, and on Zenoh from the ring.
 """
 from __future__ import annotations
 
+import signal
 import threading
 import time
 import uuid
@@ -108,3 +109,32 @@ def test_a_bad_dm_state_is_counted_and_the_last_good_one_kept(rig) -> None:
         thread.join(5.0)
     assert path.rejected() == {"nonfinite": 1, "shape_mismatch": 1}
     assert path.st[ST_DM_FRAME] == -1 and np.all(path.current_commands() == 0.5)
+
+
+def test_on_the_main_thread_a_signal_handler_stops_the_exposures(rig) -> None:
+    """A node's SIGTERM handler runs on its main thread, where the exposure loop runs: the loop comes back
+    to Python between blocks of normals, so the handler runs and the stop is heard (a loop that never came
+    back had the supervisor kill the camera after its grace period)."""
+    linear, path, rtc, dm, copies = rig
+    path.set_reference(linear.reference(np.zeros((SIDE, SIDE)), np.full(N_ACT, 0.5, np.float32)))
+    stop, heard, forced = threading.Event(), [], []
+
+    def on_alarm(signum, frame) -> None:
+        heard.append(time.monotonic())
+        stop.set()
+
+    def last_resort() -> None:  # the loop did not come back: end it, the test then fails
+        if not stop.wait(10.0):
+            forced.append(1)
+            path.stop[0] = 1
+
+    previous = signal.signal(signal.SIGALRM, on_alarm)
+    threading.Thread(target=last_resort, daemon=True).start()
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 0.3)
+        path.run(np.random.default_rng(5), stop)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert heard and not forced, "the exposure loop did not let the signal handler run until it was ended"
+    assert path.st[ST_PUBLISHED] > 0

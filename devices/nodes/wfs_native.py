@@ -13,8 +13,9 @@ with the camera's own generator in the Python camera's order by a thread of thei
 (:meth:`WfsNativePath.run`) into the one of :data:`Z_BLOCKS` slots the loop does not read, at a
 normal priority: drawing a block takes about ten frames' worth of one core's time, which on the
 exposure thread would hold the camera's CPU at the loop threads' real-time priority, so the DM's
-command thread on that CPU had waited behind it. The loop comes back to Python only when no drawn
-block is ready (counted, and drawn there). The reference worker (a Python thread) writes each new
+command thread on that CPU had waited behind it. The loop still comes back to Python after each
+block, so that the node's signal handlers run (it runs on the main thread), and draws there only
+when no block is ready (counted). The reference worker (a Python thread) writes each new
 reference into the slot the loop does not read, then flips ``ref_ctl``. DM states only Zenoh brings
 are forwarded to the same socket (:class:`rtc.transport.inputs.Forwarder`).
 """
@@ -88,18 +89,19 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
                   out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
                   window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray,
                   sleep_ts: np.ndarray) -> int:
-    """Expose frames until no block of normals in ``z`` (``Z_BLOCKS``, ``NORMAL_BLOCK``, n_pix) is ready or
-    ``stop[0]`` is set; how many it exposed. Block ``st[ST_Z_USED] % Z_BLOCKS`` is read from row
+    """Expose frames until the block of normals in use (``z``: ``Z_BLOCKS``, ``NORMAL_BLOCK``, n_pix) is used
+    up, none is ready, or ``stop[0]`` is set; how many it exposed. Block ``st[ST_Z_USED] % Z_BLOCKS`` is read from row
     ``st[ST_Z_NEXT]``; blocks up to ``st[ST_Z_FILLED]`` are drawn."""
     n_pix = e0.shape[1]
     n_act = commands.shape[1]
     pixels = out[native.HEADER:native.HEADER + 2 * n_pix].view(np.uint16)
     exposed = 0
     while stop[0] == 0:
-        if st[ST_Z_NEXT] >= z.shape[1]:  # this block is used up: the next one, if drawn
-            st[ST_Z_USED] += 1
+        if st[ST_Z_NEXT] >= z.shape[1]:  # this block is used up: back to Python (its signal handlers run on
+            st[ST_Z_USED] += 1           # this thread, the node's main one), then on with the next block
             st[ST_Z_NEXT] = 0
-        if st[ST_Z_USED] >= st[ST_Z_FILLED]:
+            break
+        if st[ST_Z_USED] >= st[ST_Z_FILLED]:  # no block drawn: Python draws one
             break
         now = native.now_ns(ts)
         passed = (now - epoch_ns) // period_ns
