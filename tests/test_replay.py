@@ -153,7 +153,8 @@ def test_replay_is_bit_for_bit_with_the_recorded_timing(synthetic, speed: float)
     late_s = np.asarray(result["replayer"].stats.late_us) / 1e6
     assert late_s.size == len(expected)
     on_time = late_s < 2e-3
-    assert on_time.mean() > 0.9, f"the replayer was late for {np.count_nonzero(~on_time)} messages, max {late_s.max()} s"
+    assert on_time.mean() > 0.9, f"the replayer was late for {np.count_nonzero(~on_time)} messages, " \
+                                 f"max {late_s.max()} s"
     drift = (arr_s - arr_s[0]) - (log_s - log_s[0]) / speed
     off = np.abs(drift - np.median(drift))[on_time]
     assert np.percentile(off, 95) < 0.01, (np.percentile(off, 95), np.percentile(late_s, [50, 95, 100]))

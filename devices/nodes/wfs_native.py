@@ -28,7 +28,7 @@ from numba import njit, types
 
 from calibration.matrices import mvm_f32
 from devices.linear_camera import NORMAL_BLOCK, LinearisedCamera, LinearReference, expose_gaussian
-from rtc.transport import local_link, native, wire
+from rtc.transport import local_link, native, sched, wire
 from rtc.transport.inputs import Forwarder
 
 _clock_nanosleep = types.ExternalFunction("clock_nanosleep", types.int32(types.int32, types.int32, types.intp,
@@ -90,8 +90,8 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
                   window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray,
                   sleep_ts: np.ndarray) -> int:
     """Expose frames until the block of normals in use (``z``: ``Z_BLOCKS``, ``NORMAL_BLOCK``, n_pix) is used
-    up, none is ready, or ``stop[0]`` is set; how many it exposed. Block ``st[ST_Z_USED] % Z_BLOCKS`` is read from row
-    ``st[ST_Z_NEXT]``; blocks up to ``st[ST_Z_FILLED]`` are drawn."""
+    up, none is ready, or ``stop[0]`` is set; how many it exposed. Block ``st[ST_Z_USED] % Z_BLOCKS`` is read
+    from row ``st[ST_Z_NEXT]``; blocks up to ``st[ST_Z_FILLED]`` are drawn."""
     n_pix = e0.shape[1]
     n_act = commands.shape[1]
     pixels = out[native.HEADER:native.HEADER + 2 * n_pix].view(np.uint16)
@@ -128,8 +128,8 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
         for a in range(n_act):
             dc[a] = c[a] - c0[r, a]
         mvm_f32(im, dc, de)
-        expose_gaussian(e0[r], index, de, scale[r], z[st[ST_Z_USED] % z.shape[0], st[ST_Z_NEXT]], photon_noise, read_noise_e, gain_e_per_adu,
-                        bias_adu, full_scale_adu, pixels)
+        expose_gaussian(e0[r], index, de, scale[r], z[st[ST_Z_USED] % z.shape[0], st[ST_Z_NEXT]], photon_noise,
+                        read_noise_e, gain_e_per_adu, bias_adu, full_scale_adu, pixels)
         st[ST_Z_NEXT] += 1
         t_readout = native.now_ns(ts)
         sent, t_pub, n = native.send_in_place(out_fd, out_address, out, 2 * n_pix, native.U2, frame_shape, k,
@@ -242,15 +242,13 @@ class WfsNativePath:
             return True
 
     def _draw_normals(self, rng: np.random.Generator, stop) -> None:
-        from rtc.transport import sched
-
         sched.set_normal(NORMALS_NICE)  # started by the exposure thread: not at its real-time priority
         pause_s = NORMAL_BLOCK * self.period_ns / 1e9 / 4
         while not stop.is_set():
             while self.refill(rng):
                 pass
             stop.wait(pause_s)
-        self.stop[0] = 1  # the exposure loop, which no longer comes back for normals, hears the stop
+        self.stop[0] = 1  # the exposure loop hears the stop at once, not at the end of its block
 
     # --- the exposure thread
     def run(self, rng: np.random.Generator, stop) -> None:
