@@ -12,6 +12,7 @@ import uuid
 
 import numpy as np
 import pytest
+import zenoh
 
 from devices.detector import Detector
 from devices.linear_camera import LinearisedCamera
@@ -46,7 +47,9 @@ def rig(sessions):
     im = np.random.default_rng(3).normal(0, 0.05, (int(wfs.valid.sum()), N_ACT)).astype(np.float32)
     linear = LinearisedCamera(wfs, im, gaussian_noise=True)
     rtc = local_link.LinkReceiver(local_link.link_address(1, frame_key), timeout_s=1.0)
-    pub = bus.Publisher.declare(a, frame_key, link=local_link.LinkSender(local_link.link_address(1, frame_key)))
+    # BLOCK: on a loaded machine Zenoh may drop a DROP publisher's samples, and the test counts every copy
+    pub = bus.Publisher.declare(a, frame_key, congestion=zenoh.CongestionControl.BLOCK,
+                                link=local_link.LinkSender(local_link.link_address(1, frame_key)))
     copies: list[wire.Sample] = []
     sub = bus.subscribe(b, frame_key, lambda s, r: s is not None and copies.append(s))
     state_link = local_link.link_address(1, state_key)
@@ -87,7 +90,7 @@ def test_the_compiled_frames_are_the_python_cameras_and_carry_their_stamps(rig) 
     ks = [s.frame for s in frames]
     assert ks == sorted(set(ks))  # one frame per deadline, in order
     assert path.st[ST_DM_FRAME] == 7 and path.st[ST_PUBLISHED] >= 70
-    assert wait_until(lambda: len(copies) >= 70, 5.0)
+    assert wait_until(lambda: len(copies) >= 70, 5.0), (len(copies), path.ring.samples, path.ring.dropped)
     assert [s.frame for s in copies[:70]] == ks
     assert np.mean(np.diff([s.t_exposure_ns for s in frames])) == pytest.approx(1e9 / RATE_HZ, rel=0.5)
 
