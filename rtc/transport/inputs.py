@@ -100,6 +100,7 @@ class PulledLink:
             try:
                 self._link = local_link.LinkReceiver(link)
                 self._inbox = native.LinkInbox(self._link.fileno(), expect, reject_nonfinite, key)
+                native.warm_up("link")  # compiled (or loaded) here, not at the first take of a running loop
             except local_link.LinkBusy as exc:
                 log.warning("%s: %s comes by Zenoh only", exc, key)
         self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
@@ -240,6 +241,7 @@ class SampleQueue:
             try:
                 self._link = local_link.LinkReceiver(link, timeout_s=BUS_DRAIN_S)
                 self._inbox = native.LinkInbox(self._link.fileno(), expect, reject_nonfinite, key)
+                native.warm_up("link")  # compiled (or loaded) here, not at the first take of a running loop
             except local_link.LinkBusy as exc:
                 log.warning("%s: %s comes by Zenoh only", exc, key)
         # without a link Zenoh's thread always takes samples as they come; with one, only while it is silent
