@@ -30,7 +30,8 @@ WAIT_S = 10.0  # CI-safe: a frame takes microseconds
 class Rig:
     """A compiled RTC frame path between a test's WFS camera and a test's DM."""
 
-    def __init__(self, sessions, cfg, calibration, bias: float, residual_max_hz: float = 1000.0) -> None:
+    def __init__(self, sessions, cfg, calibration, bias: float, residual_max_hz: float = 1000.0,
+                 attach: bool = True) -> None:
         self.a, self.b = sessions
         root = f"t{uuid.uuid4().hex[:10]}"
         self.frame_key = keys.key("wfs", "frame", root=root)
@@ -49,9 +50,10 @@ class Rig:
                               lambda name, **f: self.events.append((name, f)))
         self.native = RtcNativePath(self.a, self.frame_key, self.frame_link, self.command, self.shape,
                                     int(calibration.flat.size), 0, 0, 0, 0)
-        self.path.attach(self.native)
         self.wfs = local_link.LinkSender(self.frame_link)
         self.zenoh_wfs = bus.Publisher.declare(self.b, self.frame_key)
+        if attach:
+            self.path.attach(self.native)
         self.rng = np.random.default_rng(5)
         self.bias = bias
 
@@ -174,6 +176,29 @@ def test_stale_frames_and_zenoh_copies_are_counted_and_zenoh_only_frames_handled
     assert command.frame == 12 and rig.native.via_bus == 1
     assert wait_until(lambda: rig.path.counts["missed"] == 1, WAIT_S)  # counted once the loop is back in Python
     np.testing.assert_array_equal(command.array, (rig.reference.react(first), rig.reference.react(zenoh_only))[1])
+
+
+def test_frames_queued_before_the_loop_starts_are_dropped_unread(sessions, default_config, calibration,
+                                                                  static_bench) -> None:
+    # a camera that runs while the RTC is still being built (its kernels compiling, on a cold cache, for
+    # tens of seconds) fills both of its sockets: the last frame there is that old, and handling it would
+    # count every frame since as missed
+    rig = Rig(sessions, default_config, calibration, static_bench.wfs.detector.bias_adu, attach=False)
+    try:
+        assert rig.zenoh_wfs.wait_matched()
+        for k in range(3):
+            rig.send(rig.frame(), k)
+        rig.send(rig.frame(), 3, link=False)  # by Zenoh: the forwarder passes it to the second socket
+        assert wait_until(lambda: rig.native.bus.forwarded == 1, WAIT_S)
+        rig.path.attach(rig.native)
+        assert rig.native.queued_at_start == 4
+        rig.close_loop()
+        rig.send(rig.frame(), 1000)
+        assert rig.command_out().frame == 1000
+        assert wait_until(lambda: rig.path.counts["frames"] == 1, WAIT_S)
+        assert rig.path.counts["missed"] == 0 and rig.path.counts["stale"] == 0
+    finally:
+        rig.close()
 
 
 def test_a_calibration_takes_the_frames_in_python(rig: Rig) -> None:

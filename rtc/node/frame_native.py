@@ -328,6 +328,7 @@ class RtcNativePath:
         self.bus = Forwarder(session, frame_key, frame_link, self.id_ring)  # what only Zenoh brings
         self.rejects = Rejects(self.counts, self.bus.rejects)
         self._thread: threading.Thread | None = None
+        self.queued_at_start = 0  # frames dropped unread when the loop started (discard_queued)
 
     # --- what the Reporter reads
     @property
@@ -354,9 +355,31 @@ class RtcNativePath:
         """Interrupt :func:`serve`'s wait (an empty datagram on the link)."""
         self._link.wake()
 
+    def discard_queued(self) -> int:
+        """Drop, unread, the frames both sockets queued before the loop starts; how many.
+
+        They were sent while the RTC was being built (compiling its kernels, on a cold cache, for tens of
+        seconds): the last of them is that old, and handling it would put its age into the latency and a
+        gap of every frame since into ``missed``.
+        """
+        n = 0
+        while self._link.try_recv() is not None:
+            n += 1
+        while True:
+            try:
+                self.bus.inbox.recv(local_link.MAX_DATAGRAM)
+            except BlockingIOError:
+                break
+            n += 1
+        self.queued_at_start += n
+        return n
+
     # --- the frame thread
     def start(self, turn) -> None:
-        """Serve on a thread of its own; ``turn(self)`` runs :func:`serve` once and what follows it."""
+        """Serve on a thread of its own, from the first frame sent after this call (:meth:`discard_queued`);
+        ``turn(self)`` runs :func:`serve` once and what follows it."""
+        self.discard_queued()
+
         def run() -> None:
             if self.realtime:
                 sched.set_realtime(self.realtime)
