@@ -9,6 +9,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
+
+
+@njit(nogil=True, cache=True)
+def _digitise(electrons: np.ndarray, read_e: np.ndarray, gain: float, bias: float, full_scale: int,
+              out: np.ndarray) -> np.ndarray:
+    """``clip(rint((electrons + read_e) / gain + bias), 0, full_scale)`` as uint16, in one pass (float64)."""
+    e, r, o = electrons.ravel(), read_e.ravel(), out.ravel()
+    for i in range(e.size):
+        adu = np.rint((np.float64(e[i]) + r[i]) / gain + bias)
+        o[i] = 0 if adu < 0 else (full_scale if adu > full_scale else np.uint16(adu))
+    return out
 
 
 @dataclass(frozen=True)
@@ -56,13 +68,15 @@ class Detector:
         With ``rng=None`` no random noise is drawn (quantisation only).
         """
         e = np.asarray(expected_e, dtype=np.float64)
+        read = np.zeros(e.shape)
         if rng is not None:
             if self.photon_noise:
-                e = rng.poisson(np.maximum(e, 0.0)).astype(np.float64)
+                e = rng.poisson(np.maximum(e, 0.0))
             if self.read_noise_e > 0:
-                e = e + rng.normal(0.0, self.read_noise_e, size=e.shape)
-        adu = np.rint(e / self.gain_e_per_adu + self.bias_adu)
-        return np.clip(adu, 0, self.full_scale_adu).astype(np.uint16)
+                read = rng.normal(0.0, self.read_noise_e, size=e.shape)
+        e = np.ascontiguousarray(e)
+        return _digitise(e, read, float(self.gain_e_per_adu), float(self.bias_adu), self.full_scale_adu,
+                         np.empty(e.shape, np.uint16))
 
     def to_electrons(self, frame_adu: np.ndarray) -> np.ndarray:
         """Bias-subtracted frame in electrons (float32)."""

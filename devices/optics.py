@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 def pupil_coordinates(n_pix: int) -> np.ndarray:
@@ -78,9 +79,17 @@ class MFT:
     n_focal: int
     extent_lod: float
     dtype: type = np.complex128
+    #: pupil pixels ``lo:hi`` of each axis outside which every field ``forward`` is given is zero (None: all):
+    #: the products then skip the rest (the same sums, a smaller product)
+    window: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
-        x = pupil_coordinates(self.n_pupil)
+        lo, hi = (0, self.n_pupil) if self.window is None else self.window
+        if not 0 <= lo < hi <= self.n_pupil:
+            raise ValueError(f"window {self.window} outside 0..{self.n_pupil}")
+        object.__setattr__(self, "_lo", lo)
+        object.__setattr__(self, "_hi", hi)
+        x = pupil_coordinates(self.n_pupil)[lo:hi]
         u = focal_coordinates(self.n_focal, self.extent_lod)
         dx = 1.0 / self.n_pupil
         du = self.extent_lod / self.n_focal
@@ -93,11 +102,18 @@ class MFT:
 
     def forward(self, field: np.ndarray) -> np.ndarray:
         """Pupil field (n_pupil, n_pupil) -> focal field (n_focal, n_focal)."""
+        if self.window is not None:
+            field = field[self._lo:self._hi, self._lo:self._hi]
         return self._fwd @ field @ self._fwd_t
 
     def backward(self, field: np.ndarray) -> np.ndarray:
-        """Focal field (n_focal, n_focal) -> pupil field (n_pupil, n_pupil)."""
-        return self._bwd @ field @ self._bwd_t
+        """Focal field (n_focal, n_focal) -> pupil field (n_pupil, n_pupil); zero outside the window."""
+        inner = self._bwd @ field @ self._bwd_t
+        if self.window is None:
+            return inner
+        out = np.zeros((self.n_pupil, self.n_pupil), inner.dtype)
+        out[self._lo:self._hi, self._lo:self._hi] = inner
+        return out
 
     @property
     def focal_radius_lod(self) -> np.ndarray:
@@ -106,12 +122,47 @@ class MFT:
         return np.hypot(u[None, :], u[:, None])
 
 
+@njit(nogil=True, cache=True)
+def _bin_sum(image: np.ndarray, factor: int, out: np.ndarray) -> np.ndarray:
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            s = 0.0
+            for a in range(i * factor, (i + 1) * factor):
+                for b in range(j * factor, (j + 1) * factor):
+                    s += image[a, b]
+            out[i, j] = s
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _bin_intensity(field: np.ndarray, factor: int, out: np.ndarray) -> np.ndarray:
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            s = 0.0
+            for a in range(i * factor, (i + 1) * factor):
+                for b in range(j * factor, (j + 1) * factor):
+                    f = field[a, b]
+                    s += f.real * f.real + f.imag * f.imag  # in the field's precision, summed in float64
+            out[i, j] = s
+    return out
+
+
 def bin_image(image: np.ndarray, factor: int) -> np.ndarray:
     """Sum ``factor x factor`` blocks of a square image (detector binning)."""
     if factor == 1:
         return image
     n = image.shape[0] // factor
+    if image.dtype == np.float64:  # the cameras' images: compiled (numpy's reduction over two short axes is slow)
+        return _bin_sum(image, factor, np.empty((n, n)))
     return image[: n * factor, : n * factor].reshape(n, factor, n, factor).sum(axis=(1, 3))
+
+
+def binned_intensity(field: np.ndarray, factor: int) -> np.ndarray:
+    """``bin_image(|field|^2, factor)`` in float64, the squared modulus in the field's own precision."""
+    if factor == 1:
+        return (field.real**2 + field.imag**2).astype(np.float64)
+    n = field.shape[0] // factor
+    return _bin_intensity(field, factor, np.empty((n, n)))
 
 
 def bilinear_weights(n_in: int, n_out: int) -> np.ndarray:

@@ -44,11 +44,14 @@ class ScienceCamera:
         self.pupil = circular_pupil(n_pix_prop)
         x = pupil_coordinates(n_pix_prop)
         self.lyot = (np.hypot(x[None, :], x[:, None]) <= optics.lyot_stop_fraction / 2).astype(np.float64)
+        self._lyot32 = self.lyot.astype(np.float32)
         ext_fpm = optics.fpm_diameter_lod * 1.1
         self._mft_fpm = MFT(n_pix_prop, optics.n_pix_fpm, ext_fpm, self._ctype)
         self._fpm = disc_coverage(optics.n_pix_fpm, ext_fpm, optics.fpm_diameter_lod).astype(self._ctype)
         ext_img = optics.n_pix_image / optics.px_per_lod
-        self._mft_img = MFT(n_pix_prop, optics.n_pix_image, ext_img, self._ctype)
+        inside = np.flatnonzero(self.lyot.any(axis=0))  # the Lyot stop's pixels: the image's field is zero elsewhere
+        self._mft_img = MFT(n_pix_prop, optics.n_pix_image, ext_img, self._ctype,
+                            window=(int(inside[0]), int(inside[-1]) + 1))
         u = focal_coordinates(optics.n_pix_image, ext_img)
         self.radius_lod = np.hypot(u[None, :], u[:, None])
         ref = self._mft_img.forward((self.pupil * self.lyot).astype(self._ctype))
@@ -61,7 +64,7 @@ class ScienceCamera:
         e = pupil_field(self.pupil, phase_rad, self._ctype)
         if self.optics.coronagraph:
             e = e - self._mft_fpm.backward(self._fpm * self._mft_fpm.forward(e))
-        f = self._mft_img.forward(e * self.lyot.astype(e.real.dtype))
+        f = self._mft_img.forward(e * (self._lyot32 if e.dtype == np.complex64 else self.lyot))
         return (f.real**2 + f.imag**2).astype(np.float64) / self._peak
 
     def integrate(self, phase_rad: np.ndarray) -> None:

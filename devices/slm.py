@@ -31,12 +31,76 @@ and the optics that follow sample the smooth screen finely.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from devices.optics import bilinear_weights
 
 #: past frames kept when evaluating the relaxation (exp(-4 T / tau) ~ 1e-5 at 350 Hz, 1 ms)
 MEMORY_FRAMES = 4
+
+
+@njit(nogil=True, cache=True)
+def _relax(cube: np.ndarray, frames: np.ndarray, beta: np.float32, c_frame: np.ndarray, c_state: np.ndarray,
+           out: np.ndarray) -> np.ndarray:
+    """The displayed OPD averaged over an exposure (float32).
+
+    ``frames``: the cube's frames from ``MEMORY_FRAMES`` before the exposure's first on (-1: flat); the
+    state relaxes through the first ``MEMORY_FRAMES`` + 1 of them, then each of the exposure's frames
+    ``k`` adds ``x * c_frame[k] + (state - x) * c_state[k]``. The arithmetic is
+    :meth:`SLMPlayer._relaxed_numpy`'s, operation for operation.
+    """
+    n_q = cube.shape[2]
+    state = np.empty(n_q, np.float32)
+    acc = np.empty(n_q, np.float32)
+    zero = np.float32(0.0)
+    for p in range(cube.shape[1]):
+        f = frames[0]
+        for q in range(n_q):
+            state[q] = cube[f, p, q] if f >= 0 else zero
+        for m in range(1, MEMORY_FRAMES + 1):
+            f = frames[m - 1]
+            for q in range(n_q):
+                x_prev = cube[f, p, q] if f >= 0 else zero
+                state[q] = x_prev + (state[q] - x_prev) * beta
+        acc[:] = zero
+        for k in range(c_frame.size):
+            f, cx, cs = frames[MEMORY_FRAMES + k], c_frame[k], c_state[k]
+            for q in range(n_q):
+                x = cube[f, p, q] if f >= 0 else zero
+                acc[q] += x * cx + (state[q] - x) * cs
+                state[q] = x + (state[q] - x) * beta
+        out[p, :] = acc
+    return out
+
+
+@njit(nogil=True, cache=True)
+def _resample(screen: np.ndarray, taps: np.ndarray, weights: np.ndarray, rows: np.ndarray,
+              out: np.ndarray) -> np.ndarray:
+    """``W @ screen @ W.T`` for a W of at most two taps per row (``taps``, ``weights``: (n_out, 2))."""
+    n_out, n_in = out.shape[0], screen.shape[0]
+    for a in range(n_in):  # along the rows first: rows (n_in, n_out)
+        for c in range(n_out):
+            rows[a, c] = screen[a, taps[c, 0]] * weights[c, 0] + screen[a, taps[c, 1]] * weights[c, 1]
+    for r in range(n_out):
+        t0, t1, w0, w1 = taps[r, 0], taps[r, 1], weights[r, 0], weights[r, 1]
+        for c in range(n_out):
+            out[r, c] = rows[t0, c] * w0 + rows[t1, c] * w1
+    return out
+
+
+def _two_taps(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (at most two) non-zero columns of each row of a bilinear matrix, and their weights."""
+    taps = np.zeros((w.shape[0], 2), np.int64)
+    weights = np.zeros((w.shape[0], 2), np.float32)
+    for r, row in enumerate(w):
+        nz = np.flatnonzero(row)
+        if nz.size > 2:
+            raise ValueError("not a bilinear matrix: more than two taps in a row")
+        taps[r, :nz.size], weights[r, :nz.size] = nz, row[nz]
+    return taps, weights
 
 
 class SLMPlayer:
@@ -69,13 +133,21 @@ class SLMPlayer:
         n_in = cube_opd_nm.shape[-1]
         self.n_pix = n_in if n_pix is None else int(n_pix)
         self._w = None if self.n_pix == n_in else bilinear_weights(n_in, self.n_pix).astype(np.float32)
+        self._taps = None if self._w is None else _two_taps(self._w)
+        self._rows = np.zeros((n_in, self.n_pix), np.float32)
         self._zero = np.zeros((self.n_pix, self.n_pix), dtype=cube_opd_nm.dtype)
         self._zero_in = np.zeros(cube_opd_nm.shape[1:], dtype=cube_opd_nm.dtype)
+        # the compiled relaxation reads the cube as it is (float32, C order); any other cube: numpy
+        self._compiled = cube_opd_nm.dtype == np.float32 and cube_opd_nm.flags.c_contiguous
 
     def shown(self, opd: np.ndarray) -> np.ndarray:
-        """A cube-sampled screen (nm) as the SLM displays it, on its ``n_pix`` pixels."""
+        """A cube-sampled screen (nm) as the SLM displays it, on its ``n_pix`` pixels (a new array)."""
         if self._w is None:
             return opd
+        if self._taps is not None and opd.dtype == np.float32:
+            out = _resample(np.ascontiguousarray(opd), *self._taps, self._rows,
+                            np.empty((self.n_pix, self.n_pix), np.float32))
+            return out.astype(self.cube.dtype, copy=False)
         return (self._w @ opd.astype(np.float32) @ self._w.T).astype(self.cube.dtype)
 
     @property
@@ -111,6 +183,30 @@ class SLMPlayer:
         return self._relaxed(t_s, exposure_s)
 
     def _relaxed(self, t_s: float, exposure_s: float) -> np.ndarray:
+        if not self._compiled:
+            return self._relaxed_numpy(t_s, exposure_s)
+        period = 1.0 / self.rate_hz
+        j = int(math.floor(t_s * self.rate_hz + 1e-6))
+        j_end = int(math.floor((t_s + exposure_s) * self.rate_hz - 1e-6)) if exposure_s > 0 else j
+        j_end = max(j_end, j)
+        n = j_end - j + 1
+        frames = np.array([i % self.n_frames if i >= 0 else -1 for i in range(j - MEMORY_FRAMES, j_end + 1)])
+        c_frame = np.ones(n, np.float32)
+        c_state = np.zeros(n, np.float32)
+        t_end, tau = t_s + exposure_s, self.tau
+        for k in range(n):  # each frame's weights, as _relaxed_numpy has them
+            t_i = (j + k) * period
+            a = max(t_s, t_i) - t_i
+            if exposure_s > 0:
+                b = min(t_end, t_i + period) - t_i
+                c_state[k] = tau * (math.exp(-a / tau) - math.exp(-b / tau)) / exposure_s
+                c_frame[k] = (b - a) / exposure_s
+            else:
+                c_state[k] = math.exp(-a / tau)
+        return _relax(self.cube, frames, np.float32(math.exp(-period / tau)), c_frame, c_state,
+                      np.empty(self.cube.shape[1:], np.float32))
+
+    def _relaxed_numpy(self, t_s: float, exposure_s: float) -> np.ndarray:
         period = 1.0 / self.rate_hz
         j = int(np.floor(t_s * self.rate_hz + 1e-6))
         j_end = int(np.floor((t_s + exposure_s) * self.rate_hz - 1e-6)) if exposure_s > 0 else j

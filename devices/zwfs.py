@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from devices.detector import Detector
-from devices.optics import MFT, bin_image, circular_pupil, focal_coordinates
+from devices.optics import MFT, bin_image, binned_intensity, circular_pupil, focal_coordinates
 
 
 def disc_coverage(n_pix: int, extent_lod: float, diameter_lod: float, oversample: int = 8) -> np.ndarray:
@@ -141,7 +141,7 @@ class ZernikeWFS:
 
     def expected(self, phase_rad: np.ndarray) -> np.ndarray:
         """Noiseless camera image in electrons per pixel (n_pix_cam square)."""
-        return self.detector.diffuse(bin_image(self.intensity(phase_rad), self.bin) * self._e_per_unit)
+        return self.detector.diffuse(binned_intensity(self.field(phase_rad), self.bin) * self._e_per_unit)
 
     def clear_pupil_image(self) -> np.ndarray:
         """Noiseless camera image (electrons) of a flat wavefront with the dot out of the beam.

@@ -237,6 +237,47 @@ def test_slm_resamples_the_cube_bilinearly_onto_the_propagation_grid():
     assert np.allclose(fine.commanded_nm(t), w @ cube[1].astype(np.float64) @ w.T, atol=1e-4)
 
 
+@pytest.mark.parametrize("t_s, exposure_s", [(0.0, 1 / 350), (0.5, 1 / 350), (0.5, 1 / 1000), (0.5, 0.0),
+                                              (0.1234, 1 / 5000), (0.01, 3 / 350), (10.0, 1 / 350)])
+def test_slm_compiled_relaxation_is_the_numpy_one_bit_for_bit(t_s, exposure_s):
+    # before the first frame, across the wrap, within a frame and over several
+    cube = (30 * np.random.default_rng(1).normal(size=(50, 72, 72))).astype(np.float32)
+    slm = SLMPlayer(cube, 350.0, 1e-3)
+    assert np.array_equal(slm._relaxed(t_s, exposure_s), slm._relaxed_numpy(t_s, exposure_s))
+
+
+def test_compiled_binning_and_digitisation_are_numpys():
+    from devices.detector import Detector
+    from devices.optics import bin_image, binned_intensity
+    rng = np.random.default_rng(2)
+    image = rng.random((108, 108))
+    assert np.allclose(bin_image(image, 3), image.reshape(36, 3, 36, 3).sum(axis=(1, 3)), rtol=1e-14)
+    field = (rng.normal(size=(108, 108)) + 1j * rng.normal(size=(108, 108))).astype(np.complex64)
+    intensity = (field.real**2 + field.imag**2).astype(np.float64)
+    assert np.allclose(binned_intensity(field, 3), intensity.reshape(36, 3, 36, 3).sum(axis=(1, 3)), rtol=1e-14)
+    expected_e = 3000 * rng.random((36, 36)) - 200  # a few negative: clipped at 0
+    for det in (Detector(), Detector(photon_noise=False), Detector(read_noise_e=0.0), Detector(bias_adu=0.0)):
+        a, b = np.random.default_rng(7), np.random.default_rng(7)
+        e = b.poisson(np.maximum(expected_e, 0.0)).astype(np.float64) if det.photon_noise else expected_e
+        e = e + b.normal(0.0, det.read_noise_e, size=e.shape) if det.read_noise_e > 0 else e
+        adu = np.clip(np.rint(e / det.gain_e_per_adu + det.bias_adu), 0, det.full_scale_adu).astype(np.uint16)
+        assert np.array_equal(det.read_out(expected_e, a), adu)
+        assert det.read_out(1e6 * np.ones((2, 2)), None).max() == det.full_scale_adu  # saturates
+
+
+def test_an_mft_on_a_window_is_the_whole_mft_of_a_field_zero_outside_it():
+    rng = np.random.default_rng(4)
+    field = np.zeros((108, 108), np.complex64)
+    field[9:99, 9:99] = rng.normal(size=(90, 90)) + 1j * rng.normal(size=(90, 90))
+    whole, window = MFT(108, 129, 40.0, np.complex64), MFT(108, 129, 40.0, np.complex64, window=(9, 99))
+    f = whole.forward(field)
+    assert np.allclose(window.forward(field), f, atol=1e-5 * np.abs(f).max())
+    back = window.backward(f)
+    assert np.allclose(back, np.pad(whole.backward(f)[9:99, 9:99], 9), atol=1e-4 * np.abs(back).max())
+    with pytest.raises(ValueError):
+        MFT(108, 16, 3.0, window=(0, 109))
+
+
 def test_dm_grid_rotation_and_pitch():
     from devices.config import DmConfig, make_dm
     c = np.random.default_rng(1).uniform(0.45, 0.55, 492)

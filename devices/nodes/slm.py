@@ -45,6 +45,7 @@ class SlmNode:
         self.published = 0
         self._last_tick = -1
         self._pacer = Pacer(player.rate_hz, ctx.epoch_ns)
+        player.opd_nm(0.0, 1.0 / player.rate_hz)  # its compiled kernels load (or compile) here, not in a frame
         self.t0_ns = time.time_ns()
         self._pub = shell.publisher(shell.topics.slm_phase)
         shell.serve(shell.topics.control("slm", "flat"), self._control_flat)

@@ -119,6 +119,7 @@ class WfsNode:
             self._dm_in = shell.pulled(t.dm_state, expect=dm_expect, reject_nonfinite=True)
         if ctx.lockstep:
             shell.subscribe_json(t.clock_tick, lambda m, r: m is not None and self._ticks.put(m.value))
+        camera.expose(np.zeros((n, n)), None)  # the optics' compiled kernels load (or compile) here, not in a frame
 
     def _on_slm(self, sample: wire.Sample | None, reason: Any) -> None:
         if sample is None:
