@@ -42,6 +42,7 @@ class ScienceCamera:
         self.optics = optics
         self._ctype = np.complex64 if complex64 else np.complex128
         self.pupil = circular_pupil(n_pix_prop)
+        self._pupil_f = self.pupil.astype(np.float32 if complex64 else np.float64)  # pupil_field's precision
         x = pupil_coordinates(n_pix_prop)
         self.lyot = (np.hypot(x[None, :], x[:, None]) <= optics.lyot_stop_fraction / 2).astype(np.float64)
         self._lyot32 = self.lyot.astype(np.float32)
@@ -61,7 +62,7 @@ class ScienceCamera:
 
     def image(self, phase_rad: np.ndarray) -> np.ndarray:
         """Instantaneous image in contrast units for the incoming phase."""
-        e = pupil_field(self.pupil, phase_rad, self._ctype)
+        e = pupil_field(self._pupil_f, phase_rad, self._ctype)
         if self.optics.coronagraph:
             e = e - self._mft_fpm.backward(self._fpm * self._mft_fpm.forward(e))
         f = self._mft_img.forward(e * (self._lyot32 if e.dtype == np.complex64 else self.lyot))

@@ -40,9 +40,9 @@ def pupil_field(pupil: np.ndarray, phase_rad: np.ndarray, ctype: type) -> np.nda
     ftype = np.float32 if ctype == np.complex64 else np.float64
     ph = np.asarray(phase_rad, dtype=ftype)
     e = np.empty(ph.shape, dtype=ctype)
-    e.real = np.cos(ph)
-    e.imag = np.sin(ph)
-    e *= pupil.astype(ftype)
+    np.cos(ph, out=e.real)
+    np.sin(ph, out=e.imag)
+    e *= pupil if pupil.dtype == ftype else pupil.astype(ftype)
     return e
 
 
@@ -99,6 +99,7 @@ class ZernikeWFS:
         self._ctype = dtype
         n = optics.n_pix_prop
         self.pupil = circular_pupil(n)
+        self._pupil_f = self.pupil.astype(np.float32 if complex64 else np.float64)  # pupil_field's precision
         self.valid = circular_pupil(optics.n_pix_cam) > 0
         self.bin = n // optics.n_pix_cam
         ext_dot = optics.dot_diameter_lod * 1.1
@@ -125,7 +126,7 @@ class ZernikeWFS:
         With ``dot=False`` the phase dot is out of the beam (the field stop
         stays): the clear-pupil field.
         """
-        e = pupil_field(self.pupil, phase_rad, self._ctype)
+        e = pupil_field(self._pupil_f, phase_rad, self._ctype)
         if self._mft_fs is None:
             out = e.copy()
         else:
