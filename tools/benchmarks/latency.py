@@ -120,7 +120,10 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         status = _ask(run, "status")
         after, dt = run.states(), time.monotonic() - t0
         rss_end = {n: rss_mb(p) for n, p in pids.items()}
-    expected = rate_hz * dt
+    # the frames the RTC counted since its reset, against the time it counted them over (its own clock): the
+    # window between the two state queries here is longer or shorter by their replies' times
+    counted_s = status.get("counted_s") or dt
+    expected = rate_hz * counted_s
     recording = None
     if record is not None:
         from tools.replay.info import summarise_recording
@@ -130,7 +133,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
     return {
         "rate_hz": rate_hz, "gain": gain, "window_s": dt, "camera": camera,
         "superseded_frames": status.get("superseded"),
-        "achieved_rate_hz": status["frames"] / dt, "expected_frames": int(round(expected)),
+        "achieved_rate_hz": status["frames"] / counted_s, "expected_frames": int(round(expected)),
         "handled_frames": status["frames"], "handled_fraction": status["frames"] / expected,
         "frames_dropped": max(0, int(round(expected)) - status["frames"]),
         "wfs_skipped": skipped, "rtc_missed": status["missed"], "rtc_stale": status["stale"],
