@@ -201,6 +201,25 @@ def test_frames_queued_before_the_loop_starts_are_dropped_unread(sessions, defau
         rig.close()
 
 
+def test_a_failure_in_python_on_one_frame_does_not_end_the_loop(rig: Rig) -> None:
+    # a law's react or a remote policy's timeout raised out of the hand-over and ended the frame thread: the
+    # RTC then handled no frame again, while its node stayed up
+    taken: list[int] = []
+
+    class Failing:
+        def on_frame(self, sample: wire.Sample) -> None:
+            if sample.frame == 0:
+                raise RuntimeError("a law's failure")
+            taken.append(sample.frame)
+
+    with rig.path.lock:
+        rig.path.measure = Failing()
+    rig.send(rig.frame(), 0)
+    assert wait_until(lambda: rig.native.rejects.as_dict().get("callback_error") == 1, WAIT_S)
+    rig.send(rig.frame(), 1)
+    assert wait_until(lambda: taken == [1], WAIT_S)
+
+
 def test_a_calibration_takes_the_frames_in_python(rig: Rig) -> None:
     taken: list[int] = []
 

@@ -29,6 +29,7 @@ Counters live in the int64 array ``st`` (``ST_*``).
 """
 from __future__ import annotations
 
+import logging
 import threading
 
 import numpy as np
@@ -37,6 +38,8 @@ from numba import njit
 from rtc import kernels
 from rtc.transport import local_link, native, sched, wire
 from rtc.transport.inputs import Forwarder
+
+log = logging.getLogger(__name__)
 
 (ST_LAST_FRAME, ST_LAST_T_PUB, ST_FLIP, ST_CLOSED, ST_CLIPPED, ST_DARK, ST_FRAMES, ST_COMMANDS, ST_STALE,
  ST_MISSED, ST_SUPERSEDED, ST_RECEIVED, ST_VIA_LINK, ST_VIA_BUS, ST_POLLED, ST_DUE_NS, ST_IDS, ST_STAMPS,
@@ -385,7 +388,12 @@ class RtcNativePath:
                 sched.set_realtime(self.realtime)
             self.policy = sched.policy()
             while self.stop[0] == 0:
-                turn(self)
+                try:
+                    turn(self)
+                except Exception:  # noqa: BLE001 - a failure on one frame (a law's, a remote policy's) must not
+                    # end the loop: counted and logged, as SampleQueue does for the Python path
+                    self.bus.rejects.count(wire.Reason.CALLBACK_ERROR)
+                    log.exception("handling a frame of %s failed", self.key)
 
         self._thread = threading.Thread(target=run, name=f"link {self.key}", daemon=True)
         self._thread.start()
