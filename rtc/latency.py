@@ -20,6 +20,7 @@ whose commands are not published (open loop) has no ``command`` and
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
 STAMPS = ("exposure", "readout", "wfs_publish", "receive", "compute", "command", "applied")
@@ -69,9 +70,52 @@ def summarise_us(values_us: np.ndarray) -> dict[str, float | int]:
             "p99_us": float(p99), "p999_us": float(p999), "max_us": float(values_us.max())}
 
 
+_STAGE_COLS = np.array([(_COL[a], _COL[b]) for a, b in STAGES.values()], dtype=np.int64)
+_QUANTILES = np.array(PERCENTILES) / 100.0
+
+
+@njit(nogil=True, cache=True)
+def _summaries(stamps: np.ndarray, cols: np.ndarray, quantiles: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Per stage (row of ``out``): n, mean, the ``quantiles`` and max of its durations (us), as
+    :func:`summarise_us` computes them (numpy's linear percentiles); in compiled code, holding no GIL."""
+    values = np.empty(stamps.shape[0])
+    for s in range(cols.shape[0]):
+        a, b = cols[s, 0], cols[s, 1]
+        n = 0
+        for i in range(stamps.shape[0]):
+            if stamps[i, a] > 0 and stamps[i, b] > 0:
+                values[n] = (stamps[i, b] - stamps[i, a]) / 1e3
+                n += 1
+        out[s, 0] = n
+        if n == 0:
+            continue
+        v = np.sort(values[:n])
+        out[s, 1] = v.mean()
+        for k in range(quantiles.size):
+            position = quantiles[k] * (n - 1)
+            lo = int(np.floor(position))
+            hi = min(lo + 1, n - 1)
+            t = position - lo
+            d = v[hi] - v[lo]
+            out[s, 2 + k] = v[hi] - d * (1.0 - t) if t >= 0.5 else v[lo] + d * t  # numpy's _lerp
+        out[s, 2 + quantiles.size] = v[n - 1]
+    return out
+
+
 def summarise_stamps(stamps: np.ndarray) -> dict[str, dict[str, float | int]]:
-    """Per-stage summaries (:func:`summarise_us`) of the rows of ``stamps`` (n, 7)."""
-    return {stage: summarise_us(stage_us(stamps, stage)) for stage in STAGES}
+    """Per-stage summaries (:func:`summarise_us`) of the rows of ``stamps`` (n, 7).
+
+    Computed in one compiled pass that holds no GIL: the RTC's telemetry asks for it several times a
+    second over the last second of frames, and a loop thread that needs Python meanwhile (a review, a law
+    that runs in Python) waited for numpy's many small calls.
+    """
+    rows = _summaries(np.ascontiguousarray(stamps, dtype=np.int64), _STAGE_COLS, _QUANTILES,
+                      np.zeros((len(STAGES), 3 + len(PERCENTILES))))
+    out = {}
+    for stage, (n, mean, p50, p99, p999, top) in zip(STAGES, rows.tolist()):
+        out[stage] = summarise_us(np.zeros(0)) if n == 0 else {
+            "n": int(n), "mean_us": mean, "p50_us": p50, "p99_us": p99, "p999_us": p999, "max_us": top}
+    return out
 
 
 class LatencyLog:

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from rtc.transport import bus, wire
 from rtc.config import LatencyBudget
-from rtc.latency import STAGES, LatencyLog, stage_us
+from rtc.latency import STAGES, LatencyLog, stage_us, summarise_stamps, summarise_us
 from tools.cli.bench import register
 from tools.assembly.config import BenchConfig, load_config
 from tools.replay.info import _missing, _not_applied, _split_residual
@@ -247,6 +247,20 @@ def test_latency_log_percentiles_and_overruns_match_the_raw_stamps() -> None:
     assert log.applied(10**9, t) is None  # an unknown frame is ignored
     log.reset()
     assert log.n_recorded == 0 and log.stats()["compute"]["n"] == 0
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 10, 1001])
+def test_compiled_stage_summaries_are_numpys(n: int) -> None:
+    # summarise_stamps runs in compiled code (no GIL held): numpy's linear percentiles, the same rows left out
+    rng = np.random.default_rng(n)
+    stamps = np.cumsum(rng.integers(1, 100_000, (n, 7)), axis=1)
+    stamps[::4, 5:] = 0  # frames of an open loop: no command, no applied stamp
+    got = summarise_stamps(stamps)
+    for stage in STAGES:
+        want = summarise_us(stage_us(stamps, stage))
+        assert got[stage]["n"] == want["n"]
+        for key in ("mean_us", "p50_us", "p99_us", "p999_us", "max_us"):
+            assert got[stage][key] == (None if want[key] is None else pytest.approx(want[key], rel=1e-12))
 
 
 def test_recording_report_counts_missed_frames_and_splits_the_residual() -> None:
