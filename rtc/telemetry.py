@@ -38,6 +38,7 @@ class LoopStats:
         self._closed_frames = 0
         self._sq: np.ndarray | None = None
         self._n_window = 0
+        self._n_modes = 0  # frames in the per-mode window (it may span several mean-wfe windows)
         self._wfe_window = 0.0
         self.last_wfe: float | None = None
 
@@ -60,21 +61,30 @@ class LoopStats:
             self._ol_history.append(wfe)
         r2 = np.square(residual, dtype=np.float64)
         if self._sq is None or self._sq.shape != r2.shape:
-            self._sq, self._n_window, self._wfe_window = np.zeros_like(r2), 0, 0.0
+            self._sq, self._n_window, self._n_modes, self._wfe_window = np.zeros_like(r2), 0, 0, 0.0
         self._sq += r2
         self._n_window += 1
+        self._n_modes += 1
         self._wfe_window += wfe
 
     def open_loop_level(self) -> float | None:
         """Median open-loop residual since the loop was opened (arms the divergence test)."""
         return float(np.median(self._ol_history)) if self._ol_history else None
 
-    def take_window(self) -> tuple[float | None, list[float], int]:
-        """(mean wfe, per-mode RMS, frames) since the last call; starts a new window."""
+    def take_window(self, modes: bool = True) -> tuple[float | None, list[float], int]:
+        """(mean wfe, per-mode RMS, frames) since the last call; starts a new window.
+
+        With ``modes`` False the per-mode RMS is ``[]`` and its window goes on: the next call with
+        ``modes`` gives the RMS over every frame since the last one that did.
+        """
         if not self._n_window or self._sq is None:
             return None, [], 0
         n = self._n_window
-        out = (self._wfe_window / n, np.sqrt(self._sq / n).tolist(), n)
-        self._sq[:] = 0
+        rms: list[float] = []
+        if modes:
+            rms = np.sqrt(self._sq / self._n_modes).tolist()
+            self._sq[:] = 0
+            self._n_modes = 0
+        out = (self._wfe_window / n, rms, n)
         self._n_window, self._wfe_window = 0, 0.0
         return out

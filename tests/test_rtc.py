@@ -155,3 +155,18 @@ def test_react_equals_the_matrix_product_on_the_signal():
     u = pipe.react(frame) - 0.5
     expected = -(m2c * 0.4) @ np.linalg.pinv(im) @ s
     assert np.allclose(u, expected, rtol=1e-4, atol=1e-7)
+
+
+def test_loop_stats_per_mode_window_spans_the_windows_that_skip_it() -> None:
+    from rtc.telemetry import LoopStats
+    stats = LoopStats(settle_frames=0)
+    for r in (1.0, 3.0):
+        stats.add(r, np.full(4, r), closed=False)
+    wfe, rms, n = stats.take_window(modes=False)
+    assert (wfe, rms, n) == (2.0, [], 2)
+    stats.add(5.0, np.full(4, 5.0), closed=False)
+    wfe, rms, n = stats.take_window()
+    assert wfe == 5.0 and n == 1  # the mean over its own window
+    assert rms == pytest.approx([np.sqrt((1 + 9 + 25) / 3)] * 4)  # the RMS over all three frames
+    stats.add(2.0, np.full(4, 2.0), closed=False)
+    assert stats.take_window()[1] == pytest.approx([2.0] * 4)  # a new window

@@ -4,7 +4,8 @@ One model: :meth:`Reporter.loop` is what both say about the loop (its state,
 settings, counters, rejects and overruns), copied under the frame lock. The
 status adds the rest of the node's state and the latency of every frame kept;
 the telemetry (``rtc/telemetry`` at ``runtime.rtc.telemetry_hz``) adds the
-residual of the last window and the latency of the last second, and the new
+residual of the last window (and once a second the per-mode RMS of that
+second, :data:`MODES_PERIOD_NS`) and the latency of the last second, and the new
 rows of raw stamps go out on ``rtc/latency``. Overrun and reject events are
 aggregated: at most one of each per second on ``rtc/events``. Percentiles
 are computed after the lock is released.
@@ -27,6 +28,10 @@ from rtc.transport.shell import rate_since
 
 EVENT_PERIOD_NS = 1_000_000_000  # overrun and reject events: at most one of each per second
 FINAL_AFTER_NS = 20_000_000  # latency rows this old have all their stamps (the DM's applied one came)
+# the per-mode residual RMS goes in one telemetry message a second, over that second (an empty list in the
+# others): JSON-encoding its n_modes floats holds the GIL for about a millisecond, which a loop thread that
+# needs Python then waits through (docs/performance.md)
+MODES_PERIOD_NS = 1_000_000_000
 
 
 class Reporter:
@@ -64,6 +69,7 @@ class Reporter:
         self._last_rows = 0
         self._reported = {"overruns": 0, "rejects": 0}
         self._reported_ns = 0
+        self._modes_ns = 0
 
     def reset(self) -> None:
         """After the loop's counters were reset (the caller holds the frame lock)."""
@@ -106,7 +112,10 @@ class Reporter:
         p = self.path
         now = time.time_ns()
         with p.lock:
-            wfe_mean, residual_rms, n = p.stats.take_window()
+            modes = now - self._modes_ns >= MODES_PERIOD_NS
+            if modes:
+                self._modes_ns = now
+            wfe_mean, residual_rms, n = p.stats.take_window(modes)
             frames, stamps = p.latency.rows(p.latency.n_recorded - self._last_rows)
             window_stamps = p.latency.rows(self.window)[1]
             final = stamps[:, STAMPS.index("receive")] < now - FINAL_AFTER_NS
