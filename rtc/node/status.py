@@ -70,6 +70,7 @@ class Reporter:
         self._reported = {"overruns": 0, "rejects": 0}
         self._reported_ns = 0
         self._modes_ns = 0
+        summarise_stamps(np.zeros((1, len(STAMPS)), np.int64))  # its kernel loads (or compiles) here, not in a run
 
     def reset(self) -> None:
         """After the loop's counters were reset (the caller holds the frame lock)."""
