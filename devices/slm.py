@@ -77,10 +77,10 @@ def _relax(cube: np.ndarray, frames: np.ndarray, beta: np.float32, c_frame: np.n
 
 
 @njit(nogil=True, cache=True)
-def _resample(screen: np.ndarray, taps: np.ndarray, weights: np.ndarray, rows: np.ndarray,
-              out: np.ndarray) -> np.ndarray:
+def _resample(screen: np.ndarray, taps: np.ndarray, weights: np.ndarray, out: np.ndarray) -> np.ndarray:
     """``W @ screen @ W.T`` for a W of at most two taps per row (``taps``, ``weights``: (n_out, 2))."""
     n_out, n_in = out.shape[0], screen.shape[0]
+    rows = np.empty((n_in, n_out), np.float32)
     for a in range(n_in):  # along the rows first: rows (n_in, n_out)
         for c in range(n_out):
             rows[a, c] = screen[a, taps[c, 0]] * weights[c, 0] + screen[a, taps[c, 1]] * weights[c, 1]
@@ -134,7 +134,6 @@ class SLMPlayer:
         self.n_pix = n_in if n_pix is None else int(n_pix)
         self._w = None if self.n_pix == n_in else bilinear_weights(n_in, self.n_pix).astype(np.float32)
         self._taps = None if self._w is None else _two_taps(self._w)
-        self._rows = np.zeros((n_in, self.n_pix), np.float32)
         self._zero = np.zeros((self.n_pix, self.n_pix), dtype=cube_opd_nm.dtype)
         self._zero_in = np.zeros(cube_opd_nm.shape[1:], dtype=cube_opd_nm.dtype)
         # the compiled relaxation reads the cube as it is (float32, C order); any other cube: numpy
@@ -145,8 +144,7 @@ class SLMPlayer:
         if self._w is None:
             return opd
         if self._taps is not None and opd.dtype == np.float32:
-            out = _resample(np.ascontiguousarray(opd), *self._taps, self._rows,
-                            np.empty((self.n_pix, self.n_pix), np.float32))
+            out = _resample(np.ascontiguousarray(opd), *self._taps, np.empty((self.n_pix, self.n_pix), np.float32))
             return out.astype(self.cube.dtype, copy=False)
         return (self._w @ opd.astype(np.float32) @ self._w.T).astype(self.cube.dtype)
 
