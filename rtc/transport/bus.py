@@ -521,8 +521,13 @@ def announce(session: zenoh.Session, node_name: str, root: str = keys.ROOT) -> z
     return session.liveliness().declare_token(keys.alive(node_name, root))
 
 
-def alive_nodes(session: zenoh.Session, root: str = keys.ROOT, timeout_s: float = 1.0) -> list[str]:
-    """Names of the nodes whose liveliness token is currently present."""
+def alive_nodes(session: zenoh.Session, root: str = keys.ROOT, timeout_s: float = 3.0) -> list[str]:
+    """Names of the nodes whose liveliness token is currently present.
+
+    The query ends as soon as the router has answered, so ``timeout_s`` only bounds a router too busy to
+    answer at once: with 1 s, ``ghost topic list`` on a loaded two-core machine once found no node alive
+    beside a running bench (the suite, four observer processes starting at once).
+    """
     prefix = keys.key("alive", root=root) + "/"
     replies = session.liveliness().get(keys.alive("*", root), timeout=timeout_s)
     return sorted(str(r.ok.key_expr)[len(prefix):] for r in replies if r.ok is not None)
