@@ -68,13 +68,11 @@ class Detector:
         With ``rng=None`` no random noise is drawn (quantisation only).
         """
         e = np.asarray(expected_e, dtype=np.float64)
-        read = np.zeros(e.shape)
-        if rng is not None:
-            if self.photon_noise:
-                e = rng.poisson(np.maximum(e, 0.0))
-            if self.read_noise_e > 0:
-                read = rng.normal(0.0, self.read_noise_e, size=e.shape)
+        if rng is not None and self.photon_noise:
+            e = rng.poisson(np.maximum(e, 0.0))
         e = np.ascontiguousarray(e)
+        read = (rng.normal(0.0, self.read_noise_e, size=e.shape) if rng is not None and self.read_noise_e > 0
+                else np.zeros(e.shape))
         return _digitise(e, read, float(self.gain_e_per_adu), float(self.bias_adu), self.full_scale_adu,
                          np.empty(e.shape, np.uint16))
 

@@ -180,53 +180,44 @@ class SLMPlayer:
             return self.shown(self._relaxed(t_s, exposure_s))
         return self._relaxed(t_s, exposure_s)
 
-    def _relaxed(self, t_s: float, exposure_s: float) -> np.ndarray:
-        if not self._compiled:
-            return self._relaxed_numpy(t_s, exposure_s)
-        period = 1.0 / self.rate_hz
+    def _exposure(self, t_s: float, exposure_s: float) -> tuple[int, np.float32, np.ndarray, np.ndarray]:
+        """The exposure's first frame ``j``, the per-period relaxation ``beta``, and the weights of its frames
+        ``j + k``: the average adds ``x * c_frame[k] + (state - x) * c_state[k]`` (float32)."""
+        period, tau = 1.0 / self.rate_hz, self.tau
         j = int(math.floor(t_s * self.rate_hz + 1e-6))
         j_end = int(math.floor((t_s + exposure_s) * self.rate_hz - 1e-6)) if exposure_s > 0 else j
-        j_end = max(j_end, j)
-        n = j_end - j + 1
-        frames = np.array([i % self.n_frames if i >= 0 else -1 for i in range(j - MEMORY_FRAMES, j_end + 1)])
+        n = max(j_end, j) - j + 1
         c_frame = np.ones(n, np.float32)
         c_state = np.zeros(n, np.float32)
-        t_end, tau = t_s + exposure_s, self.tau
-        for k in range(n):  # each frame's weights, as _relaxed_numpy has them
+        for k in range(n):
             t_i = (j + k) * period
             a = max(t_s, t_i) - t_i
-            if exposure_s > 0:
-                b = min(t_end, t_i + period) - t_i
+            if exposure_s > 0:  # the integral of exp(-u / tau) over [a, b], normalised by the exposure
+                b = min(t_s + exposure_s, t_i + period) - t_i
                 c_state[k] = tau * (math.exp(-a / tau) - math.exp(-b / tau)) / exposure_s
                 c_frame[k] = (b - a) / exposure_s
             else:
                 c_state[k] = math.exp(-a / tau)
-        return _relax(self.cube, frames, np.float32(math.exp(-period / tau)), c_frame, c_state,
-                      np.empty(self.cube.shape[1:], np.float32))
+        return j, np.float32(math.exp(-period / tau)), c_frame, c_state
+
+    def _relaxed(self, t_s: float, exposure_s: float) -> np.ndarray:
+        if not self._compiled:
+            return self._relaxed_numpy(t_s, exposure_s)
+        j, beta, c_frame, c_state = self._exposure(t_s, exposure_s)
+        frames = np.array([i % self.n_frames if i >= 0 else -1 for i in range(j - MEMORY_FRAMES, j + c_frame.size)])
+        return _relax(self.cube, frames, beta, c_frame, c_state, np.empty(self.cube.shape[1:], np.float32))
 
     def _relaxed_numpy(self, t_s: float, exposure_s: float) -> np.ndarray:
-        period = 1.0 / self.rate_hz
-        j = int(np.floor(t_s * self.rate_hz + 1e-6))
-        j_end = int(np.floor((t_s + exposure_s) * self.rate_hz - 1e-6)) if exposure_s > 0 else j
-        j_end = max(j_end, j)
-        # displayed state at the start of frame j - MEMORY_FRAMES .. j_end
+        """:meth:`_relaxed` in numpy, for any cube (and the compiled kernel's reference)."""
+        j, beta, c_frame, c_state = self._exposure(t_s, exposure_s)
+        # displayed state at the start of frame j - MEMORY_FRAMES .. j + len(c_frame) - 1
         state = self._frame(j - MEMORY_FRAMES).astype(np.float32)
-        beta = np.float32(np.exp(-period / self.tau))
         for i in range(j - MEMORY_FRAMES + 1, j + 1):
             x_prev = self._frame(i - 1)
             state = x_prev + (state - x_prev) * beta
         acc = np.zeros_like(state)
-        t_end = t_s + exposure_s
-        for i in range(j, j_end + 1):
-            x = self._frame(i)
-            t_i = i * period
-            a = max(t_s, t_i) - t_i
-            b = min(t_end, t_i + period) - t_i if exposure_s > 0 else a
-            if exposure_s > 0:
-                # integral of exp(-u/tau) over [a, b], normalised by the exposure
-                w = np.float32(self.tau * (np.exp(-a / self.tau) - np.exp(-b / self.tau)) / exposure_s)
-                acc += x * np.float32((b - a) / exposure_s) + (state - x) * w
-            else:
-                acc = x + (state - x) * np.float32(np.exp(-a / self.tau))
+        for k in range(c_frame.size):
+            x = self._frame(j + k)
+            acc += x * c_frame[k] + (state - x) * c_state[k]
             state = x + (state - x) * beta
         return acc.astype(self.cube.dtype)

@@ -97,7 +97,7 @@ class Reporter:
                       "reconstructor": c.reconstructor.value, "superseded": self.frames.superseded,
                       "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
                       "frames_polled": self.frames.polled, "frame_path": p.frame_path,
-                      "frames_before_start": getattr(self.frames, "queued_at_start", 0),
+                      "frames_before_start": self.frames.queued_at_start,
                       "rate_hz": rate_since(p.counts["frames"], p.t0_ns),
                       "counted_s": (time.time_ns() - p.t0_ns) / 1e9,  # since the counters' last reset
                       "wfe_ol": p.stats.ol.mean, "wfe_cl": p.stats.cl.mean,

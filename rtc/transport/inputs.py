@@ -224,6 +224,7 @@ class SampleQueue:
                  link: bytes | None = None) -> None:
         self.session, self.key, self._handle = session, key, handle
         self.polled = 0  # samples caught busy-waiting: a Python queue blocks (the compiled paths poll)
+        self.queued_at_start = 0  # samples dropped unread at the start: none, a queue takes them from its first
         self._realtime = realtime
         self.policy = "other"
         self._expect, self._nonfinite, self._check = expect, reject_nonfinite, check
