@@ -148,6 +148,174 @@ return null;
 """
 
 
+# The tests that read the bench's own recording come first: it grows while the module runs (a minute of
+# it by the browser tests' end) and they decode all of it.
+
+
+def closed_loop_recording(live: BenchRun, dest: Path, closed_s: float = 3.0) -> Path:
+    """Open loop, then ``closed_s`` of closed loop, then a copy of the live recording (last flushed chunk)."""
+    rtc(live, "open")
+    time.sleep(1.5)
+    rtc(live, "close")
+    time.sleep(closed_s)
+    time.sleep(0.6)  # the recorder ends a chunk every 0.5 s
+    shutil.copyfile(live.opts.record, dest)
+    return dest
+
+
+def test_ghost_report_on_a_recording_of_the_bench(live: BenchRun, tmp_path: Path) -> None:
+    path = closed_loop_recording(live, tmp_path / "run.mcap")
+    out = tmp_path / "report"
+    proc = subprocess.run([sys.executable, "-m", "tools.cli.monitor", "report", str(path), "--out", str(out)],
+                          cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    for name in (*FIGURES, "summary.md"):
+        assert (out / name).stat().st_size > 1000 if name.endswith(".png") else (out / name).is_file(), name
+    summary = (out / "summary.md").read_text()
+    assert "residual WFE" in summary and "contrast at 5 λ/D" in summary
+    if "opened itself during the closed loop: no" in summary:  # a loop starved of CPU may break: then CL is nan
+        assert "nan" not in summary.lower()
+
+
+def flushed_messages(path: Path):
+    """(schema, channel, message) records of an MCAP file, up to its last complete record (a live copy)."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas, channels = {}, {}
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    channel = channels[record.channel_id]
+                    yield schemas[channel.schema_id], channel, record
+        except (McapError, EOFError, ValueError, RuntimeError):
+            return
+
+
+def foxglove_accepts(schema: dict, where: str = "schema") -> None:
+    """The accept rules of Foxglove's and Lichtblick's JSON-schema parser (``parseJsonSchema.ts`` of
+    ``packages/mcap-support``), in Python: an object with ``properties`` whose fields are booleans,
+    strings, numbers, objects, or arrays of those; anything else makes the channel fail to load."""
+    assert schema.get("type") == "object", f"{where}: not an object schema"
+    assert isinstance(schema.get("properties"), dict), f"{where}: no properties"
+    for name, field in schema["properties"].items():
+        kind = field.get("type")
+        if kind == "object":
+            foxglove_accepts(field, f"{where}.{name}")
+        elif kind == "array":
+            item = field["items"]
+            assert item.get("type") in ("boolean", "string", "number", "integer", "object"), f"{where}.{name}[]"
+            assert "contentEncoding" not in item, f"{where}.{name}[]"
+            if item["type"] == "object":
+                foxglove_accepts(item, f"{where}.{name}[]")
+        else:
+            assert kind in ("boolean", "string", "number", "integer"), f"{where}.{name}: {kind!r}"
+
+
+def test_every_channel_of_a_bench_recording_decodes_with_foxglove_s_schemas(live: BenchRun, tmp_path: Path) -> None:
+    import jsonschema
+    import numpy as np
+    from google.protobuf import descriptor_pb2, message_factory
+    import foxglove.messages
+    from devices.dm import bmc492_layout
+
+    path = closed_loop_recording(live, tmp_path / "run.mcap", closed_s=1.5)
+    stock = {name: message_factory.GetMessages(descriptor_pb2.FileDescriptorSet.FromString(
+        getattr(foxglove.messages, name).get_schema().data).file)[f"foxglove.{name}"] for name in ("RawImage", "Grid")}
+    classes: dict[int, type] = {}
+    validators: dict[int, jsonschema.protocols.Validator] = {}  # one per schema: checked once, not per message
+    decoded: dict[str, list] = {}
+    for schema, channel, message in flushed_messages(path):
+        if schema.encoding == "protobuf":
+            if schema.id not in classes:
+                files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
+                classes[schema.id] = message_factory.GetMessages(files)[schema.name]
+                assert schema.name == "ghost.Table" or channel.metadata["ghost.units"], channel.topic
+            m = classes[schema.id].FromString(message.data)
+            if schema.name in ("foxglove.RawImage", "foxglove.Grid"):  # what Foxglove itself decodes
+                m = stock[schema.name.removeprefix("foxglove.")].FromString(message.data)
+            decoded.setdefault(channel.topic, []).append(m)
+        else:
+            assert (schema.encoding, channel.message_encoding) == ("jsonschema", "json")
+            if schema.id not in validators:
+                body = json.loads(schema.data)
+                foxglove_accepts(body, channel.topic)
+                kind = jsonschema.validators.validator_for(body)
+                kind.check_schema(body)
+                validators[schema.id] = kind(body)
+            value = json.loads(message.data)
+            validators[schema.id].validate(value)
+            decoded.setdefault(channel.topic, []).append(value)
+    root = live.opts.root
+    assert {f"{root}/{k}" for k in ("wfs/frame", "dm/command", "dm/state", "slm/phase", "sci/frame", "rtc/residual",
+                                    "rtc/telemetry", "rtc/latency")} <= set(decoded)
+    ours = {}
+    for m in open_recording(path).messages():
+        ours.setdefault(m.topic, []).append(m)
+    for image, mine in zip(decoded[f"{root}/wfs/frame"], ours[f"{root}/wfs/frame"], strict=True):
+        assert (image.encoding, image.height, image.width) == ("mono16", *mine.array.shape)
+        np.testing.assert_array_equal(np.frombuffer(image.data, "<u2").reshape(mine.array.shape), mine.array)
+    commands = {m.frame: m.array for m in ours[f"{root}/dm/command"]}
+    assert len(commands) == len(ours[f"{root}/dm/command"])  # one command per frame counter, the loop-open hold too
+    layout, compared = bmc492_layout(), 0
+    for grid, mine in zip(decoded[f"{root}/dm/state"], ours[f"{root}/dm/state"], strict=True):
+        values = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count)
+        assert grid.fields[0].name == "command" and values.shape == layout.shape
+        if mine.frame in commands:  # a state the RTC commanded: the command on the actuators' cells
+            expected = np.zeros(layout.shape, np.float32)
+            expected[layout] = np.clip(commands[mine.frame], 0.0, 1.0)
+            np.testing.assert_array_equal(values, expected)
+            compared += 1
+    assert compared > 20
+    for grid in decoded[f"{root}/sci/frame"]:
+        cells = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count, 2)
+        np.testing.assert_allclose(cells[..., 1], np.log10(np.maximum(cells[..., 0], 1e-10)), rtol=1e-5)
+    for table, mine in zip(decoded[f"{root}/rtc/latency"], ours[f"{root}/rtc/latency"], strict=True):
+        rows = np.array(table.values, np.int64).reshape(-1, len(table.columns))
+        assert rows.tolist() == mine.data["rows"] and rows[:, 1].min() > 2**53  # nanoseconds, exact
+    for command in decoded[f"{root}/dm/command"]:
+        assert len(command.values_f32) == 492  # plottable numbers, not bytes
+
+
+def test_a_replayed_bench_recording_shows_in_the_monitor(live: BenchRun, tmp_path: Path) -> None:
+    path = closed_loop_recording(live, tmp_path / "run.mcap", closed_s=1.0)
+    root, port = f"replay{uuid.uuid4().hex[:8]}", bus.free_loopback_port()
+    lowlatency = live.cfg.runtime.bus.lowlatency
+    stop, result = threading.Event(), {}
+    thread = threading.Thread(target=lambda: result.update(run_replay(
+        bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"], lowlatency=lowlatency), open_recording(path),
+        ReplayOptions(speed=2.0, loop=True, root=root), stop)), daemon=True)
+    thread.start()
+    session = bus.open_session(connect(port, lowlatency))
+    model = server = None
+    try:
+        model = MonitorModel(session, root).start()
+        server = MonitorHttpServer(model, "127.0.0.1", bus.free_loopback_port()).start()
+        assert wait_until(lambda: all(model.image(n) is not None for n in ("wfs", "dm", "sci"))
+                          and model.snapshot()["rtc"]["loop"] is not None, 30.0)
+        # the file starts with the DM's first state, seconds before the other nodes came up: the looped replay
+        # passes that gap once per turn, so the WFS stream's rate is asked for until a turn's frames play
+        assert wait_until(lambda: model.snapshot()["streams"]["wfs"]["rate_hz"] > 50, 30.0), model.snapshot()["streams"]
+        assert model.snapshot()["residual"]["wfe"]
+        with urllib.request.urlopen(server.url + "api/image/sci.png", timeout=5) as reply:
+            assert reply.read(8) == b"\x89PNG\r\n\x1a\n"
+    finally:
+        stop.set()
+        thread.join(10.0)
+        if server is not None:
+            server.close()
+        if model is not None:
+            model.close()
+        session.close()
+    assert not thread.is_alive() and result["messages"] > 0
+
+
 def test_the_page_loads_and_its_images_are_not_blank(monitor, browser) -> None:
     driver = page(browser, monitor)
     for name in ("img-wfs", "img-dm", "img-sci"):
@@ -278,165 +446,6 @@ def test_ghost_status_prints_the_bench(live: BenchRun) -> None:
                  "frame thread / zenoh threads", "CPU wake-up latency limit", "control law"):
         assert fact in out, fact
     assert re.search(r"frames \d+, commands \d+", out), out  # the RTC's counts; the DM's command list is not shown
-
-
-def closed_loop_recording(live: BenchRun, dest: Path, closed_s: float = 3.0) -> Path:
-    """Open loop, then ``closed_s`` of closed loop, then a copy of the live recording (last flushed chunk)."""
-    rtc(live, "open")
-    time.sleep(1.5)
-    rtc(live, "close")
-    time.sleep(closed_s)
-    time.sleep(0.6)  # the recorder ends a chunk every 0.5 s
-    shutil.copyfile(live.opts.record, dest)
-    return dest
-
-
-def test_ghost_report_on_a_recording_of_the_bench(live: BenchRun, tmp_path: Path) -> None:
-    path = closed_loop_recording(live, tmp_path / "run.mcap")
-    out = tmp_path / "report"
-    proc = subprocess.run([sys.executable, "-m", "tools.cli.monitor", "report", str(path), "--out", str(out)],
-                          cwd=REPO, capture_output=True, text=True, timeout=180)
-    assert proc.returncode == 0, proc.stderr
-    for name in (*FIGURES, "summary.md"):
-        assert (out / name).stat().st_size > 1000 if name.endswith(".png") else (out / name).is_file(), name
-    summary = (out / "summary.md").read_text()
-    assert "residual WFE" in summary and "contrast at 5 λ/D" in summary
-    if "opened itself during the closed loop: no" in summary:  # a loop starved of CPU may break: then CL is nan
-        assert "nan" not in summary.lower()
-
-
-def flushed_messages(path: Path):
-    """(schema, channel, message) records of an MCAP file, up to its last complete record (a live copy)."""
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
-
-    schemas, channels = {}, {}
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f, validate_crcs=True).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Message):
-                    channel = channels[record.channel_id]
-                    yield schemas[channel.schema_id], channel, record
-        except (McapError, EOFError, ValueError, RuntimeError):
-            return
-
-
-def foxglove_accepts(schema: dict, where: str = "schema") -> None:
-    """The accept rules of Foxglove's and Lichtblick's JSON-schema parser (``parseJsonSchema.ts`` of
-    ``packages/mcap-support``), in Python: an object with ``properties`` whose fields are booleans,
-    strings, numbers, objects, or arrays of those; anything else makes the channel fail to load."""
-    assert schema.get("type") == "object", f"{where}: not an object schema"
-    assert isinstance(schema.get("properties"), dict), f"{where}: no properties"
-    for name, field in schema["properties"].items():
-        kind = field.get("type")
-        if kind == "object":
-            foxglove_accepts(field, f"{where}.{name}")
-        elif kind == "array":
-            item = field["items"]
-            assert item.get("type") in ("boolean", "string", "number", "integer", "object"), f"{where}.{name}[]"
-            assert "contentEncoding" not in item, f"{where}.{name}[]"
-            if item["type"] == "object":
-                foxglove_accepts(item, f"{where}.{name}[]")
-        else:
-            assert kind in ("boolean", "string", "number", "integer"), f"{where}.{name}: {kind!r}"
-
-
-def test_every_channel_of_a_bench_recording_decodes_with_foxglove_s_schemas(live: BenchRun, tmp_path: Path) -> None:
-    import jsonschema
-    import numpy as np
-    from google.protobuf import descriptor_pb2, message_factory
-    import foxglove.messages
-    from devices.dm import bmc492_layout
-
-    path = closed_loop_recording(live, tmp_path / "run.mcap", closed_s=1.5)
-    stock = {name: message_factory.GetMessages(descriptor_pb2.FileDescriptorSet.FromString(
-        getattr(foxglove.messages, name).get_schema().data).file)[f"foxglove.{name}"] for name in ("RawImage", "Grid")}
-    classes: dict[int, type] = {}
-    decoded: dict[str, list] = {}
-    for schema, channel, message in flushed_messages(path):
-        if schema.encoding == "protobuf":
-            if schema.id not in classes:
-                files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
-                classes[schema.id] = message_factory.GetMessages(files)[schema.name]
-                assert schema.name == "ghost.Table" or channel.metadata["ghost.units"], channel.topic
-            m = classes[schema.id].FromString(message.data)
-            if schema.name in ("foxglove.RawImage", "foxglove.Grid"):  # what Foxglove itself decodes
-                m = stock[schema.name.removeprefix("foxglove.")].FromString(message.data)
-            decoded.setdefault(channel.topic, []).append(m)
-        else:
-            assert (schema.encoding, channel.message_encoding) == ("jsonschema", "json")
-            body = json.loads(schema.data)
-            foxglove_accepts(body, channel.topic)
-            value = json.loads(message.data)
-            jsonschema.validate(value, body)
-            decoded.setdefault(channel.topic, []).append(value)
-    root = live.opts.root
-    assert {f"{root}/{k}" for k in ("wfs/frame", "dm/command", "dm/state", "slm/phase", "sci/frame", "rtc/residual",
-                                    "rtc/telemetry", "rtc/latency")} <= set(decoded)
-    ours = {}
-    for m in open_recording(path).messages():
-        ours.setdefault(m.topic, []).append(m)
-    for image, mine in zip(decoded[f"{root}/wfs/frame"], ours[f"{root}/wfs/frame"], strict=True):
-        assert (image.encoding, image.height, image.width) == ("mono16", *mine.array.shape)
-        np.testing.assert_array_equal(np.frombuffer(image.data, "<u2").reshape(mine.array.shape), mine.array)
-    commands = {m.frame: m.array for m in ours[f"{root}/dm/command"]}
-    assert len(commands) == len(ours[f"{root}/dm/command"])  # one command per frame counter, the loop-open hold too
-    layout, compared = bmc492_layout(), 0
-    for grid, mine in zip(decoded[f"{root}/dm/state"], ours[f"{root}/dm/state"], strict=True):
-        values = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count)
-        assert grid.fields[0].name == "command" and values.shape == layout.shape
-        if mine.frame in commands:  # a state the RTC commanded: the command on the actuators' cells
-            expected = np.zeros(layout.shape, np.float32)
-            expected[layout] = np.clip(commands[mine.frame], 0.0, 1.0)
-            np.testing.assert_array_equal(values, expected)
-            compared += 1
-    assert compared > 20
-    for grid in decoded[f"{root}/sci/frame"]:
-        cells = np.frombuffer(grid.data, "<f4").reshape(-1, grid.column_count, 2)
-        np.testing.assert_allclose(cells[..., 1], np.log10(np.maximum(cells[..., 0], 1e-10)), rtol=1e-5)
-    for table, mine in zip(decoded[f"{root}/rtc/latency"], ours[f"{root}/rtc/latency"], strict=True):
-        rows = np.array(table.values, np.int64).reshape(-1, len(table.columns))
-        assert rows.tolist() == mine.data["rows"] and rows[:, 1].min() > 2**53  # nanoseconds, exact
-    for command in decoded[f"{root}/dm/command"]:
-        assert len(command.values_f32) == 492  # plottable numbers, not bytes
-
-
-def test_a_replayed_bench_recording_shows_in_the_monitor(live: BenchRun, tmp_path: Path) -> None:
-    path = closed_loop_recording(live, tmp_path / "run.mcap", closed_s=1.0)
-    root, port = f"replay{uuid.uuid4().hex[:8]}", bus.free_loopback_port()
-    lowlatency = live.cfg.runtime.bus.lowlatency
-    stop, result = threading.Event(), {}
-    thread = threading.Thread(target=lambda: result.update(run_replay(
-        bus.BusConfig(listen=[f"tcp/127.0.0.1:{port}"], lowlatency=lowlatency), open_recording(path),
-        ReplayOptions(speed=2.0, loop=True, root=root), stop)), daemon=True)
-    thread.start()
-    session = bus.open_session(connect(port, lowlatency))
-    model = server = None
-    try:
-        model = MonitorModel(session, root).start()
-        server = MonitorHttpServer(model, "127.0.0.1", bus.free_loopback_port()).start()
-        assert wait_until(lambda: all(model.image(n) is not None for n in ("wfs", "dm", "sci"))
-                          and model.snapshot()["rtc"]["loop"] is not None, 30.0)
-        # the file starts with the DM's first state, seconds before the other nodes came up: the looped replay
-        # passes that gap once per turn, so the WFS stream's rate is asked for until a turn's frames play
-        assert wait_until(lambda: model.snapshot()["streams"]["wfs"]["rate_hz"] > 50, 30.0), model.snapshot()["streams"]
-        assert model.snapshot()["residual"]["wfe"]
-        with urllib.request.urlopen(server.url + "api/image/sci.png", timeout=5) as reply:
-            assert reply.read(8) == b"\x89PNG\r\n\x1a\n"
-    finally:
-        stop.set()
-        thread.join(10.0)
-        if server is not None:
-            server.close()
-        if model is not None:
-            model.close()
-        session.close()
-    assert not thread.is_alive() and result["messages"] > 0
 
 
 def test_ghost_monitor_serves_the_page_and_stops_on_sigterm() -> None:
