@@ -72,7 +72,8 @@ def _relax(cube: np.ndarray, frames: np.ndarray, beta: np.float32, c_frame: np.n
                 x = cube[f, p, q] if f >= 0 else zero
                 acc[q] += x * cx + (state[q] - x) * cs
                 state[q] = x + (state[q] - x) * beta
-        out[p, :] = acc
+        for q in range(n_q):  # a loop: a slice assignment compiles numba's error formatting with it
+            out[p, q] = acc[q]
     return out
 
 

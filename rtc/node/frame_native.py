@@ -181,7 +181,7 @@ def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: i
     st[ST_STAMPS] += 1  # x86: the row is visible before the count (stores are not reordered)
     st[ST_FRAMES] += 1
     n_bytes = native.HEADER + size  # kept for the rehearsals while polling
-    last[:n_bytes] = row[:n_bytes]
+    native.copy_into(last, 0, row, n_bytes)
     st[ST_LAST_CODE] = code
     st[ST_LAST_SIZE] = size
     return frame % review_every == 0

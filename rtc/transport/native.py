@@ -347,10 +347,19 @@ def send_in_place(fd: int, address: np.ndarray, out: np.ndarray, n_payload: int,
 
 
 @njit(nogil=True, cache=True)
+def copy_into(dst: np.ndarray, at: int, src: np.ndarray, n: int) -> None:
+    """``dst[at:at + n] = src[:n]`` as a loop. A compiled slice assignment from an array brings numba's
+    shape-mismatch message with it, whose string formatting is most of a small function's compile time,
+    again in every process that compiles one."""
+    for i in range(n):
+        dst[at + i] = src[i]
+
+
+@njit(nogil=True, cache=True)
 def send(fd: int, address: np.ndarray, out: np.ndarray, payload: np.ndarray, code: int, shape: np.ndarray,
          frame: int, t_exposure_ns: int, t_readout_ns: int, t_aux_ns: int, ts: np.ndarray) -> tuple:
     """:func:`send_in_place` of ``payload``'s bytes, copied into ``out`` first."""
-    out[HEADER:HEADER + payload.size] = payload
+    copy_into(out, HEADER, payload, payload.size)
     return send_in_place(fd, address, out, payload.size, code, shape, frame, t_exposure_ns, t_readout_ns,
                          t_aux_ns, ts)
 
@@ -501,7 +510,7 @@ def ring_put(slots: np.ndarray, lengths: np.ndarray, ctl: np.ndarray, src: np.nd
     to ``signal_address``) if ``window_ns`` is 0 or the first sample since the last wake is that old."""
     seq = ctl[RING_SEQ]
     slot = seq % slots.shape[0]
-    slots[slot, :n] = src[:n]
+    copy_into(slots[slot], 0, src, n)
     lengths[slot] = n
     if ctl[RING_SIGNALLED] == seq:  # the first since the last wake
         ctl[RING_T_FIRST] = t_ns
