@@ -34,18 +34,28 @@ part of the residual (800 KL modes) grows from 20 to 36 nm and the total
 from 80 to 85 nm RMS; the second-stage loop then diverges in the median
 case (README, "Why some loops open"), so the default stays the ideal sensor.
 
-Orders of magnitude (default config, 72 pixels across 8 m): 1248 valid
-actuators; at 0.7" and 10 m/s the residual is ~80 nm RMS, of which ~77 nm is
-the fitting error of 800 KL modes of a Gaussian-IF DM (the KL truncation
-alone predicts 79 nm on this grid) and ~20 nm servo lag; the servo part
-reaches ~75 nm at 34 m/s. Turbulence beyond the grid's Nyquist frequency
-(36 cycles/pupil, 0.11 m pixels) is absent: ~31 nm RMS at 0.7" (the von
-Karman integral outside the grid's +-36 c/p square), which a continuous
-pupil would add in quadrature to the fitting error. How much of the
-residual above the first-stage DM's 20 c/p the cube holds decides whether
-the hard loops hold (docs/model.md, "The first stage's sampling").
+The DM's geometry is OOPAO's (``dm_geometry = "fried"``, the default): a
+40-sub-aperture system's 41 x 41 grid at pitch D/40, its outer actuators on
+the pupil's edge and kept out to D/2 + 0.7533 pitch, as OOPAO's
+DeformableMirror does. A grid whose outer actuators sit half a pitch inside
+the edge (``"inside"``, the default until 2026-12-24) leaves the rim's
+turbulence largely uncorrected: 150-250 nm RMS in the outer 0.03 D against
+52 nm inside, which the ZWFS reads as DM modes on the pupil's edge
+(docs/model.md, "The first stage's DM geometry").
+
+Orders of magnitude (default config, 72 pixels across 8 m, seed 0): 1353
+valid actuators; at 0.7" and 10 m/s the residual is ~54 nm RMS, of which
+~50 nm lies outside the 800 KL modes (fitting) and ~22 nm inside them
+(servo lag, noise); the in-band part reaches ~75 nm at 34 m/s. Turbulence
+beyond the grid's Nyquist frequency (36 cycles/pupil, 0.11 m pixels) is
+absent: ~31 nm RMS at 0.7" (the von Karman integral outside the grid's
++-36 c/p square), which a continuous pupil would add in quadrature to the
+fitting error (docs/model.md, "The first stage's sampling"). The figures
+above on the sub-aperture sensor were measured with the "inside" geometry.
 """
 from __future__ import annotations
+
+from typing import Literal
 
 import logging
 from collections import deque
@@ -104,7 +114,13 @@ class FirstStageConfig(BaseModel):
         0.35, gt=0, lt=1, description="DM mechanical coupling: IF value at the neighbour (OOPAO default)."
     )
     min_energy_fraction: float = Field(
-        0.5, gt=0, le=1, description="Valid actuators keep at least this IF energy fraction in the pupil."
+        0.5, gt=0, le=1, description="Valid actuators keep at least this IF energy fraction in the pupil "
+        "(dm_geometry 'inside')."
+    )
+    dm_geometry: Literal["inside", "fried"] = Field(
+        "fried", description="'inside': n_act actuators across, the outer ones half a pitch inside the "
+        "pupil's edge, valid by min_energy_fraction; 'fried': n_act + 1 across at pitch D / n_act, the outer "
+        "ones on the edge, valid out to D/2 + 0.7533 pitch (OOPAO's DeformableMirror(nSubap=n_act) default).",
     )
     n_modes: int = Field(800, ge=1, description="Controlled KL modes.")
     turbulence_rate_hz: float = Field(2000.0, gt=0, description="Turbulence (and output) frame rate (Hz).")
@@ -194,15 +210,29 @@ class FirstStageConfig(BaseModel):
 
 # the fields of FirstStageConfig its KL basis depends on (first_stage_kl)
 KL_FIELDS = ("diameter_m", "n_pix", "obstruction", "seeing_arcsec", "L0_m", "n_act", "coupling",
-             "min_energy_fraction", "n_modes")
+             "min_energy_fraction", "dm_geometry", "n_modes")
+# OOPAO's DeformableMirror keeps the actuators of its (nSubap + 1)^2 grid whose centre is within
+# D/2 + 0.7533 pitch of the pupil's centre (OOPAO/DeformableMirror.py, validActOuter)
+OOPAO_VALID_RADIUS_PITCH = 0.7533
 
 
 def first_stage_dm(config: FirstStageConfig) -> tuple[np.ndarray, DeformableMirror]:
     """The pupil (bool) and the first stage's DM: the valid actuators of its square grid."""
     pupil = circular_pupil(config.n_pix, config.obstruction).astype(bool)
-    full = DeformableMirror(square_layout(config.n_act), config.n_pix, coupling=config.coupling, stroke_nm=1.0, bias=0.0)
-    layout = full.to_grid(valid_actuators(full, pupil, config.min_energy_fraction), fill=False)
-    return pupil, DeformableMirror(layout, config.n_pix, coupling=config.coupling, stroke_nm=1.0, bias=0.0)
+    if config.dm_geometry == "fried":
+        pitch = 1.0 / config.n_act
+        full = DeformableMirror(square_layout(config.n_act + 1), config.n_pix, coupling=config.coupling,
+                                stroke_nm=1.0, bias=0.0, pitch=pitch)
+        r = np.hypot(full.actuator_xy[:, 0], full.actuator_xy[:, 1])
+        valid = (r <= 0.5 + OOPAO_VALID_RADIUS_PITCH * pitch) & (r > config.obstruction / 2 - 0.5 * pitch)
+    else:
+        pitch = None
+        full = DeformableMirror(square_layout(config.n_act), config.n_pix, coupling=config.coupling, stroke_nm=1.0,
+                                bias=0.0)
+        valid = valid_actuators(full, pupil, config.min_energy_fraction)
+    layout = full.to_grid(valid, fill=False)
+    return pupil, DeformableMirror(layout, config.n_pix, coupling=config.coupling, stroke_nm=1.0, bias=0.0,
+                                   pitch=pitch)
 
 
 def first_stage_kl(config: FirstStageConfig, pupil: np.ndarray | None = None,

@@ -139,6 +139,21 @@ def test_closed_loop_corrects_and_grows_with_wind():
     assert rms[30.0] > rms[5.0]
 
 
+def test_a_fried_geometry_corrects_the_pupil_s_rim_as_its_inside():
+    """OOPAO's DM geometry (n_act + 1 actuators across, the outer ones on the pupil's edge, valid out to
+    D/2 + 0.7533 pitch) leaves as much residual on the pupil's outer ring as inside it; a grid whose outer
+    actuators sit half a pitch inside the edge leaves the rim's turbulence largely uncorrected."""
+    ratio = {}
+    for geometry in ("inside", "fried"):
+        stage = FirstStage(small_config(dm_geometry=geometry), np.random.default_rng(5))
+        cube = stage.run(100)
+        c = (np.arange(36) - 35 / 2) / 36
+        r = np.hypot(c[:, None], c[None, :])
+        ring, core = stage.pupil & (r >= 0.45), stage.pupil & (r < 0.4)
+        ratio[geometry] = np.sqrt(np.mean(cube[:, ring] ** 2) / np.mean(cube[:, core] ** 2))
+    assert ratio["fried"] < 1.2 and ratio["inside"] > 1.5, ratio
+
+
 @pytest.mark.parametrize(
     ("field", "value"),
     [("wind_ms", -1.0), ("seeing_arcsec", 0.0), ("seeing_arcsec", -0.7), ("gain", 0.0)],
@@ -157,12 +172,14 @@ def test_config_is_frozen_and_rates_commensurate():
 
 
 def test_nominal_first_stage_median_case():
-    """The paper's 40x40 DM / 800 KL modes / 0.7" / 10 m/s: residual of order 60-100 nm RMS."""
+    """The paper's 40x40 DM (OOPAO's 41 x 41 grid of a 40-sub-aperture system, the actuators valid out to
+    D/2 + 0.7533 pitch) / 800 KL modes / 0.7" / 10 m/s: a residual of order 40-100 nm RMS on the 72-pixel
+    grid (the paper's typical XAO: ~85 nm; the grid leaves out ~31 nm above 36 c/p)."""
     stage = FirstStage(FirstStageConfig(), np.random.default_rng(0))
-    assert 1200 <= stage.dm.n_act <= 1300 and stage.kl.n_modes == 800
+    assert 1340 <= stage.dm.n_act <= 1370 and stage.kl.n_modes == 800
     cube = stage.run(200)
     assert cube.shape == (200, 72, 72)
-    assert 55.0 < residual_rms_nm(stage, cube) < 110.0
+    assert 40.0 < residual_rms_nm(stage, cube) < 100.0
 
 
 def test_subaperture_sensor_aliases_high_orders_and_reads_its_own_modes_exactly():
