@@ -109,13 +109,13 @@ class FirstStageConfig(BaseModel):
     screen_length_m: float = Field(
         400.0, gt=0, description="Length of the periodic turbulence strip along the wind (m)."
     )
-    n_act: int = Field(40, ge=4, description="DM actuators across the pupil (square grid).")
+    n_act: int = Field(40, ge=4, description="DM pitches across the pupil: D / pitch (square grid).")
     coupling: float = Field(
         0.35, gt=0, lt=1, description="DM mechanical coupling: IF value at the neighbour (OOPAO default)."
     )
     min_energy_fraction: float = Field(
         0.5, gt=0, le=1, description="Valid actuators keep at least this IF energy fraction in the pupil "
-        "(dm_geometry 'inside')."
+        "(dm_geometry 'inside').",
     )
     dm_geometry: Literal["inside", "fried"] = Field(
         "fried", description="'inside': n_act actuators across, the outer ones half a pitch inside the "

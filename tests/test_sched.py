@@ -33,6 +33,28 @@ def test_a_thread_goes_real_time_and_back_or_says_it_may_not():
     assert sched.policy() == f"other:nice {os.getpriority(os.PRIO_PROCESS, 0)}"  # this thread untouched
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling calls")
+def test_a_real_time_thread_computes_as_an_ordinary_one_and_goes_back():
+    def go() -> tuple[bool, str, str, str]:
+        ok = sched.set_realtime(6)
+        before = sched.policy()
+        with sched.ordinary():
+            during = sched.policy()
+        return ok, before, during, sched.policy()
+
+    ok, before, during, after = in_thread(go)
+    if not ok:
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert (before, during, after) == ("fifo:6", f"other:nice {os.getpriority(os.PRIO_PROCESS, 0)}", "fifo:6")
+
+    def plain() -> str:  # a thread that is not real-time is left as it is
+        sched.set_normal(3)
+        with sched.ordinary():
+            return sched.policy()
+
+    assert in_thread(plain) == "other:nice 3"
+
+
 def test_priority_zero_leaves_the_thread_alone():
     assert in_thread(lambda: (sched.set_realtime(0), sched.policy())) == (False, sched.policy())
 

@@ -7,7 +7,10 @@ node answers them on a worker thread of their own, in the order they came
 receive threads, nor the status queries that they answer at once. That
 thread runs ``SCHED_FIFO`` one below Zenoh's threads where permitted
 (``runtime.sched.bus_priority`` - 1): below the loop and the bus, above every
-ordinary thread, as the receive thread that used to answer them.
+ordinary thread, as the receive thread that used to answer them; its long
+computations (a ``set``'s pseudo-inverses, a new law's build) run as an
+ordinary thread (``sched.ordinary``), so that they never keep a CPU from the
+device nodes' threads.
 
 ``set`` compiles the new matrices outside the frame lock and swaps them in
 under it, so a change of modes does not stop the loop; ``calibrate`` runs
@@ -32,7 +35,7 @@ from rtc.config import LoopConfig, describe_validation_error
 from rtc.node.calibration import BusCalibrationPlan, BusMeasure, calibrate_bench
 from rtc.node.frame_path import Event, FramePath
 from rtc.pipeline import Pipeline
-from rtc.transport import bus, keys
+from rtc.transport import bus, keys, sched
 
 log = logging.getLogger(__name__)
 SETTABLE = ("gain", "leak", "n_modes", "modal_gains", "reconstructor", "controller", "law")
@@ -159,7 +162,8 @@ class ControlVerbs:
         with self._set_lock:
             pipeline = self.path.pipeline
             try:
-                control = pipeline.prepare(**request)
+                with sched.ordinary():  # the pseudo-inverses: not at the worker's real-time priority
+                    control = pipeline.prepare(**request)
             except ValidationError as exc:
                 raise ValueError("refused: " + describe_validation_error(exc).replace("\n", " ")) from None
             except ValueError as exc:
@@ -184,8 +188,9 @@ class ControlVerbs:
             old = self.path.pipeline.config
             try:
                 loop = LoopConfig.model_validate({**old.model_dump(), **changes})
-                pipeline = self._pipeline_for(self.calibration, loop)
-                self.path.warm_up(self._bias_adu, pipeline=pipeline)
+                with sched.ordinary():  # building the law: not at the worker's real-time priority
+                    pipeline = self._pipeline_for(self.calibration, loop)
+                    self.path.warm_up(self._bias_adu, pipeline=pipeline)
             except ValidationError as exc:
                 raise ValueError("refused: " + describe_validation_error(exc).replace("\n", " ")) from None
             except (ValueError, ImportError) as exc:

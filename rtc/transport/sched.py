@@ -12,6 +12,8 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 log = logging.getLogger(__name__)
 _warned: set[str] = set()
@@ -70,6 +72,27 @@ def set_normal(nice: int = 0) -> bool:
     except OSError as exc:
         _warn_once("SCHED_OTHER", exc)
     return set_nice(nice)
+
+
+@contextmanager
+def ordinary(nice: int = 0) -> Iterator[None]:
+    """The calling thread as an ordinary one (``SCHED_OTHER`` at ``nice``) inside the block, then back to its
+    real-time policy and priority: for a long computation on a real-time worker (a loop change's
+    pseudo-inverses), which at ``SCHED_FIFO`` would keep a CPU from every ordinary thread, the device
+    nodes' among them, for as long as it lasts. A thread that is not real-time is left as it is."""
+    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) not in (os.SCHED_FIFO, os.SCHED_RR):
+        yield
+        return
+    pol, param, old_nice = os.sched_getscheduler(0), os.sched_getparam(0), os.getpriority(os.PRIO_PROCESS, 0)
+    set_normal(nice)
+    try:
+        yield
+    finally:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, old_nice)
+            os.sched_setscheduler(0, pol, param)
+        except OSError as exc:
+            _warn_once("restoring SCHED_FIFO", exc, "the worker stays an ordinary thread")
 
 
 def policy() -> str:
