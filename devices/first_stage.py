@@ -55,11 +55,10 @@ above on the sub-aperture sensor were measured with the "inside" geometry.
 """
 from __future__ import annotations
 
-from typing import Literal
-
 import logging
 from collections import deque
 from collections.abc import Iterator
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
