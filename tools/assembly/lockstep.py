@@ -54,7 +54,7 @@ class LockstepLoop:
         Loop rate; the SLM keeps its own rate.
     truth : ModalTruth, optional
         Records the true modal residual (``tools/assembly/truth.py``) of every ``truth_every``-th step in the
-        telemetry (a filter and a projection of the beam on the modes: 1-2 ms each time).
+        telemetry (a filter and a projection of the beam on the modes, each time).
     """
 
     def __init__(self, bench: OpticalBench, pipeline: Pipeline, rate_hz: float, truth: ModalTruth | None = None,

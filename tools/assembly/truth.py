@@ -56,7 +56,6 @@ class ModalTruth:
             raise ValueError("the science camera's Lyot stop is not on the DM's grid")
         self.lyot = self.pupil & (lyot > 0)  # what the science camera sees of the pupil
         self.edge = self.pupil & ~self.lyot  # and what it does not
-        self._base_opd = np.zeros((n, n), np.float32)
         flat, bench.slm.flat = bench.slm.flat, True
         try:
             self._base_opd = self._in_band_opd(bench, 0.0, cal.flat)
@@ -75,7 +74,7 @@ class ModalTruth:
         spatial frequencies above the DM's Nyquist frequency removed. The pupil's edge cuts the OPD, and the
         filter rings there: a unit cosine of 1-9 c/p comes out with an error of 0.02-0.04 RMS inside the Lyot
         stop and 0.12-0.17 on the edge outside it, alike in open and closed loop."""
-        import scipy.fft  # here, not at import: every node imports this module, and scipy.fft takes 0.3-0.8 s
+        import scipy.fft  # here, not at import: every node imports this module, and scipy.fft is slow to load
 
         opd = np.where(self.pupil, np.asarray(opd_nm, np.float32), np.float32(0.0))
         return scipy.fft.irfft2(scipy.fft.rfft2(opd, workers=1) * self._band, s=opd.shape, workers=1)
@@ -104,7 +103,7 @@ def projector(dm: DeformableMirror, pupil: np.ndarray, m2c: np.ndarray) -> np.nd
     (modal coefficient x the RMS over actuators of the mode's command vector): (n_modes, n_pupil) float32."""
     modes_opd = -2.0 * dm.influence_matrix(pupil) @ m2c  # OPD per unit modal command
     weights = np.sqrt(np.mean(m2c**2, axis=0))
-    # the normal equations (the KL modes are orthogonal on the pupil: well conditioned; 3.5x faster than pinv)
+    # the normal equations: the KL modes are orthogonal on the pupil, so they are well conditioned
     return (np.linalg.solve(modes_opd.T @ modes_opd, modes_opd.T) * weights[:, None]).astype(np.float32)
 
 
