@@ -8,7 +8,10 @@ from typer.testing import CliRunner
 from tools.experiments import figures
 from tools.cli.app import app
 from tools.assembly.config import BenchConfig
-from tools.experiments.experiment import run_experiment
+from devices.science import annulus_contrast
+from tools.assembly.build import make_pipeline
+from tools.assembly.lockstep import LockstepLoop
+from tools.experiments.experiment import contrast_floor, run_experiment
 from tools.experiments.report import FIGURES, ReportData, modal_psd, summary_numbers, write_report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -27,6 +30,20 @@ def short_run():
 @pytest.fixture(scope="module")
 def data(short_run):
     return ReportData.from_experiment(short_run)
+
+
+def test_the_floor_starts_from_the_flat_dm_whatever_the_loop_left(default_config, static_bench, calibration):
+    """A loop that ended on a large DM offset (beyond the sensor's capture range) does not carry it into the floor."""
+    loop = LockstepLoop(static_bench, make_pipeline(default_config, calibration), 350.0)
+
+    def floor_5(offset_rms: float) -> float:
+        tilt = calibration.m2c[:, 0]
+        loop.pipeline.close()
+        loop.pipeline.offset[:] = offset_rms * tilt / np.sqrt(np.mean(tilt ** 2))
+        image = contrast_floor(loop, 0)
+        return annulus_contrast(image, static_bench.science.radius_lod, 5)[0]
+
+    assert floor_5(0.1) == pytest.approx(floor_5(0.0), rel=0.05)
 
 
 def test_report_data_matches_the_experiment(short_run, data):

@@ -97,6 +97,26 @@ def experiment_frames(cfg: BenchConfig, n_ol: int, n_settle: int) -> int:
     return int(np.ceil(total_s * cfg.slm.rate_hz)) + 2
 
 
+def contrast_floor(loop: LockstepLoop, n_settle: int) -> np.ndarray:
+    """The closed loop's science image on a flat SLM, from the flat DM: the contrast floor.
+
+    The loop restarts from the calibrated flat (the pipeline's ``open(reset=True)``), not from the state the
+    turbulence left: a loop that ended beyond the sensor's capture range (a false null) would
+    otherwise carry that offset into the floor. ``n_settle`` frames settle, then at least 20 are
+    integrated.
+    """
+    bench, pipe = loop.bench, loop.pipeline
+    bench.slm.flat = True
+    try:
+        pipe.open(reset=True)
+        pipe.close()
+        loop.run(n_settle)
+        loop.run(max(n_settle, 20), science=True)
+        return bench.science.read_out()
+    finally:
+        bench.slm.flat = False
+
+
 def run_experiment(cfg: BenchConfig, seconds: float = 10.0, settle_s: float = 0.3, floor: bool = False,
                    progress: Progress | None = None, use_cache: bool = True, truth_every: int = 25) -> ExperimentResult:
     """Run one open-loop then closed-loop experiment (see module docstring).
@@ -142,17 +162,8 @@ def run_experiment(cfg: BenchConfig, seconds: float = 10.0, settle_s: float = 0.
     law_state = describe() if callable(describe) else None
     events = tel_settle.events + tel_cl.events
     broken = any("loop opened" in e for _, e in events)
-    image_floor = None
     loop.truth = None  # the floor's closed loop is no experiment phase
-    if floor:
-        bench.slm.flat = True
-        if not pipe.closed:
-            pipe.open(reset=True)
-            pipe.close()
-        loop.run(n_settle)
-        loop.run(max(n_settle, 20), science=True)
-        image_floor = bench.science.read_out()
-        bench.slm.flat = False
+    image_floor = contrast_floor(loop, n_settle) if floor else None
     ol = tel_ol.arrays()
     cl = tel_cl.arrays()
     return ExperimentResult(
