@@ -103,6 +103,19 @@ def test_a_repeated_configuration_runs_once():
     assert rows[0] == rows[1] and describe_row(rows[0]) == "nominal"
 
 
+def test_the_gain_scan_never_picks_a_loop_that_diverged_unseen():
+    from tools.experiments import campaigns
+
+    class Fake:  # the deepest contrast on the loop that sat on a false null
+        def run(self, cfg, phase_s):
+            g = cfg.loop.gain
+            return dataclasses.make_dataclass("R", ["contrast", "wfe_cl", "loop_broken", "diverged_unseen"])(
+                {"5": {"cl": {0.3: 3e-5, 0.5: 1e-5, 0.8: 2e-5}[g]}}, 1e-3, g == 0.3, g == 0.5)
+
+    gain, points = campaigns._scan_gain(Fake(), BenchConfig(), (0.3, 0.5, 0.8), 1.0)
+    assert gain == 0.8 and [p["diverged_unseen"] for p in points] == [False, True, False]
+
+
 def test_json_and_csv_agree(tmp_path):
     rows = run_campaign(shortened(CAMPAIGNS["fieldstop"]), seconds=TINY, settle_s=SETTLE)
     assert json.loads(write_json(rows, tmp_path / "r.json").read_text()) == rows

@@ -1,6 +1,8 @@
 """Report: ReportData from an experiment, every figure and summary.md written, figures as pure functions."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -44,6 +46,17 @@ def test_the_floor_starts_from_the_flat_dm_whatever_the_loop_left(default_config
         return annulus_contrast(image, static_bench.science.radius_lod, 5)[0]
 
     assert floor_5(0.1) == pytest.approx(floor_5(0.0), rel=0.05)
+
+
+def test_a_loop_whose_true_residual_ends_above_the_open_loop_s_diverged_unseen(short_run):
+    """The twin's truth flags a loop that stays closed on a false null; a loop that opened is not flagged."""
+    assert short_run.diverged_unseen is False and short_run.held  # the nominal loop holds
+    assert short_run.truth["wfe_cl_end"] < 0.5 * short_run.truth["wfe_ol"]
+    worse = dataclasses.replace(short_run, truth=dict(short_run.truth, wfe_cl_end=1.1 * short_run.truth["wfe_ol"]))
+    assert worse.diverged_unseen is True and not worse.held and worse.summary()["diverged_unseen"] is True
+    opened = dataclasses.replace(worse, loop_broken=True)
+    assert opened.diverged_unseen is False and not opened.held
+    assert dataclasses.replace(short_run, truth=None).diverged_unseen is None
 
 
 def test_report_data_matches_the_experiment(short_run, data):

@@ -131,9 +131,14 @@ def print_result_table(res) -> None:
     t.add_row("residual WFE [V]", f"{res.wfe_ol:.2e} ± {res.wfe_ol_std:.1e}",
               f"{res.wfe_cl:.2e} ± {res.wfe_cl_std:.1e}", f"{s['wfe_reduction']:.2f}")
     t.add_row("per-mode gain (min..max)", "", "", f"{s['per_mode_gain_min']:.1f} .. {s['per_mode_gain_max']:.1f}")
+    true = s.get("true") or {}
+    if true.get("wfe_ol") is not None and true.get("wfe_cl") is not None:
+        t.add_row("true residual [V] (the twin's; CL: whole, last fifth)", f"{true['wfe_ol']:.2e}",
+                  f"{true['wfe_cl']:.2e}, {true['wfe_cl_end']:.2e}", f"{true['wfe_reduction']:.2f}")
     for r, c in res.contrast.items():
         t.add_row(f"contrast at {r} λ/D", f"{c['ol']:.2e}", f"{c['cl']:.2e}", f"{c['gain']:.2f}")
-    t.caption = (f"loop broken: {s['loop_broken']}   wall time {s['seconds']:.1f} s   "
+    unseen = "   DIVERGED UNSEEN: the true residual ended above the open loop's" if s.get("diverged_unseen") else ""
+    t.caption = (f"loop broken: {s['loop_broken']}{unseen}   wall time {s['seconds']:.1f} s   "
                  + ("events: " + "; ".join(e for _, e in res.events) if res.events else ""))
     Console().print(t)
 
@@ -207,7 +212,9 @@ def experiment_median(
 def print_rows_table(rows: list, title: str) -> None:
     from tools.experiments.rows import describe_row
 
-    t = Table(title=title, caption="contrast: mean over a 1 λ/D annulus (std in the JSON/CSV); gain = OL / CL")
+    t = Table(title=title, caption="contrast: mean over a 1 λ/D annulus (std in the JSON/CSV); gain = OL / CL; "
+              "broken: the loop opened itself (yes), or stayed closed while its true residual ended above the "
+              "open loop's (unseen)")
     for col in ("campaign", "setting", "WFE OL [V]", "WFE CL [V]", "red.", "gain 3", "C5 OL", "C5 CL", "gain 5",
                 "C10 OL", "C10 CL", "gain 10", "broken"):
         t.add_column(col, justify="left" if col in ("campaign", "setting") else "right",
@@ -217,7 +224,7 @@ def print_rows_table(rows: list, title: str) -> None:
         t.add_row(r["campaign"], describe_row(r), f"{r['wfe_ol']:.2e}", f"{r['wfe_cl']:.2e}",
                   f"{r['wfe_reduction']:.1f}", f"{c3['gain']:.2f}", f"{c5['ol']:.1e}", f"{c5['cl']:.1e}",
                   f"{c5['gain']:.2f}", f"{c10['ol']:.1e}", f"{c10['cl']:.1e}", f"{c10['gain']:.2f}",
-                  "yes" if r["loop_broken"] else "")
+                  "yes" if r["loop_broken"] else ("unseen" if r.get("diverged_unseen") else ""))
     print_wide(t, 160)
 
 
@@ -238,12 +245,15 @@ def parse_seeds(text: str | None) -> list[int] | None:
 
 
 def print_seed_summary(summary: list[dict]) -> None:
-    t = Table(title="over the seeds: mean ± std (gain = OL / CL contrast)")
+    t = Table(title="over the seeds: mean ± std (gain = OL / CL contrast)",
+              caption="opened: loops that opened themselves; +N unseen: loops that stayed closed while their true "
+              "residual ended above the open loop's")
     for col in ("campaign", "setting", "seeds", "opened", "reduction", "gain 3", "gain 5", "gain 10"):
         t.add_column(col, justify="left" if col in ("campaign", "setting") else "right")
     fmt = lambda s: f"{s['mean']:.2f} ± {s['std']:.2f}"  # noqa: E731
     for e in summary:
-        t.add_row(e["campaign"], e["setting"], ",".join(map(str, e["seeds"])), str(e["broken"]),
+        opened = str(e["broken"]) + (f" +{e['diverged_unseen']} unseen" if e.get("diverged_unseen") else "")
+        t.add_row(e["campaign"], e["setting"], ",".join(map(str, e["seeds"])), opened,
                   fmt(e["wfe_reduction"]), fmt(e["gain"]["3"]), fmt(e["gain"]["5"]), fmt(e["gain"]["10"]))
     print_wide(t)
 
@@ -374,12 +384,14 @@ def experiment_controllers(
     t = Table(title=f"control laws: {seconds:g} bench s per phase; contrast at 5 λ/D, mean over the seeds",
               caption="× integ.: the best integrator's CL contrast / the law's (> 1: deeper); above floor: with the "
               "flat-SLM floor subtracted from both; opened (fell back): loops that opened themselves (that a law's "
-              "guard handed back to the integrator)")
+              "guard handed back to the integrator); +N unseen: loops that stayed closed while their true residual "
+              "ended above the open loop's")
     for col in ("setting", "law", "best integ. g/leak", "opened", "WFE CL", "C3 CL", "C5 CL", "C10 CL",
                 "× integ. 5", "× integ. 5 above floor", "floor 5"):
         t.add_column(col, justify="left" if col in ("setting", "law") else "right")
     for e in summary:
-        t.add_row(e["setting"], e["law"], ",".join(e["best_integrator"]), f"{e['opened']}/{len(e['seeds'])}" + (f" ({e['fell_back']})" if e.get("fell_back") else ""),
+        t.add_row(e["setting"], e["law"], ",".join(e["best_integrator"]), f"{e['opened']}/{len(e['seeds'])}" + (f" ({e['fell_back']})" if e.get("fell_back") else "")
+                  + (f" +{e['diverged_unseen']} unseen" if e.get("diverged_unseen") else ""),
                   f"{e['wfe_cl']['mean']:.2e}", f"{e['cl_3']['mean']:.2e}", f"{e['cl_5']['mean']:.2e}",
                   f"{e['cl_10']['mean']:.2e}",
                   f"{e['gain_vs_integrator_5']['mean']:.2f} ± {e['gain_vs_integrator_5']['std']:.2f}",

@@ -214,13 +214,14 @@ def _planned(campaigns: list[Campaign], seconds: float, base: BenchConfig) -> li
 
 def _scan_gain(runner: _Runner, cfg: BenchConfig, gains: tuple[float, ...], phase_s: float
                ) -> tuple[float, list[dict]]:
-    """The gain with the deepest closed-loop mean contrast at 5 lambda/D (broken loops never win)."""
+    """The gain with the deepest closed-loop mean contrast at 5 lambda/D (loops that opened, or diverged unseen,
+    never win)."""
     points = []
     for g in gains:
         res = runner.run(cfg.with_changes(loop={"gain": g}), phase_s)
         points.append({"gain": g, "cl_5": res.contrast["5"]["cl"], "wfe_cl": res.wfe_cl,
-                       "loop_broken": res.loop_broken})
-    ok = [p for p in points if not p["loop_broken"]] or points
+                       "loop_broken": res.loop_broken, "diverged_unseen": res.diverged_unseen})
+    ok = [p for p in points if not p["loop_broken"] and not p["diverged_unseen"]] or points
     return min(ok, key=lambda p: p["cl_5"])["gain"], points
 
 
@@ -302,6 +303,10 @@ def _run_campaigns(campaigns: list[Campaign], runner: _Runner, seconds: float, o
             if res.loop_broken:
                 log.warning("%s, %s (seed %d): %s", camp.name, label, base.seed,
                             "; ".join(f"{e} at {t:.2f} s" for t, e in res.events))
+            elif res.diverged_unseen:
+                log.warning("%s, %s (seed %d): the loop stayed closed, but its true residual ended at %.2e, above "
+                            "the open loop's %.2e (a divergence the sensor does not see)", camp.name, label,
+                            base.seed, res.truth["wfe_cl_end"], res.truth["wfe_ol"])
             rows.append(make_row(camp.name, cfg, res, phase_s))
             shown.append((label, res))
         if out_dir is not None:

@@ -7,7 +7,9 @@ in the in-process lockstep loop (each run the paper's OL -> CL protocol,
 1. **the integrator at its best gain and leak**: a scan over ``SCAN_GAINS``
    x ``SCAN_LEAKS`` with phases of ``scan_fraction`` of the full length; the
    best is the deepest closed-loop contrast at 5 lambda/D among the runs whose
-   loop stayed closed (the paper's criterion, as the ``pwfs`` campaign's).
+   loop held (the paper's criterion, as the ``pwfs`` campaign's): it neither
+   opened itself nor diverged unseen, its true residual ending above the open
+   loop's (``ExperimentResult.diverged_unseen``).
    Then the full run at that gain and leak, with the contrast floor (the
    closed loop on a flat SLM: what no law can go below);
 2. **optimised modal gains** (``rtc/laws/modal_gains.py``) from that full
@@ -67,7 +69,8 @@ def _law_row(res: ExperimentResult, floor: dict[str, float]) -> dict[str, Any]:
     contrast = {k: {"ol": v["ol"], "cl": v["cl"], "gain": v["gain"], "cl_minus_floor": v["cl"] - floor[k]}
                 for k, v in res.contrast.items()}
     return {"contrast": contrast, "wfe_ol": res.wfe_ol, "wfe_cl": res.wfe_cl, "wfe_reduction": res.wfe_reduction,
-            "loop_broken": res.loop_broken, "events": [e for _, e in res.events][:5],
+            "loop_broken": res.loop_broken, "diverged_unseen": res.diverged_unseen,
+            "events": [e for _, e in res.events][:5],
             "rejection": {"min": float(np.min(rejection)), "median": float(np.median(rejection)),
                           "max": float(np.max(rejection))},
             "controller": res.config.loop.controller, "law": dict(res.config.loop.law),
@@ -96,9 +99,10 @@ def run_unit(base: BenchConfig, setting: str, seed: int, seconds: float, settle_
         for leak in SCAN_LEAKS:
             r = run_experiment(cfg.with_changes(loop={"gain": gain, "leak": leak}), seconds=seconds * scan_fraction,
                                settle_s=settle_s)
-            scan.append({"gain": gain, "leak": leak, "cl_5": r.contrast["5"]["cl"], "loop_broken": r.loop_broken})
+            scan.append({"gain": gain, "leak": leak, "cl_5": r.contrast["5"]["cl"], "loop_broken": r.loop_broken,
+                         "diverged_unseen": r.diverged_unseen})
             tick(f"scan gain {gain:g}, leak {leak:g}")
-    held = [s for s in scan if not s["loop_broken"]]
+    held = [s for s in scan if not s["loop_broken"] and not s["diverged_unseen"]]
     best = min(held or scan, key=lambda s: s["cl_5"])
     best_cfg = cfg.with_changes(loop={"gain": best["gain"], "leak": best["leak"]})
     integ = run_experiment(best_cfg, seconds=seconds, settle_s=settle_s, floor=True)
@@ -189,6 +193,10 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             entry = {"setting": setting, "law": law, "seeds": [r["seed"] for r in mine], "opened":
                      sum(bool(x["loop_broken"]) for x, _ in per),
                      "opened_where_integrator_held": sum(bool(x["loop_broken"] and not i["loop_broken"]) for x, i in per),
+                     "diverged_unseen": sum(bool(x.get("diverged_unseen")) for x, _ in per),
+                     "lost_where_integrator_held": sum(bool((x["loop_broken"] or x.get("diverged_unseen"))
+                                                            and not (i["loop_broken"] or i.get("diverged_unseen")))
+                                                       for x, i in per),
                      "fell_back": sum(bool((x.get("law_state") or {}).get("fell_back")) for x, _ in per),
                      "wfe_cl": _stats([x["wfe_cl"] for x, _ in per])}
             for sep in ("3", "5", "10"):

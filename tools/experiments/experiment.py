@@ -59,6 +59,20 @@ class ExperimentResult:
     def per_mode_gain(self) -> np.ndarray:
         return self.sigma_ol / self.sigma_cl
 
+    @property
+    def diverged_unseen(self) -> bool | None:
+        """The loop did not open, but its true residual over the closed loop's last fifth is above the open
+        loop's: it diverged where the sensor does not see it (a false null beyond the ZWFS's capture range, or
+        noise driving the modes). None without the true residual."""
+        if self.truth is None or self.truth.get("wfe_cl_end") is None or self.truth.get("wfe_ol") is None:
+            return None
+        return not self.loop_broken and self.truth["wfe_cl_end"] > self.truth["wfe_ol"]
+
+    @property
+    def held(self) -> bool:
+        """The loop stayed closed and did not diverge unseen."""
+        return not self.loop_broken and not self.diverged_unseen
+
     def summary(self) -> dict:
         """The JSON keys of ``ghost experiment median``."""
         g = self.per_mode_gain
@@ -70,6 +84,7 @@ class ExperimentResult:
             "per_mode_gain_max": float(np.max(g)),
             "contrast": {k: {"ol": v["ol"], "cl": v["cl"], "gain": v["gain"]} for k, v in self.contrast.items()},
             "loop_broken": self.loop_broken,
+            "diverged_unseen": self.diverged_unseen,
             "true": self.truth,
             "seconds": self.seconds,
         }

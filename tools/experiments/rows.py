@@ -29,7 +29,7 @@ from tools.experiments.experiment import SEPARATIONS_LOD, ExperimentResult
 CONFIG_KEYS = ("campaign", "wind", "seeing", "dmag", "modes", "gain", "leak", "fieldstop", "reference", "sensor",
                "rate_hz", "controller", "reconstructor", "seed", "phase_s")
 RESULT_KEYS = ("wfe_ol", "wfe_cl", "wfe_reduction", "per_mode_gain_min", "per_mode_gain_max", "contrast",
-               "loop_broken", "true", "seconds")
+               "loop_broken", "diverged_unseen", "true", "seconds")
 TRUE_KEYS = tuple(f"{k}_{p}" for k in ("wfe", "sensed_over_true", "opd_lyot_nm", "opd_edge_nm")
                   for p in ("ol", "cl", "cl_end")) + ("wfe_reduction",)  # true_residual_summary's
 CONTRAST_KEYS = ("ol", "ol_std", "cl", "cl_std", "gain")
@@ -68,7 +68,8 @@ class Row(TypedDict):
     per_mode_gain_min: float
     per_mode_gain_max: float
     contrast: dict[str, Contrast]  # keyed by separation in lambda/D ("3", "5", "10")
-    loop_broken: bool
+    loop_broken: bool  # the loop opened itself (a safety trip)
+    diverged_unseen: bool | None  # did not open, but the true residual ended above the open loop's; None: no truth
     true: dict[str, float | None] | None  # the true residual (TRUE_KEYS), None if not recorded
     seconds: float  # wall time of the run [s]
 
@@ -89,7 +90,7 @@ def make_row(campaign: str, cfg: BenchConfig, result: ExperimentResult, phase_s:
     contrast = {k: Contrast(**{q: float(v[q]) for q in CONTRAST_KEYS}) for k, v in result.contrast.items()}
     return Row(campaign=campaign, **config_fields(cfg), phase_s=phase_s, wfe_ol=s["wfe_ol"], wfe_cl=s["wfe_cl"],
                wfe_reduction=s["wfe_reduction"], per_mode_gain_min=s["per_mode_gain_min"], per_mode_gain_max=s["per_mode_gain_max"],
-               contrast=contrast, loop_broken=s["loop_broken"], true=s["true"], seconds=s["seconds"])
+               contrast=contrast, loop_broken=s["loop_broken"], diverged_unseen=s["diverged_unseen"], true=s["true"], seconds=s["seconds"])
 
 
 def csv_columns() -> list[str]:
@@ -97,7 +98,7 @@ def csv_columns() -> list[str]:
     at = cols.index("loop_broken")
     flat = [f"contrast_{r}_{q}" for r in SEPARATIONS_LOD for q in CONTRAST_KEYS]
     true = [f"true_{k}" for k in TRUE_KEYS]
-    return cols[:at] + flat + cols[at:at + 1] + true + cols[at + 1:]
+    return cols[:at] + flat + cols[at:at + 2] + true + cols[at + 2:]
 
 
 def flatten_row(row: Row) -> dict:
@@ -145,7 +146,8 @@ def seed_summary(rows: Sequence[Row]) -> list[dict]:
     order), so a configuration whose gain a scan chose per seed stays one
     group. One entry per group, in order: ``campaign``, ``setting`` (the
     ``describe_row`` words all its rows share, the seed left out), ``seeds``,
-    ``broken`` (how many loops opened), ``wfe_reduction`` and the contrast
+    ``broken`` (how many loops opened), ``diverged_unseen`` (how many did not open but ended with a true
+    residual above the open loop's), ``wfe_reduction`` and the contrast
     gain at each separation as ``{"mean", "std", "values"}``.
     """
     groups: dict[tuple[str, int], list[Row]] = {}
@@ -164,6 +166,7 @@ def seed_summary(rows: Sequence[Row]) -> list[dict]:
         shared = [w for w in words[0] if not w.startswith("seed=") and all(w in ws for ws in words[1:])]
         entry = {"campaign": campaign, "setting": " ".join(shared) or "nominal", "seeds": [r["seed"] for r in group],
                  "broken": sum(bool(r["loop_broken"]) for r in group),
+                 "diverged_unseen": sum(bool(r.get("diverged_unseen")) for r in group),
                  "wfe_reduction": stats([r["wfe_reduction"] for r in group]),
                  "gain": {sep: stats([r["contrast"][sep]["gain"] for r in group]) for sep in group[0]["contrast"]}}
         out.append(entry)
