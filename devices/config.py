@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from enum import Enum
 from math import pi
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -79,6 +80,10 @@ class DmConfig(_Frozen):
                                  "instead of half a pitch inside it (D/24)")
     scale: float = Field(1.0, gt=0.5, lt=2.0, description="actuator grid magnification on the pupil")
     rotation_deg: float = Field(0.0, ge=-45, le=45, description="actuator grid rotation on the pupil")
+    controlled: Literal["energy", "all"] = Field(
+        "energy", description="actuators the KL basis spans: 'energy', those with at least half their influence "
+        "energy in the pupil (448); 'all', the 492 the bench's Hadamard calibration pokes, as OOPAO's GHOST model "
+        "(its DM on all 492 coordinates)")
 
     @property
     def pitch(self) -> float:

@@ -82,7 +82,7 @@ def dm_kl_m2c(cfg: BenchConfig, use_cache: bool = True) -> np.ndarray:
     def make() -> dict[str, np.ndarray]:
         dm = make_dm(cfg.dm, n)
         pupil = circular_pupil(n) > 0
-        valid = valid_actuators(dm, pupil)
+        valid = valid_actuators(dm, pupil) if cfg.dm.controlled == "energy" else np.ones(dm.n_act, bool)
         influence = dm.influence_matrix(pupil)[:, valid]
         turb = cfg.turbulence
         kl = make_kl_basis(influence, pupil, turb.diameter_m / n, turb.r0_m, turb.L0_m)
