@@ -52,6 +52,20 @@ def test_kl_modes_are_orthonormal_zero_mean_and_sorted(default_config):
     assert np.all(m2c[~valid] == 0)
 
 
+def test_the_kl_basis_over_all_492_actuators_moves_the_ones_outside_the_pupil(default_config):
+    """``dm.controlled = "all"``: 491 modes, every actuator in some of them, still orthonormal on the pupil."""
+    cfg = default_config.with_changes(dm={"controlled": "all"})
+    m2c = dm_kl_m2c(cfg)
+    n = cfg.wfs.n_pix_prop
+    dm = DeformableMirror(bmc492_layout(), n)
+    pupil = circular_pupil(n) > 0
+    outside = ~valid_actuators(dm, pupil)
+    assert m2c.shape == (492, 491) and outside.sum() == 44
+    assert np.abs(m2c[outside, :350]).max() > 0.1 * np.abs(m2c[~outside, :350]).max()
+    modes = dm.influence_matrix(pupil) @ m2c[:, :350]
+    assert np.abs(modes.T @ modes / pupil.sum() - np.eye(350)).max() < 1e-8
+
+
 def test_kl_variance_decreases():
     dm = DeformableMirror(bmc492_layout(12, corner=3), 36)
     pupil = circular_pupil(36) > 0
