@@ -102,3 +102,11 @@ def test_cli_writes_the_json(tmp_path):
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
     assert data["wfe_reduction"] > 1 and "5" in data["contrast"]
+    assert data["diverged_unseen"] is False and data["true"]["wfe_cl"] < data["true"]["wfe_ol"]
+
+
+def test_cli_table_shows_the_true_residual():
+    result = CliRunner().invoke(app, ["experiment", "median", "--seconds", str(SHORT)])
+    assert result.exit_code == 0, result.output
+    assert "true residual [V]" in result.output and "true residual at the end" in result.output
+    assert "DIVERGED UNSEEN" not in result.output

@@ -133,12 +133,13 @@ def print_result_table(res) -> None:
     t.add_row("per-mode gain (min..max)", "", "", f"{s['per_mode_gain_min']:.1f} .. {s['per_mode_gain_max']:.1f}")
     true = s.get("true") or {}
     if true.get("wfe_ol") is not None and true.get("wfe_cl") is not None:
-        t.add_row("true residual [V] (the twin's; CL: whole, last fifth)", f"{true['wfe_ol']:.2e}",
-                  f"{true['wfe_cl']:.2e}, {true['wfe_cl_end']:.2e}", f"{true['wfe_reduction']:.2f}")
+        t.add_row("true residual [V]", f"{true['wfe_ol']:.2e}", f"{true['wfe_cl']:.2e}", f"{true['wfe_reduction']:.2f}")
     for r, c in res.contrast.items():
         t.add_row(f"contrast at {r} λ/D", f"{c['ol']:.2e}", f"{c['cl']:.2e}", f"{c['gain']:.2f}")
-    unseen = "   DIVERGED UNSEEN: the true residual ended above the open loop's" if s.get("diverged_unseen") else ""
-    t.caption = (f"loop broken: {s['loop_broken']}{unseen}   wall time {s['seconds']:.1f} s   "
+    end = f"   true residual at the end: {true['wfe_cl_end']:.2e}" if true.get("wfe_cl_end") is not None else ""
+    if s.get("diverged_unseen"):
+        end += " (DIVERGED UNSEEN: above the open loop's)"
+    t.caption = (f"loop broken: {s['loop_broken']}{end}   wall time {s['seconds']:.1f} s   "
                  + ("events: " + "; ".join(e for _, e in res.events) if res.events else ""))
     Console().print(t)
 
