@@ -40,7 +40,7 @@ def test_closed_loop_reduces_the_residual(short_run):
 def test_summary_has_exactly_the_documented_keys(short_run):
     s = short_run.summary()
     assert set(s) == {"wfe_ol", "wfe_cl", "wfe_reduction", "per_mode_gain_min", "per_mode_gain_max", "contrast",
-                      "loop_broken", "true", "seconds"}
+                      "loop_broken", "diverged_unseen", "true", "seconds"}
     assert set(s["contrast"]) == {"3", "5", "10"}
     for v in s["contrast"].values():
         assert set(v) == {"ol", "cl", "gain"}
