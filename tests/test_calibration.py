@@ -54,7 +54,7 @@ def test_kl_modes_are_orthonormal_zero_mean_and_sorted(default_config):
 
 def test_the_kl_basis_over_all_492_actuators_moves_the_ones_outside_the_pupil(default_config):
     """``dm.controlled = "all"``: 491 modes, every actuator in some of them, still orthonormal on the pupil."""
-    cfg = default_config.with_changes(dm={"controlled": "all"})
+    cfg = default_config.with_changes(dm={"controlled": "all"}, wfs={"n_pix_prop": 72})  # a coarser grid: faster
     m2c = dm_kl_m2c(cfg)
     n = cfg.wfs.n_pix_prop
     dm = DeformableMirror(bmc492_layout(), n)

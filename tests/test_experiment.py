@@ -96,17 +96,13 @@ def test_bad_arguments_are_rejected_naming_the_argument(args, needle):
     assert needle in result.output
 
 
-def test_cli_writes_the_json(tmp_path):
+def test_cli_writes_the_json_and_prints_the_table(tmp_path):
     out = tmp_path / "median.json"
     result = CliRunner().invoke(app, ["experiment", "median", "--seconds", str(SHORT), "--json", str(out)])
     assert result.exit_code == 0, result.output
     data = json.loads(out.read_text())
     assert data["wfe_reduction"] > 1 and "5" in data["contrast"]
     assert data["diverged_unseen"] is False and data["true"]["wfe_cl"] < data["true"]["wfe_ol"]
-
-
-def test_cli_table_shows_the_true_residual():
-    result = CliRunner().invoke(app, ["experiment", "median", "--seconds", str(SHORT)])
-    assert result.exit_code == 0, result.output
+    # the table beside the file shows the true residual too
     assert "true residual [V]" in result.output and "true residual at the end" in result.output
     assert "DIVERGED UNSEEN" not in result.output
