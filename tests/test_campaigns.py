@@ -109,8 +109,8 @@ def test_the_gain_scan_never_picks_a_loop_that_diverged_unseen():
     class Fake:  # the deepest contrast on the loop that sat on a false null
         def run(self, cfg, phase_s):
             g = cfg.loop.gain
-            return dataclasses.make_dataclass("R", ["contrast", "wfe_cl", "loop_broken", "diverged_unseen"])(
-                {"5": {"cl": {0.3: 3e-5, 0.5: 1e-5, 0.8: 2e-5}[g]}}, 1e-3, g == 0.3, g == 0.5)
+            return dataclasses.make_dataclass("R", ["contrast", "wfe_cl", "loop_broken", "diverged_unseen", "held"])(
+                {"5": {"cl": {0.3: 3e-5, 0.5: 1e-5, 0.8: 2e-5}[g]}}, 1e-3, g == 0.3, g == 0.5, g == 0.8)
 
     gain, points = campaigns._scan_gain(Fake(), BenchConfig(), (0.3, 0.5, 0.8), 1.0)
     assert gain == 0.8 and [p["diverged_unseen"] for p in points] == [False, True, False]

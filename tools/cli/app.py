@@ -245,16 +245,22 @@ def parse_seeds(text: str | None) -> list[int] | None:
     return seeds
 
 
+UNSEEN = "stayed closed while their true residual ended above the open loop's"
+
+
+def _unseen(entry: dict) -> str:
+    """" +N unseen" for a summary entry with N loops that diverged unseen, else ""."""
+    return f" +{entry['diverged_unseen']} unseen" if entry.get("diverged_unseen") else ""
+
+
 def print_seed_summary(summary: list[dict]) -> None:
     t = Table(title="over the seeds: mean ± std (gain = OL / CL contrast)",
-              caption="opened: loops that opened themselves; +N unseen: loops that stayed closed while their true "
-              "residual ended above the open loop's")
+              caption="opened: loops that opened themselves; +N unseen: loops that " + UNSEEN)
     for col in ("campaign", "setting", "seeds", "opened", "reduction", "gain 3", "gain 5", "gain 10"):
         t.add_column(col, justify="left" if col in ("campaign", "setting") else "right")
     fmt = lambda s: f"{s['mean']:.2f} ± {s['std']:.2f}"  # noqa: E731
     for e in summary:
-        opened = str(e["broken"]) + (f" +{e['diverged_unseen']} unseen" if e.get("diverged_unseen") else "")
-        t.add_row(e["campaign"], e["setting"], ",".join(map(str, e["seeds"])), opened,
+        t.add_row(e["campaign"], e["setting"], ",".join(map(str, e["seeds"])), str(e["broken"]) + _unseen(e),
                   fmt(e["wfe_reduction"]), fmt(e["gain"]["3"]), fmt(e["gain"]["5"]), fmt(e["gain"]["10"]))
     print_wide(t)
 
@@ -385,14 +391,13 @@ def experiment_controllers(
     t = Table(title=f"control laws: {seconds:g} bench s per phase; contrast at 5 λ/D, mean over the seeds",
               caption="× integ.: the best integrator's CL contrast / the law's (> 1: deeper); above floor: with the "
               "flat-SLM floor subtracted from both; opened (fell back): loops that opened themselves (that a law's "
-              "guard handed back to the integrator); +N unseen: loops that stayed closed while their true residual "
-              "ended above the open loop's")
+              "guard handed back to the integrator); +N unseen: loops that " + UNSEEN)
     for col in ("setting", "law", "best integ. g/leak", "opened", "WFE CL", "C3 CL", "C5 CL", "C10 CL",
                 "× integ. 5", "× integ. 5 above floor", "floor 5"):
         t.add_column(col, justify="left" if col in ("setting", "law") else "right")
     for e in summary:
         t.add_row(e["setting"], e["law"], ",".join(e["best_integrator"]), f"{e['opened']}/{len(e['seeds'])}" + (f" ({e['fell_back']})" if e.get("fell_back") else "")
-                  + (f" +{e['diverged_unseen']} unseen" if e.get("diverged_unseen") else ""),
+                  + _unseen(e),
                   f"{e['wfe_cl']['mean']:.2e}", f"{e['cl_3']['mean']:.2e}", f"{e['cl_5']['mean']:.2e}",
                   f"{e['cl_10']['mean']:.2e}",
                   f"{e['gain_vs_integrator_5']['mean']:.2f} ± {e['gain_vs_integrator_5']['std']:.2f}",

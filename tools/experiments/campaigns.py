@@ -216,13 +216,14 @@ def _scan_gain(runner: _Runner, cfg: BenchConfig, gains: tuple[float, ...], phas
                ) -> tuple[float, list[dict]]:
     """The gain with the deepest closed-loop mean contrast at 5 lambda/D (loops that opened, or diverged unseen,
     never win)."""
-    points = []
+    points, ok = [], []
     for g in gains:
         res = runner.run(cfg.with_changes(loop={"gain": g}), phase_s)
         points.append({"gain": g, "cl_5": res.contrast["5"]["cl"], "wfe_cl": res.wfe_cl,
                        "loop_broken": res.loop_broken, "diverged_unseen": res.diverged_unseen})
-    ok = [p for p in points if not p["loop_broken"] and not p["diverged_unseen"]] or points
-    return min(ok, key=lambda p: p["cl_5"])["gain"], points
+        if res.held:
+            ok.append(points[-1])
+    return min(ok or points, key=lambda p: p["cl_5"])["gain"], points
 
 
 def run_campaign(name: str | Campaign, seconds: float = DEFAULT_SECONDS, progress: Progress | None = None,

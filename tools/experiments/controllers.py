@@ -94,15 +94,16 @@ def run_unit(base: BenchConfig, setting: str, seed: int, seconds: float, settle_
         if progress is not None:
             progress(f"{setting}, seed {seed}: {what}", done, steps)
 
-    scan = []
+    scan, held = [], []
     for gain in SCAN_GAINS:
         for leak in SCAN_LEAKS:
             r = run_experiment(cfg.with_changes(loop={"gain": gain, "leak": leak}), seconds=seconds * scan_fraction,
                                settle_s=settle_s)
             scan.append({"gain": gain, "leak": leak, "cl_5": r.contrast["5"]["cl"], "loop_broken": r.loop_broken,
                          "diverged_unseen": r.diverged_unseen})
+            if r.held:
+                held.append(scan[-1])
             tick(f"scan gain {gain:g}, leak {leak:g}")
-    held = [s for s in scan if not s["loop_broken"] and not s["diverged_unseen"]]
     best = min(held or scan, key=lambda s: s["cl_5"])
     best_cfg = cfg.with_changes(loop={"gain": best["gain"], "leak": best["leak"]})
     integ = run_experiment(best_cfg, seconds=seconds, settle_s=settle_s, floor=True)
@@ -182,6 +183,11 @@ def _stats(values: list[float]) -> dict[str, float]:
     return {"mean": float(a.mean()), "std": float(a.std()), "min": float(a.min()), "max": float(a.max())}
 
 
+def _lost(row: dict[str, Any]) -> bool:
+    """A law's row whose loop opened or diverged unseen (``ExperimentResult.held`` is the opposite)."""
+    return bool(row["loop_broken"] or row.get("diverged_unseen"))
+
+
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per setting and law, over the seeds: contrast at 5 lambda/D (raw and above the floor), its ratio to the
     best integrator's, the WFE, and how many loops opened."""
@@ -194,9 +200,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                      sum(bool(x["loop_broken"]) for x, _ in per),
                      "opened_where_integrator_held": sum(bool(x["loop_broken"] and not i["loop_broken"]) for x, i in per),
                      "diverged_unseen": sum(bool(x.get("diverged_unseen")) for x, _ in per),
-                     "lost_where_integrator_held": sum(bool((x["loop_broken"] or x.get("diverged_unseen"))
-                                                            and not (i["loop_broken"] or i.get("diverged_unseen")))
-                                                       for x, i in per),
+                     "lost_where_integrator_held": sum(_lost(x) and not _lost(i) for x, i in per),
                      "fell_back": sum(bool((x.get("law_state") or {}).get("fell_back")) for x, _ in per),
                      "wfe_cl": _stats([x["wfe_cl"] for x, _ in per])}
             for sep in ("3", "5", "10"):
