@@ -233,10 +233,17 @@ def test_queryables_liveliness_and_json_stream(sessions) -> None:
         pub.put_json({"event": "loop_closed", "frame": 7})
         assert got.wait(5.0)
         assert events[0].value == {"event": "loop_closed", "frame": 7}
+        token.undeclare()  # a node gone is not reported alive (neither by the query nor the history)
+        token = None
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and bus.alive_nodes(b, root=root):
+            time.sleep(0.05)
+        assert bus.alive_nodes(b, root=root) == []
     finally:
         pub.close()
         sub.close()
-        token.undeclare()
+        if token is not None:
+            token.undeclare()
         state.undeclare()
         queryable.undeclare()
 

@@ -521,16 +521,31 @@ def announce(session: zenoh.Session, node_name: str, root: str = keys.ROOT) -> z
     return session.liveliness().declare_token(keys.alive(node_name, root))
 
 
-def alive_nodes(session: zenoh.Session, root: str = keys.ROOT, timeout_s: float = 3.0) -> list[str]:
+def alive_nodes(session: zenoh.Session, root: str = keys.ROOT, timeout_s: float = 3.0,
+                settle_s: float = 0.2) -> list[str]:
     """Names of the nodes whose liveliness token is currently present.
 
-    The query ends as soon as the router has answered, so ``timeout_s`` only bounds a router too busy to
-    answer at once: with 1 s, ``ghost topic list`` on a loaded two-core machine once found no node alive
-    beside a running bench (the suite, four observer processes starting at once).
+    Two views, joined: a liveliness query (it ends as soon as the router has answered; ``timeout_s`` bounds a
+    router too busy to answer) and a liveliness subscriber with history, declared first and read ``settle_s``
+    after the query's end. The query alone is not enough: while the router's process was busy (a monitor and
+    its page served from it), 2 to 9 queries in 100 came back at once with none or some of the six tokens,
+    where the joined views had all six in 200 of 200 (docs/performance.md, "Who is alive").
     """
     prefix = keys.key("alive", root=root) + "/"
-    replies = session.liveliness().get(keys.alive("*", root), timeout=timeout_s)
-    return sorted(str(r.ok.key_expr)[len(prefix):] for r in replies if r.ok is not None)
+    present: dict[str, bool] = {}
+
+    def on_token(sample: zenoh.Sample) -> None:
+        present[str(sample.key_expr)] = sample.kind == zenoh.SampleKind.PUT
+
+    watcher = session.liveliness().declare_subscriber(keys.alive("*", root), on_token, history=True)
+    try:
+        replies = session.liveliness().get(keys.alive("*", root), timeout=timeout_s)
+        answered = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+        time.sleep(settle_s)
+    finally:
+        watcher.undeclare()
+    seen = {key for key, put in present.items() if put} | {key for key in answered if present.get(key, True)}
+    return sorted(key[len(prefix):] for key in seen)
 
 
 def _answer(query: zenoh.Query, handler: Callable[[str, Any], Any]) -> None:
