@@ -103,6 +103,8 @@ class ScienceConfig(_Frozen):
     ncpa_n_zernike: int = Field(36, ge=1)
     ncpa_psd_slope: float | None = Field(3.0, gt=0, le=5, description="NCPA above those Zernikes: a "
                                          "power-law PSD f^-slope continuing them (polished optics: 2-3; None: none)")
+    ncpa_tail_rms_nm: float | None = Field(None, ge=0, description="RMS over the pupil of that power-law part; "
+                                           "None: the size that continues the Zernikes' spectrum (their RMS sets it)")
 
 
 class StaticConfig(_Frozen):

@@ -306,6 +306,24 @@ def test_ncpa_power_law_tail_has_no_low_orders_and_scales_with_them():
     assert np.std(steeper[mask]) < np.std(t[mask])  # a steeper spectrum keeps less above the low orders
 
 
+def test_the_ncpa_tail_can_have_its_own_rms_and_leaves_the_low_orders_alone():
+    from devices.zernike import zernike
+    from tools.assembly.build import optical_path
+    from tools.assembly.config import BenchConfig
+
+    def ncpa(**science):
+        return optical_path(BenchConfig().with_changes(science=science)).ncpa_opd_nm
+
+    low, tied = ncpa(ncpa_psd_slope=None), ncpa()
+    mask = zernike(1, low.shape[0]) != 0
+    tail_rms = lambda a: float(np.sqrt(np.mean((a - low)[mask] ** 2)))
+    assert tail_rms(tied) > 1.0  # the default continues the low orders' spectrum
+    sized = ncpa(ncpa_tail_rms_nm=5.0)
+    assert tail_rms(sized) == pytest.approx(5.0, rel=1e-9)
+    np.testing.assert_allclose(sized - low, (tied - low) * 5.0 / tail_rms(tied), atol=1e-9)  # the same pattern
+    assert np.array_equal(ncpa(ncpa_psd_slope=None, ncpa_tail_rms_nm=5.0), low)  # no tail: nothing to size
+
+
 def test_charge_diffusion_keeps_the_charge_and_blurs():
     from devices.detector import Detector
     img = np.zeros((36, 36))

@@ -26,7 +26,7 @@ from devices.first_stage import KL_FIELDS, FirstStage, FirstStageConfig, first_s
 from devices.science import ScienceCamera
 from devices.optics import circular_pupil
 from devices.slm import SLMPlayer
-from devices.zernike import power_law_tail, random_static_aberration
+from devices.zernike import power_law_tail, random_static_aberration, zernike
 from rtc.config import LoopConfig
 from rtc.controllers import resolve as resolve_controller
 from rtc.node.calibration import BusCalibrationPlan
@@ -116,8 +116,12 @@ def optical_path(cfg: BenchConfig) -> OpticalPath:
     ncpa = random_static_aberration(n, cfg.science.ncpa_rms_nm, cfg.science.ncpa_n_zernike, srng)
     sci = cfg.science
     if sci.ncpa_psd_slope is not None:  # its own generator: the low orders above stay the same draws
-        ncpa = ncpa + power_law_tail(n, sci.ncpa_rms_nm, sci.ncpa_n_zernike, sci.ncpa_psd_slope,
-                                     np.random.default_rng([cfg.static.seed, 3]))
+        tail = power_law_tail(n, sci.ncpa_rms_nm, sci.ncpa_n_zernike, sci.ncpa_psd_slope,
+                              np.random.default_rng([cfg.static.seed, 3]))
+        if sci.ncpa_tail_rms_nm is not None:  # the tail's own size, not the one its low orders imply
+            inside = tail[zernike(1, n) != 0]
+            tail = tail * (sci.ncpa_tail_rms_nm / np.sqrt(np.mean(inside**2)))
+        ncpa = ncpa + tail
     return OpticalPath(cfg.source.wavelength_nm, common, ncpa)
 
 
