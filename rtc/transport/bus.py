@@ -529,7 +529,7 @@ def alive_nodes(session: zenoh.Session, root: str = keys.ROOT, timeout_s: float 
     router too busy to answer) and a liveliness subscriber with history, declared first and read ``settle_s``
     after the query's end. The query alone is not enough: while the router's process was busy (a monitor and
     its page served from it), 3 to 9 queries in 100 came back at once with none or some of the six tokens,
-    where the joined views had all six in 200 of 200 (docs/performance.md, "Who is alive").
+    where the joined views had all six in 300 of 300 (docs/performance.md, "Who is alive").
     """
     prefix = keys.key("alive", root=root) + "/"
     present: dict[str, bool] = {}
