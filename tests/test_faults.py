@@ -126,8 +126,9 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
             assert all(s[2] for s in states), f"{name}: a DM state out of 0..1 or not finite"
             if watchdogs:  # the DM went to its safe state: the loop is open, and stays open
                 assert loop == "open", f"{name}: the DM's watchdog fired, the loop must be open"
-            if name == "dm":  # the RTC heard no DM state for twice the watchdog: it opened the loop
-                assert loop == "open" and "dm_silent" in watch.opened_since(t_kill), watch.opened_since(t_kill)
+            if name == "dm":  # the DM's liveliness token went with its process: the RTC opened the loop at once
+                # (its silence test alone missed a DM restarted within a second)
+                assert loop == "open" and "dm_lost" in watch.opened_since(t_kill), watch.opened_since(t_kill)
                 bench.control("set", {"gain": bench.cfg.loop.gain}, timeout_s=30.0)
             if name == "rtc":
                 assert loop == "open", "a restarted RTC must come back with the loop open"
@@ -157,6 +158,9 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
         # during the pause: its hold command, sent then, is refused as stale)
         assert wait_until(lambda: "received" in bench.states(["dm"]).get("dm", {}), 10.0)
         time.sleep(1.0)
+        # its token stayed: the loop opened on the DM's silence, or on the safety test first (the integrator
+        # winding up against a mirror that does not move)
+        assert watch.opened_since(t_stop), "the loop stayed closed through the DM's pause"
         assert all(s[2] for s in watch.since(t_stop)[1])
         loop_frames = [s[1] for s in applied_after() if s[1] < 2**48]
         stale = max((rtc_frame - f for f in loop_frames), default=None)  # frames behind the RTC, at worst

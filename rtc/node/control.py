@@ -116,6 +116,11 @@ class ControlVerbs:
         """The DM went to its safe state (no command for its watchdog's time): open the loop if it is closed."""
         self._open_for("dm_watchdog", silence_ms=event.get("silence_ms"))
 
+    def open_after_dm_lost(self) -> None:
+        """The DM's process ended (its liveliness token went away): open the loop if it is closed; the DM the
+        supervisor restarts starts from its flat."""
+        self._open_for("dm_lost")
+
     def open_if_dm_silent(self, silent_ns: float) -> None:
         """No DM state for ``silent_ns`` while closed (a dead or stopped DM): open the loop, so the integrator
         does not wind up against a mirror that does not move, and a restarted DM starts from a loop open."""

@@ -112,6 +112,11 @@ class RtcNode:
                     worker.submit(self.control.open_after_watchdog, msg.value)
 
             shell.subscribe_json(t.dm_events, on_dm_event)
+
+            # a DM process that ended (its liveliness token gone) opens the loop at once: a DM restarted
+            # within the silence test's second was back before that test could see it, and the loop stayed
+            # closed against a mirror that had started again from its flat (tests/test_faults.py)
+            shell.on_node_gone("dm", lambda: worker.submit(self.control.open_after_dm_lost))
         # the status takes the frame lock: answered on a thread of its own, never on Zenoh's (frame_path)
         shell.serve(t.control("rtc", "status"), lambda _k, _req: self.reporter.status(),
                     worker=shell.worker("rtc-status", priority=max(0, ctx.runtime.sched.bus_priority - 1)))

@@ -171,6 +171,15 @@ class Shell:
         self._handles.append(sub)
         return sub
 
+    def on_node_gone(self, node: str, callback: Callable[[], None]) -> None:
+        """Call ``callback()`` (on Zenoh's thread: it must not wait) each time ``node``'s liveliness token goes
+        away: its process ended or lost the bus."""
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                callback()
+
+        self._handles.append(self.session.liveliness().declare_subscriber(self.topics.alive(node), on_token))
+
     def subscribe_stamps(self, key: str, callback: Callable[[np.ndarray, np.ndarray], None]) -> bus.Subscription:
         sub = bus.subscribe_stamps(self.session, key, callback)
         self._handles.append(sub)
