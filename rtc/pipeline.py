@@ -25,6 +25,7 @@ frame lock, and ``install`` swaps them in with one assignment.
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,9 @@ class Control:
     transform: PixelPhase | None = None  # the non-linear reconstructor's pixel transform (None: linear)
     matrix: np.ndarray | None = None  # what the frame path multiplies by: cm_act, or its int8 rows (loop.matrix)
     scale: np.ndarray | None = None  # (n_act,) float32 row scales of an int8 ``matrix``
+
+
+_GENERATIONS = itertools.count(1)
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,9 @@ class Pipeline:
         self.rcond = rcond
         self.safety = DivergenceDetector(config.safety)
         self.closed = False
+        # every close and open starts a new generation (unique across pipelines); a compiled loop's review,
+        # which runs on a thread of its own (review_snapshots), tests safety only for the generation in force
+        self.generation = next(_GENERATIONS)
         self._u = np.zeros(self.flat.size, dtype=np.float32)
         self._y = np.zeros(self.flat.size, dtype=np.float32)
         self._commands = self.flat.copy()
@@ -225,11 +232,13 @@ class Pipeline:
 
     def close(self, open_loop_level: float | None = None) -> None:
         """Close the loop; ``open_loop_level`` arms the divergence test."""
+        self.generation = next(_GENERATIONS)
         self.safety.arm(open_loop_level)
         self.closed = True
 
     def open(self, reset: bool = True) -> None:
         """Open the loop; with ``reset`` the DM goes back to the flat."""
+        self.generation = next(_GENERATIONS)
         self.closed = False
         if reset:
             self._u[:] = 0
@@ -384,10 +393,40 @@ class Pipeline:
         residual, wfe = self.telemetry()
         if not was_closed:
             return StepResult(commands, residual, wfe, 0, False, None)
-        offset = commands - self.flat
-        reason = self.safety.update(wfe, self._n_clipped / commands.size,
-                                    float(np.sqrt(offset @ offset / offset.size)))
+        reason = self._safety_test(commands, wfe, self._n_clipped)
         if reason is not None:
             self.open(reset=True)
-            return StepResult(self._commands, residual, wfe, self._n_clipped, False, f"loop opened: {reason}")
+            return StepResult(self._commands, residual, wfe, self._n_clipped, False, reason)
         return StepResult(commands, residual, wfe, self._n_clipped, True, None)
+
+    def review_snapshots(self, y: np.ndarray, commands: np.ndarray, n_clipped: np.ndarray, was_closed: np.ndarray,
+                         generation: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, str | None]:
+        """:meth:`review` of frames a compiled loop handled, from their snapshots, on another thread.
+
+        One row per frame, oldest first: ``y`` its correction (:meth:`measure`'s), ``commands`` those in
+        force after it, ``n_clipped`` its clipped actuators, ``was_closed`` the loop state it was handled
+        in, ``generation`` the :attr:`generation` it was handled in. Returns the per-mode residuals (one
+        row per frame), their quadratic sums, which frames are of the generation still in force, and the
+        first frame that tripped the safety test with its reason (-1, None: none). Only a closed loop's
+        frames of the generation in force go through the safety test, up to the first trip. A trip does
+        not open the loop here (the loop's state is the frame lock's): the caller opens it under the lock.
+        The caller also keeps this from running beside :meth:`close` or :meth:`open` (the RTC's review
+        lock), which start a new generation and re-arm the safety test.
+        """
+        m = self._control
+        residual = (y @ m.proj.T) * m.weights
+        wfe = np.sqrt(np.einsum("ij,ij->i", residual, residual, dtype=np.float64))
+        tripped, reason = -1, None
+        current = generation == self.generation
+        for i in np.flatnonzero(current & was_closed):
+            reason = self._safety_test(commands[i], float(wfe[i]), int(n_clipped[i]))
+            if reason is not None:
+                tripped = int(i)
+                break
+        return residual, wfe, current, tripped, reason
+
+    def _safety_test(self, commands: np.ndarray, wfe: float, n_clipped: int) -> str | None:
+        """The divergence detector on one closed-loop frame."""
+        offset = commands - self.flat
+        reason = self.safety.update(wfe, n_clipped / commands.size, float(np.sqrt(offset @ offset / offset.size)))
+        return None if reason is None else f"loop opened: {reason}"

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from rtc.latency import STAMPS
+from rtc.node import frame_native as fn
 from rtc.node.frame_native import RtcNativePath
 from rtc.node.frame_path import FramePath
 from rtc.transport import bus, keys, local_link, wire
@@ -93,15 +94,16 @@ def rig(sessions, default_config, calibration, static_bench):
 
 
 def counting_reviews(pipeline) -> list:
-    """Record every review of ``pipeline`` (its telemetry and safety test) as (was_closed, wfe)."""
-    seen, review = [], pipeline.review
+    """Record every review of ``pipeline`` (its telemetry and safety test) as (was_closed, wfe): the compiled
+    loop's go to its review thread as snapshots (``Pipeline.review_snapshots``)."""
+    seen, review = [], pipeline.review_snapshots
 
-    def counted(commands, was_closed):
-        result = review(commands, was_closed)
-        seen.append((was_closed, result.wfe))
-        return result
+    def counted(y, commands, n_clipped, was_closed, generation):
+        out = review(y, commands, n_clipped, was_closed, generation)
+        seen.extend(zip(was_closed.tolist(), out[1].tolist()))
+        return out
 
-    pipeline.review = counted
+    pipeline.review_snapshots = counted
     return seen
 
 
@@ -131,7 +133,8 @@ def test_closed_loop_commands_are_the_python_paths_bit_for_bit_with_their_stamps
     assert (stamps[:, col["receive"]] <= stamps[:, col["compute"]]).all()
     assert (stamps[:, col["compute"]] <= stamps[:, col["command"]]).all()
     # every frame was reviewed (350 Hz, under residual_max_hz), closed, with the Python path's residual
-    assert len(reviews) == 40 and all(closed for closed, _ in reviews)
+    assert wait_until(lambda: len(reviews) == 40, WAIT_S)
+    assert all(closed for closed, _ in reviews)
     assert reviews[-1][1] == pytest.approx(rig.reference.telemetry()[1], rel=1e-6)
 
 
@@ -259,7 +262,11 @@ def test_the_frame_lock_is_given_up_between_frames(rig: Rig) -> None:
                 n = rig.path.counts["frames"]
             assert time.monotonic() - t0 < 1.0
             time.sleep(0.01)
-        assert wait_until(lambda: rig.path.counts["frames"] > n, WAIT_S)
+        def frames() -> int:  # the loop's counters, as every reader takes them: under the lock
+            with rig.path.lock:
+                return rig.path.counts["frames"]
+
+        assert wait_until(lambda: frames() > n, WAIT_S)
     finally:
         stop.set()
         thread.join(2.0)
@@ -267,3 +274,82 @@ def test_the_frame_lock_is_given_up_between_frames(rig: Rig) -> None:
     with rig.path.lock:  # and with no frames at all
         pass
     assert time.monotonic() - t0 < 1.0
+
+
+def test_a_safety_trip_on_the_review_thread_opens_the_loop_and_sends_the_flat(rig: Rig) -> None:
+    # the compiled loop's reviews run on a thread of their own; a trip there must still open the loop, send
+    # the flat after the frame's commands, and say why, as the Python path does on the frame thread
+    window = rig.pipeline.safety.config.window
+
+    def opened() -> bool:
+        return any(name == "loop_opened" for name, _ in rig.events)
+
+    def decoded(datagram: bytes) -> wire.Sample:
+        return wire.decode(*local_link.split(datagram), ("<f4", (rig.pipeline.flat.size,)))
+
+    with rig.path.lock:
+        rig.pipeline.close(open_loop_level=1e-12)  # any residual is a divergence once the window is full
+    sent, out = 0, []
+    while not opened() and sent < window + 50:
+        rig.send(rig.frame(), sent)
+        sent += 1
+        datagram = rig.dm.recv()
+        if datagram is not None:
+            out.append(decoded(datagram))
+    assert wait_until(opened, WAIT_S)
+    while (datagram := rig.dm.try_recv()) is not None:
+        out.append(decoded(datagram))
+    flat = out[-1]  # the trip's flat, sent from the review thread after the frame's commands
+    np.testing.assert_array_equal(flat.array, rig.pipeline.flat)
+    assert [name for name, _ in rig.events].count("loop_opened") == 1
+    with rig.path.lock:
+        assert not rig.pipeline.closed and rig.path.counts["divergences"] == 1
+        tripped = rig.path.last_divergence
+    assert tripped["frame"] >= window - 1 and "open-loop level" in tripped["reason"]
+    assert flat.frame == tripped["frame"]  # the flat carries the tripping frame's counter
+    assert not any(np.array_equal(o.array, rig.pipeline.flat) for o in out[:-1])  # the commands before it moved
+    rig.send(rig.frame(), sent + 100)  # open now: the frame is handled, nothing is sent
+    assert wait_until(lambda: rig.native.st[fn.ST_LAST_FRAME] == sent + 100, WAIT_S)
+    assert rig.dm.try_recv() is None
+
+
+def test_a_verb_and_a_frame_handed_over_to_python_never_wait_on_each_other(sessions, default_config, calibration,
+                                                                           static_bench) -> None:
+    # a law or reconstructor the compiled loop cannot run has each frame handed over to Python, which reviews
+    # it on the loop's thread while that thread holds the frame lock; a control verb takes the frame lock and
+    # the review lock too: taken in the other order, the two threads held one lock each and waited for the
+    # other (the suite's live-law tests timed out on every verb)
+    cfg = default_config.with_changes(loop={"reconstructor": "arcsin"})
+    rig = Rig(sessions, cfg, calibration, static_bench.wfs.detector.bias_adu)
+    stop = threading.Event()
+
+    def camera() -> None:
+        k = 0
+        while not stop.is_set():
+            payload, attachment = wire.encode(rig.frame(), k, 1, 2)
+            rig.wfs.send(attachment, payload)  # a full socket refuses it: the next one goes
+            k += 1
+            time.sleep(0.001)
+
+    thread = threading.Thread(target=camera, daemon=True)
+    taken = []
+
+    def verbs() -> None:
+        for _ in range(300):
+            with rig.path.lock:
+                taken.append(rig.path.counts["frames"])
+            time.sleep(0.001)
+
+    verb = threading.Thread(target=verbs, daemon=True)
+    try:
+        assert rig.path.frame_path == "python (handed over)"
+        thread.start()
+        assert wait_until(lambda: rig.path.counts["frames"] > 5, WAIT_S)
+        verb.start()
+        verb.join(WAIT_S)
+        assert not verb.is_alive(), f"the verbs' thread waited for ever after {len(taken)} of 300"
+        assert taken[-1] > taken[0]  # frames went on between the verbs
+    finally:
+        stop.set()
+        thread.join(2.0)
+        rig.close()

@@ -170,3 +170,32 @@ def test_loop_stats_per_mode_window_spans_the_windows_that_skip_it() -> None:
     assert rms == pytest.approx([np.sqrt((1 + 9 + 25) / 3)] * 4)  # the RMS over all three frames
     stats.add(2.0, np.full(4, 2.0), closed=False)
     assert stats.take_window()[1] == pytest.approx([2.0] * 4)  # a new window
+
+
+def test_review_snapshots_from_before_the_loop_was_reclosed_leave_the_safety_test_alone() -> None:
+    # the compiled loop's reviews run behind it on a thread of their own: a frame handled before a control
+    # verb opened or closed the loop must not feed the new closing's divergence test
+    pipeline = toy_pipeline()[0]
+    window = pipeline.safety.config.window
+    n_act = pipeline.flat.size
+
+    def snapshots(n: int, generation: int):
+        y = np.full((n, n_act), 0.01, np.float32)
+        commands = np.tile(pipeline.commands, (n, 1))
+        return pipeline.review_snapshots(y, commands, np.zeros(n, np.int64), np.ones(n, bool),
+                                         np.full(n, generation, np.int64))
+
+    pipeline.close(open_loop_level=1e-12)
+    old = pipeline.generation
+    residual, wfe, current, tripped, reason = snapshots(3, old)
+    assert current.all() and (wfe > 0).all() and tripped == -1  # the window is not full yet
+    expected = (np.full(n_act, 0.01, np.float32) @ pipeline._control.proj.T) * pipeline._control.weights
+    np.testing.assert_allclose(residual[0], expected, rtol=1e-6)
+    pipeline.open(reset=False)
+    pipeline.close(open_loop_level=1e-12)
+    assert pipeline.generation != old
+    residual, wfe, current, tripped, reason = snapshots(3 * window, old)  # three stale divergent windows
+    assert not current.any() and tripped == -1 and reason is None
+    residual, wfe, current, tripped, reason = snapshots(window + 5, pipeline.generation)  # this closing's
+    assert current.all() and tripped == window - 1 and "open-loop level" in reason
+    assert pipeline.closed  # the caller opens it, under the frame lock

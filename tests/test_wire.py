@@ -350,3 +350,31 @@ def test_batched_zenoh_copies_reach_every_kind_of_subscriber_in_order(sessions) 
         sub.close()
         latest.close()
     assert sub.rejects.total == 0
+
+
+def test_put_many_sends_rows_with_their_own_stamps_in_capped_batches(sessions) -> None:
+    """The RTC's review thread publishes the residuals of every frame it caught up on at once: each row a
+    sample with its own frame and stamps, in messages of at most ``per_message`` samples."""
+    a, b = sessions
+    key = keys.key("rtc", "residual", root=unique_root())
+    got: list[wire.Sample] = []
+    messages: list[int] = []
+    sub = bus.subscribe(b, key, lambda s, r: s is not None and got.append(s))
+    raw = b.declare_subscriber(key, lambda zs: messages.append(len(zs.attachment.to_bytes()) // wire.HEADER_SIZE))
+    pub = bus.Publisher.declare(a, key, congestion=zenoh.CongestionControl.BLOCK)
+    try:
+        assert pub.wait_matched(5.0)
+        rows = np.arange(40 * 3, dtype=np.float32).reshape(40, 3)
+        frames = np.arange(100, 140) * 5
+        pub.put_many(rows, frames, frames + 1, frames + 2, frames + 3, per_message=16)
+        pub.put_many(rows[:1], frames[:1] + 1000, frames[:1], frames[:1], frames[:1])  # one row: one sample
+        assert wait_until(lambda: len(got) == 41, 5.0), len(got)
+    finally:
+        pub.close()
+        sub.close()
+        raw.undeclare()
+    assert [s.frame for s in got] == [*frames.tolist(), 1500]
+    assert all(s.t_exposure_ns == s.frame + 1 and s.t_readout_ns == s.frame + 2 and s.t_aux_ns == s.frame + 3
+               for s in got[:40])
+    np.testing.assert_array_equal(np.stack([s.array for s in got[:40]]), rows)
+    assert sorted(messages) == [1, 8, 16, 16]

@@ -10,12 +10,17 @@ meanwhile), checks each as the Python queue does (the wire checks, NaN,
 then the frame's shape and dtype), takes the newest, refuses a stale one,
 runs ``rtc.kernels.react``, sends the commands to the DM's link, puts
 their Zenoh copy on a :class:`rtc.transport.native.Ring`, and writes the
-frame's latency stamps into a ring of its own. What stays Python runs
-between two calls of :func:`serve`, which comes back:
+frame's latency stamps into a ring of its own. A frame to review (every
+``n``-th above ``runtime.rtc.residual_max_hz``) goes as a snapshot (its
+correction ``y``, the commands in force, its stamps and state) into
+:class:`Reviews`, whose Python thread runs the review: the telemetry, the
+safety test (a trip takes the frame lock, opens the loop and sends the
+flat), the residual's publication. So the frame thread never runs Python
+for a frame it handles (up to 2026-12-24 it did for every reviewed one, and
+at 5 kHz that cost it most of its missed frames: docs/performance.md).
+What stays Python runs between two calls of :func:`serve`, which comes
+back:
 
-* after a frame to review (every ``n``-th above ``runtime.rtc.residual_max_hz``):
-  the telemetry, the safety test (a trip opens the loop and sends the
-  flat), the residual's publication, off the critical path as before;
 * when another thread asks for the frame lock (``FrameLock``): a control
   verb, the status, the telemetry; the loop's state is theirs until they
   let go;
@@ -43,8 +48,8 @@ log = logging.getLogger(__name__)
 
 (ST_LAST_FRAME, ST_LAST_T_PUB, ST_FLIP, ST_CLOSED, ST_CLIPPED, ST_DARK, ST_FRAMES, ST_COMMANDS, ST_STALE,
  ST_MISSED, ST_SUPERSEDED, ST_RECEIVED, ST_VIA_LINK, ST_VIA_BUS, ST_POLLED, ST_DUE_NS, ST_IDS, ST_STAMPS,
- ST_KEPT, ST_LAST_CODE, ST_LAST_SIZE, ST_T_KEPT) = range(22)
-ST_LEN = 22
+ ST_KEPT, ST_LAST_CODE, ST_LAST_SIZE, ST_T_KEPT, ST_GENERATION) = range(23)
+ST_LEN = 23
 SILENCE_NS = 20_000_000  # serve() comes back to Python after this long with nothing on either socket
 COUNTED = {"frames": ST_FRAMES, "commands": ST_COMMANDS, "stale": ST_STALE, "missed": ST_MISSED}  # FramePath.counts
 STAMP_COLS = 7  # frame, then exposure, readout, wfs_publish, receive, compute, command (rtc.latency.STAMPS)
@@ -52,7 +57,12 @@ STAMP_COLS = 7  # frame, then exposure, readout, wfs_publish, receive, compute, 
 REJECT_REASONS = native.REASONS
 _SHAPE, _DTYPE = native.REASONS.index(wire.Reason.SHAPE_MISMATCH), native.REASONS.index(wire.Reason.DTYPE_MISMATCH)
 # serve()'s return: why it came back
-STOPPED, SILENT, REVIEW, WANTED, HANDOVER = range(5)
+STOPPED, SILENT, WANTED, HANDOVER = range(4)
+# a review snapshot's stamps and state (Reviews.meta's columns)
+RV_FRAME, RV_T_EXP, RV_T_READ, RV_T_DONE, RV_CLOSED, RV_CLIPPED, RV_GENERATION = range(7)
+RV_LEN = 7
+REVIEW_SLOTS = 256  # snapshots the review thread may fall behind by before one is lost (256 ms at 1 kHz)
+REVIEW_PRIORITY_BELOW = 2  # the review thread's SCHED_FIFO priority: the frame thread's less this
 IDS = 64  # identities noted per read of a socket
 # identities of the last frames the link brought, which the Zenoh forwarder drops the copies of: at 5 kHz,
 # with the copies in 2 ms batches and a forwarder thread held up on a full machine, copies came more than
@@ -94,6 +104,26 @@ def _react(row: np.ndarray, code: int, size: int, index: np.ndarray, v: np.ndarr
 
 
 @njit(nogil=True, cache=True)
+def _note_review(y: np.ndarray, commands: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int,
+                 t_done: int, st: np.ndarray, rv_y: np.ndarray, rv_cmd: np.ndarray, rv_meta: np.ndarray,
+                 rv_ctl: np.ndarray, rv_fd: int, rv_address: np.ndarray) -> None:
+    """A reviewed frame's snapshot into the next slot of :class:`Reviews`, then wake its thread."""
+    seq = rv_ctl[0]
+    k = seq % rv_y.shape[0]
+    rv_y[k, :] = y
+    rv_cmd[k, :] = commands
+    rv_meta[k, RV_FRAME] = frame
+    rv_meta[k, RV_T_EXP] = t_exposure_ns
+    rv_meta[k, RV_T_READ] = t_readout_ns
+    rv_meta[k, RV_T_DONE] = t_done
+    rv_meta[k, RV_CLOSED] = st[ST_CLOSED]
+    rv_meta[k, RV_CLIPPED] = st[ST_CLIPPED]
+    rv_meta[k, RV_GENERATION] = st[ST_GENERATION]
+    rv_ctl[0] = seq + 1  # x86: the slot is visible before the count (stores are not reordered)
+    native.signal(rv_fd, rv_address)
+
+
+@njit(nogil=True, cache=True)
 def _seen(meta: np.ndarray, id_ring: np.ndarray) -> bool:
     """Whether the kept datagram (``meta``) is one the link brought (its identity is in ``id_ring``)."""
     frame, t_pub = meta[native.META_FRAME], meta[native.META_T_PUB]
@@ -129,20 +159,22 @@ def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: i
             y: np.ndarray, u: np.ndarray, leak: float, flat: np.ndarray, outs: np.ndarray, last: np.ndarray,
             st: np.ndarray, stamps: np.ndarray, cmd_out: np.ndarray, dm_fd: int, dm_address: np.ndarray,
             cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
-            window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray) -> bool:
-    """One kept frame, as ``FramePath.on_frame`` handles it in real time; whether it is one to review."""
+            window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray, rv_y: np.ndarray,
+            rv_cmd: np.ndarray, rv_meta: np.ndarray, rv_ctl: np.ndarray, rv_fd: int, rv_address: np.ndarray) -> None:
+    """One kept frame, as ``FramePath.on_frame`` handles it in real time; every ``review_every``-th (by its
+    counter) goes to the review (:func:`_note_review`)."""
     frame = meta[native.META_FRAME]
     t_pub = meta[native.META_T_PUB]
     if frame == st[ST_LAST_FRAME] and t_pub == st[ST_LAST_T_PUB]:  # a copy of the frame handled (both ways)
         st[ST_SUPERSEDED] += good
-        return False
+        return
     st[ST_SUPERSEDED] += good - 1
     if via == ST_VIA_BUS and t_pub <= st[ST_LAST_T_PUB]:  # a Zenoh copy older than the frame handled
         st[ST_SUPERSEDED] += 1
-        return False
+        return
     if frame <= st[ST_LAST_FRAME]:
         st[ST_STALE] += 1
-        return False
+        return
     if st[ST_LAST_FRAME] >= 0:
         st[ST_MISSED] += frame - st[ST_LAST_FRAME] - 1
     st[ST_LAST_FRAME] = frame
@@ -184,7 +216,9 @@ def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: i
     native.copy_into(last, 0, row, n_bytes)
     st[ST_LAST_CODE] = code
     st[ST_LAST_SIZE] = size
-    return frame % review_every == 0
+    if frame % review_every == 0:
+        _note_review(y, outs[1 - flip], frame, meta[native.META_T_EXP], meta[native.META_T_READ], t_done, st, rv_y,
+                     rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
 
 
 @njit(nogil=True, cache=True)
@@ -197,7 +231,8 @@ def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, any_shap
           last: np.ndarray, st: np.ndarray, stamps: np.ndarray, cmd_out: np.ndarray, dm_fd: int,
           dm_address: np.ndarray, cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray,
           ring_ctl: np.ndarray, window_ns: int, signal_fd: int, signal_address: np.ndarray, wanted: np.ndarray,
-          stop: np.ndarray, ts: np.ndarray) -> int:
+          stop: np.ndarray, ts: np.ndarray, rv_y: np.ndarray, rv_cmd: np.ndarray, rv_meta: np.ndarray,
+          rv_ctl: np.ndarray, rv_fd: int, rv_address: np.ndarray) -> int:
     """The frame loop, until it has something for Python (the module docstring; the return says what).
 
     ``fd``: the link's socket; ``fwd_fd``: the Zenoh forwarder's. With ``handover`` every kept frame comes
@@ -237,19 +272,16 @@ def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, any_shap
             st[ST_SUPERSEDED] += max(good, 0) + max(fwd_good, 0) - 1
             st[ST_T_KEPT] = t_receive if kept >= 0 else fwd_t
             return HANDOVER
-        review = False
         if kept >= 0:
-            review = _handle(rows[kept], good, meta, t_receive, ST_VIA_LINK, polled, period_ns, review_every,
-                             index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs,
-                             last, st, stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths,
-                             ring_ctl, window_ns, signal_fd, signal_address, ts)
+            _handle(rows[kept], good, meta, t_receive, ST_VIA_LINK, polled, period_ns, review_every, index, v,
+                    matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs, last, st, stamps,
+                    cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd,
+                    signal_address, ts, rv_y, rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
         if fwd_kept >= 0:
-            review = _handle(fwd_rows[fwd_kept], fwd_good, fwd_meta, fwd_t, ST_VIA_BUS, False, period_ns,
-                             review_every, index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak,
-                             flat, outs, last, st, stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots,
-                             ring_lengths, ring_ctl, window_ns, signal_fd, signal_address, ts) or review
-        if review:
-            return REVIEW
+            _handle(fwd_rows[fwd_kept], fwd_good, fwd_meta, fwd_t, ST_VIA_BUS, False, period_ns, review_every, index,
+                    v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs, last, st, stamps,
+                    cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd,
+                    signal_address, ts, rv_y, rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
     return STOPPED if stop[0] != 0 else WANTED
 
 
@@ -266,6 +298,82 @@ class Rejects:
     @property
     def total(self) -> int:
         return int(self._counts.sum()) + self._forwarder.total
+
+
+class Reviews:
+    """The reviewed frames' snapshots, from the compiled loop (:func:`_note_review`) to a Python thread.
+
+    The loop writes each snapshot into the next of ``slots`` slots and wakes the thread with an empty
+    datagram on a socket of this object's own. The thread (:meth:`run`) hands the snapshots not yet
+    reviewed, oldest first, to ``review(y, commands, meta)`` all at once (copies, one row per snapshot;
+    ``meta``: the ``RV_*`` columns), so that a thread that fell behind catches up in one pass. Snapshots it
+    fell more than ``slots`` behind on, or that were overwritten while it copied them, are lost and
+    counted in :attr:`lost`.
+    """
+
+    def __init__(self, n_act: int, slots: int = REVIEW_SLOTS) -> None:
+        self.y = np.zeros((slots, n_act), np.float32)
+        self.commands = np.zeros((slots, n_act), np.float32)
+        self.meta = np.zeros((slots, RV_LEN), np.int64)
+        self.ctl = np.zeros(1, np.int64)  # snapshots written
+        self.done = 0  # snapshots taken
+        self.lost = 0
+        self._waker = native.Waker("reviews", 0.1)
+        self.signal_fd, self.signal_address = self._waker.signal_fd, self._waker.signal_address
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.policy = "other"
+
+    def start(self, review, realtime: int = 0) -> None:
+        """Review on a thread of its own, at ``SCHED_FIFO`` priority ``realtime`` (0: the caller's policy)."""
+        self._thread = threading.Thread(target=self.run, args=(review, realtime), name="rtc review", daemon=True)
+        self._thread.start()
+
+    def run(self, review, realtime: int = 0) -> None:
+        if realtime:
+            sched.set_realtime(realtime)
+        self.policy = sched.policy()
+        while not self._stop.is_set():
+            sock = self._waker.sock
+            try:
+                sock.recv(1)
+                sock.setblocking(False)
+                while True:  # the other wake-ups queued so far: this pass takes what they announce
+                    sock.recv(1)
+            except (BlockingIOError, TimeoutError, OSError):
+                pass
+            sock.settimeout(0.1)
+            if self._stop.is_set():
+                break
+            try:
+                self.drain(review)
+            except Exception:  # noqa: BLE001 - one failed review must not end the thread
+                log.exception("reviewing frames failed")
+
+    def drain(self, review) -> int:
+        """Review every snapshot written since the last call; how many."""
+        seq = int(self.ctl[0])
+        k = len(self.meta)
+        start = max(self.done, seq - k)
+        self.lost += start - self.done
+        self.done = seq
+        if start == seq:
+            return 0
+        rows = np.arange(start, seq) % k
+        y, commands, meta = self.y[rows], self.commands[rows], self.meta[rows]  # copies
+        overwritten = max(0, int(self.ctl[0]) - k - start)  # written again while being copied: the oldest
+        self.lost += min(overwritten, rows.size)
+        if overwritten >= rows.size:
+            return 0
+        review(y[overwritten:], commands[overwritten:], meta[overwritten:])
+        return rows.size - overwritten
+
+    def close(self) -> None:
+        self._stop.set()
+        self._waker.wake()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        self._waker.close()
 
 
 class RtcNativePath:
@@ -328,6 +436,7 @@ class RtcNativePath:
         self._ts_python = np.zeros(2, np.int64)
         self.period_ns, self.lead_ns, self.realtime = period_ns, lead_ns, realtime
         self.policy = "other"
+        self.reviews = Reviews(n_act)
         self.bus = Forwarder(session, frame_key, frame_link, self.id_ring)  # what only Zenoh brings
         self.rejects = Rejects(self.counts, self.bus.rejects)
         self._thread: threading.Thread | None = None
@@ -349,6 +458,16 @@ class RtcNativePath:
     @property
     def polled(self) -> int:
         return int(self.st[ST_POLLED])
+
+    @property
+    def review_policy(self) -> str:
+        """The review thread's scheduling policy and priority."""
+        return self.reviews.policy
+
+    @property
+    def reviews_lost(self) -> int:
+        """Reviewed frames' snapshots the review thread lost (it fell :data:`REVIEW_SLOTS` behind)."""
+        return self.reviews.lost
 
     @property
     def linked(self) -> bool:
@@ -378,10 +497,14 @@ class RtcNativePath:
         return n
 
     # --- the frame thread
-    def start(self, turn) -> None:
+    def start(self, turn, review) -> None:
         """Serve on a thread of its own, from the first frame sent after this call (:meth:`discard_queued`);
-        ``turn(self)`` runs :func:`serve` once and what follows it."""
+        ``turn(self)`` runs :func:`serve` once and what follows it; ``review(y, commands, meta)`` reviews each
+        snapshot of :class:`Reviews` on the review thread."""
         self.discard_queued()
+        # below the frame thread and Zenoh's threads (bus_priority, one below it by default), above every
+        # other thread: on a full machine, at a normal priority, it fell seconds behind
+        self.reviews.start(review, max(0, self.realtime - REVIEW_PRIORITY_BELOW) if self.realtime else 0)
 
         def run() -> None:
             if self.realtime:
@@ -419,7 +542,8 @@ class RtcNativePath:
                      n_valid, n_bias, y, u, leak, flat, outs, dry[0], dry[1], dry[2], self.last, self.st,
                      self.stamps, self.cmd_out, self._dm_fd, self._dm_address, self.cmd_shape, self.ring.slots,
                      self.ring.lengths, self.ring.ctl, self.window_ns, self.ring.signal_fd,
-                     self.ring.signal_address, wanted, self.stop, self.ts)
+                     self.ring.signal_address, wanted, self.stop, self.ts, self.reviews.y, self.reviews.commands,
+                     self.reviews.meta, self.reviews.ctl, self.reviews.signal_fd, self.reviews.signal_address)
 
     def handed_over(self) -> tuple[wire.Sample, int]:
         """The frame :func:`serve` handed over, and when it was received."""
@@ -455,6 +579,7 @@ class RtcNativePath:
         self._link.wake()
         if self._thread is not None:
             self._thread.join(2.0)
+        self.reviews.close()
         self.bus.close()
         self.ring.close()
         self._link.close()

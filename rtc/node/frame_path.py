@@ -10,7 +10,8 @@ above ``runtime.rtc.residual_max_hz`` on every n-th frame only), stamp the
 latency log, publish the per-mode residual. In lockstep it runs
 ``Pipeline.step`` whole and commands on every frame, exactly as
 ``LockstepLoop`` applies every result. The DM's ``ghost/dm/state`` closes the
-latency chain.
+latency chain. Frames the compiled loop handles (``rtc.node.frame_native``)
+are reviewed from snapshots on a thread of their own (:meth:`FramePath.native_review`).
 
 Everything the control verbs and the status change or read is here too, and
 they take :attr:`FramePath.lock` for it: held only for short, bounded work.
@@ -50,6 +51,12 @@ class FrameLock:
     frames, and :attr:`wake` interrupts the loop's wait; the loop then lets go and, before it takes the
     lock again (:meth:`for_loop`), waits until nobody wants it. Without a compiled loop (:attr:`wake` None)
     this is a plain reentrant lock.
+
+    :attr:`review` guards what the loop itself never touches and its review thread does while the loop
+    runs: the safety test's state, the loop's generation and the residual statistics. Whoever holds both
+    took the frame lock first: every thread that takes the frame lock (:meth:`__enter__`) takes this one
+    right after it, and so does the loop's own thread when it reviews a frame handed over to Python; the
+    review thread takes it alone, and the frame lock only with it released.
     """
 
     def __init__(self) -> None:
@@ -60,6 +67,8 @@ class FrameLock:
         self._owner: int | None = None
         self._depth = 0
         self._asked = False
+        self._reviewing = False  # whether this holder took :attr:`review` too (not the compiled loop)
+        self.review = threading.RLock()
 
     def __enter__(self) -> FrameLock:
         me = threading.get_ident()
@@ -72,7 +81,8 @@ class FrameLock:
                 self.wanted[0] += 1
             self.wake()
         self._lock.acquire()
-        self._owner, self._depth, self._asked = me, 1, asked
+        self.review.acquire()  # after the frame lock, as the loop's thread takes it in a hand-over (on_frame)
+        self._owner, self._depth, self._asked, self._reviewing = me, 1, asked, True
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -81,6 +91,8 @@ class FrameLock:
             return
         asked = self._asked
         self._owner = None
+        if self._reviewing:
+            self.review.release()
         self._lock.release()
         if asked:
             with self._cv:
@@ -94,7 +106,7 @@ class FrameLock:
             while self.wanted[0] > 0:
                 self._cv.wait(0.1)
         self._lock.acquire()
-        self._owner, self._depth, self._asked = threading.get_ident(), 1, False
+        self._owner, self._depth, self._asked, self._reviewing = threading.get_ident(), 1, False, False
         try:
             yield
         finally:
@@ -203,13 +215,15 @@ class FramePath:
                 if was_closed:
                     t_command = self.send(commands, sample, t_done)
                 if reviewed:  # above residual_max_hz: every n-th frame
-                    result = self._review(commands, was_closed, f, sample.t_exposure_ns, sample.t_readout_ns)
+                    with self.lock.review:  # (the compiled loop's review thread may still be finishing)
+                        result = self._review(commands, was_closed, f, sample.t_exposure_ns, sample.t_readout_ns)
             with self.latency_lock:
                 self.latency.record(f, sample.t_exposure_ns, sample.t_readout_ns, sample.t_publish_ns, t_receive,
                                     t_done, t_command)
             self.counts["frames"] += 1
             if reviewed:
-                self._reviewed(result, f, sample.t_exposure_ns, sample.t_readout_ns, t_done)
+                with self.lock.review:
+                    self._reviewed(result, f, sample.t_exposure_ns, sample.t_readout_ns, t_done)
 
     def _review(self, commands: np.ndarray, was_closed: bool, f: int, t_exposure_ns: int,
                 t_readout_ns: int) -> StepResult:
@@ -245,7 +259,7 @@ class FramePath:
         native.warm(self.pipeline.loop_parts(), self.residual_every)
         self.native = native
         self.lock.wake = native.wake
-        native.start(self.native_turn)
+        native.start(self.native_turn, self.native_review)
 
     def native_turn(self, native: Any) -> None:
         """One call of the compiled loop under the frame lock, then what it came back for."""
@@ -255,6 +269,7 @@ class FramePath:
             closed = pipe.closed
             st = native.st
             st[fn.ST_CLOSED] = closed
+            st[fn.ST_GENERATION] = pipe.generation
             st[fn.ST_LAST_FRAME] = self.last_frame
             for name, at in fn.COUNTED.items():
                 st[at] = self.counts[name]
@@ -266,13 +281,45 @@ class FramePath:
             if int(st[fn.ST_FRAMES]) != handled:
                 pipe.loop_done(int(st[fn.ST_FLIP]), int(st[fn.ST_CLIPPED]), bool(st[fn.ST_DARK]))
             with self.latency_lock:
-                last = self.take_stamps()
+                self.take_stamps()
             if why == fn.HANDOVER:
                 self.on_frame(*native.handed_over())
-            elif why == fn.REVIEW and last is not None:
-                f, t_exposure_ns, t_readout_ns, t_done = last
-                self._reviewed(self._review(pipe.commands, closed, f, t_exposure_ns, t_readout_ns), f,
-                               t_exposure_ns, t_readout_ns, t_done)
+
+    def native_review(self, y: np.ndarray, commands: np.ndarray, meta: np.ndarray) -> None:
+        """The review of frames the compiled loop handled, from their snapshots (``rtc.node.frame_native.Reviews``,
+        on the review thread; one row per frame, oldest first): what :meth:`on_frame` does after the command,
+        for all of them at once, the frame lock taken only for a trip. A trip opens the loop only if no
+        control verb opened or closed it since that frame; frames after it are not added to the statistics.
+        """
+        with self.latency_lock:
+            self.take_stamps()
+        closed = meta[:, fn.RV_CLOSED] != 0
+        frames, t_exp, t_read, t_done = (meta[:, c] for c in (fn.RV_FRAME, fn.RV_T_EXP, fn.RV_T_READ, fn.RV_T_DONE))
+        with self.lock.review:  # not the frame lock: the loop runs on
+            pipe = self.pipeline
+            residual, wfe, current, tripped, reason = pipe.review_snapshots(
+                y, commands, meta[:, fn.RV_CLIPPED], closed, meta[:, fn.RV_GENERATION])
+            counted = len(meta) if tripped < 0 else tripped + 1
+            for i in np.flatnonzero(current[:counted]):  # a frame of a generation since ended starts no statistic
+                self.stats.add(float(wfe[i]), residual[i], bool(closed[i]) and i != tripped)
+        if tripped >= 0:  # first: nothing after this may keep a trip from opening the loop
+            self._trip(pipe, int(frames[tripped]), int(t_exp[tripped]), int(t_read[tripped]),
+                       int(meta[tripped, fn.RV_GENERATION]), reason)
+        self._residual.put_many(residual, frames, t_exp, t_read, t_done)
+
+    def _trip(self, pipe: Pipeline, f: int, t_exposure_ns: int, t_readout_ns: int, generation: int,
+              reason: str | None) -> None:
+        """Open the loop on the review thread's trip at frame ``f`` and send the flat, unless a control verb
+        opened or closed it since that frame."""
+        with self.lock:  # the compiled loop comes out; the trip's flat goes as the Python path sends it
+            if pipe is not self.pipeline or pipe.generation != generation or not pipe.closed:
+                return
+            pipe.open(reset=True)
+            self._send(pipe.commands, f, t_exposure_ns, t_readout_ns, time.time_ns())
+            self.counts["divergences"] += 1
+            self.last_divergence = {"frame": f, "reason": reason}
+            self.stats.opened()
+            self._event("loop_opened", frame=f, reason=reason, divergence=True)
 
     def take_stamps(self) -> tuple[int, int, int, int] | None:
         """The compiled loop's new latency stamps into the log (the caller holds :attr:`latency_lock`); the

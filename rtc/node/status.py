@@ -98,6 +98,8 @@ class Reporter:
                       "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
                       "frames_polled": self.frames.polled, "frame_path": p.frame_path,
                       "frames_before_start": self.frames.queued_at_start,
+                      "reviews_lost": getattr(self.frames, "reviews_lost", 0),
+                      "review_sched": getattr(self.frames, "review_policy", None),
                       "rate_hz": rate_since(p.counts["frames"], p.t0_ns),
                       "counted_s": (time.time_ns() - p.t0_ns) / 1e9,  # since the counters' last reset
                       "wfe_ol": p.stats.ol.mean, "wfe_cl": p.stats.cl.mean,

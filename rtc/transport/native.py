@@ -504,6 +504,12 @@ RING_SEQ, RING_SIGNALLED, RING_T_FIRST = 0, 1, 2  # Ring.ctl: samples put, put w
 
 
 @njit(nogil=True, cache=True)
+def signal(signal_fd: int, signal_address: np.ndarray) -> None:
+    """An empty datagram to ``signal_address`` from ``signal_fd``: wakes the thread that waits on it."""
+    _sendto(signal_fd, signal_address.ctypes.data, 0, MSG_DONTWAIT, signal_address.ctypes.data, signal_address.size)
+
+
+@njit(nogil=True, cache=True)
 def ring_put(slots: np.ndarray, lengths: np.ndarray, ctl: np.ndarray, src: np.ndarray, n: int, window_ns: int,
              t_ns: int, signal_fd: int, signal_address: np.ndarray) -> None:
     """Copy the datagram ``src[:n]`` into the ring's next slot, then wake its publisher (an empty datagram
@@ -518,6 +524,30 @@ def ring_put(slots: np.ndarray, lengths: np.ndarray, ctl: np.ndarray, src: np.nd
     if window_ns == 0 or t_ns - ctl[RING_T_FIRST] >= window_ns:
         ctl[RING_SIGNALLED] = seq + 1
         _sendto(signal_fd, src.ctypes.data, 0, MSG_DONTWAIT, signal_address.ctypes.data, signal_address.size)
+
+
+class Waker:
+    """A datagram socket bound to an address of its own, which a Python thread waits on (:attr:`sock`) and
+    compiled code wakes with :func:`signal` (or :func:`ring_put`) from :attr:`signal_fd` to
+    :attr:`signal_address`."""
+
+    def __init__(self, name: str, timeout_s: float) -> None:
+        address = f"\0ghost-{name}:{os.getpid()}:{id(self)}".encode()
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self.sock.bind(address)
+        self.sock.settimeout(timeout_s)
+        self.signal_fd = self.sock.fileno()  # sending to its own address from this socket
+        self.signal_address = sockaddr(address)
+
+    def wake(self) -> None:
+        """Wake the waiting thread from Python."""
+        try:
+            self.sock.sendto(b"", self.signal_address[2:].tobytes())
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        self.sock.close()
 
 
 class Ring:
@@ -538,13 +568,8 @@ class Ring:
         self.ctl = np.zeros(4, np.int64)
         self.messages = self.samples = self.dropped = 0
         self._done = 0
-        address = f"\0ghost-ring:{os.getpid()}:{id(self)}:{name}".encode()
-        self._wake = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-        self._wake.bind(address)
-        timeout = max(window_ns / 1e9, 0.02)
-        self._wake.settimeout(timeout)
-        self.signal_fd = self._wake.fileno()  # sending to its own address from this socket
-        self.signal_address = sockaddr(address)
+        self._waker = Waker(f"ring:{name}", max(window_ns / 1e9, 0.02))
+        self.signal_fd, self.signal_address = self._waker.signal_fd, self._waker.signal_address
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self.run, name=f"ring {name}", daemon=True)
         self._thread.start()
@@ -552,7 +577,7 @@ class Ring:
     def run(self) -> None:
         while not self._stop.is_set():
             try:
-                self._wake.recv(1)
+                self._waker.sock.recv(1)
                 quiet_ns = 0
             except (TimeoutError, OSError):
                 quiet_ns = self.window_ns
@@ -591,12 +616,9 @@ class Ring:
 
     def close(self) -> None:
         self._stop.set()
-        try:
-            self._wake.sendto(b"", self.signal_address[2:].tobytes())
-        except OSError:
-            pass
+        self._waker.wake()
         self._thread.join(2.0)
-        self._wake.close()
+        self._waker.close()
 
 
 WARM_UP_PARTS = ("link", "stamps", "unseen")
