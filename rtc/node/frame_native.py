@@ -334,15 +334,10 @@ class Reviews:
             sched.set_realtime(realtime)
         self.policy = sched.policy()
         while not self._stop.is_set():
-            sock = self._waker.sock
-            try:
-                sock.recv(1)
-                sock.setblocking(False)
-                while True:  # the other wake-ups queued so far: this pass takes what they announce
-                    sock.recv(1)
-            except (BlockingIOError, TimeoutError, OSError):
+            try:  # a wake-up whose snapshots an earlier pass took makes an empty pass
+                self._waker.sock.recv(1)
+            except (TimeoutError, OSError):
                 pass
-            sock.settimeout(0.1)
             if self._stop.is_set():
                 break
             try:

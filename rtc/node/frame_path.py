@@ -291,8 +291,6 @@ class FramePath:
         for all of them at once, the frame lock taken only for a trip. A trip opens the loop only if no
         control verb opened or closed it since that frame; frames after it are not added to the statistics.
         """
-        with self.latency_lock:
-            self.take_stamps()
         closed = meta[:, fn.RV_CLOSED] != 0
         frames, t_exp, t_read, t_done = (meta[:, c] for c in (fn.RV_FRAME, fn.RV_T_EXP, fn.RV_T_READ, fn.RV_T_DONE))
         with self.lock.review:  # not the frame lock: the loop runs on
@@ -321,17 +319,13 @@ class FramePath:
             self.stats.opened()
             self._event("loop_opened", frame=f, reason=reason, divergence=True)
 
-    def take_stamps(self) -> tuple[int, int, int, int] | None:
-        """The compiled loop's new latency stamps into the log (the caller holds :attr:`latency_lock`); the
-        last frame's (frame, exposure, readout, compute) stamps, or None."""
+    def take_stamps(self) -> None:
+        """The compiled loop's new latency stamps into the log (the caller holds :attr:`latency_lock`)."""
         if self.native is None:
-            return None
+            return
         frames, stamps = self.native.new_stamps()
-        if frames.size == 0:
-            return None
-        self.latency.record_many(frames, stamps)
-        last = stamps[-1]
-        return int(frames[-1]), int(last[0]), int(last[1]), int(last[4])
+        if frames.size:
+            self.latency.record_many(frames, stamps)
 
     def local_frame(self) -> int:
         """The next frame counter of a command no WFS frame caused (``RTC_LOCAL_FRAME0`` + n)."""

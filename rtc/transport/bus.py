@@ -356,10 +356,10 @@ class Publisher:
     def put_many(self, arrays: np.ndarray, frames: np.ndarray, t_exposure_ns: np.ndarray, t_readout_ns: np.ndarray,
                  t_aux_ns: np.ndarray, per_message: int = 16) -> None:
         """Publish the rows of ``arrays``, each a sample with its own stamps, on Zenoh in batch messages of at
-        most ``per_message`` samples (one row: a message of its own; with a link, each row as :meth:`put`
+        most ``per_message`` samples (a batch of one is a plain message; with a link, each row as :meth:`put`
         sends it). The cap keeps each message the size of the loop streams' batches: Zenoh's ``DROP``
         congestion control dropped whole batches of hundreds of samples."""
-        if self.link is not None or len(arrays) == 1:
+        if self.link is not None:
             for a, f, e, r, x in zip(arrays, frames, t_exposure_ns, t_readout_ns, t_aux_ns):
                 self.put(a, int(f), int(e), int(r), int(x))
             return
@@ -367,12 +367,8 @@ class Publisher:
         items = [wire.encode(a, int(f), int(e), int(r), t_publish_ns, int(x))
                  for a, f, e, r, x in zip(arrays, frames, t_exposure_ns, t_readout_ns, t_aux_ns)]
         for start in range(0, len(items), per_message):
-            chunk = items[start:start + per_message]
-            if len(chunk) == 1:
-                self._pub.put(chunk[0][0], attachment=chunk[0][1])
-            else:
-                payload, attachment = wire.encode_batch(chunk)
-                self._pub.put(payload, attachment=attachment)
+            payload, attachment = wire.encode_batch(items[start:start + per_message])
+            self._pub.put(payload, attachment=attachment)
 
     def put_encoded(self, payload: bytes, attachment: bytes | None) -> None:
         """Publish already-encoded bytes (e.g. replay, or fault injection in tests)."""

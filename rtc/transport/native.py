@@ -523,7 +523,7 @@ def ring_put(slots: np.ndarray, lengths: np.ndarray, ctl: np.ndarray, src: np.nd
     ctl[RING_SEQ] = seq + 1  # x86: the slot's bytes are visible before the count (stores are not reordered)
     if window_ns == 0 or t_ns - ctl[RING_T_FIRST] >= window_ns:
         ctl[RING_SIGNALLED] = seq + 1
-        _sendto(signal_fd, src.ctypes.data, 0, MSG_DONTWAIT, signal_address.ctypes.data, signal_address.size)
+        signal(signal_fd, signal_address)
 
 
 class Waker:
