@@ -31,15 +31,20 @@ class Rig:
         root = f"t{uuid.uuid4().hex[:10]}"
         self.command_key, self.state_key = keys.key("dm", "command", root=root), keys.key("dm", "state", root=root)
         self.command_link = local_link.link_address(1, self.command_key)
-        self.wfs = local_link.LinkReceiver(local_link.link_address(1, self.state_key), timeout_s=1.0)
-        self.state_pub = bus.Publisher.declare(self.a, self.state_key, link=local_link.LinkSender(
+        self.wfs = local_link.LinkReceiver(local_link.link_address(1, self.state_key), timeout_s=5.0)
+        # The test's publishers block where the node's drop (zenoh.CongestionControl.DROP): under CPU
+        # starvation Zenoh drops a message its transmit queue cannot take within 1 ms, and these tests
+        # check the DM's rules, not that QoS.
+        block = zenoh.CongestionControl.BLOCK
+        self.state_pub = bus.Publisher.declare(self.a, self.state_key, congestion=block, link=local_link.LinkSender(
             local_link.link_address(1, self.state_key)))
         self.copies: list[wire.Sample] = []
         self.copy_sub = bus.subscribe(self.b, self.state_key, lambda s, r: s is not None and self.copies.append(s))
         self.path = DmNativePath(self.a, self.command_key, self.command_link, self.state_pub, N_ACT,
                                  np.flatnonzero(LAYOUT), LAYOUT.shape, MAX_AGE_NS, 0, 0, window_ns, 0)
         self.rtc = local_link.LinkSender(self.command_link)
-        self.zenoh_rtc = bus.Publisher.declare(self.b, self.command_key)
+        self.zenoh_rtc = bus.Publisher.declare(self.b, self.command_key, congestion=block)
+        assert self.state_pub.wait_matched(5.0)  # the copies' subscriber
 
     def command(self, values: np.ndarray, frame: int, t_publish_ns: int | None = None, link: bool = True) -> bytes:
         payload, attachment = wire.encode(np.asarray(values), frame, 0, 0, t_publish_ns)
@@ -51,7 +56,8 @@ class Rig:
 
     def state(self) -> wire.Sample:
         datagram = self.wfs.recv()
-        assert datagram is not None, "no state on the WFS camera's link"
+        assert datagram is not None, (f"no state on the WFS camera's link: counters {self.path.st.tolist()}, "
+                                      f"rejects {self.path.rejected()}, forwarded {self.path.bus.forwarded}")
         payload, attachment = local_link.split(datagram)
         return wire.decode(payload, attachment, ("<f4", LAYOUT.shape))
 
@@ -131,7 +137,7 @@ def test_the_zenoh_copies_of_fast_states_go_in_batches_in_order(sessions) -> Non
             rig.command(np.full(N_ACT, f / 40, np.float32), f)
             rig.state()
             time.sleep(0.0002)
-        assert wait_until(lambda: len(rig.copies) == 40, 5.0), len(rig.copies)
+        assert wait_until(lambda: len(rig.copies) == 40, 5.0), sorted(set(range(40)) - {c.frame for c in rig.copies})
         assert [s.frame for s in rig.copies] == list(range(40))
         ring = rig.path.ring
         assert ring.samples == 40 and ring.dropped == 0 and ring.messages < 40

@@ -14,6 +14,7 @@ import uuid
 
 import numpy as np
 import pytest
+import zenoh
 
 from rtc.latency import STAMPS
 from rtc.node import frame_native as fn
@@ -38,7 +39,7 @@ class Rig:
         self.frame_key = keys.key("wfs", "frame", root=root)
         self.command_key = keys.key("dm", "command", root=root)
         self.frame_link = local_link.link_address(1, self.frame_key)
-        self.dm = local_link.LinkReceiver(local_link.link_address(1, self.command_key), timeout_s=1.0)
+        self.dm = local_link.LinkReceiver(local_link.link_address(1, self.command_key), timeout_s=5.0)
         self.command = bus.Publisher.declare(self.a, self.command_key, link=local_link.LinkSender(
             local_link.link_address(1, self.command_key)))
         self.residual = bus.Publisher.declare(self.a, keys.key("rtc", "residual", root=root))
@@ -52,7 +53,10 @@ class Rig:
         self.native = RtcNativePath(self.a, self.frame_key, self.frame_link, self.command, self.shape,
                                     int(calibration.flat.size), 0, 0, 0, 0)
         self.wfs = local_link.LinkSender(self.frame_link)
-        self.zenoh_wfs = bus.Publisher.declare(self.b, self.frame_key)
+        # another host's camera: blocks where the node's would drop (under CPU starvation Zenoh drops what its
+        # transmit queue cannot take within 1 ms; these tests check the RTC's rules, not that QoS)
+        self.zenoh_wfs = bus.Publisher.declare(self.b, self.frame_key, congestion=zenoh.CongestionControl.BLOCK)
+        assert self.zenoh_wfs.wait_matched(5.0)
         if attach:
             self.path.attach(self.native)
         self.rng = np.random.default_rng(5)
@@ -188,7 +192,6 @@ def test_frames_queued_before_the_loop_starts_are_dropped_unread(sessions, defau
     # count every frame since as missed
     rig = Rig(sessions, default_config, calibration, static_bench.wfs.detector.bias_adu, attach=False)
     try:
-        assert rig.zenoh_wfs.wait_matched()
         for k in range(3):
             rig.send(rig.frame(), k)
         rig.send(rig.frame(), 3, link=False)  # by Zenoh: the forwarder passes it to the second socket
