@@ -420,6 +420,9 @@ class GatedWriter(RecordingWriter):
         self.gate.wait(10.0)
         return super().write(*args, **kwargs)
 
+    def write_batch(self, *args, **kwargs) -> int:
+        return 0  # every sample through write()
+
 
 @pytest.mark.parametrize("batch", [1, 5])
 def test_a_recorder_that_falls_behind_drops_and_counts_instead_of_growing(sessions, tmp_path: Path,
@@ -460,6 +463,9 @@ class SlowWriter(RecordingWriter):
     def write(self, *args, **kwargs):
         time.sleep(self.seconds)
         return super().write(*args, **kwargs)
+
+    def write_batch(self, *args, **kwargs) -> int:
+        return 0  # every sample through write()
 
 
 def test_a_recorder_far_behind_stops_within_its_budget_and_says_what_it_left_out(sessions, tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ import foxglove
 import numpy as np
 
 from rtc.recording import schemas
+from rtc.recording.batches import LAYOUT, BatchWriter
 from rtc.transport import wire
 
 TopicKind = Literal["array", "table", "json", "value"]
@@ -37,6 +38,7 @@ class Channels:
         self.context = foxglove.Context()
         self._channels: dict[tuple[str, str], foxglove.Channel] = {}
         self._arrays: dict[tuple[str, np.dtype, tuple[int, ...]], tuple[schemas.ArrayEncoder, foxglove.Channel]] = {}
+        self._batches: dict[tuple[str, bytes], BatchWriter] = {}  # by topic and header layout
 
     def _check_open(self) -> None:
         """Raise if the sink is not open (subclasses)."""
@@ -75,7 +77,15 @@ class Channels:
             channel = self._channels.get((topic, encoder.schema)) or self._channel(
                 topic, encoder.schema, "protobuf", schemas.file_descriptor_set(encoder.schema), encoder.metadata())
             entry = self._arrays[key] = (encoder, channel)
+            if encoder.batch is not None:
+                self._batches[(topic, encoder.batch.layout)] = BatchWriter(encoder, channel)
         return entry
+
+    def write_batch(self, topic: str, payload: bytes, attachment: bytes, t_recv_ns: int) -> int:
+        """Write the array samples of one bus message (one or a batch) in compiled code, where the topic
+        already has a channel for their dtype and shape; how many (0: none, for :meth:`write` to do)."""
+        writer = self._batches.get((topic, attachment[LAYOUT]))
+        return 0 if writer is None else writer.write(payload, attachment, t_recv_ns)
 
     def write(self, topic: str, value: wire.Sample | Any, log_time_ns: int) -> None:
         """Write one array sample or JSON value, received at ``log_time_ns``.
@@ -96,3 +106,4 @@ class Channels:
             channel.close()
         self._channels.clear()
         self._arrays.clear()
+        self._batches.clear()

@@ -4,7 +4,8 @@ Zenoh's receive threads never run Python here: each subscription delivers
 into a zenoh FIFO channel (``capacity`` messages, in Rust), a receiver thread
 per subscription takes the bytes out and stamps the receive time into a
 ``queue.SimpleQueue``, and one writer thread decodes, encodes, compresses and
-writes (:class:`rtc.recording.storage.RecordingWriter`). So the receive path never
+writes (:class:`rtc.recording.storage.RecordingWriter`; a stream's batch in one
+compiled call, :mod:`rtc.recording.batches`, once its topic has a channel). So the receive path never
 waits on the disk, nor on the GIL while the writer compresses (with a Python
 callback on zenoh's thread, a busy recorder stalled its links and the
 publishers dropped samples for it). The writer thread also owns every file
@@ -238,6 +239,11 @@ class Recorder:
         with self._count_lock:
             self._queued -= n
         self.received += n
+        if attachment is not None and attachment[:4] == wire.MAGIC:
+            written = self.writer.write_batch(key, payload, attachment, t_recv)  # the compiled path
+            if written:
+                self.written += written
+                return True
         try:
             values = unbatch(key, payload, attachment, t_recv)
             for value, log_time in values:

@@ -163,6 +163,18 @@ def _tag_and_length(cls: type[Message], field: str, n_bytes: int, fill: Any) -> 
     return raw[: len(raw) - n_bytes]
 
 
+@dataclass(frozen=True)
+class BatchParts:
+    """The parts of an :class:`ArrayEncoder`'s messages that do not change from sample to sample."""
+
+    layout: bytes  # the first 24 bytes of every sample's wire header (magic, version, dtype, shape)
+    nbytes: int  # the array's bytes
+    timestamp: bool  # whether the message has a timestamp (field 1) before ``ghost``
+    ghost_tag: bytes  # the ``ghost`` field's tag
+    info_tail: bytes  # ``ghost.FrameInfo``'s dtype and shape, serialised
+    body: bytes  # the constant fields, then the data field's tag and length
+
+
 class ArrayEncoder:
     """Encode one topic's samples of one dtype and shape (see the module docstring)."""
 
@@ -204,6 +216,16 @@ class ArrayEncoder:
         self._stamps = cls()
         self._stamps.ghost.dtype = self.dtype.name
         self._stamps.ghost.shape.extend(self.shape)
+        self.batch = None if self._log10 else self._batch_parts(cls)
+
+    def _batch_parts(self, cls: type[Message]) -> BatchParts:
+        """What :func:`rtc.recording.batches.encode_batch` needs to write this encoder's messages."""
+        tagged = cls()
+        tagged.ghost.SetInParent()
+        _payload, header = wire.encode(np.zeros(self.shape, self.dtype), 0, 0, 0, 0)
+        return BatchParts(layout=header[:24], nbytes=self.nbytes, timestamp=self._timestamp,
+                          ghost_tag=tagged.SerializeToString()[:-1],  # the tag, without the empty field's length
+                          info_tail=self._stamps.ghost.SerializeToString(), body=self._constant + self._prefix)
 
     def metadata(self) -> dict[str, str]:
         """Channel metadata: kind, dtype, shape, quantity and units (of the channel's first sample)."""

@@ -123,7 +123,8 @@ def _u32(b: np.ndarray, o: int) -> int:
 
 
 @njit(nogil=True, cache=True)
-def _i64(b: np.ndarray, o: int) -> int:
+def i64(b: np.ndarray, o: int) -> int:
+    """The little-endian int64 at byte ``o`` of ``b`` (uint8)."""
     v = np.uint64(0)
     for i in range(8):
         v |= np.uint64(b[o + i]) << np.uint64(8 * i)
@@ -228,8 +229,8 @@ def stamps(att: np.ndarray, payload_size: int, frames: np.ndarray, t_aux: np.nda
         total += size
         if total > payload_size:
             return -1 - _BAD_SIZE
-        frames[i] = _i64(att, o + 24)
-        t_aux[i] = _i64(att, o + 56)
+        frames[i] = i64(att, o + 24)
+        t_aux[i] = i64(att, o + 56)
     return k if total == payload_size else -1 - _BAD_SIZE
 
 
@@ -266,8 +267,8 @@ def take(fd: int, rows: np.ndarray, block: bool, want_code: int, want_shape: np.
         t = now_ns(ts)
         received += 1
         if n >= HEADER and n_ids < ids.shape[0]:
-            ids[n_ids, 0] = _i64(row, 24)
-            ids[n_ids, 1] = _i64(row, 48)
+            ids[n_ids, 0] = i64(row, 24)
+            ids[n_ids, 1] = i64(row, 48)
             n_ids += 1
         reason = check(row, n, want_code, want_shape, nonfinite)
         if reason != GOOD:
@@ -308,7 +309,7 @@ def read_meta(b: np.ndarray, n: int, meta: np.ndarray) -> None:
     for d in range(4):
         meta[META_SHAPE + d] = _u32(b, 8 + 4 * d)
     for i in range(5):
-        meta[META_FRAME + i] = _i64(b, 24 + 8 * i)
+        meta[META_FRAME + i] = i64(b, 24 + 8 * i)
 
 
 @njit(nogil=True, cache=True)
@@ -488,7 +489,7 @@ def unseen(att: np.ndarray, id_ring: np.ndarray, out: np.ndarray) -> int:
         o = i * HEADER
         seen = False
         if o + HEADER <= att.size:
-            frame, t_pub = _i64(att, o + 24), _i64(att, o + 48)
+            frame, t_pub = i64(att, o + 24), i64(att, o + 48)
             for j in range(id_ring.shape[0]):
                 if id_ring[j, 0] == frame and id_ring[j, 1] == t_pub:
                     seen = True
