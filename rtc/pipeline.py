@@ -36,6 +36,10 @@ from rtc.reconstructors import PixelPhase, ZwfsTerms, pixel_phase
 from rtc.safety import DivergenceDetector
 
 _NO_SCALE = np.zeros(0, np.float32)  # the row scales of a float32 matrix (Pipeline.loop_parts): none
+# review_snapshots: from this many frames one matrix product; below it one matrix-vector product each,
+# since OpenBLAS's sgemm on 2-5 rows of the residuals' projection took 2-5x as long as that many
+# sgemv (docs/performance.md, "The review's residuals")
+REVIEW_GEMM_ROWS = 8
 
 
 def command_matrix(modal_im: np.ndarray, n_modes: int, rcond: float = 1e-4) -> np.ndarray:
@@ -414,7 +418,13 @@ class Pipeline:
         lock), which start a new generation and re-arm the safety test.
         """
         m = self._control
-        residual = (y @ m.proj.T) * m.weights
+        residual = np.empty((len(y), m.proj.shape[0]), np.float32)
+        if len(y) < REVIEW_GEMM_ROWS:  # one matrix-vector product per frame, as review() computes it
+            for i in range(len(y)):
+                np.dot(m.proj, y[i], out=residual[i])
+        else:
+            np.matmul(y, m.proj.T, out=residual)
+        residual *= m.weights
         wfe = np.sqrt(np.einsum("ij,ij->i", residual, residual, dtype=np.float64))
         tripped, reason = -1, None
         current = generation == self.generation

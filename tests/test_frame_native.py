@@ -356,3 +356,37 @@ def test_a_verb_and_a_frame_handed_over_to_python_never_wait_on_each_other(sessi
         stop.set()
         thread.join(2.0)
         rig.close()
+
+
+def test_reviews_wake_their_thread_once_per_window_and_every_snapshot_is_reviewed() -> None:
+    reviews = fn.Reviews(4, slots=16)
+    st = np.zeros(fn.ST_LEN, np.int64)
+    y = np.zeros(4, np.float32)
+    window = 1_000_000
+
+    def note(frame: int, t_done: int, window_ns: int) -> None:
+        fn._note_review(y + frame, y, frame, 0, 0, t_done, st, reviews.y, reviews.commands, reviews.meta,
+                        reviews.ctl, window_ns, reviews.signal_fd, reviews.signal_address)
+
+    def wakes() -> int:
+        n = 0
+        reviews._waker.sock.setblocking(False)
+        try:
+            while True:
+                reviews._waker.sock.recv(1)
+                n += 1
+        except BlockingIOError:
+            return n
+        finally:
+            reviews._waker.sock.settimeout(0.1)
+
+    for k in range(5):  # within one window: one wake, once the window's first is that old
+        note(k, 1000 + k * window // 4, window)
+    assert wakes() == 1
+    note(5, 10 * window, window)  # the next window's first: not yet
+    assert wakes() == 0
+    note(6, 10 * window, 0)  # no window: at once
+    assert wakes() == 1
+    seen = []
+    assert reviews.drain(lambda y, commands, meta: seen.extend(meta[:, fn.RV_FRAME].tolist())) == 7
+    assert seen == list(range(7)) and reviews.lost == 0

@@ -106,8 +106,9 @@ def _react(row: np.ndarray, code: int, size: int, index: np.ndarray, v: np.ndarr
 @njit(nogil=True, cache=True)
 def _note_review(y: np.ndarray, commands: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int,
                  t_done: int, st: np.ndarray, rv_y: np.ndarray, rv_cmd: np.ndarray, rv_meta: np.ndarray,
-                 rv_ctl: np.ndarray, rv_fd: int, rv_address: np.ndarray) -> None:
-    """A reviewed frame's snapshot into the next slot of :class:`Reviews`, then wake its thread."""
+                 rv_ctl: np.ndarray, window_ns: int, rv_fd: int, rv_address: np.ndarray) -> None:
+    """A reviewed frame's snapshot into the next slot of :class:`Reviews`, then wake its thread (at once
+    with ``window_ns`` 0, else once the window's first snapshot is that old: ``native.written``)."""
     seq = rv_ctl[0]
     k = seq % rv_y.shape[0]
     rv_y[k, :] = y
@@ -119,8 +120,7 @@ def _note_review(y: np.ndarray, commands: np.ndarray, frame: int, t_exposure_ns:
     rv_meta[k, RV_CLOSED] = st[ST_CLOSED]
     rv_meta[k, RV_CLIPPED] = st[ST_CLIPPED]
     rv_meta[k, RV_GENERATION] = st[ST_GENERATION]
-    rv_ctl[0] = seq + 1  # x86: the slot is visible before the count (stores are not reordered)
-    native.signal(rv_fd, rv_address)
+    native.written(rv_ctl, window_ns, t_done, rv_fd, rv_address)
 
 
 @njit(nogil=True, cache=True)
@@ -218,7 +218,7 @@ def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: i
     st[ST_LAST_SIZE] = size
     if frame % review_every == 0:
         _note_review(y, outs[1 - flip], frame, meta[native.META_T_EXP], meta[native.META_T_READ], t_done, st, rv_y,
-                     rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
+                     rv_cmd, rv_meta, rv_ctl, window_ns, rv_fd, rv_address)
 
 
 @njit(nogil=True, cache=True)
@@ -304,7 +304,10 @@ class Reviews:
     """The reviewed frames' snapshots, from the compiled loop (:func:`_note_review`) to a Python thread.
 
     The loop writes each snapshot into the next of ``slots`` slots and wakes the thread with an empty
-    datagram on a socket of this object's own. The thread (:meth:`run`) hands the snapshots not yet
+    datagram on a socket of this object's own: at once where the linked streams' Zenoh copies go one by
+    one, else once per batch window (``runtime.bus.batch_us``, as those copies), so that at 5 kHz one pass
+    reviews several snapshots and reads the residuals' projection once for them (a snapshot that no later
+    one follows waits at most the thread's 0.1 s timeout). The thread (:meth:`run`) hands the snapshots not yet
     reviewed, oldest first, to ``review(y, commands, meta)`` all at once (copies, one row per snapshot;
     ``meta``: the ``RV_*`` columns), so that a thread that fell behind catches up in one pass. Snapshots it
     fell more than ``slots`` behind on, or that were overwritten while it copied them, are lost and
@@ -315,7 +318,7 @@ class Reviews:
         self.y = np.zeros((slots, n_act), np.float32)
         self.commands = np.zeros((slots, n_act), np.float32)
         self.meta = np.zeros((slots, RV_LEN), np.int64)
-        self.ctl = np.zeros(1, np.int64)  # snapshots written
+        self.ctl = np.zeros(3, np.int64)  # snapshots written, written at the last wake, first since (RING_*)
         self.done = 0  # snapshots taken
         self.lost = 0
         self._waker = native.Waker("reviews", 0.1)

@@ -519,6 +519,14 @@ def ring_put(slots: np.ndarray, lengths: np.ndarray, ctl: np.ndarray, src: np.nd
     slot = seq % slots.shape[0]
     copy_into(slots[slot], 0, src, n)
     lengths[slot] = n
+    written(ctl, window_ns, t_ns, signal_fd, signal_address)
+
+
+@njit(nogil=True, cache=True)
+def written(ctl: np.ndarray, window_ns: int, t_ns: int, signal_fd: int, signal_address: np.ndarray) -> None:
+    """Count the slot just written (``ctl``: ``RING_*``), then wake the reader (:func:`signal`) if
+    ``window_ns`` is 0 or the first slot since the last wake was written ``window_ns`` before ``t_ns``."""
+    seq = ctl[RING_SEQ]
     if ctl[RING_SIGNALLED] == seq:  # the first since the last wake
         ctl[RING_T_FIRST] = t_ns
     ctl[RING_SEQ] = seq + 1  # x86: the slot's bytes are visible before the count (stores are not reordered)
