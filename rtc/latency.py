@@ -118,6 +118,55 @@ def summarise_stamps(stamps: np.ndarray) -> dict[str, dict[str, float | int]]:
     return out
 
 
+@njit(nogil=True, cache=True)
+def _record_many(frames: np.ndarray, stamps: np.ndarray, n_recorded: int, log_frames: np.ndarray, t: np.ndarray,
+                 slot_frame: np.ndarray, slot_row: np.ndarray, compute_budget_us: float) -> tuple[int, float]:
+    """:meth:`LatencyLog.record_many` on its arrays, from row ``n_recorded``: (overruns, worst compute us)."""
+    capacity = log_frames.size
+    over, worst = 0, 0.0
+    for i in range(frames.size):
+        row = (n_recorded + i) % capacity
+        frame = frames[i]
+        log_frames[row] = frame  # a slot still naming this row's old frame no longer matches it
+        for c in range(6):
+            t[row, c] = stamps[i, c]
+        t[row, 6] = 0
+        if stamps[i, 5] != 0:  # commands published: they await their applied stamp
+            slot = frame % slot_frame.size
+            slot_frame[slot] = frame
+            slot_row[slot] = row
+        compute_us = (stamps[i, 4] - stamps[i, 3]) / 1e3
+        worst = max(worst, compute_us)
+        if compute_us > compute_budget_us:
+            over += 1
+    return over, worst
+
+
+@njit(nogil=True, cache=True)
+def _applied_many(frames: np.ndarray, t_applied: np.ndarray, log_frames: np.ndarray, t: np.ndarray,
+                  slot_frame: np.ndarray, slot_row: np.ndarray, chain_budget_us: float) -> tuple[int, int, float]:
+    """:meth:`LatencyLog.applied_many` on its arrays: (frames known, chain overruns, worst chain us); a
+    frame's first stamp counts (its slot is cleared), unknown frames are ignored (``chain_budget_us`` < 0:
+    no budget)."""
+    known, over, worst = 0, 0, 0.0
+    for i in range(frames.size):
+        frame = frames[i]
+        slot = frame % slot_frame.size
+        if slot_frame[slot] != frame:
+            continue
+        row = slot_row[slot]
+        if log_frames[row] != frame:  # the ring has reused the row since
+            continue
+        slot_frame[slot] = -1
+        t[row, 6] = t_applied[i]
+        chain_us = (t_applied[i] - t[row, 2]) / 1e3
+        worst = max(worst, chain_us)
+        known += 1
+        if chain_budget_us >= 0 and chain_us > chain_budget_us:
+            over += 1
+    return known, over, worst
+
+
 class LatencyLog:
     """Ring buffer of per-frame stamps with budget overrun counters.
 
@@ -170,7 +219,8 @@ class LatencyLog:
 
     def record_many(self, frames: np.ndarray, stamps: np.ndarray) -> int:
         """:meth:`record` of several frames at once: ``frames`` (n,) int64, ``stamps`` (n, 6) int64 from
-        ``exposure`` to ``command``; returns how many were over the compute budget."""
+        ``exposure`` to ``command``; returns how many were over the compute budget (one compiled pass: the
+        RTC calls it from Zenoh's thread for every batch of DM states)."""
         n = frames.size
         if n == 0:
             return 0
@@ -178,47 +228,30 @@ class LatencyLog:
             frames, stamps = frames[-self.capacity:], stamps[-self.capacity:]
             self.n_recorded += n - self.capacity
             n = self.capacity
-        rows = (self.n_recorded + np.arange(n)) % self.capacity
-        self._frames[rows] = frames
-        self._t[rows, :6] = stamps
-        self._t[rows, 6] = 0
+        over, worst = _record_many(np.ascontiguousarray(frames, dtype=np.int64),
+                                   np.ascontiguousarray(stamps, dtype=np.int64), self.n_recorded, self._frames,
+                                   self._t, self._slot_frame, self._slot_row, float(self.budget.compute_us))
         self.n_recorded += n
-        commanded = stamps[:, _COL["command"]] != 0
-        slots = frames[commanded] % _SLOTS
-        self._slot_frame[slots] = frames[commanded]
-        self._slot_row[slots] = rows[commanded]
-        compute_us = (stamps[:, _COL["compute"]] - stamps[:, _COL["receive"]]) / 1e3
-        self.worst_us["compute"] = max(self.worst_us["compute"], float(compute_us.max()))
-        over = int(np.count_nonzero(compute_us > self.budget.compute_us))
+        self.worst_us["compute"] = max(self.worst_us["compute"], worst)
         self.overruns["compute"] += over
         return over
+
+    def applied_many(self, frames: np.ndarray, t_applied: np.ndarray) -> tuple[int, int]:
+        """The DM applied the commands of ``frames`` (int64, >= 0) at ``t_applied``; the first stamp of a frame
+        counts, unknown frames are ignored. Returns (frames known, chain overruns among them)."""
+        budget = -1.0 if self.budget.chain_us is None else float(self.budget.chain_us)
+        known, over, worst = _applied_many(np.ascontiguousarray(frames, dtype=np.int64),
+                                           np.ascontiguousarray(t_applied, dtype=np.int64), self._frames, self._t,
+                                           self._slot_frame, self._slot_row, budget)
+        if known:
+            self.worst_us["chain"] = max(self.worst_us["chain"], worst)
+            self.overruns["chain"] += over
+        return known, over
 
     def applied(self, frame: int, t_applied: int) -> bool | None:
         """The DM applied the commands of ``frame``; None if unknown, else True on a chain overrun."""
         known, over = self.applied_many(np.array([frame], np.int64), np.array([t_applied], np.int64))
         return None if not known else over > 0
-
-    def applied_many(self, frames: np.ndarray, t_applied: np.ndarray) -> tuple[int, int]:
-        """The DM applied the commands of ``frames`` (int64, >= 0) at ``t_applied``; the first stamp of a frame
-        counts, unknown frames are ignored. Returns (frames known, chain overruns among them)."""
-        if frames.size > 1:  # a frame twice (the RTC re-sent its commands): its first stamp
-            frames, first = np.unique(frames, return_index=True)
-            t_applied = t_applied[first]
-        slots = frames % _SLOTS
-        known = self._slot_frame[slots] == frames
-        rows = self._slot_row[slots[known]]
-        current = self._frames[rows] == frames[known]  # the ring has not reused the row since
-        rows, slots = rows[current], slots[known][current]
-        if rows.size == 0:
-            return 0, 0
-        self._slot_frame[slots] = -1
-        t = t_applied[known][current]
-        self._t[rows, _COL["applied"]] = t
-        chain_us = (t - self._t[rows, _COL["wfs_publish"]]) / 1e3
-        self.worst_us["chain"] = max(self.worst_us["chain"], float(chain_us.max()))
-        over = 0 if self.budget.chain_us is None else int(np.count_nonzero(chain_us > self.budget.chain_us))
-        self.overruns["chain"] += over
-        return int(rows.size), over
 
     def rows(self, last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(frames, stamps) of the last ``last`` recorded frames (all kept if None), oldest first."""

@@ -249,6 +249,29 @@ def test_latency_log_percentiles_and_overruns_match_the_raw_stamps() -> None:
     assert log.n_recorded == 0 and log.stats()["compute"]["n"] == 0
 
 
+def test_batched_latency_records_are_frame_by_frame_ones_and_a_frames_first_applied_stamp_counts() -> None:
+    # record_many / applied_many run compiled (the RTC calls them from Zenoh's thread for every batch of DM
+    # states): the same rows, slots, overruns and worst cases as record(), frame by frame
+    rng = np.random.default_rng(7)
+    budget = LatencyBudget(compute_us=60.0, chain_us=300.0)
+    one, many = LatencyLog(budget, capacity=64), LatencyLog(budget, capacity=64)
+    base = np.sort(rng.integers(10**18, 10**18 + 200_000, (150, 6)), axis=1)
+    base[::4, 5] = 0  # no command published: nothing awaits its applied stamp
+    frames = np.arange(150, dtype=np.int64)
+    for f in frames:
+        one.record(int(f), *(int(x) for x in base[f]))
+    for chunk in np.array_split(frames, 7):
+        many.record_many(chunk, base[chunk])
+    assert np.array_equal(one._t, many._t) and np.array_equal(one._frames, many._frames)
+    assert (one.overruns, one.worst_us, one.n_recorded) == (many.overruns, many.worst_us, many.n_recorded)
+    late = np.array([141, 142, 142, 10, 148], np.int64)  # 142 twice; 10's row reused by the ring; 148 no command
+    t = base[late, 2] + np.array([100_000, 200_000, 900_000, 1000, 50_000])
+    assert many.applied_many(late, t) == (2, 0)
+    assert many._t[141 % 64, 6] == t[0] and many._t[142 % 64, 6] == t[1]  # the first of 142's two stamps
+    assert many.applied_many(np.array([142], np.int64), t[2:3]) == (0, 0)  # its chain is closed
+    assert many.worst_us["chain"] == pytest.approx(200.0)
+
+
 @pytest.mark.parametrize("n", [0, 1, 2, 3, 10, 1001])
 def test_compiled_stage_summaries_are_numpys(n: int) -> None:
     # summarise_stamps runs in compiled code (no GIL held): numpy's linear percentiles, the same rows left out
