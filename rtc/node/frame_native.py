@@ -306,8 +306,8 @@ class Reviews:
     The loop writes each snapshot into the next of ``slots`` slots and wakes the thread with an empty
     datagram on a socket of this object's own: at once where the linked streams' Zenoh copies go one by
     one, else once per batch window (``runtime.bus.batch_us``, as those copies), so that at 5 kHz one pass
-    reviews several snapshots and reads the residuals' projection once for them (a snapshot that no later
-    one follows waits at most the thread's 0.1 s timeout). The thread (:meth:`run`) hands the snapshots not yet
+    reviews several snapshots (a snapshot that no later one follows waits at most the thread's 0.1 s
+    timeout). The thread (:meth:`run`) hands the snapshots not yet
     reviewed, oldest first, to ``review(y, commands, meta)`` all at once (copies, one row per snapshot;
     ``meta``: the ``RV_*`` columns), so that a thread that fell behind catches up in one pass. Snapshots it
     fell more than ``slots`` behind on, or that were overwritten while it copied them, are lost and

@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 from rtc.transport import wire
-from rtc.transport.native import i64
+from rtc.transport.native import copy_into, i64
 
 LAYOUT = slice(0, 24)  # the header's magic, version, dtype code, ndim and dimensions
 _H = wire.HEADER_SIZE
@@ -51,13 +51,6 @@ def _put_varint(out: np.ndarray, o: int, v: np.uint64) -> int:
 
 
 @njit(nogil=True, cache=True)
-def _put_bytes(out: np.ndarray, o: int, src: np.ndarray, start: int, n: int) -> int:
-    for j in range(n):
-        out[o + j] = src[start + j]
-    return o + n
-
-
-@njit(nogil=True, cache=True)
 def encode_batch(att: np.ndarray, payload: np.ndarray, layout: np.ndarray, nbytes: int, timestamp: bool,
                  ghost_tag: np.ndarray, info_tail: np.ndarray, body: np.ndarray, out: np.ndarray,
                  offsets: np.ndarray, t_pub: np.ndarray) -> int:
@@ -82,14 +75,12 @@ def encode_batch(att: np.ndarray, payload: np.ndarray, layout: np.ndarray, nbyte
     for i in range(n):
         h = i * _H
         offsets[i] = o
-        stamps = (np.uint64(i64(att, h + 24)), np.uint64(i64(att, h + 32)), np.uint64(i64(att, h + 40)),
-                  np.uint64(i64(att, h + 48)), np.uint64(i64(att, h + 56)))
-        t_pub[i] = i64(att, h + 48)
+        t_exposure, t_publish = i64(att, h + 32), i64(att, h + 48)
+        stamps = (np.uint64(i64(att, h + 24)), np.uint64(t_exposure), np.uint64(i64(att, h + 40)),
+                  np.uint64(t_publish), np.uint64(i64(att, h + 56)))
+        t_pub[i] = t_publish
         if timestamp:  # google.protobuf.Timestamp of the exposure (else the publish), field 1
-            t = i64(att, h + 32)
-            if t == 0:
-                t = t_pub[i]
-            t = max(t, 0)
+            t = max(t_exposure if t_exposure != 0 else t_publish, 0)
             seconds, nanos = np.uint64(t // 1_000_000_000), np.uint64(t % 1_000_000_000)
             size = 0
             if seconds:
@@ -108,15 +99,18 @@ def encode_batch(att: np.ndarray, payload: np.ndarray, layout: np.ndarray, nbyte
         for k in range(5):
             if stamps[k]:
                 size += 1 + _varint_len(stamps[k])
-        o = _put_bytes(out, o, ghost_tag, 0, ghost_tag.size)
-        o = _put_varint(out, o, np.uint64(size))
+        copy_into(out, o, ghost_tag, ghost_tag.size)
+        o = _put_varint(out, o + ghost_tag.size, np.uint64(size))
         for k in range(5):
             if stamps[k]:
                 out[o] = np.uint8(8 * (k + 1))
                 o = _put_varint(out, o + 1, stamps[k])
-        o = _put_bytes(out, o, info_tail, 0, info_tail.size)
-        o = _put_bytes(out, o, body, 0, body.size)
-        o = _put_bytes(out, o, payload, i * nbytes, nbytes)
+        copy_into(out, o, info_tail, info_tail.size)
+        o += info_tail.size
+        copy_into(out, o, body, body.size)
+        o += body.size
+        copy_into(out, o, payload[i * nbytes:], nbytes)
+        o += nbytes
     offsets[n] = o
     return n
 

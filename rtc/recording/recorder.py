@@ -239,7 +239,7 @@ class Recorder:
         with self._count_lock:
             self._queued -= n
         self.received += n
-        if attachment is not None and attachment[:4] == wire.MAGIC:
+        if attachment is not None:
             written = self.writer.write_batch(key, payload, attachment, t_recv)  # the compiled path
             if written:
                 self.written += written
