@@ -293,6 +293,11 @@ class Pipeline:
         return (self._index, self._sig, m.matrix, scale, m.cm_bias, m.cm_ref, self._n_valid, self._n_bias,
                 self._y, self._u, np.float32(m.leak), self.flat, self._out, self._flip, self._dry)
 
+    def law_parts(self) -> tuple:
+        """A law's own state and matrices, which a compiled frame loop runs it with (``rtc.node.frame_native``
+        tells the laws apart by their types): ``()`` for the integrator, whose are :meth:`loop_parts`."""
+        return ()
+
     def loop_done(self, flip: int, n_clipped: int, dark: bool) -> None:
         """After a compiled frame loop ran :meth:`loop_parts`: its buffer turn, the last frame's clipped
         actuators and darkness; the commands in force are ``outs[1 - flip]``."""
@@ -417,14 +422,7 @@ class Pipeline:
         The caller also keeps this from running beside :meth:`close` or :meth:`open` (the RTC's review
         lock), which start a new generation and re-arm the safety test.
         """
-        m = self._control
-        residual = np.empty((len(y), m.proj.shape[0]), np.float32)
-        if len(y) < REVIEW_GEMM_ROWS:  # one matrix-vector product per frame, as review() computes it
-            for i in range(len(y)):
-                np.dot(m.proj, y[i], out=residual[i])
-        else:
-            np.matmul(y, m.proj.T, out=residual)
-        residual *= m.weights
+        residual = self.residuals(y)
         wfe = np.sqrt(np.einsum("ij,ij->i", residual, residual, dtype=np.float64))
         tripped, reason = -1, None
         current = generation == self.generation
@@ -434,6 +432,18 @@ class Pipeline:
                 tripped = int(i)
                 break
         return residual, wfe, current, tripped, reason
+
+    def residuals(self, y: np.ndarray) -> np.ndarray:
+        """:meth:`telemetry`'s per-mode residuals of corrections ``y`` (one row each)."""
+        m = self._control
+        residual = np.empty((len(y), m.proj.shape[0]), np.float32)
+        if len(y) < REVIEW_GEMM_ROWS:  # one matrix-vector product per frame, as review() computes it
+            for i in range(len(y)):
+                np.dot(m.proj, y[i], out=residual[i])
+        else:
+            np.matmul(y, m.proj.T, out=residual)
+        residual *= m.weights
+        return residual
 
     def _safety_test(self, commands: np.ndarray, wfe: float, n_clipped: int) -> str | None:
         """The divergence detector on one closed-loop frame."""

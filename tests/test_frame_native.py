@@ -27,6 +27,7 @@ from waiting import wait_until
 
 RATE_HZ = 350.0
 WAIT_S = 10.0  # CI-safe: a frame takes microseconds
+COMPILE_WAIT_S = 300.0  # numba compiling the frame loop for a law, if no earlier test left it in its cache
 
 
 class Rig:
@@ -111,7 +112,26 @@ def counting_reviews(pipeline) -> list:
     return seen
 
 
-def test_closed_loop_commands_are_the_python_paths_bit_for_bit_with_their_stamps(rig: Rig) -> None:
+def with_law(cfg, name: str):
+    """``cfg`` with the law ``name``; the predictive laws predict within a few frames."""
+    if name == "integrator":
+        return cfg
+    loop = cfg.loop.model_copy(update={"controller": name,
+                                       "law": {"order": 2, "warmup": 8, "reference": 6, "refit_modes": 100}})
+    return cfg.model_copy(update={"loop": loop})
+
+
+@pytest.fixture(params=["integrator", "predictive", "spc"])
+def law_rig(request, sessions, default_config, calibration, static_bench):
+    """A rig with each law the compiled loop runs itself."""
+    r = Rig(sessions, with_law(default_config, request.param), calibration, static_bench.wfs.detector.bias_adu)
+    yield r
+    r.close()
+
+
+def test_closed_loop_commands_are_the_python_paths_bit_for_bit_with_their_stamps(law_rig: Rig) -> None:
+    rig = law_rig
+    assert rig.path.frame_path == "compiled"
     reviews = counting_reviews(rig.pipeline)
     rig.close_loop()
     for k in range(40):
@@ -140,6 +160,50 @@ def test_closed_loop_commands_are_the_python_paths_bit_for_bit_with_their_stamps
     assert wait_until(lambda: len(reviews) == 40, WAIT_S)
     assert all(closed for closed, _ in reviews)
     assert reviews[-1][1] == pytest.approx(rig.reference.telemetry()[1], rel=1e-6)
+    if hasattr(rig.pipeline, "describe"):  # the law's state, learned in the compiled loop, is the Python path's
+        assert rig.pipeline.describe() == rig.reference.describe()
+        assert rig.pipeline.learned == 40
+
+
+def test_a_law_switched_to_live_runs_in_python_until_the_loop_is_compiled_for_it(rig: Rig, default_config,
+                                                                                 calibration) -> None:
+    """The switch as the control verb makes it (``ControlVerbs._switch_law``): the new law is warmed, then
+    swapped in under the frame lock and closed. Until the compiled loop is ready for it (its compilation is
+    held here) the frames go to Python, and then to the compiled loop; both run the law as the in-process
+    pipeline does, bit for bit, across the change."""
+    cfg = with_law(default_config, "predictive")
+    new, reference = make_pipeline(cfg, calibration, rig.bias), make_pipeline(cfg, calibration, rig.bias)
+    assert new.compiled and not rig.native.ready(new.law_parts())
+    go, warm = threading.Event(), rig.native.warm
+
+    def held_warm(*args) -> None:
+        assert go.wait(WAIT_S)
+        warm(*args)
+
+    rig.native.warm = held_warm
+    rig.path.warm_up(rig.bias, n=1, pipeline=new)
+    with rig.path.lock:
+        rig.path.pipeline = new
+        new.close(open_loop_level=1.0)
+    reference.close(open_loop_level=1.0)
+    for k in range(30):
+        if k < 10:
+            assert rig.path.frame_path == "python (handed over)"
+        if k == 10:
+            go.set()
+            assert wait_until(lambda: rig.path.frame_path == "compiled", COMPILE_WAIT_S)
+        frame = rig.frame()
+        rig.send(frame, k)
+        command = rig.command_out()
+        assert command.frame == k
+        np.testing.assert_array_equal(command.array, reference.react(frame), err_msg=f"frame {k}")
+    assert wait_until(lambda: rig.path.counts["frames"] == 30, WAIT_S)
+    with rig.path.lock:
+        assert new.describe() == reference.describe() and new.learned == 30
+        np.testing.assert_array_equal(new.offset, reference.offset)
+    # the compiled loop's own, after it was ready (the first may still go to Python: the loop was waiting in a
+    # hand-over turn when it became ready, and takes the compiled path from its next turn)
+    assert rig.native.st[fn.ST_STAMPS] in (19, 20)
 
 
 def test_open_loop_sends_nothing_and_reviews_every_frame(rig: Rig) -> None:

@@ -121,6 +121,46 @@ def test_the_predictive_laws_dither_measures_each_bins_optical_gain() -> None:
     assert plain.describe()["optical_gain"] == [1.0, 1.0]
 
 
+@pytest.mark.parametrize("name", ["predictive", "spc"])
+def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name: str) -> None:
+    """``rtc.laws.predictive.react`` (one compiled call, the RTC's compiled loop's) against the law's frame in
+    Python, on frames from open loop through warm-up, the guard's reference, prediction, a fallback (a mode
+    the sensor barely sees), an opening and a second closing: the same commands, offsets and state, bit for
+    bit, frame for frame."""
+    from rtc.laws.spc import SubspacePredictiveLaw
+
+    base = SubspacePredictiveLaw if name == "spc" else PredictiveLaw
+    python = type("PythonFrame", (base,), {"compiled": property(lambda self: False)})
+    k = np.arange(900)[:, None]
+    phi = 0.01 * np.sin(2 * np.pi * k * np.linspace(0.01, 0.06, N_MODES)[None, :] + np.arange(N_MODES))
+    seen = np.array([1.0] * (N_MODES - 1) + [0.02])
+    law = {"order": 3, "warmup": 150, "refit_modes": 2, "reference": 40}
+    pipes = [toy(cls, gain=0.5, leak=0.99, controller=name, law=law)[0] for cls in (base, python)]
+    assert pipes[0].compiled and not pipes[1].compiled
+    _, im, m2c = toy(Pipeline)
+    applied = pipes[0].commands.copy()
+    for i, p in enumerate(phi):
+        if i in (60, 700):
+            for pipe in pipes:
+                pipe.close()
+        if i == 600:
+            for pipe in pipes:
+                pipe.open(reset=True)
+        a = np.linalg.lstsq(m2c, applied - 0.5, rcond=None)[0]
+        frame = (1.0 + im @ (p + seen * a)).astype(np.float32)
+        out = [pipe.step(frame) for pipe in pipes]
+        np.testing.assert_array_equal(out[0].commands, out[1].commands, err_msg=f"frame {i}")
+        np.testing.assert_array_equal(out[0].residual, out[1].residual, err_msg=f"frame {i}")
+        assert out[0].closed == out[1].closed and out[0].event == out[1].event
+        applied = out[0].commands.copy()
+    compiled, python_ = pipes
+    np.testing.assert_array_equal(compiled.offset, python_.offset)
+    for attr in ("_a", "_hist", "_rr", "_rb", "_w", "_pred", "_s"):
+        np.testing.assert_array_equal(getattr(compiled, attr), getattr(python_, attr), err_msg=attr)
+    assert compiled.describe() == python_.describe()
+    assert compiled.fallbacks >= 1 and compiled.learned == len(phi)  # the run went through a fallback
+
+
 def test_the_predictive_law_is_the_integrator_until_warmed_up() -> None:
     integ, im, m2c = toy(Pipeline, gain=0.5, leak=0.99)
     pred, _, _ = toy(PredictiveLaw, gain=0.5, leak=0.99, controller="predictive", law={"warmup": 10_000})

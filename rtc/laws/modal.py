@@ -53,10 +53,18 @@ class ModalLaw(Pipeline):
         super().__init__(*args, **kwargs)  # type: ignore[arg-type]
         self.params = self.Params.model_validate(dict(self.config.law))
         n = self.config.n_modes
-        self._ym = np.zeros(n, np.float32)
-        self._a = np.zeros(n, np.float32)  # the modal offset applied now (what the last command asked for)
+        self._mode_buffers(n)
         self._scratch = np.zeros(self.flat.size, np.float32)
         self.reset_law(n)
+
+    def _mode_buffers(self, n: int) -> None:
+        if n > self._y.size:
+            raise ValueError(f"{n} modes, more than the {self._y.size} actuators")
+        # the gained modal residual lives in the pipeline's correction buffer, which a compiled frame loop
+        # snapshots for the review (review_snapshots reads its first n entries); a rehearsal's in its scratch
+        self._ym = self._y[:n]
+        self._dry_ym = self._dry[0][:n]
+        self._a = np.zeros(n, np.float32)  # the modal offset applied now (what the last command asked for)
 
     # --- what a subclass provides -------------------------------------------------------------------------
     def reset_law(self, n_modes: int) -> None:
@@ -91,8 +99,7 @@ class ModalLaw(Pipeline):
         n_before = self.config.n_modes
         super().install(control)
         if control.config.n_modes != n_before:  # the law's state is per mode: start it again
-            self._ym = np.zeros(control.config.n_modes, np.float32)
-            self._a = np.zeros(control.config.n_modes, np.float32)
+            self._mode_buffers(control.config.n_modes)
             self._u[:] = 0
             self.reset_law(control.config.n_modes)
 
@@ -136,6 +143,11 @@ class ModalLaw(Pipeline):
         m = self._control
         residual = self._ym / m.gains * m.weights
         return residual, float(np.sqrt(residual @ residual))
+
+    def residuals(self, y: np.ndarray) -> np.ndarray:
+        """:meth:`telemetry`'s per-mode residuals of snapshots of the correction buffer (one row each)."""
+        m = self._control
+        return y[:, :m.gains.size] / m.gains * m.weights
 
     def open(self, reset: bool = True) -> None:
         super().open(reset)

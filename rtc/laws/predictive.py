@@ -66,6 +66,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
+from rtc import kernels
 from rtc.laws.modal import ModalLaw
 
 
@@ -178,9 +179,125 @@ def refit(rr: np.ndarray, rb: np.ndarray, w: np.ndarray, i: int, j: int, ridge: 
             w[m, r] = y[r]
 
 
+# the law's parameters and state, as the compiled frame (:func:`react`) reads and writes them
+(P_ORDER, P_FORGET, P_RIDGE, P_WARMUP, P_REFIT, P_GAIN, P_REFERENCE, P_FALLBACK, P_LEARN_CLOSED,
+ P_WITH_COMMANDS) = range(10)
+P_LEN = 10
+(S_LEARNED, S_NEXT_FIT, S_CLOSED_FRAMES, S_FELL_BACK, S_FALLBACKS, S_FELL_BACK_AFTER, S_REF_POWER, _S_REF_POWER_2,
+ S_POWER, _S_POWER_2, S_FELL_BACK_POWER, _S_FELL_BACK_POWER_2) = range(12)
+S_LEN = 12
+
+
+@njit(nogil=True, cache=True)
+def learn(pol_m: np.ndarray, a: np.ndarray, hist: np.ndarray, rr: np.ndarray, rb: np.ndarray, w: np.ndarray,
+          pred: np.ndarray, par: np.ndarray, s: np.ndarray, closed: bool) -> None:
+    """One frame of learning: :func:`learn_and_predict` on the POL input ``pol_m - a``, then the refit of the
+    next ``refit_modes`` modes (bounded work per frame)."""
+    order = par[P_ORDER]
+    real = s[S_LEARNED] >= order and (par[P_LEARN_CLOSED] != 0.0 or not closed)  # real values from here on
+    learn_and_predict(pol_m, a, hist, rr, rb, w, par[P_FORGET], real, pred, par[P_WITH_COMMANDS] != 0.0)
+    s[S_LEARNED] += 1
+    if s[S_LEARNED] <= order:
+        return
+    n = w.shape[0]
+    i = np.int64(s[S_NEXT_FIT])
+    j = min(n, i + np.int64(par[P_REFIT]))
+    refit(rr, rb, w, i, j, par[P_RIDGE])
+    s[S_NEXT_FIT] = 0 if j >= n else j
+
+
+@njit(nogil=True, cache=True)
+def command(m: np.ndarray, ym: np.ndarray, a: np.ndarray, d: np.ndarray, pred: np.ndarray, leak: float,
+            par: np.ndarray, s: np.ndarray) -> None:
+    """This closed-loop frame's modal command, before the dither, into ``a`` (the offset on the DM now, with
+    the dither ``d`` in it): the integrator, or the prediction once trusted, with the guard (module docstring).
+    """
+    s[S_CLOSED_FRAMES] += 1
+    p_m, p_a = 0.0, 0.0  # the residual's power, the command's
+    for i in range(m.size):
+        p_m += np.float64(m[i]) * m[i]
+        p_a += np.float64(a[i]) * a[i]
+    reference = np.int64(par[P_REFERENCE])
+    half = reference // 2
+    cf = s[S_CLOSED_FRAMES]
+    if cf <= reference:  # the integrator, and the guard's reference
+        if cf > half:
+            s[S_REF_POWER] += p_m / (reference - half)
+            s[S_REF_POWER + 1] += p_a / (reference - half)
+    elif s[S_LEARNED] >= par[P_WARMUP] and s[S_FELL_BACK] == 0.0:
+        if s[S_POWER] == 0.0 and s[S_POWER + 1] == 0.0:  # the first frame predicted
+            s[S_POWER], s[S_POWER + 1] = p_m, p_a
+        s[S_POWER] += (p_m - s[S_POWER]) / GUARD_FRAMES
+        s[S_POWER + 1] += (p_a - s[S_POWER + 1]) / GUARD_FRAMES
+        fb = par[P_FALLBACK]
+        if s[S_POWER] <= fb * s[S_REF_POWER] and s[S_POWER + 1] <= fb * s[S_REF_POWER + 1]:
+            g = np.float32(-par[P_GAIN])
+            for i in range(a.size):
+                a[i] = pred[i] * g
+            return
+        s[S_FELL_BACK] = 1.0
+        s[S_FALLBACKS] += 1
+        s[S_FELL_BACK_AFTER] = cf
+        for k in range(2):
+            s[S_FELL_BACK_POWER + k] = s[S_POWER + k] / max(s[S_REF_POWER + k], 1e-30)
+    lk = np.float32(leak)
+    for i in range(a.size):  # the integrator's state, without the dither on the DM now
+        a[i] = (a[i] - d[i]) * lk - ym[i]
+
+
+@njit(nogil=True, cache=True)
+def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_bias: np.ndarray,
+          modal_ref: np.ndarray, gains: np.ndarray, n_valid: float, n_bias: float, ym: np.ndarray, m: np.ndarray,
+          a: np.ndarray, d: np.ndarray, hist: np.ndarray, rr: np.ndarray, rb: np.ndarray, w: np.ndarray,
+          pred: np.ndarray, m2c_n: np.ndarray, par: np.ndarray, s: np.ndarray, u: np.ndarray, leak: float,
+          flat: np.ndarray, out: np.ndarray, closed: bool) -> int:
+    """The law's whole frame without a dither, raw frame (flattened, uint16 or float32) to ``out``, as
+    ``PredictiveLaw.react`` does it in Python with the dither: the gained modal residual ``ym``
+    (``ModalLaw.measure_modes``), the residual ``m = ym / gains``, :func:`learn`, and in closed loop
+    :func:`command`, ``u = M2C_N a``, ``out = clip(flat + u, 0, 1)``. Returns the number of actuators
+    clipped (0 in open loop, where ``a`` is set to 0 and ``u``, ``out`` are untouched), or -1 for a frame
+    without flux above the bias (nothing changed)."""
+    sm = kernels.gather(frame, index, v) - n_bias
+    if not sm > 0.0:
+        return -1
+    kernels.mvm_f32(modal, v, ym)
+    kernels.finish(ym, n_valid / sm, modal_bias, modal_ref, ym, 1.0, ym, ym, False)
+    for i in range(m.size):
+        m[i] = ym[i] / gains[i]
+    learn(m, a, hist, rr, rb, w, pred, par, s, closed)
+    if not closed:
+        a[:] = 0.0
+        return 0
+    command(m, ym, a, d, pred, leak, par, s)
+    kernels.mvm_f32(m2c_n, a, u)
+    zero, one = np.float32(0.0), np.float32(1.0)
+    n_clipped = 0
+    for r in range(u.size):
+        c = flat[r] + u[r]
+        n_clipped += (c < zero) | (c > one)
+        out[r] = min(max(c, zero), one)
+    return n_clipped
+
+
+@njit(nogil=True, cache=True)
+def measure(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_bias: np.ndarray,
+            modal_ref: np.ndarray, n_valid: float, n_bias: float, ym: np.ndarray) -> bool:
+    """The gained modal residual alone into ``ym`` (a rehearsal: no state of the law changes); False if dark."""
+    sm = kernels.gather(frame, index, v) - n_bias
+    if not sm > 0.0:
+        return False
+    kernels.mvm_f32(modal, v, ym)
+    kernels.finish(ym, n_valid / sm, modal_bias, modal_ref, ym, 1.0, ym, ym, False)
+    return True
+
+
 class PredictiveLaw(ModalLaw):
     """Per-mode LMMSE prediction of the pseudo-open-loop turbulence (module docstring); ``loop.law`` sets
     :class:`PredictiveParams`.
+
+    Without a dither (the default) a frame is one compiled call, :func:`react`, which the RTC's compiled frame
+    loop runs too (:meth:`law_parts`); with one, the dither's steps run in Python around the same compiled
+    :func:`learn` and :func:`command`.
 
     A subclass may widen the regressor to the past commands too (:attr:`regressors` = 2), as
     ``rtc/laws/spc.py`` does."""
@@ -196,17 +313,14 @@ class PredictiveLaw(ModalLaw):
         self._w = np.zeros((n_modes, p), np.float32)
         self._pred = np.zeros(n_modes, np.float32)
         self._m = np.zeros(n_modes, np.float32)
-        self.learned = 0  # frames in the normal equations
-        self._next_fit = 0
-        self._closed_frames = 0  # since the last closing
-        # the guard's reference, the integrator's mean residual and command powers after closing, and those
-        # powers while predicting, averaged over GUARD_FRAMES
-        self._ref_power = np.zeros(2)
-        self._power = np.zeros(2)
-        self.fell_back = False
-        self.fallbacks = 0
-        self.fell_back_after = 0  # closed-loop frames before the last fallback
-        self.fell_back_power = [0.0, 0.0]  # the residual and command powers then, over their reference
+        prm = self.params
+        self._par = np.array([prm.order, prm.forget, prm.ridge, prm.warmup, prm.refit_modes, prm.gain,
+                              prm.reference, prm.fallback, prm.learn_closed, self.regressors > 1], np.float64)
+        # frames in the normal equations, the next mode to refit, closed-loop frames since the last closing;
+        # the guard's fallback state, its reference (the integrator's mean residual and command powers after
+        # closing), those powers while predicting (averaged over GUARD_FRAMES) and over their reference at
+        # the last fallback
+        self._s = np.zeros(S_LEN, np.float64)
         # the optical-gain tracking (``dither``): the signs, the dither on the DM now and next, each mode's
         # residual power, the instrument's sums <m . d> and <a . d>, and the estimate
         self._signs = np.random.default_rng(DITHER_SEED)
@@ -220,29 +334,89 @@ class PredictiveLaw(ModalLaw):
         self._dithered = 0
         self.optical_gain = np.ones(n_modes, np.float32)  # per mode, the estimate of its bin
 
+    # --- the state, as attributes
+    @property
+    def learned(self) -> int:
+        """Frames in the normal equations."""
+        return int(self._s[S_LEARNED])
+
+    @property
+    def fell_back(self) -> bool:
+        """Whether the guard handed the loop back to the integrator since the last closing."""
+        return bool(self._s[S_FELL_BACK])
+
+    @property
+    def fallbacks(self) -> int:
+        return int(self._s[S_FALLBACKS])
+
+    @property
+    def fell_back_after(self) -> int:
+        """Closed-loop frames before the last fallback."""
+        return int(self._s[S_FELL_BACK_AFTER])
+
+    @property
+    def fell_back_power(self) -> list[float]:
+        """The residual and command powers at the last fallback, over their reference."""
+        return [round(float(x), 2) for x in self._s[S_FELL_BACK_POWER:S_FELL_BACK_POWER + 2]]
+
+    @property
+    def compiled(self) -> bool:
+        return self._control.transform is None and self.params.dither <= 0.0
+
+    def law_parts(self) -> tuple:
+        """What ``rtc.node.frame_native`` runs :func:`react` with (and :func:`measure`, in a rehearsal)."""
+        return (self._control.modal, self._control.modal_bias, self._control.modal_ref, self._control.gains,
+                self._ym, self._m, self._a, self._d, self._hist, self._rr, self._rb, self._w, self._pred,
+                self._control.m2c_n, self._par, self._s, self._dry_ym)
+
+    def react(self, frame: np.ndarray) -> np.ndarray:
+        if not self.compiled:
+            return super().react(frame)
+        out = self._out[self._flip]
+        closed = self.closed
+        m = self._control
+        n = react(frame.reshape(-1), self._index, self._sig, m.modal, m.modal_bias, m.modal_ref, m.gains,
+                  self._n_valid, self._n_bias, self._ym, self._m, self._a, self._d, self._hist, self._rr, self._rb,
+                  self._w, self._pred, m.m2c_n, self._par, self._s, self._u, self.leak, self.flat, out, closed)
+        self.dark = n < 0
+        if closed and n >= 0:
+            self._n_clipped = n
+            self._commands = out
+            self._flip ^= 1
+        return self._commands
+
     def rehearse(self, frame: np.ndarray) -> None:
         """:meth:`ModalLaw.rehearse`, then the predictor's compiled kernels on copies of its state: a first
         call on the loop's thread compiled them, or loaded them from numba's cache, holding the GIL for
         longer than the DM's watchdog (a live switch to this law opened the loop so, in CI)."""
         super().rehearse(frame)
-        hist, rr, rb, w = self._hist.copy(), self._rr.copy(), self._rb.copy(), self._w.copy()
-        learn_and_predict(self._m.copy(), self._a.copy(), hist, rr, rb, w, self.params.forget, True,
-                          self._pred.copy(), self.regressors > 1)
-        refit(rr, rb, w, 0, min(1, w.shape[0]), self.params.ridge)
+        m = self._control
+        c = [x.copy() for x in (self._ym, self._m, self._a, self._d, self._hist, self._rr, self._rb, self._w,
+                                self._pred, self._s, self._u)]
+        read_only = frame.reshape(-1).copy()  # as frames from the bus come: numba compiles each kind apart
+        read_only.flags.writeable = False
+        for f, closed in ((frame.reshape(-1), False), (read_only, True)):
+            react(f, self._index, self._sig.copy(), m.modal, m.modal_bias, m.modal_ref, m.gains, self._n_valid,
+                  self._n_bias, *c[:9], m.m2c_n, self._par, c[9], c[10], self.leak, self.flat, self._dry[2], closed)
+        measure(frame.reshape(-1), self._index, self._dry[1], m.modal, m.modal_bias, m.modal_ref, self._n_valid,
+                self._n_bias, self._dry_ym)
 
     def open(self, reset: bool = True) -> None:
         """Open the loop; the predictor keeps what it learned (only a new number of modes starts it again)."""
-        hist, rr, rb, w, learned = self._hist, self._rr, self._rb, self._w, self.learned
-        fallbacks, after, power = self.fallbacks, self.fell_back_after, self.fell_back_power
+        hist, rr, rb, w, s = self._hist, self._rr, self._rb, self._w, self._s
         og, og_sums, dithered, m2 = self.optical_gain, self._gain_sums, self._dithered, self._m2
         super().open(reset)
         if hist.shape[0] == self.config.n_modes:
-            self._hist, self._rr, self._rb, self._w, self.learned = hist, rr, rb, w, learned
+            self._hist, self._rr, self._rb, self._w = hist, rr, rb, w
             self.optical_gain, self._gain_sums, self._dithered, self._m2 = og, og_sums, dithered, m2
-        self.fallbacks, self.fell_back_after, self.fell_back_power = fallbacks, after, power
-        self._closed_frames, self._ref_power, self._power, self.fell_back = 0, np.zeros(2), np.zeros(2), False
+            self._s[S_LEARNED], self._s[S_NEXT_FIT] = s[S_LEARNED], s[S_NEXT_FIT]
+        self._s[S_FALLBACKS:S_FELL_BACK_POWER + 2] = s[S_FALLBACKS:S_FELL_BACK_POWER + 2]
+        # a new closing: the guard's count, reference and powers start again
+        self._s[S_CLOSED_FRAMES] = self._s[S_FELL_BACK] = 0.0
+        self._s[S_REF_POWER:S_POWER + 2] = 0.0
 
     def control(self, ym: np.ndarray, closed: bool) -> np.ndarray | None:
+        """The Python frame (with the dither; :func:`react` does the same without one)."""
         prm = self.params
         m = self._m
         np.divide(ym, self._control.gains, out=m)  # the modal residual itself
@@ -253,38 +427,12 @@ class PredictiveLaw(ModalLaw):
             else:
                 self._d[:] = 0.0  # the DM is at the flat: no dither on it
             pol_m = np.divide(m, self.optical_gain, out=self._pol)
-        learn = self.learned >= prm.order and (prm.learn_closed or not closed)  # real values from here on
-        learn_and_predict(pol_m, self._a, self._hist, self._rr, self._rb, self._w, prm.forget, learn, self._pred,
-                          self.regressors > 1)
-        self.learned += 1
-        self._refit()
+        learn(pol_m, self._a, self._hist, self._rr, self._rb, self._w, self._pred, self._par, self._s, closed)
         if not closed:
             return None
-        return self._dithered_command(self._command(m, ym))
-
-    def _command(self, m: np.ndarray, ym: np.ndarray) -> np.ndarray:
-        """This frame's modal command, before the dither: the integrator, or the prediction once trusted."""
-        prm = self.params
-        self._closed_frames += 1
-        power = np.array((np.dot(m, m), np.dot(self._a, self._a)))  # the residual's, the command's
-        half = prm.reference // 2
-        if self._closed_frames <= prm.reference:  # the integrator, and the guard's reference
-            if self._closed_frames > half:
-                self._ref_power += power / (prm.reference - half)
-        elif self.learned >= prm.warmup and not self.fell_back:
-            if not self._power.any():  # the first frame predicted
-                self._power[:] = power
-            self._power += (power - self._power) / GUARD_FRAMES
-            if np.all(self._power <= prm.fallback * self._ref_power):
-                return self._pred * np.float32(-prm.gain)
-            self.fell_back = True
-            self.fallbacks += 1
-            self.fell_back_after = self._closed_frames
-            self.fell_back_power = (self._power / np.maximum(self._ref_power, 1e-30)).round(2).tolist()
-        a = self._a - self._d  # the integrator's state, without the dither on the DM now
-        a *= self.leak
-        a -= ym
-        return a
+        a = self._a.copy()
+        command(m, ym, a, self._d, self._pred, self.leak, self._par, self._s)
+        return self._dithered_command(a)
 
     def _track_gain(self, m: np.ndarray) -> None:
         """One closed-loop frame of the optical-gain estimate: the residual ``m`` was read with the dither
@@ -317,20 +465,10 @@ class PredictiveLaw(ModalLaw):
         a += self._d
         return a
 
-    def _refit(self) -> None:
-        """Re-solve the filters of the next ``refit_modes`` modes (bounded work per frame)."""
-        if self.learned <= self.params.order:
-            return
-        n = self._w.shape[0]
-        i = self._next_fit
-        j = min(n, i + self.params.refit_modes)
-        refit(self._rr, self._rb, self._w, i, j, self.params.ridge)
-        self._next_fit = 0 if j >= n else j
-
     def describe(self) -> dict:
         """What the law has learned, in brief (for status and recordings)."""
         w = self._w
-        predicting = (self.learned >= self.params.warmup and self._closed_frames > self.params.reference
+        predicting = (self.learned >= self.params.warmup and self._s[S_CLOSED_FRAMES] > self.params.reference
                       and not self.fell_back)
         return {"learned_frames": int(self.learned), "predicting": bool(predicting), "fell_back": self.fell_back,
                 "fallbacks": int(self.fallbacks), "fell_back_after": int(self.fell_back_after),

@@ -1,9 +1,10 @@
 """The RTC's frame path in compiled code: from the WFS frame's datagram to the DM command sent, no Python.
 
-In real time on one host (the local link), with the leaky integrator and
-the linear reconstructor (:attr:`rtc.pipeline.Pipeline.compiled`), every
-WFS frame goes through :func:`serve`, one compiled loop on the RTC's frame
-thread that holds no GIL. It waits for the link's datagrams (busy-waiting
+In real time on one host (the local link), with the linear reconstructor
+and a law that has a compiled frame (:attr:`rtc.pipeline.Pipeline.compiled`:
+the leaky integrator, and the predictive laws without a dither, whose parts
+``Pipeline.law_parts`` gives), every WFS frame goes through :func:`serve`,
+one compiled loop on the RTC's frame thread that holds no GIL. It waits for the link's datagrams (busy-waiting
 around the time the next one is due where ``runtime.sched.rtc_poll_us`` and
 a CPU of its own allow, rehearsing the frame path on the last frame
 meanwhile), checks each as the Python queue does (the wire checks, NaN,
@@ -25,7 +26,9 @@ back:
   verb, the status, the telemetry; the loop's state is theirs until they
   let go;
 * with every frame, while the Python path has to take them (a calibration
-  over the bus, another control law or reconstructor: ``handover``);
+  over the bus, another control law or reconstructor, or a law switched to
+  live before :meth:`RtcNativePath.warm_later` has compiled :func:`serve`
+  for it: ``handover``);
 * after :data:`SILENCE_NS` without a datagram, and when stopped.
 
 Frames only Zenoh brings (another host, a test's injection) come to the
@@ -39,8 +42,10 @@ import threading
 
 import numpy as np
 from numba import njit
+from numba.extending import overload
 
 from rtc import kernels
+from rtc.laws import predictive
 from rtc.transport import local_link, native, sched, wire
 from rtc.transport.inputs import Forwarder
 
@@ -83,20 +88,58 @@ def emit(commands: np.ndarray, frame: int, t_exposure_ns: int, t_readout_ns: int
     return t_pub
 
 
+def _law_frame(frame: np.ndarray, index: np.ndarray, v: np.ndarray, n_valid: float, n_bias: float, u: np.ndarray,
+               leak: float, flat: np.ndarray, out: np.ndarray, closed: bool, lp: tuple, dry: bool) -> int:
+    """In compiled code (:func:`_law_frame_typed`): the frame of the law whose parts are ``lp``
+    (``Pipeline.law_parts``), or :data:`NOT_A_LAW` for the integrator's ``()``. Dispatched on ``lp``'s type,
+    so that :func:`serve` compiled for the integrator holds no other law's code (a third of its compile)."""
+    raise NotImplementedError("compiled code only")
+
+
+NOT_A_LAW = -2
+
+
+@overload(_law_frame, jit_options={"nogil": True})
+def _law_frame_typed(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry):  # type: ignore[no-untyped-def]
+    if len(lp) == 0:
+        def integrator(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry):  # type: ignore[no-untyped-def]
+            return NOT_A_LAW
+        return integrator
+
+    def predictive_law(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry):  # type: ignore[no-untyped-def]
+        # rtc.laws.predictive.react with PredictiveLaw.law_parts; a rehearsal measures the modes alone
+        if dry:
+            predictive.measure(frame, index, v, lp[0], lp[1], lp[2], n_valid, n_bias, lp[16])
+            return 0
+        return predictive.react(frame, index, v, lp[0], lp[1], lp[2], lp[3], n_valid, n_bias, lp[4], lp[5], lp[6],
+                                lp[7], lp[8], lp[9], lp[10], lp[11], lp[12], lp[13], lp[14], lp[15], u, leak, flat,
+                                out, closed)
+    return predictive_law
+
+
 @njit(nogil=True, cache=True)
 def _react(row: np.ndarray, code: int, size: int, index: np.ndarray, v: np.ndarray, matrix: np.ndarray,
            scale: np.ndarray, cm_bias: np.ndarray, cm_ref: np.ndarray, n_valid: float, n_bias: float, y: np.ndarray,
-           u: np.ndarray, leak: float, flat: np.ndarray, out: np.ndarray, closed: bool) -> int:
-    """``rtc.kernels.react`` (``react_int8`` with row scales) on the frame in ``row`` (uint16 or float32)."""
+           u: np.ndarray, leak: float, flat: np.ndarray, out: np.ndarray, closed: bool, lp: tuple,
+           dry: bool) -> int:
+    """The law's frame on the frame in ``row`` (uint16 or float32): another law's (:func:`_law_frame`, with
+    its parts ``lp``), else the integrator's, ``rtc.kernels.react`` (``react_int8`` with row scales);
+    ``dry``: a rehearsal, open loop, which changes no state of the law."""
     body = row[native.HEADER:native.HEADER + size]
     if code == native.U2:
         frame16 = body.view(np.uint16)
+        n = _law_frame(frame16, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry)
+        if n != NOT_A_LAW:
+            return n
         if scale.size:
             return kernels.react_int8(frame16, index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u,
                                       leak, flat, out, closed)
         return kernels.react(frame16, index, v, matrix, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, out,
                              closed)
     frame32 = body.view(np.float32)
+    n = _law_frame(frame32, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry)
+    if n != NOT_A_LAW:
+        return n
     if scale.size:
         return kernels.react_int8(frame32, index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak,
                                   flat, out, closed)
@@ -156,9 +199,9 @@ def _frame_ok(row: np.ndarray, frame_shape: np.ndarray, rejects: np.ndarray) -> 
 def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: int, polled: bool,
             period_ns: int, review_every: int, index: np.ndarray, v: np.ndarray, matrix: np.ndarray,
             scale: np.ndarray, cm_bias: np.ndarray, cm_ref: np.ndarray, n_valid: float, n_bias: float,
-            y: np.ndarray, u: np.ndarray, leak: float, flat: np.ndarray, outs: np.ndarray, last: np.ndarray,
-            st: np.ndarray, stamps: np.ndarray, cmd_out: np.ndarray, dm_fd: int, dm_address: np.ndarray,
-            cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
+            y: np.ndarray, u: np.ndarray, leak: float, flat: np.ndarray, lp: tuple, outs: np.ndarray,
+            last: np.ndarray, st: np.ndarray, stamps: np.ndarray, cmd_out: np.ndarray, dm_fd: int,
+            dm_address: np.ndarray, cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
             window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray, rv_y: np.ndarray,
             rv_cmd: np.ndarray, rv_meta: np.ndarray, rv_ctl: np.ndarray, rv_fd: int, rv_address: np.ndarray) -> None:
     """One kept frame, as ``FramePath.on_frame`` handles it in real time; every ``review_every``-th (by its
@@ -189,7 +232,7 @@ def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: i
     closed = st[ST_CLOSED] == 1
     flip = st[ST_FLIP]
     n = _react(row, code, size, index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat,
-               outs[flip], closed)
+               outs[flip], closed, lp, False)
     t_done = native.now_ns(ts)
     st[ST_DARK] = n < 0
     if closed and n >= 0:
@@ -227,7 +270,8 @@ def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, any_shap
           fwd_meta: np.ndarray, period_ns: int, lead_ns: int, review_every: int, handover: bool,
           index: np.ndarray, v: np.ndarray, matrix: np.ndarray, scale: np.ndarray, cm_bias: np.ndarray,
           cm_ref: np.ndarray, n_valid: float, n_bias: float, y: np.ndarray, u: np.ndarray, leak: float,
-          flat: np.ndarray, outs: np.ndarray, dry_y: np.ndarray, dry_v: np.ndarray, dry_out: np.ndarray,
+          flat: np.ndarray, lp: tuple, outs: np.ndarray, dry_y: np.ndarray, dry_v: np.ndarray,
+          dry_out: np.ndarray,
           last: np.ndarray, st: np.ndarray, stamps: np.ndarray, cmd_out: np.ndarray, dm_fd: int,
           dm_address: np.ndarray, cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray,
           ring_ctl: np.ndarray, window_ns: int, signal_fd: int, signal_address: np.ndarray, wanted: np.ndarray,
@@ -249,7 +293,7 @@ def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, any_shap
             while not native.readable(fd) and native.now_ns(ts) < give_up and wanted[0] == 0:
                 if st[ST_LAST_SIZE] > 0:
                     _react(last, st[ST_LAST_CODE], st[ST_LAST_SIZE], index, dry_v, matrix, scale, cm_bias, cm_ref,
-                           n_valid, n_bias, dry_y, u, leak, flat, dry_out, False)
+                           n_valid, n_bias, dry_y, u, leak, flat, dry_out, False, lp, True)
             polled = native.readable(fd)
         if not polled and not native.wait_either(fd, fwd_fd, SILENCE_NS):
             return SILENT
@@ -274,13 +318,13 @@ def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, any_shap
             return HANDOVER
         if kept >= 0:
             _handle(rows[kept], good, meta, t_receive, ST_VIA_LINK, polled, period_ns, review_every, index, v,
-                    matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs, last, st, stamps,
-                    cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd,
+                    matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, lp, outs, last, st,
+                    stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd,
                     signal_address, ts, rv_y, rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
         if fwd_kept >= 0:
             _handle(fwd_rows[fwd_kept], fwd_good, fwd_meta, fwd_t, ST_VIA_BUS, False, period_ns, review_every, index,
-                    v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs, last, st, stamps,
-                    cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd,
+                    v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, lp, outs, last, st,
+                    stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd,
                     signal_address, ts, rv_y, rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
     return STOPPED if stop[0] != 0 else WANTED
 
@@ -439,6 +483,9 @@ class RtcNativePath:
         self.rejects = Rejects(self.counts, self.bus.rejects)
         self._thread: threading.Thread | None = None
         self.queued_at_start = 0  # frames dropped unread when the loop started (discard_queued)
+        self._warmed: set[tuple] = set()  # laws (_law_key) serve() is compiled for
+        self._warming: set[tuple] = set()
+        self._warm_lock = threading.Lock()
 
     # --- what the Reporter reads
     @property
@@ -519,28 +566,67 @@ class RtcNativePath:
         self._thread = threading.Thread(target=run, name=f"link {self.key}", daemon=True)
         self._thread.start()
 
-    def warm(self, parts: tuple, review_every: int) -> None:
-        """Compile (or load from numba's cache) :func:`serve` and :func:`emit` for these ``parts`` before frames
-        come: stopped, :func:`serve` returns at once; :func:`emit` sends to nobody and puts on no ring."""
-        self.stop[0] = 1
-        self.serve(parts, review_every, False, np.zeros(1, np.int64))
-        self.stop[0] = 0
+    @staticmethod
+    def _law_key(law: tuple) -> tuple:
+        """What :func:`serve`'s compiled code for ``law`` depends on: its parts' types."""
+        return tuple((a.dtype.str, a.ndim) for a in law)
+
+    def ready(self, law: tuple) -> bool:
+        """Whether :func:`serve` is compiled (or loaded from numba's cache) for a law with parts ``law``."""
+        return self._law_key(law) in self._warmed
+
+    def warm(self, parts: tuple, review_every: int, law: tuple = ()) -> None:
+        """Compile (or load from numba's cache) :func:`serve` for these ``parts`` and ``law``, and :func:`emit`,
+        before frames come (or before a new law is swapped in): :func:`serve`, stopped, returns at once; its
+        state and :func:`emit`'s are copies, so that the loop may serve meanwhile."""
+        self._serve(parts, review_every, False, np.zeros(1, np.int64), law, np.ones(1, np.int64), self.st.copy())
         slots, lengths, ctl = np.zeros((1, self.cmd_out.size), np.uint8), np.zeros(1, np.int64), np.zeros(4, np.int64)
         emit(np.zeros(self.cmd_shape[1], np.float32), 0, 0, 0, 0, np.zeros_like(self.cmd_out), -1,
              native.sockaddr(b"\0ghost-warm-up-nobody"), self.cmd_shape, slots, lengths, ctl, 0, -1,
-             native.sockaddr(b"\0ghost-warm-up-nobody"), self._ts_python)
+             native.sockaddr(b"\0ghost-warm-up-nobody"), np.zeros(2, np.int64))
+        self._warmed.add(self._law_key(law))
 
-    def serve(self, parts: tuple, review_every: int, handover: bool, wanted: np.ndarray) -> int:
-        """:func:`serve` with ``parts`` (``Pipeline.loop_parts``)."""
-        (index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs, flip, dry) = parts
-        self.st[ST_FLIP] = flip
+    def warm_later(self, parts: tuple, review_every: int, law: tuple) -> threading.Thread | None:
+        """:meth:`warm` on a thread of its own at an ordinary priority, unless :meth:`ready` or already under
+        way (the thread, or None): a law switched to live whose :func:`serve` numba has not compiled yet would
+        otherwise hold the control verb for as long as that takes (about half a minute). Until it is ready
+        the frames are handed over to Python (``FramePath.native_turn``), which runs the same law."""
+        key = self._law_key(law)
+        with self._warm_lock:
+            if key in self._warmed or key in self._warming:
+                return None
+            self._warming.add(key)
+
+        def run() -> None:
+            try:
+                with sched.ordinary():
+                    self.warm(parts, review_every, law)
+            except Exception:  # noqa: BLE001 - the frames stay with Python
+                log.exception("compiling the frame loop for a new law failed")
+            finally:
+                with self._warm_lock:
+                    self._warming.discard(key)
+
+        thread = threading.Thread(target=run, name="rtc warm-up", daemon=True)
+        thread.start()
+        return thread
+
+    def serve(self, parts: tuple, review_every: int, handover: bool, wanted: np.ndarray, law: tuple = ()) -> int:
+        """:func:`serve` with ``parts`` (``Pipeline.loop_parts``) and ``law`` (``Pipeline.law_parts``: ``()``
+        for the integrator)."""
+        self.st[ST_FLIP] = parts[13]
+        return self._serve(parts, review_every, handover, wanted, law, self.stop, self.st)
+
+    def _serve(self, parts: tuple, review_every: int, handover: bool, wanted: np.ndarray, law: tuple,
+               stop: np.ndarray, st: np.ndarray) -> int:
+        (index, v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, outs, _flip, dry) = parts
         return serve(self._link.fileno(), self.bus.inbox.fileno(), self.rows, self.fwd_rows, self.any_shape,
                      self.frame_shape, self.counts, self.ids, self.id_ring, self.meta, self.fwd_meta,
                      self.period_ns, self.lead_ns, review_every, handover, index, v, matrix, scale, cm_bias, cm_ref,
-                     n_valid, n_bias, y, u, leak, flat, outs, dry[0], dry[1], dry[2], self.last, self.st,
+                     n_valid, n_bias, y, u, leak, flat, law, outs, dry[0], dry[1], dry[2], self.last, st,
                      self.stamps, self.cmd_out, self._dm_fd, self._dm_address, self.cmd_shape, self.ring.slots,
                      self.ring.lengths, self.ring.ctl, self.window_ns, self.ring.signal_fd,
-                     self.ring.signal_address, wanted, self.stop, self.ts, self.reviews.y, self.reviews.commands,
+                     self.ring.signal_address, wanted, stop, self.ts, self.reviews.y, self.reviews.commands,
                      self.reviews.meta, self.reviews.ctl, self.reviews.signal_fd, self.reviews.signal_address)
 
     def handed_over(self) -> tuple[wire.Sample, int]:

@@ -168,10 +168,13 @@ class FramePath:
     @property
     def frame_path(self) -> str:
         """Which code handles the frames: ``compiled`` (``rtc.node.frame_native``), ``python``, or ``python
-        (handed over)`` by the compiled loop (a calibration, another law or reconstructor)."""
+        (handed over)`` by the compiled loop (a calibration, another law or reconstructor, or a law switched
+        to before the loop is compiled for it)."""
         if self.native is None:
             return "python"
-        return "compiled" if self.measure is None and self.pipeline.compiled else "python (handed over)"
+        pipe = self.pipeline
+        compiled = self.measure is None and pipe.compiled and self.native.ready(pipe.law_parts())
+        return "compiled" if compiled else "python (handed over)"
 
     def warm_up(self, bias_adu: float, n: int = 20, pipeline: Pipeline | None = None) -> None:
         """Run the open-loop frame path on a uniform frame before frames arrive (no state changes).
@@ -180,8 +183,11 @@ class FramePath:
         the first frames of a starting RTC queued up and were superseded.
         """
         frame = np.full(self.frame_shape, bias_adu + 1000.0, dtype=np.uint16)
+        pipe = pipeline or self.pipeline
         for _ in range(n):
-            (pipeline or self.pipeline).rehearse(frame)
+            pipe.rehearse(frame)
+        if self.native is not None and pipe.compiled:  # the compiled loop, for this law (a live switch's)
+            self.native.warm_later(pipe.loop_parts(), self.residual_every, pipe.law_parts())
 
     def check(self, sample: wire.Sample) -> wire.Reason | None:
         """Why a frame is rejected, or None."""
@@ -256,7 +262,7 @@ class FramePath:
     # --- the compiled frame loop (rtc.node.frame_native)
     def attach(self, native: Any) -> None:
         """Hand the frames to the compiled loop ``native``, which from now on drives :meth:`native_turn`."""
-        native.warm(self.pipeline.loop_parts(), self.residual_every)
+        native.warm(self.pipeline.loop_parts(), self.residual_every, self.pipeline.law_parts())
         self.native = native
         self.lock.wake = native.wake
         native.start(self.native_turn, self.native_review)
@@ -265,7 +271,9 @@ class FramePath:
         """One call of the compiled loop under the frame lock, then what it came back for."""
         with self.lock.for_loop():
             pipe = self.pipeline
-            handover = self.measure is not None or not pipe.compiled
+            law = pipe.law_parts()
+            ready = native.ready(law)  # else serve() would compile for it here, holding the frames meanwhile
+            handover = self.measure is not None or not pipe.compiled or not ready
             closed = pipe.closed
             st = native.st
             st[fn.ST_CLOSED] = closed
@@ -274,7 +282,8 @@ class FramePath:
             for name, at in fn.COUNTED.items():
                 st[at] = self.counts[name]
             handled = int(st[fn.ST_FRAMES])
-            why = native.serve(pipe.loop_parts(), self.residual_every, handover, self.lock.wanted)
+            why = native.serve(pipe.loop_parts(), self.residual_every, handover, self.lock.wanted,
+                               law if ready else ())
             for name, at in fn.COUNTED.items():
                 self.counts[name] = int(st[at])
             self.last_frame = int(st[fn.ST_LAST_FRAME])
