@@ -133,9 +133,14 @@ def test_lockstep_bench_matches_the_in_process_loop_frame_for_frame(tmp_path: Pa
     root, record = unique_root(), tmp_path / "lockstep.mcap"
     opts = UpOptions(cfg, duration_s=(n_ol + n_cl) / RATE_HZ, loop="closed", record=record, root=root,
                      run_dir=tmp_path / "run")
-    summary = run_up(opts, threading.Event(), log=lambda m: None)
-    assert all(code == 0 for code in summary["exit_codes"].values()), summary["exit_codes"]
-    assert ("policy" in summary["exit_codes"]) == bool(law.get("remote"))  # the policy ran in its own process
+    said: list[str] = []
+    summary = run_up(opts, threading.Event(), log=said.append)
+    codes = summary["exit_codes"]
+    # which node did not exit cleanly, what the run said, and that node's log
+    assert all(code == 0 for code in codes.values()), ({k: v for k, v in codes.items() if v != 0}, said, {
+        k: (tmp_path / "run" / "logs" / f"{k}.log").read_text()[-2000:] for k, v in codes.items() if v != 0
+        and (tmp_path / "run" / "logs" / f"{k}.log").exists()})
+    assert ("policy" in codes) == bool(law.get("remote"))  # the policy ran in its own process
 
     rec = open_recording(record)
     t = keys.Topics(root)

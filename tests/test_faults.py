@@ -206,3 +206,37 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
                  " frames behind" if "stale_frames" in row else "")
               + (f"  handled {row['handled']:.1%}" if "handled" in row else ""))
     assert sum(1 for f in range(min(present), max(present) + 1) if f not in present) < len(present)
+
+
+def test_a_node_that_ignores_sigterm_leaves_its_threads_stacks_in_its_log_before_it_is_killed(
+        sessions, tmp_path: Path) -> None:
+    """The supervisor asks a node that did not stop within its grace for every thread's stack
+    (``STACKS_SIGNAL``, which each node registers with faulthandler), then kills it: the log says where it was."""
+    import sys
+
+    from tools.ops.supervisor import NodeProcess, Supervisor
+
+    script = ("import faulthandler, signal, threading, time\n"
+              "from rtc.transport.shell import STACKS_SIGNAL\n"
+              "signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a node stuck where its handler cannot stop it\n"
+              "faulthandler.register(STACKS_SIGNAL, all_threads=True)\n"
+              "def stuck_somewhere():\n"
+              "    time.sleep(60)\n"
+              "threading.Thread(target=stuck_somewhere, daemon=True).start()\n"
+              "print('up', flush=True)\n"
+              "time.sleep(60)\n")
+    supervisor = Supervisor(sessions[0], "tstacks", tmp_path, grace_s=0.5)
+    node = NodeProcess("stuck", [sys.executable, "-c", script], restart=False)
+    supervisor.nodes[node.name] = node
+    supervisor._spawn(node)
+    log = tmp_path / "stuck.log"
+    assert wait_until(lambda: "up" in log.read_text(), 30.0)
+    try:
+        codes = supervisor.stop()
+    finally:
+        if node.proc.poll() is None:
+            node.proc.kill()
+            node.proc.wait(5.0)
+    assert codes == {"stuck": -signal.SIGKILL}
+    text = log.read_text()
+    assert "stuck_somewhere" in text and "(most recent call first)" in text, text

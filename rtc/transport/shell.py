@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -32,6 +33,10 @@ import zenoh
 from rtc.transport import bus, keys, local_link, memory, native, sched, wire
 from rtc.transport.inputs import LatestSample, PulledLink, SampleQueue
 from rtc.transport.runtime import Clock, RuntimeConfig
+
+# on this signal a node writes every thread's stack to its log (faulthandler): the supervisor sends it to a
+# node that did not stop on SIGTERM before it kills it, so that the log says where the node was
+STACKS_SIGNAL = signal.SIGUSR1
 
 log = logging.getLogger(__name__)
 

@@ -10,6 +10,7 @@ stderr and exit code 2, not a traceback.
 """
 from __future__ import annotations
 
+import faulthandler
 import os
 import signal
 import sys
@@ -23,7 +24,7 @@ from devices.config import make_wfs_optics
 from rtc.transport.bus import NODE_RUNTIME, BusConfig
 from rtc.transport.runtime import cube_frames, isolates_rtc, use_linear_camera
 from rtc.transport.sched import cpu_plan, pin_process, set_idle, set_nice
-from rtc.transport.shell import Node, NodeContext, Shell, run_node
+from rtc.transport.shell import STACKS_SIGNAL, Node, NodeContext, Shell, run_node
 from tools.assembly import build, memtrace
 from tools.assembly.config import BenchConfig, ConfigError
 from tools.assembly.toml_out import dumps
@@ -185,6 +186,9 @@ def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    # every thread's stack to the node's log: the supervisor asks for it before it kills a node that did not
+    # stop on SIGTERM (STACKS_SIGNAL), and anyone may (`kill -USR1 PID`)
+    faulthandler.register(STACKS_SIGNAL, all_threads=True)
     try:
         memtrace.check_env()
     except (ValueError, OSError) as exc:

@@ -22,9 +22,11 @@ from pathlib import Path
 import zenoh
 
 from rtc.transport import keys
+from rtc.transport.shell import STACKS_SIGNAL
 
 log = logging.getLogger(__name__)
 POLL_S = 0.02
+STACKS_WAIT_S = 0.5  # for a node that ignored SIGTERM to write its threads' stacks, before SIGKILL
 KILL_WAIT_S = 5.0  # after SIGKILL, how long to wait for a node to exit before stopping the others
 
 
@@ -220,7 +222,13 @@ class Supervisor:
         try:
             proc.wait(self.grace_s)
         except subprocess.TimeoutExpired:
-            log.warning("node %s ignored SIGTERM; killing it", node.name)
+            log.warning("node %s ignored SIGTERM for %g s; killing it (its threads' stacks are in its log)",
+                        node.name, self.grace_s)
+            try:  # where it was: every thread's stack to its log, then the kill
+                os.kill(proc.pid, STACKS_SIGNAL)
+                proc.wait(STACKS_WAIT_S)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                pass
             try:
                 os.killpg(proc.pid, signal.SIGKILL)
             except ProcessLookupError:
