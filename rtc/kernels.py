@@ -40,6 +40,15 @@ class MatrixStorage(str, Enum):
 
 
 @njit(nogil=True, cache=True)
+def mvm(matrix: np.ndarray, scale: np.ndarray, v: np.ndarray, y: np.ndarray) -> None:
+    """``y = matrix v`` as stored: float32 (``scale`` empty), or int8 rows and their scales."""
+    if scale.size:
+        mvm_int8(matrix, scale, v, y)
+    else:
+        mvm_f32(matrix, v, y)
+
+
+@njit(nogil=True, cache=True)
 def gather(frame: np.ndarray, index: np.ndarray, out: np.ndarray) -> float:
     """``out[i] = frame[index[i]]`` (float32); returns their sum (float64)."""
     s = 0.0

@@ -35,7 +35,7 @@ from rtc.kernels import MatrixStorage
 from rtc.reconstructors import PixelPhase, ZwfsTerms, pixel_phase
 from rtc.safety import DivergenceDetector
 
-_NO_SCALE = np.zeros(0, np.float32)  # the row scales of a float32 matrix (Pipeline.loop_parts): none
+NO_SCALE = np.zeros(0, np.float32)  # the row scales of a float32 matrix (Pipeline.loop_parts): none
 # review_snapshots: from this many frames one matrix product; below it one matrix-vector product each,
 # since OpenBLAS's sgemm on 2-5 rows of the residuals' projection took 2-5x as long as that many
 # sgemv (docs/performance.md, "The review's residuals")
@@ -289,7 +289,7 @@ class Pipeline:
         if self._commands is not current:
             current[:] = self._commands
             self._commands = current
-        scale = m.scale if m.scale is not None else _NO_SCALE
+        scale = m.scale if m.scale is not None else NO_SCALE
         return (self._index, self._sig, m.matrix, scale, m.cm_bias, m.cm_ref, self._n_valid, self._n_bias,
                 self._y, self._u, np.float32(m.leak), self.flat, self._out, self._flip, self._dry)
 

@@ -121,8 +121,8 @@ def test_the_predictive_laws_dither_measures_each_bins_optical_gain() -> None:
     assert plain.describe()["optical_gain"] == [1.0, 1.0]
 
 
-@pytest.mark.parametrize("name", ["predictive", "spc"])
-def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name: str) -> None:
+@pytest.mark.parametrize("name,matrix", [("predictive", "float32"), ("spc", "float32"), ("predictive", "int8")])
+def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name: str, matrix: str) -> None:
     """``rtc.laws.predictive.react`` (one compiled call, the RTC's compiled loop's) against the law's frame in
     Python, on frames from open loop through warm-up, the guard's reference, prediction, a fallback (a mode
     the sensor barely sees), an opening and a second closing: the same commands, offsets and state, bit for
@@ -135,8 +135,10 @@ def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name
     phi = 0.01 * np.sin(2 * np.pi * k * np.linspace(0.01, 0.06, N_MODES)[None, :] + np.arange(N_MODES))
     seen = np.array([1.0] * (N_MODES - 1) + [0.02])
     law = {"order": 3, "warmup": 150, "refit_modes": 2, "reference": 40}
-    pipes = [toy(cls, gain=0.5, leak=0.99, controller=name, law=law)[0] for cls in (base, python)]
+    pipes = [toy(cls, gain=0.5, leak=0.99, controller=name, law=law, matrix=matrix)[0] for cls in (base, python)]
     assert pipes[0].compiled and not pipes[1].compiled
+    stored = {"float32": (np.float32, 0), "int8": (np.int8, N_MODES)}[matrix]  # both products, as loop.matrix says
+    assert (pipes[0]._control.modal.dtype, pipes[0]._control.modal_scale.size) == stored
     _, im, m2c = toy(Pipeline)
     applied = pipes[0].commands.copy()
     for i, p in enumerate(phi):
@@ -159,6 +161,19 @@ def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name
         np.testing.assert_array_equal(getattr(compiled, attr), getattr(python_, attr), err_msg=attr)
     assert compiled.describe() == python_.describe()
     assert compiled.fallbacks >= 1 and compiled.learned == len(phi)  # the run went through a fallback
+
+
+def test_a_modal_laws_int8_matrices_stay_within_their_quantisation_of_float32() -> None:
+    """``loop.matrix = int8`` stores both modal products as int8 rows (a quarter of the bytes): the loop's
+    residual stays within the rounding of 127 levels a row of the float32 run's."""
+    rng = np.random.default_rng(4)
+    phi = rng.normal(scale=0.01, size=(200, N_MODES))
+    runs = {}
+    for matrix in ("float32", "int8"):
+        pipe, im, m2c = toy(ModalIntegrator, leak=0.95, matrix=matrix)
+        runs[matrix] = run_plant(pipe, im, m2c, phi, 20)
+    np.testing.assert_allclose(runs["int8"], runs["float32"], atol=np.abs(phi).max() / 127)  # one level
+    assert not np.array_equal(runs["int8"], runs["float32"])  # the int8 products did run
 
 
 def test_the_predictive_law_is_the_integrator_until_warmed_up() -> None:

@@ -17,24 +17,27 @@ integrator is ``a <- leak a - g m``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from rtc import kernels
-from rtc.pipeline import Control, Pipeline
+from rtc.kernels import MatrixStorage
+from rtc.pipeline import NO_SCALE, Control, Pipeline
 
 
 @dataclass(frozen=True)
 class ModalControl(Control):
     """:class:`rtc.pipeline.Control` plus the modal matrices."""
 
-    modal: np.ndarray | None = None  # (n_modes, n_valid) float32: diag(g) CM_N
-    modal_bias: np.ndarray | None = None  # (n_modes,) modal @ (bias * 1)
-    modal_ref: np.ndarray | None = None  # (n_modes,) modal @ reference
-    m2c_n: np.ndarray | None = None  # (n_act, n_modes) float32
+    modal: np.ndarray | None = None  # (n_modes, n_valid) float32: diag(g) CM_N (int8 rows with loop.matrix int8)
+    modal_bias: np.ndarray | None = None  # (n_modes,) modal @ (bias * 1), of the matrix as stored
+    modal_ref: np.ndarray | None = None  # (n_modes,) modal @ reference, of the matrix as stored
+    m2c_n: np.ndarray | None = None  # (n_act, n_modes) float32 (int8 rows with loop.matrix int8)
     gains: np.ndarray | None = None  # (n_modes,) float32: gain x modal gain of each mode
+    modal_scale: np.ndarray = field(default_factory=lambda: NO_SCALE)  # int8 storage: row scales (none: float32)
+    m2c_scale: np.ndarray = field(default_factory=lambda: NO_SCALE)
 
 
 class NoParams(BaseModel):
@@ -86,14 +89,21 @@ class ModalLaw(Pipeline):
         if config.modal_gains is not None:
             g = g * np.asarray(config.modal_gains[:n], dtype=np.float64)
         modal = np.ascontiguousarray(g[:, None] * cm, dtype=np.float32)
+        m2c32 = np.ascontiguousarray(m2c_n, dtype=np.float32)
         if control.transform is None:
             ref, bias = self.reference.astype(np.float64), float(self.bias)
         else:
             ref, bias = control.transform.apply(self.reference.astype(np.float32)).astype(np.float64), 0.0
+        scales = {}
+        stored = modal.astype(np.float64)
+        if config.matrix is MatrixStorage.int8:  # both products, as the integrator's matrix (rtc.kernels)
+            modal, scales["modal_scale"] = kernels.quantise_rows(modal)
+            m2c32, scales["m2c_scale"] = kernels.quantise_rows(m2c32)
+            stored = modal.astype(np.float64) * scales["modal_scale"][:, None]  # bias and reference terms of it
         return ModalControl(**{f.name: getattr(control, f.name) for f in fields(Control)},
-                            modal=modal, modal_bias=(modal.astype(np.float64).sum(axis=1) * bias).astype(np.float32),
-                            modal_ref=(modal.astype(np.float64) @ ref).astype(np.float32),
-                            m2c_n=np.ascontiguousarray(m2c_n, dtype=np.float32), gains=g.astype(np.float32))
+                            modal=modal, modal_bias=(stored.sum(axis=1) * bias).astype(np.float32),
+                            modal_ref=(stored @ ref).astype(np.float32), m2c_n=m2c32, gains=g.astype(np.float32),
+                            **scales)
 
     def install(self, control: Control) -> None:
         n_before = self.config.n_modes
@@ -117,7 +127,7 @@ class ModalLaw(Pipeline):
             k = 1.0
         else:
             k = self._n_valid / s
-        kernels.mvm_f32(m.modal, v, ym)
+        kernels.mvm(m.modal, m.modal_scale, v, ym)
         kernels.finish(ym, k, m.modal_bias, m.modal_ref, ym, 1.0, ym, ym, False)  # open-loop branch: ym only
         return ym
 
@@ -128,7 +138,7 @@ class ModalLaw(Pipeline):
         a = self.control(ym, self.closed)
         if self.closed and a is not None:
             self._a[:] = a
-            kernels.mvm_f32(self._control.m2c_n, self._a, self._u)
+            kernels.mvm(self._control.m2c_n, self._control.m2c_scale, self._a, self._u)
             self._commands = self.clip(self._u)
         else:
             self._a[:] = 0.0

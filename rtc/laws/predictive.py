@@ -246,21 +246,23 @@ def command(m: np.ndarray, ym: np.ndarray, a: np.ndarray, d: np.ndarray, pred: n
 
 
 @njit(nogil=True, cache=True)
-def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_bias: np.ndarray,
-          modal_ref: np.ndarray, gains: np.ndarray, n_valid: float, n_bias: float, ym: np.ndarray, m: np.ndarray,
-          a: np.ndarray, d: np.ndarray, hist: np.ndarray, rr: np.ndarray, rb: np.ndarray, w: np.ndarray,
-          pred: np.ndarray, m2c_n: np.ndarray, par: np.ndarray, s: np.ndarray, u: np.ndarray, leak: float,
-          flat: np.ndarray, out: np.ndarray, closed: bool) -> int:
+def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_scale: np.ndarray,
+          modal_bias: np.ndarray, modal_ref: np.ndarray, gains: np.ndarray, n_valid: float, n_bias: float,
+          ym: np.ndarray, m: np.ndarray, a: np.ndarray, d: np.ndarray, hist: np.ndarray, rr: np.ndarray,
+          rb: np.ndarray, w: np.ndarray, pred: np.ndarray, m2c_n: np.ndarray, m2c_scale: np.ndarray,
+          par: np.ndarray, s: np.ndarray, u: np.ndarray, leak: float, flat: np.ndarray, out: np.ndarray,
+          closed: bool) -> int:
     """The law's whole frame without a dither, raw frame (flattened, uint16 or float32) to ``out``, as
     ``PredictiveLaw.react`` does it in Python with the dither: the gained modal residual ``ym``
     (``ModalLaw.measure_modes``), the residual ``m = ym / gains``, :func:`learn`, and in closed loop
     :func:`command`, ``u = M2C_N a``, ``out = clip(flat + u, 0, 1)``. Returns the number of actuators
     clipped (0 in open loop, where ``a`` is set to 0 and ``u``, ``out`` are untouched), or -1 for a frame
-    without flux above the bias (nothing changed)."""
+    without flux above the bias (nothing changed). The two matrices as ``ModalControl`` stores them (int8 rows
+    with their scales, or float32 with empty scales)."""
     sm = kernels.gather(frame, index, v) - n_bias
     if not sm > 0.0:
         return -1
-    kernels.mvm_f32(modal, v, ym)
+    kernels.mvm(modal, modal_scale, v, ym)
     kernels.finish(ym, n_valid / sm, modal_bias, modal_ref, ym, 1.0, ym, ym, False)
     for i in range(m.size):
         m[i] = ym[i] / gains[i]
@@ -269,7 +271,7 @@ def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray
         a[:] = 0.0
         return 0
     command(m, ym, a, d, pred, leak, par, s)
-    kernels.mvm_f32(m2c_n, a, u)
+    kernels.mvm(m2c_n, m2c_scale, a, u)
     zero, one = np.float32(0.0), np.float32(1.0)
     n_clipped = 0
     for r in range(u.size):
@@ -280,13 +282,13 @@ def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray
 
 
 @njit(nogil=True, cache=True)
-def measure(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_bias: np.ndarray,
-            modal_ref: np.ndarray, n_valid: float, n_bias: float, ym: np.ndarray) -> bool:
+def measure(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_scale: np.ndarray,
+            modal_bias: np.ndarray, modal_ref: np.ndarray, n_valid: float, n_bias: float, ym: np.ndarray) -> bool:
     """The gained modal residual alone into ``ym`` (a rehearsal: no state of the law changes); False if dark."""
     sm = kernels.gather(frame, index, v) - n_bias
     if not sm > 0.0:
         return False
-    kernels.mvm_f32(modal, v, ym)
+    kernels.mvm(modal, modal_scale, v, ym)
     kernels.finish(ym, n_valid / sm, modal_bias, modal_ref, ym, 1.0, ym, ym, False)
     return True
 
@@ -365,9 +367,10 @@ class PredictiveLaw(ModalLaw):
 
     def law_parts(self) -> tuple:
         """What ``rtc.node.frame_native`` runs :func:`react` with (and :func:`measure`, in a rehearsal)."""
-        return (self._control.modal, self._control.modal_bias, self._control.modal_ref, self._control.gains,
-                self._ym, self._m, self._a, self._d, self._hist, self._rr, self._rb, self._w, self._pred,
-                self._control.m2c_n, self._par, self._s, self._dry_ym)
+        m = self._control
+        return (m.modal, m.modal_scale, m.modal_bias, m.modal_ref, m.gains, self._ym, self._m, self._a, self._d,
+                self._hist, self._rr, self._rb, self._w, self._pred, m.m2c_n, m.m2c_scale, self._par, self._s,
+                self._dry_ym)
 
     def react(self, frame: np.ndarray) -> np.ndarray:
         if not self.compiled:
@@ -375,9 +378,10 @@ class PredictiveLaw(ModalLaw):
         out = self._out[self._flip]
         closed = self.closed
         m = self._control
-        n = react(frame.reshape(-1), self._index, self._sig, m.modal, m.modal_bias, m.modal_ref, m.gains,
-                  self._n_valid, self._n_bias, self._ym, self._m, self._a, self._d, self._hist, self._rr, self._rb,
-                  self._w, self._pred, m.m2c_n, self._par, self._s, self._u, self.leak, self.flat, out, closed)
+        n = react(frame.reshape(-1), self._index, self._sig, m.modal, m.modal_scale, m.modal_bias, m.modal_ref,
+                  m.gains, self._n_valid, self._n_bias, self._ym, self._m, self._a, self._d, self._hist, self._rr,
+                  self._rb, self._w, self._pred, m.m2c_n, m.m2c_scale, self._par, self._s, self._u, self.leak,
+                  self.flat, out, closed)
         self.dark = n < 0
         if closed and n >= 0:
             self._n_clipped = n
@@ -396,10 +400,11 @@ class PredictiveLaw(ModalLaw):
         read_only = frame.reshape(-1).copy()  # as frames from the bus come: numba compiles each kind apart
         read_only.flags.writeable = False
         for f, closed in ((frame.reshape(-1), False), (read_only, True)):
-            react(f, self._index, self._sig.copy(), m.modal, m.modal_bias, m.modal_ref, m.gains, self._n_valid,
-                  self._n_bias, *c[:9], m.m2c_n, self._par, c[9], c[10], self.leak, self.flat, self._dry[2], closed)
-        measure(frame.reshape(-1), self._index, self._dry[1], m.modal, m.modal_bias, m.modal_ref, self._n_valid,
-                self._n_bias, self._dry_ym)
+            react(f, self._index, self._sig.copy(), m.modal, m.modal_scale, m.modal_bias, m.modal_ref, m.gains,
+                  self._n_valid, self._n_bias, *c[:9], m.m2c_n, m.m2c_scale, self._par, c[9], c[10], self.leak,
+                  self.flat, self._dry[2], closed)
+        measure(frame.reshape(-1), self._index, self._dry[1], m.modal, m.modal_scale, m.modal_bias, m.modal_ref,
+                self._n_valid, self._n_bias, self._dry_ym)
 
     def open(self, reset: bool = True) -> None:
         """Open the loop; the predictor keeps what it learned (only a new number of modes starts it again)."""

@@ -109,11 +109,11 @@ def _law_frame_typed(frame, index, v, n_valid, n_bias, u, leak, flat, out, close
     def predictive_law(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry):  # type: ignore[no-untyped-def]
         # rtc.laws.predictive.react with PredictiveLaw.law_parts; a rehearsal measures the modes alone
         if dry:
-            predictive.measure(frame, index, v, lp[0], lp[1], lp[2], n_valid, n_bias, lp[16])
+            predictive.measure(frame, index, v, lp[0], lp[1], lp[2], lp[3], n_valid, n_bias, lp[18])
             return 0
-        return predictive.react(frame, index, v, lp[0], lp[1], lp[2], lp[3], n_valid, n_bias, lp[4], lp[5], lp[6],
-                                lp[7], lp[8], lp[9], lp[10], lp[11], lp[12], lp[13], lp[14], lp[15], u, leak, flat,
-                                out, closed)
+        return predictive.react(frame, index, v, lp[0], lp[1], lp[2], lp[3], lp[4], n_valid, n_bias, lp[5], lp[6],
+                                lp[7], lp[8], lp[9], lp[10], lp[11], lp[12], lp[13], lp[14], lp[15], lp[16], lp[17],
+                                u, leak, flat, out, closed)
     return predictive_law
 
 
