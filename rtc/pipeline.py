@@ -261,16 +261,20 @@ class Pipeline:
             frame = frame.reshape(-1)
             out = self._out[self._flip]
             closed = self.closed
-            n = self._kernel(m, frame, self._sig, self._y, out, closed)
-            self.dark = n < 0
-            if closed and n >= 0:
-                self._n_clipped = n
-                self._commands = out
-                self._flip ^= 1
-            return self._commands
+            return self.reacted(self._kernel(m, frame, self._sig, self._y, out, closed), out, closed)
         y = self.measure(frame)
         if self.closed and not self.dark:
             self._commands = self.integrate(y)
+        return self._commands
+
+    def reacted(self, n: int, out: np.ndarray, closed: bool) -> np.ndarray:
+        """After a compiled frame wrote ``out`` (``self._out[self._flip]``) and returned ``n`` (actuators
+        clipped, -1 for a dark frame): the commands in force, and the buffers' turn."""
+        self.dark = n < 0
+        if closed and n >= 0:
+            self._n_clipped = n
+            self._commands = out
+            self._flip ^= 1
         return self._commands
 
     @property

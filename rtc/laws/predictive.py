@@ -382,12 +382,7 @@ class PredictiveLaw(ModalLaw):
                   m.gains, self._n_valid, self._n_bias, self._ym, self._m, self._a, self._d, self._hist, self._rr,
                   self._rb, self._w, self._pred, m.m2c_n, m.m2c_scale, self._par, self._s, self._u, self.leak,
                   self.flat, out, closed)
-        self.dark = n < 0
-        if closed and n >= 0:
-            self._n_clipped = n
-            self._commands = out
-            self._flip ^= 1
-        return self._commands
+        return self.reacted(n, out, closed)
 
     def rehearse(self, frame: np.ndarray) -> None:
         """:meth:`ModalLaw.rehearse`, then the predictor's compiled kernels on copies of its state: a first
