@@ -16,7 +16,8 @@ from rtc.pipeline import Pipeline
 N_PIX, N_MODES, N_ACT = 40, 6, 10
 
 
-def toy(cls: type[Pipeline], flux_free: bool = False, **loop: object) -> tuple[Pipeline, np.ndarray, np.ndarray]:
+def toy(cls: type[Pipeline], flux_free: bool = False, flat: np.ndarray | None = None,
+        **loop: object) -> tuple[Pipeline, np.ndarray, np.ndarray]:
     """A linear sensor (``N_PIX`` pixels) of ``N_MODES`` modes and a DM of ``N_ACT`` actuators. ``flux_free``:
     no mode changes the total flux (as in the ZWFS, which moves light between pixels), so the pipeline's flux
     normalisation does not couple the modes."""
@@ -26,7 +27,8 @@ def toy(cls: type[Pipeline], flux_free: bool = False, **loop: object) -> tuple[P
         im -= im.mean(axis=0)
     m2c = rng.normal(size=(N_ACT, N_MODES)) * 0.01
     cfg = LoopConfig(**{"gain": 0.5, "leak": 1.0, "n_modes": N_MODES, **loop})
-    return cls(np.ones(N_PIX, bool), np.ones(N_PIX), im, m2c, np.full(N_ACT, 0.5), cfg), im, m2c
+    flat = np.full(N_ACT, 0.5) if flat is None else flat
+    return cls(np.ones(N_PIX, bool), np.ones(N_PIX), im, m2c, flat, cfg), im, m2c
 
 
 def run_plant(pipe: Pipeline, im: np.ndarray, m2c: np.ndarray, phi: np.ndarray, close_at: int,
@@ -121,12 +123,15 @@ def test_the_predictive_laws_dither_measures_each_bins_optical_gain() -> None:
     assert plain.describe()["optical_gain"] == [1.0, 1.0]
 
 
+@pytest.mark.parametrize("near_stroke", [False, True])
 @pytest.mark.parametrize("name,matrix", [("predictive", "float32"), ("spc", "float32"), ("predictive", "int8")])
-def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name: str, matrix: str) -> None:
+def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name: str, matrix: str,
+                                                                            near_stroke: bool) -> None:
     """``rtc.laws.predictive.react`` (one compiled call, the RTC's compiled loop's) against the law's frame in
     Python, on frames from open loop through warm-up, the guard's reference, prediction, a fallback (a mode
     the sensor barely sees), an opening and a second closing: the same commands, offsets and state, bit for
-    bit, frame for frame."""
+    bit, frame for frame. ``near_stroke``: two actuators' flat near the ends of their stroke, so that the
+    commands are clipped."""
     from rtc.laws.spc import SubspacePredictiveLaw
 
     base = SubspacePredictiveLaw if name == "spc" else PredictiveLaw
@@ -135,12 +140,17 @@ def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name
     phi = 0.01 * np.sin(2 * np.pi * k * np.linspace(0.01, 0.06, N_MODES)[None, :] + np.arange(N_MODES))
     seen = np.array([1.0] * (N_MODES - 1) + [0.02])
     law = {"order": 3, "warmup": 150, "refit_modes": 2, "reference": 40}
-    pipes = [toy(cls, gain=0.5, leak=0.99, controller=name, law=law, matrix=matrix)[0] for cls in (base, python)]
+    flat = np.full(N_ACT, 0.5)
+    if near_stroke:
+        flat[:2] = 1.0 - 2e-4, 2e-4
+    safety = {"max_clipped_fraction": 0.5}  # the clipped actuators do not open the loop
+    pipes = [toy(cls, flat=flat, gain=0.5, leak=0.99, controller=name, law=law, matrix=matrix, safety=safety)[0]
+             for cls in (base, python)]
     assert pipes[0].compiled and not pipes[1].compiled
     stored = {"float32": (np.float32, 0), "int8": (np.int8, N_MODES)}[matrix]  # both products, as loop.matrix says
     assert (pipes[0]._control.modal.dtype, pipes[0]._control.modal_scale.size) == stored
     _, im, m2c = toy(Pipeline)
-    applied = pipes[0].commands.copy()
+    applied, clipped = pipes[0].commands.copy(), 0
     for i, p in enumerate(phi):
         if i in (60, 700):
             for pipe in pipes:
@@ -148,19 +158,24 @@ def test_the_predictive_laws_compiled_frame_is_its_python_frame_bit_for_bit(name
         if i == 600:
             for pipe in pipes:
                 pipe.open(reset=True)
-        a = np.linalg.lstsq(m2c, applied - 0.5, rcond=None)[0]
+        a = np.linalg.lstsq(m2c, applied - flat, rcond=None)[0]
         frame = (1.0 + im @ (p + seen * a)).astype(np.float32)
         out = [pipe.step(frame) for pipe in pipes]
         np.testing.assert_array_equal(out[0].commands, out[1].commands, err_msg=f"frame {i}")
         np.testing.assert_array_equal(out[0].residual, out[1].residual, err_msg=f"frame {i}")
-        assert out[0].closed == out[1].closed and out[0].event == out[1].event
+        assert (out[0].closed, out[0].event, out[0].n_clipped) == (out[1].closed, out[1].event, out[1].n_clipped)
+        clipped += out[0].n_clipped > 0
         applied = out[0].commands.copy()
     compiled, python_ = pipes
     np.testing.assert_array_equal(compiled.offset, python_.offset)
     for attr in ("_a", "_hist", "_rr", "_rb", "_w", "_pred", "_s"):
         np.testing.assert_array_equal(getattr(compiled, attr), getattr(python_, attr), err_msg=attr)
     assert compiled.describe() == python_.describe()
-    assert compiled.fallbacks >= 1 and compiled.learned == len(phi)  # the run went through a fallback
+    assert compiled.learned == len(phi)
+    if near_stroke:
+        assert clipped > 10  # the run went through clipped commands
+    else:
+        assert compiled.fallbacks >= 1 and clipped == 0  # through a fallback
 
 
 def test_a_modal_laws_int8_matrices_stay_within_their_quantisation_of_float32() -> None:
