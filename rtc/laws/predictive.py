@@ -182,7 +182,6 @@ def refit(rr: np.ndarray, rb: np.ndarray, w: np.ndarray, i: int, j: int, ridge: 
 # the law's parameters and state, as the compiled frame (:func:`react`) reads and writes them
 (P_ORDER, P_FORGET, P_RIDGE, P_WARMUP, P_REFIT, P_GAIN, P_REFERENCE, P_FALLBACK, P_LEARN_CLOSED,
  P_WITH_COMMANDS) = range(10)
-P_LEN = 10
 (S_LEARNED, S_NEXT_FIT, S_CLOSED_FRAMES, S_FELL_BACK, S_FALLBACKS, S_FELL_BACK_AFTER, S_REF_POWER, _S_REF_POWER_2,
  S_POWER, _S_POWER_2, S_FELL_BACK_POWER, _S_FELL_BACK_POWER_2) = range(12)
 S_LEN = 12
@@ -246,6 +245,19 @@ def command(m: np.ndarray, ym: np.ndarray, a: np.ndarray, d: np.ndarray, pred: n
 
 
 @njit(nogil=True, cache=True)
+def measure(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_scale: np.ndarray,
+            modal_bias: np.ndarray, modal_ref: np.ndarray, n_valid: float, n_bias: float, ym: np.ndarray) -> bool:
+    """The gained modal residual into ``ym`` (``ModalLaw.measure_modes``; alone, a rehearsal: no state of the
+    law changes); False for a frame without flux above the bias."""
+    sm = kernels.gather(frame, index, v) - n_bias
+    if not sm > 0.0:
+        return False
+    kernels.mvm(modal, modal_scale, v, ym)
+    kernels.finish(ym, n_valid / sm, modal_bias, modal_ref, ym, 1.0, ym, ym, False)
+    return True
+
+
+@njit(nogil=True, cache=True)
 def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_scale: np.ndarray,
           modal_bias: np.ndarray, modal_ref: np.ndarray, gains: np.ndarray, n_valid: float, n_bias: float,
           ym: np.ndarray, m: np.ndarray, a: np.ndarray, d: np.ndarray, hist: np.ndarray, rr: np.ndarray,
@@ -259,11 +271,8 @@ def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray
     clipped (0 in open loop, where ``a`` is set to 0 and ``u``, ``out`` are untouched), or -1 for a frame
     without flux above the bias (nothing changed). The two matrices as ``ModalControl`` stores them (int8 rows
     with their scales, or float32 with empty scales)."""
-    sm = kernels.gather(frame, index, v) - n_bias
-    if not sm > 0.0:
+    if not measure(frame, index, v, modal, modal_scale, modal_bias, modal_ref, n_valid, n_bias, ym):
         return -1
-    kernels.mvm(modal, modal_scale, v, ym)
-    kernels.finish(ym, n_valid / sm, modal_bias, modal_ref, ym, 1.0, ym, ym, False)
     for i in range(m.size):
         m[i] = ym[i] / gains[i]
     learn(m, a, hist, rr, rb, w, pred, par, s, closed)
@@ -279,18 +288,6 @@ def react(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray
         n_clipped += (c < zero) | (c > one)
         out[r] = min(max(c, zero), one)
     return n_clipped
-
-
-@njit(nogil=True, cache=True)
-def measure(frame: np.ndarray, index: np.ndarray, v: np.ndarray, modal: np.ndarray, modal_scale: np.ndarray,
-            modal_bias: np.ndarray, modal_ref: np.ndarray, n_valid: float, n_bias: float, ym: np.ndarray) -> bool:
-    """The gained modal residual alone into ``ym`` (a rehearsal: no state of the law changes); False if dark."""
-    sm = kernels.gather(frame, index, v) - n_bias
-    if not sm > 0.0:
-        return False
-    kernels.mvm(modal, modal_scale, v, ym)
-    kernels.finish(ym, n_valid / sm, modal_bias, modal_ref, ym, 1.0, ym, ym, False)
-    return True
 
 
 class PredictiveLaw(ModalLaw):

@@ -4,11 +4,12 @@ In real time on one host (the local link), with the linear reconstructor
 and a law that has a compiled frame (:attr:`rtc.pipeline.Pipeline.compiled`:
 the leaky integrator, and the predictive laws without a dither, whose parts
 ``Pipeline.law_parts`` gives), every WFS frame goes through :func:`serve`,
-one compiled loop on the RTC's frame thread that holds no GIL. It waits for the link's datagrams (busy-waiting
-around the time the next one is due where ``runtime.sched.rtc_poll_us`` and
-a CPU of its own allow, rehearsing the frame path on the last frame
-meanwhile), checks each as the Python queue does (the wire checks, NaN,
-then the frame's shape and dtype), takes the newest, refuses a stale one,
+one compiled loop on the RTC's frame thread that holds no GIL. It waits
+for the link's datagrams (busy-waiting around the time the next one is
+due where ``runtime.sched.rtc_poll_us`` and a CPU of its own allow,
+rehearsing the frame path on the last frame meanwhile), checks each as
+the Python queue does (the wire checks, NaN, then the frame's shape and
+dtype), takes the newest, refuses a stale one,
 runs ``rtc.kernels.react``, sends the commands to the DM's link, puts
 their Zenoh copy on a :class:`rtc.transport.native.Ring`, and writes the
 frame's latency stamps into a ring of its own. A frame to review (every
@@ -100,13 +101,16 @@ NOT_A_LAW = -2
 
 
 @overload(_law_frame, jit_options={"nogil": True})
-def _law_frame_typed(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry):  # type: ignore[no-untyped-def]
+def _law_frame_typed(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp,  # type: ignore[no-untyped-def]
+                     dry):
     if len(lp) == 0:
-        def integrator(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry):  # type: ignore[no-untyped-def]
+        def integrator(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp,  # type: ignore[no-untyped-def]
+                       dry):
             return NOT_A_LAW
         return integrator
 
-    def predictive_law(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp, dry):  # type: ignore[no-untyped-def]
+    def predictive_law(frame, index, v, n_valid, n_bias, u, leak, flat, out, closed, lp,  # type: ignore[no-untyped-def]
+                       dry):
         # rtc.laws.predictive.react with PredictiveLaw.law_parts; a rehearsal measures the modes alone
         if dry:
             predictive.measure(frame, index, v, lp[0], lp[1], lp[2], lp[3], n_valid, n_bias, lp[18])
@@ -201,7 +205,8 @@ def _handle(row: np.ndarray, good: int, meta: np.ndarray, t_receive: int, via: i
             scale: np.ndarray, cm_bias: np.ndarray, cm_ref: np.ndarray, n_valid: float, n_bias: float,
             y: np.ndarray, u: np.ndarray, leak: float, flat: np.ndarray, lp: tuple, outs: np.ndarray,
             last: np.ndarray, st: np.ndarray, stamps: np.ndarray, cmd_out: np.ndarray, dm_fd: int,
-            dm_address: np.ndarray, cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
+            dm_address: np.ndarray, cmd_shape: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray,
+            ring_ctl: np.ndarray,
             window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray, rv_y: np.ndarray,
             rv_cmd: np.ndarray, rv_meta: np.ndarray, rv_ctl: np.ndarray, rv_fd: int, rv_address: np.ndarray) -> None:
     """One kept frame, as ``FramePath.on_frame`` handles it in real time; every ``review_every``-th (by its
@@ -319,13 +324,13 @@ def serve(fd: int, fwd_fd: int, rows: np.ndarray, fwd_rows: np.ndarray, any_shap
         if kept >= 0:
             _handle(rows[kept], good, meta, t_receive, ST_VIA_LINK, polled, period_ns, review_every, index, v,
                     matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, lp, outs, last, st,
-                    stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd,
-                    signal_address, ts, rv_y, rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
+                    stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns,
+                    signal_fd, signal_address, ts, rv_y, rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
         if fwd_kept >= 0:
             _handle(fwd_rows[fwd_kept], fwd_good, fwd_meta, fwd_t, ST_VIA_BUS, False, period_ns, review_every, index,
                     v, matrix, scale, cm_bias, cm_ref, n_valid, n_bias, y, u, leak, flat, lp, outs, last, st,
-                    stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns, signal_fd,
-                    signal_address, ts, rv_y, rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
+                    stamps, cmd_out, dm_fd, dm_address, cmd_shape, ring_slots, ring_lengths, ring_ctl, window_ns,
+                    signal_fd, signal_address, ts, rv_y, rv_cmd, rv_meta, rv_ctl, rv_fd, rv_address)
     return STOPPED if stop[0] != 0 else WANTED
 
 
