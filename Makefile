@@ -28,7 +28,12 @@ demo: $(STAMP)
 
 test: $(TEST_STAMP)
 	sh deploy/install-test-deps.sh
-	$(BIN)/python -m pytest -q --durations=15
+	@# the tests that may run two at a time (tests/conftest.py PARALLEL) on both cores, then the rest one at a
+	@# time; both passes always run and share one fresh cache of generated data, removed at the end
+	@cache=$$(mktemp -d) && export GHOST_TEST_CACHE_DIR=$$cache && status=0; \
+	$(BIN)/python -m pytest -q -m parallel -n 2 --dist worksteal --durations=10 || status=1; \
+	$(BIN)/python -m pytest -q -m "not parallel" --durations=15 || status=1; \
+	rm -rf $$cache; exit $$status
 
 bench: $(STAMP)
 	$(BIN)/ghost bench core

@@ -2,15 +2,41 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+# Files whose tests may run two at a time, each in a process of its own (`make test` runs them first under
+# pytest-xdist, then everything else one test at a time): no node processes, sockets, Zenoh sessions,
+# real-time threads or timing in them. A file not listed runs alone, so a new test is safe by default.
+PARALLEL = frozenset({
+    "test_calibration.py", "test_campaigns.py", "test_docs.py", "test_experiment.py", "test_first_stage.py",
+    "test_fuzz.py", "test_kernels.py", "test_laws.py", "test_layers.py", "test_memtrace.py", "test_optics.py",
+    "test_optics_crosscheck.py", "test_reconstructors.py", "test_recording_batches.py", "test_report.py",
+    "test_rtc.py", "test_truth.py", "test_zwfs_loop_physics.py",
+})
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if item.path.name in PARALLEL:
+            item.add_marker(pytest.mark.parallel)
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _isolated_cache(tmp_path_factory):
-    """Generated data goes to a per-session cache, never the user's."""
-    path = tmp_path_factory.mktemp("ghost-cache")
+    """Generated data goes to a cache of the test run, never the user's: ``GHOST_TEST_CACHE_DIR`` (which
+    ``make test`` sets for both of its passes), else one per session (shared by pytest-xdist's workers; the
+    cache's writes are atomic)."""
+    shared = os.environ.get("GHOST_TEST_CACHE_DIR")
+    if shared:
+        path = Path(shared)
+    elif os.environ.get("PYTEST_XDIST_WORKER"):
+        path = tmp_path_factory.getbasetemp().parent / "ghost-cache"
+    else:
+        path = tmp_path_factory.mktemp("ghost-cache")
+    path.mkdir(parents=True, exist_ok=True)
     old = os.environ.get("GHOST_CACHE_DIR")
     os.environ["GHOST_CACHE_DIR"] = str(path)
     from tools.assembly.blas import blas_threads
