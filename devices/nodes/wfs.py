@@ -41,8 +41,7 @@ from devices.bench import OpticalPath, WavefrontSensorCamera
 from devices.dm import DeformableMirror
 from devices.linear_camera import LinearisedCamera, LinearReference
 from devices.nodes.dm_state import dm_state_now
-from devices.nodes.wfs_native import (ST_DM_FRAME, ST_PUBLISHED, ST_SKIPPED, ST_SUPERSEDED, ST_VIA_LINK, ST_Z_LATE,
-                                      WfsNativePath)
+from devices.nodes.wfs_native import ST_DM_FRAME, ST_PUBLISHED, ST_SKIPPED, ST_SUPERSEDED, ST_VIA_LINK, WfsNativePath
 from rtc.transport import sched, wire
 from rtc.transport.inputs import PulledLink
 from rtc.transport.shell import NodeContext, Pacer, Shell, rate_since
@@ -232,7 +231,7 @@ class WfsNode:
             published, skipped, dm_frame = st[ST_PUBLISHED], st[ST_SKIPPED], st[ST_DM_FRAME]
             via = {"dm_states_via": {"link": st[ST_VIA_LINK], "zenoh": n.via_bus,
                                      "superseded": st[ST_SUPERSEDED], "rejected": sum(n.rejected().values())},
-                   "exposure_path": "compiled", "normals_late": st[ST_Z_LATE],
+                   "exposure_path": "compiled",
                    "frames_published": {"messages": n.ring.messages, "samples": n.ring.samples,
                                         "dropped": n.ring.dropped}}
         else:

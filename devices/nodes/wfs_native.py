@@ -5,19 +5,17 @@ matrix, the exposure thread runs :func:`expose_frames`, one compiled loop that h
 for each exposure's deadline on the wall clock (skipping and counting the ones it is late for, as
 ``rtc.transport.shell.Pacer`` does), takes the newest DM state the link brought (checked as
 :func:`rtc.transport.wire.decode` does), makes the frame from the current reference
-(``devices.linear_camera``: the first-order response to the DM's change, then photon and read noise
-with the standard normals of :meth:`WfsNativePath.refill`), writes it straight into its datagram,
-sends it to the RTC's link and puts it on the frame's :class:`rtc.transport.native.Ring` for the Zenoh
-copies. The standard normals come in blocks of ``devices.linear_camera.NORMAL_BLOCK`` frames, drawn
-with the camera's own generator in the Python camera's order by a thread of their own
-(:meth:`WfsNativePath.run`) into the one of :data:`Z_BLOCKS` slots the loop does not read, at a
-normal priority: drawing a block takes about ten frames' worth of one core's time, which on the
-exposure thread would hold the camera's CPU at the loop threads' real-time priority, so the DM's
-command thread on that CPU had waited behind it. The loop still comes back to Python after each
-block, so that the node's signal handlers run (it runs on the main thread), and draws there only
-when no block is ready (counted). The reference worker (a Python thread) writes each new
-reference into the slot the loop does not read, then flips ``ref_ctl``. DM states only Zenoh brings
-are forwarded to the same socket (:class:`rtc.transport.inputs.Forwarder`).
+(``devices.linear_camera``: the first-order response to the DM's change, then photon and read noise),
+writes it straight into its datagram, sends it to the RTC's link and puts it on the frame's
+:class:`rtc.transport.native.Ring` for the Zenoh copies, then draws the next frame's standard normals
+from the camera's own generator (numba's ``Generator.standard_normal``, which gives NumPy's numbers:
+the frames are the Python camera's, bit for bit) before it sleeps until the next deadline. The loop
+comes back to Python every ``devices.linear_camera.NORMAL_BLOCK`` frames, so that the node's signal
+handlers run (it runs on the main thread). A Python thread of their own drew the normals before: on
+a full machine it fell behind, the exposure thread drew the blocks itself, outside its loop, and it
+skipped exposures meanwhile (docs/performance.md). The reference worker (a Python thread) writes
+each new reference into the slot the loop does not read, then flips ``ref_ctl``. DM states only
+Zenoh brings are forwarded to the same socket (:class:`rtc.transport.inputs.Forwarder`).
 """
 from __future__ import annotations
 
@@ -28,7 +26,7 @@ from numba import njit, types
 
 from calibration.matrices import mvm_f32
 from devices.linear_camera import NORMAL_BLOCK, LinearisedCamera, LinearReference, expose_gaussian
-from rtc.transport import local_link, native, sched, wire
+from rtc.transport import local_link, native, wire
 from rtc.transport.inputs import Forwarder
 
 _clock_nanosleep = types.ExternalFunction("clock_nanosleep", types.int32(types.int32, types.int32, types.intp,
@@ -37,11 +35,9 @@ TIMER_ABSTIME = 1
 
 # st: the loop's state and counters
 (ST_LAST, ST_SKIPPED, ST_PUBLISHED, ST_FLIP, ST_DM_FRAME, ST_DM_T_PUB, ST_VIA_LINK, ST_SUPERSEDED, ST_RECEIVED,
- ST_Z_NEXT, ST_VIA_BUS, ST_Z_USED, ST_Z_FILLED, ST_Z_LATE, ST_IDS) = range(15)
-ST_LEN = 15
+ ST_SINCE_PYTHON, ST_VIA_BUS, ST_Z_READY, ST_IDS) = range(13)
+ST_LEN = 13
 IDS = 64
-Z_BLOCKS = 2  # blocks of normals: the one the loop reads, the one being drawn
-NORMALS_NICE = 0  # the normals' thread: behind the loop and the bus threads, ahead of the reference worker
 
 
 @njit(nogil=True, cache=True)
@@ -84,25 +80,24 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
                   cells: np.ndarray, commands: np.ndarray,
                   ref_ctl: np.ndarray, e0: np.ndarray, c0: np.ndarray, scale: np.ndarray,
                   im: np.ndarray, index: np.ndarray, dc: np.ndarray, de: np.ndarray, z: np.ndarray,
-                  photon_noise: bool, read_noise_e: float, gain_e_per_adu: float, bias_adu: float,
-                  full_scale_adu: float, out: np.ndarray, frame_shape: np.ndarray, out_fd: int,
+                  rng: np.random.Generator, photon_noise: bool, read_noise_e: float, gain_e_per_adu: float,
+                  bias_adu: float, full_scale_adu: float, out: np.ndarray, frame_shape: np.ndarray, out_fd: int,
                   out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
                   window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray,
                   sleep_ts: np.ndarray) -> int:
-    """Expose frames until the block of normals in use (``z``: ``Z_BLOCKS``, ``NORMAL_BLOCK``, n_pix) is used
-    up, none is ready, or ``stop[0]`` is set; how many it exposed. Block ``st[ST_Z_USED] % Z_BLOCKS`` is read
-    from row ``st[ST_Z_NEXT]``; blocks up to ``st[ST_Z_FILLED]`` are drawn."""
+    """Expose ``NORMAL_BLOCK`` frames, or until ``stop[0]`` is set; how many it exposed. ``z`` holds the next
+    frame's standard normals (n_pix) once ``st[ST_Z_READY]``, drawn from ``rng``."""
     n_pix = e0.shape[1]
     n_act = commands.shape[1]
     pixels = out[native.HEADER:native.HEADER + 2 * n_pix].view(np.uint16)
     exposed = 0
     while stop[0] == 0:
-        if st[ST_Z_NEXT] >= z.shape[1]:  # this block is used up: back to Python (its signal handlers run on
-            st[ST_Z_USED] += 1           # this thread, the node's main one), then on with the next block
-            st[ST_Z_NEXT] = 0
+        if st[ST_SINCE_PYTHON] >= NORMAL_BLOCK:  # back to Python now and then: its signal handlers run on
+            st[ST_SINCE_PYTHON] = 0               # this thread, the node's main one
             break
-        if st[ST_Z_USED] >= st[ST_Z_FILLED]:  # no block drawn: Python draws one
-            break
+        if st[ST_Z_READY] == 0:  # the first frame's normals
+            z[:] = rng.standard_normal(n_pix, dtype=np.float32)
+            st[ST_Z_READY] = 1
         now = native.now_ns(ts)
         passed = (now - epoch_ns) // period_ns
         last = st[ST_LAST]
@@ -128,9 +123,10 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
         for a in range(n_act):
             dc[a] = c[a] - c0[r, a]
         mvm_f32(im, dc, de)
-        expose_gaussian(e0[r], index, de, scale[r], z[st[ST_Z_USED] % z.shape[0], st[ST_Z_NEXT]], photon_noise,
-                        read_noise_e, gain_e_per_adu, bias_adu, full_scale_adu, pixels)
-        st[ST_Z_NEXT] += 1
+        expose_gaussian(e0[r], index, de, scale[r], z, photon_noise, read_noise_e, gain_e_per_adu, bias_adu,
+                        full_scale_adu, pixels)
+        st[ST_Z_READY] = 0
+        st[ST_SINCE_PYTHON] += 1
         t_readout = native.now_ns(ts)
         sent, t_pub, n = native.send_in_place(out_fd, out_address, out, 2 * n_pix, native.U2, frame_shape, k,
                                               t_exposure, t_readout, max(st[ST_DM_FRAME], 0), ts)
@@ -139,6 +135,10 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
                         signal_address)
         st[ST_PUBLISHED] += 1
         exposed += 1
+        # the next frame's normals, while the CPU waits for its deadline anyway (a new array: numba's
+        # generator has no out=; 5 kB)
+        z[:] = rng.standard_normal(n_pix, dtype=np.float32)
+        st[ST_Z_READY] = 1
     return exposed
 
 
@@ -192,11 +192,11 @@ class WfsNativePath:
         self.scale = np.zeros(2, np.float32)
         self.dc = np.empty(n_act, np.float32)
         self.de = np.empty(linear._index.size, np.float32)
-        self.z = np.empty((Z_BLOCKS, NORMAL_BLOCK, n_pix), np.float32)
+        self.z = np.empty(n_pix, np.float32)
+        self.rng = np.random.default_rng(0)  # the camera's, from run() on (this one: for the warm-up's compile)
         self.st = np.zeros(ST_LEN, np.int64)
         self.st[ST_LAST] = -1
         self.st[ST_DM_FRAME] = -1
-        self._z_lock = threading.Lock()  # one block drawn at a time, in the generator's order
         self.frame_shape = np.zeros(1 + wire.MAX_NDIM, np.int64)
         self.frame_shape[0] = len(shape)
         self.frame_shape[1:1 + len(shape)] = shape
@@ -228,50 +228,24 @@ class WfsNativePath:
             self.ref_ctl[0] = slot
             self.ref_ctl[1] += 1
 
-    # --- the normals
-    def refill(self, rng: np.random.Generator, ahead: int = Z_BLOCKS) -> bool:
-        """Draw the next block of standard normals from the camera's generator (numpy's sampler, which lets
-        go of the GIL) into a slot the loop does not read, unless ``ahead`` blocks are drawn and unread
-        already (then False)."""
-        with self._z_lock:
-            filled = int(self.st[ST_Z_FILLED])
-            if filled - int(self.st[ST_Z_USED]) >= ahead:
-                return False
-            rng.standard_normal(dtype=np.float32, out=self.z[filled % Z_BLOCKS])
-            self.st[ST_Z_FILLED] = filled + 1  # after the block: the loop reads it from now on
-            return True
-
-    def _draw_normals(self, rng: np.random.Generator, stop) -> None:
-        sched.set_normal(NORMALS_NICE)  # started by the exposure thread: not at its real-time priority
-        pause_s = NORMAL_BLOCK * self.period_ns / 1e9 / 4
-        while not stop.is_set():
-            while self.refill(rng):
-                pass
-            stop.wait(pause_s)
-        self.stop[0] = 1  # the exposure loop hears the stop at once, not at the end of its block
-
     # --- the exposure thread
     def run(self, rng: np.random.Generator, stop) -> None:
-        """Expose until ``stop`` (a threading.Event) is set; the normals are drawn on a thread of their own."""
-        self.refill(rng)
-        drawer = threading.Thread(target=self._draw_normals, args=(rng, stop), name="wfs-normals", daemon=True)
-        drawer.start()
+        """Expose until ``stop`` (a threading.Event) is set, with the camera's generator ``rng``."""
+        self.rng = rng
+        self.st[ST_Z_READY] = 0
         try:
             while not stop.is_set():
-                if self.st[ST_Z_USED] >= self.st[ST_Z_FILLED]:  # the drawer is behind: draw here
-                    self.st[ST_Z_LATE] += 1
-                    self.refill(rng, ahead=1)
                 self._expose()
         finally:
             self.stop[0] = 1
-            drawer.join(5.0)
 
     def _expose(self) -> int:
         return expose_frames(self.stop, self.period_ns, self.epoch_ns, self.st, self._link.fileno(),
                              self.bus.inbox.fileno(), self.rows, self.fwd_rows, self.dm_shape, self.rejects,
                              self.ids, self.id_ring, self.meta, self.fwd_meta, self.cells,
                              self.commands, self.ref_ctl, self.e0, self.c0, self.scale, self.linear._im,
-                             self.linear._index, self.dc, self.de, self.z, *self._noise, self.out, self.frame_shape,
+                             self.linear._index, self.dc, self.de, self.z, self.rng, *self._noise, self.out,
+                             self.frame_shape,
                              self._out_fd, self._out_address, self.ring.slots, self.ring.lengths, self.ring.ctl,
                              self.window_ns, self.ring.signal_fd, self.ring.signal_address, self.ts, self.sleep_ts)
 
