@@ -30,7 +30,7 @@ test: $(TEST_STAMP)
 	sh deploy/install-test-deps.sh
 	@# the tests that may run two at a time (tests/conftest.py PARALLEL) on both cores, then the rest one at a
 	@# time; both passes always run and share one fresh cache of generated data, removed at the end
-	@cache=$$(mktemp -d) && export GHOST_TEST_CACHE_DIR=$$cache && status=0; \
+	@status=0; cache=$$(mktemp -d) || exit 1; export GHOST_TEST_CACHE_DIR=$$cache; \
 	$(BIN)/python -m pytest -q -m parallel -n 2 --dist worksteal --durations=10 || status=1; \
 	$(BIN)/python -m pytest -q -m "not parallel" --durations=15 || status=1; \
 	rm -rf $$cache; exit $$status
