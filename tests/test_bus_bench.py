@@ -301,6 +301,19 @@ def live(tmp_path_factory):
     assert all(p.proc is None or p.proc.poll() is not None for p in nodes.values())  # every process stopped
 
 
+def test_the_latency_benchmark_measures_one_rate_and_opens_the_loop_before_the_nodes_stop() -> None:
+    """``ghost bench latency``'s one rate: the loop closed through its window, the frames counted, and the loop
+    opened before the camera stops, so the DM's watchdog does not fire at the end (it did in every run)."""
+    from tools.benchmarks.latency import measure_rate
+
+    r = measure_rate(bench_config("realtime"), 100.0, duration_s=2.0, warmup_s=1.0, stop=threading.Event(),
+                     root=unique_root(), log=lambda *a, **k: None)
+    assert r["loop"] == "closed" and r["handled_frames"] > 0 and 0 < r["handled_fraction"] <= 1.05, r
+    assert r["latency"]["compute"]["p50_us"] > 0
+    log = (Path(r["run_dir"]) / "logs" / "dm.log").read_text()
+    assert log.count("DM watchdog") == r["dm_watchdog_trips_since_start"], log  # none after the window
+
+
 def test_realtime_run_stamps_every_stage_and_counts_overruns(live: BenchRun) -> None:
     rows: list[list[int]] = []
     sub = bus.subscribe_json(live.session, live.topics.rtc_latency, lambda m, r: m and rows.extend(m.value["rows"]))

@@ -120,6 +120,8 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         status = _ask(run, "status")
         after, dt = run.states(), time.monotonic() - t0
         rss_end = {n: rss_mb(p) for n, p in pids.items()}
+        run.finish()  # the loop opened before the nodes stop: the camera stops first, and the DM's watchdog
+        # would fire in closed loop (a trip at the end of every run's log and recording)
     # the frames the RTC counted since its reset, against the time it counted them over (its own clock): the
     # window between the two state queries here is longer or shorter by their replies' times
     counted_s = status.get("counted_s") or dt
@@ -154,6 +156,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "recording": recording,
         "monitor": monitor_info,
         "dm_watchdog_trips": after.get("dm", {}).get("watchdog", 0) - before.get("dm", {}).get("watchdog", 0),
+        "dm_watchdog_trips_since_start": after.get("dm", {}).get("watchdog", 0),  # the warm-up's too
     }
 
 
