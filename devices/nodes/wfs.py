@@ -49,6 +49,7 @@ from rtc.transport.shell import NodeContext, Pacer, Shell, rate_since
 log = logging.getLogger(__name__)
 WAIT_S = 10.0
 REFERENCE_NICE = 10  # nice of the reference worker thread (absolute)
+REFERENCE_JOIN_S = 5.0  # at the end of the run, how long to wait for the reference being made
 
 
 class WfsNode:
@@ -203,18 +204,24 @@ class WfsNode:
                     log.error("tick %d: SLM screen or DM state %s did not arrive", k, tick.get("dm_frame"))
                 self.expose(k)
             return
+        worker = None
         if self.linear is not None:
             if self._native is not None:
                 self._make_reference()  # the first exposure's
-            threading.Thread(target=self._reference_worker, args=(stop,), name="wfs-reference",
-                             daemon=True).start()
+            worker = threading.Thread(target=self._reference_worker, args=(stop,), name="wfs-reference", daemon=True)
+            worker.start()
         sched.set_realtime(self.ctx.runtime.sched.rt_priority)  # the exposure clock
         self.policy = sched.policy()
-        if self._native is not None:
-            self._native.run(self.rng, stop)
-            return
-        while (k := self._pacer.wait(stop)) is not None:
-            self.expose(k)
+        try:
+            if self._native is not None:
+                self._native.run(self.rng, stop)
+            else:
+                while (k := self._pacer.wait(stop)) is not None:
+                    self.expose(k)
+        finally:
+            if worker is not None:  # a daemon thread still in numpy's FFT at interpreter exit aborts the process
+                stop.set()
+                worker.join(REFERENCE_JOIN_S)
 
     def describe(self) -> dict[str, Any]:
         wfs = self.camera

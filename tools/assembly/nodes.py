@@ -189,6 +189,7 @@ def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -
     # every thread's stack to the node's log: the supervisor asks for it before it kills a node that did not
     # stop on SIGTERM (STACKS_SIGNAL), and anyone may (`kill -USR1 PID`)
     faulthandler.register(STACKS_SIGNAL, all_threads=True)
+    faulthandler.enable(all_threads=True)  # and on a fatal signal (an abort, a segfault), before the process dies
     try:
         memtrace.check_env()
     except (ValueError, OSError) as exc:
