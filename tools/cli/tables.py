@@ -47,6 +47,8 @@ def print_summary(summary: dict[str, Any]) -> None:
     red = f"   reduction x{r['reduction']:.2f}" if r.get("reduction") else ""
     fmt = lambda x: "-" if x is None else f"{x:.2e}"  # noqa: E731
     out.print(f"residual WFE [V]: open loop {fmt(r['wfe_ol'])}   closed loop {fmt(r['wfe_cl'])}{red}")
+    for name, error in (summary.get("state_errors") or {}).items():
+        out.print(f"[yellow]{name}: no answer to the state query at the end ({error}): its counters are unknown[/yellow]")
     out.print(f"rtc: {summary['rtc']}")
     if summary.get("restarts"):
         out.print(f"restarts: {summary['restarts']}")
@@ -126,8 +128,11 @@ def print_latency_bench(result: dict[str, Any]) -> None:
                         if v["start"] is not None and v["end"] is not None)
         out.print(f"RSS [MB]: {rss}")
         if r.get("monitor"):
+            trips = r.get("dm_watchdog_trips")
             out.print(f"monitor and browser attached ({r['monitor']['page']}): DM watchdog trips "
-                      f"{r.get('dm_watchdog_trips', 0)}")
+                      f"{'unknown (the DM did not answer)' if trips is None else trips}")
+        for what, error in (r.get("node_state_errors") or {}).items():
+            out.print(f"[yellow]state query at the window's {what}: {error}[/yellow]")
         q = r.get("ratios")
         if q:
             out.print("over the floor: compute p50 {0} p99 {1}; frame -> DM p50 {2} p99 {3}".format(

@@ -36,6 +36,9 @@ from tools.ops.supervisor import Supervisor
 LAST_TICK_WAIT_S = 10.0
 Log = Callable[[str], None]
 Progress = Callable[[str, int, int], None]
+# the state queries that end a run: at 5 kHz a loaded node takes seconds to answer (docs/performance.md); a
+# node that does not answer within this is reported as such, its counters unknown
+STATE_TIMEOUT_S = 10.0
 
 
 class BenchError(RuntimeError):
@@ -263,7 +266,7 @@ def run_up(opts: UpOptions, stop: threading.Event, log: Log = print, progress: P
                 log(f"closing the loop: {run.control('close')}")
             stop.wait(None if opts.duration_s is None else max(0.0, opts.duration_s - (time.monotonic() - t0)))
         dt = time.monotonic() - t0
-        after = run.states()
+        after = run.states(timeout_s=STATE_TIMEOUT_S)
         status = after.get("rtc", {})
         run.finish()
     summary = {"clock": opts.config.runtime.clock.value, "rate_hz": opts.config.loop.rate_hz,
@@ -275,6 +278,7 @@ def run_up(opts: UpOptions, stop: threading.Event, log: Log = print, progress: P
                                                      "bus_sched")},
                "restarts": {e["node"]: e["restarts"] for e in run.events if e["event"] == "restarted"},
                "exit_codes": run.exit_codes, "interrupted": stop.is_set(),
+               "state_errors": {n: st["error"] for n, st in after.items() if "error" in st},
                "recording": str(Path(opts.record).resolve()) if opts.record else None}
     ol, cl = summary["residual"]["wfe_ol"], summary["residual"]["wfe_cl"]
     if ol and cl:
