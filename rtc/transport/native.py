@@ -206,7 +206,7 @@ def check(b: np.ndarray, n: int, want_code: int, want_shape: np.ndarray, nonfini
     return GOOD
 
 
-@njit(nogil=True, cache=True)
+@njit(cache=True)  # keeps the GIL: a short call on a Python thread (see rtc.kernels.modal_residuals)
 def stamps(att: np.ndarray, payload_size: int, frames: np.ndarray, t_aux: np.ndarray) -> int:
     """Frame counters and ``t_aux`` stamps of a message's samples (one, or a batch), from the headers alone.
 
@@ -477,7 +477,7 @@ class LinkOutbox:
         return self.out[HEADER:length].tobytes(), self.out[:HEADER].tobytes()
 
 
-@njit(nogil=True, cache=True)
+@njit(cache=True)  # keeps the GIL: a short call on a Python thread (see rtc.kernels.modal_residuals)
 def unseen(att: np.ndarray, id_ring: np.ndarray, out: np.ndarray) -> int:
     """Which headers of a message (``att``: one or a batch) name a sample not in ``id_ring``; how many.
 
