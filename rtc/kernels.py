@@ -130,7 +130,8 @@ def bare_leaky_integrator(v: np.ndarray, matrix: np.ndarray, u: np.ndarray, y: n
 
 # The review's kernels keep the GIL: they run on the RTC's review thread among the node's other Python
 # threads, and a call that lets the GIL go has to take it back from them, which cost several times the
-# arithmetic there (docs/performance.md, "The review's GIL")
+# arithmetic there (docs/performance.md, "The review's GIL"). That thread runs at SCHED_FIFO, so it is
+# seldom preempted while it holds the GIL; kernels that ordinary threads call give it up.
 @njit(cache=True)
 def modal_residuals(proj: np.ndarray, weights: np.ndarray, y: np.ndarray, out: np.ndarray,
                     wfe: np.ndarray) -> None:

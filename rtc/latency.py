@@ -118,7 +118,7 @@ def summarise_stamps(stamps: np.ndarray) -> dict[str, dict[str, float | int]]:
     return out
 
 
-@njit(cache=True)  # keeps the GIL: a short call on a Python thread (see rtc.kernels.modal_residuals)
+@njit(nogil=True, cache=True)
 def _record_many(frames: np.ndarray, stamps: np.ndarray, n_recorded: int, log_frames: np.ndarray, t: np.ndarray,
                  slot_frame: np.ndarray, slot_row: np.ndarray, compute_budget_us: float) -> tuple[int, float]:
     """:meth:`LatencyLog.record_many` on its arrays, from row ``n_recorded``: (overruns, worst compute us)."""
@@ -142,7 +142,7 @@ def _record_many(frames: np.ndarray, stamps: np.ndarray, n_recorded: int, log_fr
     return over, worst
 
 
-@njit(cache=True)  # keeps the GIL: a short call on a Python thread (see rtc.kernels.modal_residuals)
+@njit(nogil=True, cache=True)
 def _applied_many(frames: np.ndarray, t_applied: np.ndarray, log_frames: np.ndarray, t: np.ndarray,
                   slot_frame: np.ndarray, slot_row: np.ndarray, chain_budget_us: float) -> tuple[int, int, float]:
     """:meth:`LatencyLog.applied_many` on its arrays: (frames known, chain overruns, worst chain us); a

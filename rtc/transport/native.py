@@ -206,7 +206,7 @@ def check(b: np.ndarray, n: int, want_code: int, want_shape: np.ndarray, nonfini
     return GOOD
 
 
-@njit(cache=True)  # keeps the GIL: a short call on a Python thread (see rtc.kernels.modal_residuals)
+@njit(nogil=True, cache=True)
 def stamps(att: np.ndarray, payload_size: int, frames: np.ndarray, t_aux: np.ndarray) -> int:
     """Frame counters and ``t_aux`` stamps of a message's samples (one, or a batch), from the headers alone.
 
