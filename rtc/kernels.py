@@ -126,35 +126,3 @@ def bare_leaky_integrator(v: np.ndarray, matrix: np.ndarray, u: np.ndarray, y: n
     lk = np.float32(leak)
     for r in range(y.size):
         u[r] = lk * u[r] - y[r]
-
-
-# The review's kernels keep the GIL: they run on the RTC's review thread among the node's other Python
-# threads, and a call that lets the GIL go has to take it back from them, which cost several times the
-# arithmetic there (docs/performance.md, "The review's GIL"). That thread runs at SCHED_FIFO, so it is
-# seldom preempted while it holds the GIL; kernels that ordinary threads call give it up.
-@njit(cache=True)
-def modal_residuals(proj: np.ndarray, weights: np.ndarray, y: np.ndarray, out: np.ndarray,
-                    wfe: np.ndarray) -> None:
-    """The review's telemetry of corrections ``y`` (one row per frame): per-mode residuals ``out[i] = (proj
-    y[i]) weights`` (float32) and their quadratic sums ``wfe[i]`` (summed in float64), each row by the same
-    float32 kernel as one frame's, so a batch of frames gives each frame's figures bit for bit."""
-    for i in range(y.shape[0]):
-        row = out[i]
-        mvm_f32(proj, y[i], row)
-        s = 0.0
-        for m in range(row.size):
-            row[m] *= weights[m]
-            s += np.float64(row[m]) * np.float64(row[m])
-        wfe[i] = np.sqrt(s)
-
-
-@njit(cache=True)
-def offset_rms(commands: np.ndarray, flat: np.ndarray, out: np.ndarray) -> None:
-    """The safety test's command RMS offset from ``flat``, one row of ``commands`` per frame (float64 sums)."""
-    n = flat.size
-    for i in range(commands.shape[0]):
-        s = 0.0
-        for a in range(n):
-            d = np.float64(commands[i, a]) - np.float64(flat[a])
-            s += d * d
-        out[i] = np.sqrt(s / n)

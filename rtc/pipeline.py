@@ -36,6 +36,10 @@ from rtc.reconstructors import PixelPhase, ZwfsTerms, pixel_phase
 from rtc.safety import DivergenceDetector
 
 NO_SCALE = np.zeros(0, np.float32)  # the row scales of a float32 matrix (Pipeline.loop_parts): none
+# review_snapshots: from this many frames one matrix product; below it one matrix-vector product each,
+# since OpenBLAS's sgemm on 2-5 rows of the residuals' projection took 2-5x as long as that many
+# sgemv (docs/performance.md, "The review's residuals")
+REVIEW_GEMM_ROWS = 8
 
 
 def command_matrix(modal_im: np.ndarray, n_modes: int, rcond: float = 1e-4) -> np.ndarray:
@@ -376,8 +380,9 @@ class Pipeline:
 
     def telemetry(self) -> tuple[np.ndarray, float]:
         """Per-mode residual (command units) and its quadratic sum for the last ``react``."""
-        residual, wfe = self.review_telemetry(self._y[None, :])
-        return residual[0], float(wfe[0])
+        m = self._control
+        residual = (m.proj @ self._y) * m.weights
+        return residual, float(np.sqrt(residual @ residual))
 
     def step(self, frame: np.ndarray) -> StepResult:
         """Process one WFS frame: react, telemetry, safety."""
@@ -421,32 +426,31 @@ class Pipeline:
         The caller also keeps this from running beside :meth:`close` or :meth:`open` (the RTC's review
         lock), which start a new generation and re-arm the safety test.
         """
-        residual, wfe = self.review_telemetry(y)
+        residual = self.residuals(y)
+        wfe = np.sqrt(np.einsum("ij,ij->i", residual, residual, dtype=np.float64))
         tripped, reason = -1, None
         current = generation == self.generation
-        rows = np.flatnonzero(current & was_closed)
-        if rows.size:
-            rms = np.empty(rows.size)
-            kernels.offset_rms(np.ascontiguousarray(commands[rows], np.float32), self.flat, rms)
-            i, why = self.safety.update_many(wfe[rows].tolist(), (n_clipped[rows] / commands.shape[1]).tolist(),
-                                             rms.tolist())
-            if why is not None:
-                tripped, reason = int(rows[i]), f"loop opened: {why}"
+        for i in np.flatnonzero(current & was_closed):
+            reason = self._safety_test(commands[i], float(wfe[i]), int(n_clipped[i]))
+            if reason is not None:
+                tripped = int(i)
+                break
         return residual, wfe, current, tripped, reason
 
-    def review_telemetry(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`telemetry` of corrections ``y`` (one row each, as :meth:`measure` leaves them): per-mode
-        residuals (float32, one row each) and their quadratic sums; each row is what :meth:`telemetry` gives
-        for that frame, bit for bit (one compiled kernel, ``rtc.kernels.modal_residuals``)."""
+    def residuals(self, y: np.ndarray) -> np.ndarray:
+        """:meth:`telemetry`'s per-mode residuals of corrections ``y`` (one row each)."""
         m = self._control
         residual = np.empty((len(y), m.proj.shape[0]), np.float32)
-        wfe = np.empty(len(y))
-        kernels.modal_residuals(m.proj, m.weights, np.ascontiguousarray(y, np.float32), residual, wfe)
-        return residual, wfe
+        if len(y) < REVIEW_GEMM_ROWS:  # one matrix-vector product per frame, as review() computes it
+            for i in range(len(y)):
+                np.dot(m.proj, y[i], out=residual[i])
+        else:
+            np.matmul(y, m.proj.T, out=residual)
+        residual *= m.weights
+        return residual
 
     def _safety_test(self, commands: np.ndarray, wfe: float, n_clipped: int) -> str | None:
         """The divergence detector on one closed-loop frame."""
-        rms = np.empty(1)
-        kernels.offset_rms(np.ascontiguousarray(commands[None, :], np.float32), self.flat, rms)
-        reason = self.safety.update(wfe, n_clipped / commands.size, float(rms[0]))
+        offset = commands - self.flat
+        reason = self.safety.update(wfe, n_clipped / commands.size, float(np.sqrt(offset @ offset / offset.size)))
         return None if reason is None else f"loop opened: {reason}"

@@ -1,8 +1,9 @@
 """Loop safety: divergence detection (pure; the pipeline decides what to do)."""
 from __future__ import annotations
 
-import math
 from collections import deque
+
+import numpy as np
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -54,19 +55,9 @@ class DivergenceDetector:
         self._clipping_run = 0
         self._ol_level = open_loop_level
 
-    def update_many(self, residuals: list[float], clipped_fractions: list[float],
-                    command_rms: list[float]) -> tuple[int, str | None]:
-        """:meth:`update` frame after frame up to the first that breaks the loop: its index and the reason,
-        or (-1, None)."""
-        for i, args in enumerate(zip(residuals, clipped_fractions, command_rms)):
-            reason = self.update(*args)
-            if reason is not None:
-                return i, reason
-        return -1, None
-
     def update(self, residual: float, clipped_fraction: float, command_rms: float) -> str | None:
         c = self.config
-        if not math.isfinite(residual) or not math.isfinite(command_rms):
+        if not np.isfinite(residual) or not np.isfinite(command_rms):
             return "non-finite residual or command"
         if len(self._res) == c.window:
             self._res_sum -= self._res[0]

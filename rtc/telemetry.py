@@ -51,28 +51,21 @@ class LoopStats:
         self._closed_frames = 0
 
     def add(self, wfe: float, residual: np.ndarray, closed: bool) -> None:
-        self.add_many(np.array([wfe]), np.asarray(residual)[None, :], np.array([closed]))
-
-    def add_many(self, wfe: np.ndarray, residual: np.ndarray, closed: np.ndarray) -> None:
-        """:meth:`add` for each row (one frame each, oldest first), the same sums in the same order."""
-        if not len(wfe):
-            return
+        self.last_wfe = wfe
+        if closed:
+            self._closed_frames += 1
+            if self._closed_frames > self.settle_frames:
+                self.cl.add(wfe)
+        else:
+            self.ol.add(wfe)
+            self._ol_history.append(wfe)
         r2 = np.square(residual, dtype=np.float64)
-        if self._sq is None or self._sq.shape != r2.shape[1:]:
-            self._sq, self._n_window, self._n_modes, self._wfe_window = np.zeros_like(r2[0]), 0, 0, 0.0
-        for w, c, row in zip(wfe.tolist(), closed.tolist(), r2):
-            if c:
-                self._closed_frames += 1
-                if self._closed_frames > self.settle_frames:
-                    self.cl.add(w)
-            else:
-                self.ol.add(w)
-                self._ol_history.append(w)
-            self._sq += row
-            self._wfe_window += w
-        self.last_wfe = w
-        self._n_window += len(r2)
-        self._n_modes += len(r2)
+        if self._sq is None or self._sq.shape != r2.shape:
+            self._sq, self._n_window, self._n_modes, self._wfe_window = np.zeros_like(r2), 0, 0, 0.0
+        self._sq += r2
+        self._n_window += 1
+        self._n_modes += 1
+        self._wfe_window += wfe
 
     def open_loop_level(self) -> float | None:
         """Median open-loop residual since the loop was opened (arms the divergence test)."""

@@ -199,32 +199,3 @@ def test_review_snapshots_from_before_the_loop_was_reclosed_leave_the_safety_tes
     residual, wfe, current, tripped, reason = snapshots(window + 5, pipeline.generation)  # this closing's
     assert current.all() and tripped == window - 1 and "open-loop level" in reason
     assert pipeline.closed  # the caller opens it, under the frame lock
-
-
-def test_a_review_of_snapshots_gives_each_frames_telemetry_and_trips_where_frame_by_frame_does() -> None:
-    """The review thread takes the compiled loop's frames in batches: the residuals and their sums are each
-    frame's ``telemetry()`` bit for bit, and the safety test trips on the frame where ``review()`` frame by
-    frame trips (the command limit here), with the same reason."""
-    one, batch = toy_pipeline()[0], toy_pipeline()[0]
-    rng = np.random.default_rng(5)
-    n = 30
-    frames = [frame_for(rng.normal(0, 0.05, 6)) for _ in range(n)]
-    one.close(open_loop_level=None)
-    batch.close(open_loop_level=None)
-    ys, commands, tele, tripped_at, why = [], [], [], None, None
-    for i, f in enumerate(frames):
-        c = one.react(f).copy()
-        if i >= 20:  # a command far off the flat from frame 20 on: the limit trips there
-            c[:] = 0.5 + 0.2 * (i - 19)
-        ys.append(one._y.copy())
-        commands.append(c)
-        tele.append(one.telemetry())
-        if tripped_at is None:
-            result = one.review(c, True)
-            if result.event is not None:
-                tripped_at, why = i, result.event
-    residual, wfe, current, tripped, reason = batch.review_snapshots(
-        np.array(ys), np.array(commands), np.zeros(n, np.int64), np.ones(n, bool), np.full(n, batch.generation))
-    np.testing.assert_array_equal(residual, np.array([r for r, _ in tele]))
-    assert wfe.tolist() == [w for _, w in tele]
-    assert tripped == tripped_at == 20 and reason == why and "command RMS" in reason

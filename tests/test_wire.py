@@ -378,16 +378,3 @@ def test_put_many_sends_rows_with_their_own_stamps_in_capped_batches(sessions) -
                for s in got[:40])
     np.testing.assert_array_equal(np.stack([s.array for s in got[:40]]), rows)
     assert sorted(messages) == [1, 8, 16, 16]
-
-
-@pytest.mark.parametrize("dtype, shape", [("<f4", (350,)), ("<u2", (6, 6)), ("<f8", (2, 3, 4)), ("u1", (5,))])
-def test_a_batch_of_rows_encodes_as_its_rows_one_by_one(dtype: str, shape: tuple[int, ...]) -> None:
-    """``encode_rows`` (the review's residuals, one pass) gives the bytes of ``encode_batch`` of each row's
-    ``encode``: what every decoder of a batch reads."""
-    rng = np.random.default_rng(7)
-    rows = (rng.normal(0, 100, (9, *shape))).astype(dtype)
-    frames = rng.integers(0, 2**40, 9)
-    t_exp, t_read, t_aux = (rng.integers(-2**62, 2**62, 9) for _ in range(3))
-    items = [wire.encode(r, int(f), int(e), int(d), 1234567, int(x)) for r, f, e, d, x in zip(rows, frames, t_exp, t_read, t_aux)]
-    assert wire.encode_rows(rows, frames, t_exp, t_read, 1234567, t_aux) == wire.encode_batch(items)
-    assert wire.encode_rows(rows[:1], frames[:1], t_exp[:1], t_read[:1], 1234567, t_aux[:1]) == items[0]

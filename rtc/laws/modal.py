@@ -154,12 +154,10 @@ class ModalLaw(Pipeline):
         residual = self._ym / m.gains * m.weights
         return residual, float(np.sqrt(residual @ residual))
 
-    def review_telemetry(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`telemetry`'s per-mode residuals of snapshots of the correction buffer (one row each), and
-        their quadratic sums."""
+    def residuals(self, y: np.ndarray) -> np.ndarray:
+        """:meth:`telemetry`'s per-mode residuals of snapshots of the correction buffer (one row each)."""
         m = self._control
-        residual = y[:, :m.gains.size] / m.gains * m.weights
-        return residual, np.sqrt(np.einsum("ij,ij->i", residual, residual, dtype=np.float64))
+        return y[:, :m.gains.size] / m.gains * m.weights
 
     def open(self, reset: bool = True) -> None:
         super().open(reset)

@@ -307,8 +307,8 @@ class FramePath:
             residual, wfe, current, tripped, reason = pipe.review_snapshots(
                 y, commands, meta[:, fn.RV_CLIPPED], closed, meta[:, fn.RV_GENERATION])
             counted = len(meta) if tripped < 0 else tripped + 1
-            rows = np.flatnonzero(current[:counted])  # a frame of a generation since ended starts no statistic
-            self.stats.add_many(wfe[rows], residual[rows], closed[rows] & (rows != tripped))
+            for i in np.flatnonzero(current[:counted]):  # a frame of a generation since ended starts no statistic
+                self.stats.add(float(wfe[i]), residual[i], bool(closed[i]) and i != tripped)
         if tripped >= 0:  # first: nothing after this may keep a trip from opening the loop
             self._trip(pipe, int(frames[tripped]), int(t_exp[tripped]), int(t_read[tripped]),
                        int(meta[tripped, fn.RV_GENERATION]), reason)

@@ -364,10 +364,10 @@ class Publisher:
                 self.put(a, int(f), int(e), int(r), int(x))
             return
         t_publish_ns = time.time_ns()
-        for start in range(0, len(arrays), per_message):
-            part = slice(start, start + per_message)
-            payload, attachment = wire.encode_rows(arrays[part], frames[part], t_exposure_ns[part],
-                                                   t_readout_ns[part], t_publish_ns, t_aux_ns[part])
+        items = [wire.encode(a, int(f), int(e), int(r), t_publish_ns, int(x))
+                 for a, f, e, r, x in zip(arrays, frames, t_exposure_ns, t_readout_ns, t_aux_ns)]
+        for start in range(0, len(items), per_message):
+            payload, attachment = wire.encode_batch(items[start:start + per_message])
             self._pub.put(payload, attachment=attachment)
 
     def put_encoded(self, payload: bytes, attachment: bytes | None) -> None:

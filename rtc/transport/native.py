@@ -477,7 +477,7 @@ class LinkOutbox:
         return self.out[HEADER:length].tobytes(), self.out[:HEADER].tobytes()
 
 
-@njit(nogil=True, cache=True)  # gives the GIL up: the forwarders that call it are ordinary threads, which a loop thread may preempt
+@njit(nogil=True, cache=True)
 def unseen(att: np.ndarray, id_ring: np.ndarray, out: np.ndarray) -> int:
     """Which headers of a message (``att``: one or a batch) name a sample not in ``id_ring``; how many.
 

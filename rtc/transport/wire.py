@@ -258,29 +258,6 @@ def decode(
     return Sample(array, frame, t_exp, t_read, t_pub, t_aux, key)
 
 
-_HEADER_ROW = np.dtype([("magic", "S4"), ("version", "<u2"), ("dtype", "u1"), ("ndim", "u1"), ("shape", "<u4", (4,)),
-                        ("frame", "<u8"), ("t_exposure", "<i8"), ("t_readout", "<i8"), ("t_publish", "<i8"),
-                        ("t_aux", "<i8")])
-assert _HEADER_ROW.itemsize == HEADER_SIZE
-
-
-def encode_rows(arrays: np.ndarray, frames: np.ndarray, t_exposure_ns: np.ndarray, t_readout_ns: np.ndarray,
-                t_publish_ns: int, t_aux_ns: np.ndarray) -> tuple[bytes, bytes]:
-    """One batch message of the rows of ``arrays``, each a sample with its own stamps (one publish stamp for
-    all): the bytes :func:`encode_batch` makes of each row's :func:`encode`, in one pass."""
-    arr = np.asarray(arrays)
-    dt = wire_dtype(arr.dtype)
-    if arr.ndim - 1 > MAX_NDIM:
-        raise WireError(Reason.BAD_HEADER, f"ndim {arr.ndim - 1} > {MAX_NDIM}")
-    arr = np.ascontiguousarray(arr, dtype=dt)
-    headers = np.zeros(len(arr), _HEADER_ROW)
-    headers["magic"], headers["version"], headers["dtype"], headers["ndim"] = MAGIC, PROTOCOL_VERSION, DTYPE_CODES[dt], arr.ndim - 1
-    headers["shape"][:, :arr.ndim - 1] = arr.shape[1:]
-    headers["frame"], headers["t_exposure"], headers["t_readout"] = frames, t_exposure_ns, t_readout_ns
-    headers["t_publish"], headers["t_aux"] = t_publish_ns, t_aux_ns
-    return arr.tobytes(), headers.tobytes()
-
-
 def encode_batch(items: list[tuple[bytes, bytes]]) -> tuple[bytes, bytes]:
     """One message of the encoded samples ``items`` (``(payload, attachment)`` pairs of one stream, in order)."""
     return b"".join(p for p, _ in items), b"".join(a for _, a in items)
