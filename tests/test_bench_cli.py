@@ -358,10 +358,10 @@ def test_ghost_up_warns_when_the_gain_cannot_hold_the_real_time_delay() -> None:
 def test_a_node_counter_whose_state_query_failed_is_unknown_not_a_difference() -> None:
     """At 5 kHz a state query can time out: the latency benchmark reported the camera's skipped exposures as
     0 less the window's start (-943), where it did not know them."""
-    from tools.benchmarks.latency import _change
+    from tools.ops.up import counter_change
 
     start, end = {"wfs": {"skipped": 943}, "dm": {"watchdog": 1}}, {"wfs": {"error": "timed out"}, "dm": {"watchdog": 3}}
-    assert _change(start, end, "wfs", "skipped") is None
-    assert _change(end, start, "wfs", "skipped") is None
-    assert _change(start, end, "dm", "watchdog") == 2
-    assert _change(start, {}, "dm", "watchdog") is None
+    assert counter_change(start, end, "wfs", "skipped") is None
+    assert counter_change(end, start, "wfs", "skipped") is None
+    assert counter_change(start, end, "dm", "watchdog") == 2
+    assert counter_change(start, {}, "dm", "watchdog") is None

@@ -219,7 +219,7 @@ class WfsNode:
                 while (k := self._pacer.wait(stop)) is not None:
                     self.expose(k)
         finally:
-            if worker is not None:  # a daemon thread still in numpy's FFT at interpreter exit aborts the process
+            if worker is not None:  # not left running at interpreter exit (an abort at exit: docs/performance.md)
                 stop.set()
                 worker.join(REFERENCE_JOIN_S)
 

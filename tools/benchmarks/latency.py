@@ -36,7 +36,7 @@ from tools.benchmarks.floor import measure_floor, ratios
 from tools.benchmarks.jitter import measure_wakeups
 from tools.benchmarks.monitor_load import MonitorUnavailable, attached_monitor
 from tools.assembly.config import BenchConfig
-from tools.ops.up import STATE_TIMEOUT_S, BenchRun, Progress, UpOptions, rss_mb
+from tools.ops.up import STATE_TIMEOUT_S, BenchRun, Progress, UpOptions, counter_change, rss_mb, state_errors
 
 Log = Callable[[str], None]
 
@@ -131,15 +131,16 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         from tools.replay.info import summarise_recording
 
         recording = {"path": str(record), "streams": kept(summarise_recording(record))}
-    state_errors = {f"{when} {name}": st["error"] for when, states in (("start", before), ("end", after))
-                    for name, st in states.items() if "error" in st}
+    failed = {f"{when} {name}": error for when, states in (("start", before), ("end", after))
+              for name, error in state_errors(states).items()}
     return {
         "rate_hz": rate_hz, "gain": gain, "window_s": dt, "camera": camera,
         "superseded_frames": status.get("superseded"),
         "achieved_rate_hz": status["frames"] / counted_s, "expected_frames": int(round(expected)),
         "handled_frames": status["frames"], "handled_fraction": status["frames"] / expected,
         "frames_dropped": max(0, int(round(expected)) - status["frames"]),
-        "wfs_skipped": _change(before, after, "wfs", "skipped"), "rtc_missed": status["missed"], "rtc_stale": status["stale"],
+        "wfs_skipped": counter_change(before, after, "wfs", "skipped"),
+        "rtc_missed": status["missed"], "rtc_stale": status["stale"],
         "rejected": status["rejected"], "overruns": status["overruns"], "budget_us": status["budget_us"],
         "loop": status["loop"], "divergences": status["divergences"], "opened_in_warmup": opened_in_warmup,
         "rtc_frame_thread": status.get("frame_sched"),
@@ -156,16 +157,10 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "loadavg": {"start": load_start, "end": _loadavg()}, "run_dir": str(run.run_dir),
         "recording": recording,
         "monitor": monitor_info,
-        "dm_watchdog_trips": _change(before, after, "dm", "watchdog"),
+        "dm_watchdog_trips": counter_change(before, after, "dm", "watchdog"),
         "dm_watchdog_trips_since_start": after.get("dm", {}).get("watchdog"),  # the warm-up's too
-        "node_state_errors": state_errors,  # the counters above that need them are null
+        "node_state_errors": failed,  # the counters above that need them are null
     }
-
-
-def _change(before: dict[str, Any], after: dict[str, Any], node: str, field: str) -> int | None:
-    """A node's counter at the end of the window less at its start; None where either state query failed."""
-    start, end = before.get(node, {}).get(field), after.get(node, {}).get(field)
-    return None if start is None or end is None else end - start
 
 
 def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.0, 5000.0),

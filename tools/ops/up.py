@@ -241,13 +241,25 @@ STREAM_COUNTERS = {"slm_phase": ("slm", "published"), "wfs_frame": ("wfs", "publ
                    "sci_frame": ("sci", "published"), "rtc_frames": ("rtc", "frames")}
 
 
+def counter_change(before: dict, after: dict, node: str, field: str) -> int | None:
+    """A node's counter in ``after`` less in ``before`` (two snapshots of the node states, ``BenchRun.states``);
+    None where either snapshot lacks it (the node's state query failed)."""
+    a, b = before.get(node, {}).get(field), after.get(node, {}).get(field)
+    return b - a if isinstance(a, int) and isinstance(b, int) else None
+
+
+def state_errors(states: dict) -> dict[str, str]:
+    """The nodes whose state query failed in a snapshot of the node states, with why."""
+    return {name: st["error"] for name, st in states.items() if "error" in st}
+
+
 def stream_rates(before: dict, after: dict, dt_s: float) -> dict[str, dict[str, float]]:
     """Messages and rate per stream between two snapshots of the node states."""
     out = {}
     for stream, (node, field) in STREAM_COUNTERS.items():
-        a, b = before.get(node, {}).get(field), after.get(node, {}).get(field)
-        if isinstance(a, int) and isinstance(b, int):
-            out[stream] = {"count": b - a, "rate_hz": (b - a) / dt_s if dt_s > 0 else 0.0}
+        n = counter_change(before, after, node, field)
+        if n is not None:
+            out[stream] = {"count": n, "rate_hz": n / dt_s if dt_s > 0 else 0.0}
     return out
 
 
@@ -278,7 +290,7 @@ def run_up(opts: UpOptions, stop: threading.Event, log: Log = print, progress: P
                                                      "bus_sched")},
                "restarts": {e["node"]: e["restarts"] for e in run.events if e["event"] == "restarted"},
                "exit_codes": run.exit_codes, "interrupted": stop.is_set(),
-               "state_errors": {n: st["error"] for n, st in after.items() if "error" in st},
+               "state_errors": state_errors(after),
                "recording": str(Path(opts.record).resolve()) if opts.record else None}
     ol, cl = summary["residual"]["wfe_ol"], summary["residual"]["wfe_cl"]
     if ol and cl:
