@@ -240,3 +240,47 @@ def test_a_node_that_ignores_sigterm_leaves_its_threads_stacks_in_its_log_before
     assert codes == {"stuck": -signal.SIGKILL}
     text = log.read_text()
     assert "stuck_somewhere" in text and "(most recent call first)" in text, text
+
+
+def test_a_node_started_ahead_of_its_wave_joins_on_its_turn_and_a_failed_start_stops_it_at_once(
+        sessions, tmp_path: Path) -> None:
+    """``Supervisor.start`` spawns every wave at once; a later wave's node waits (``wait_for_turn``) until the
+    wave before it is alive. Here the first wave's node dies while starting: the waiting node never gets its
+    turn, and the stop that follows ends it on SIGTERM, well within the grace (no kill)."""
+    import sys
+
+    from tools.ops.supervisor import NodeStartError, Supervisor
+
+    waiter = ("import signal, threading\n"
+              "from rtc.transport.shell import wait_for_turn\n"
+              "stop = threading.Event()\n"
+              "signal.signal(signal.SIGTERM, lambda *_: stop.set())\n"
+              "print('loaded', flush=True)\n"
+              "print('turn' if wait_for_turn(stop) else 'no turn', flush=True)\n")
+    supervisor = Supervisor(sessions[0], "tgate", tmp_path, grace_s=20.0)
+    with pytest.raises(NodeStartError, match="exited with code 3"):
+        supervisor.start([[("failing", [sys.executable, "-c", "import sys; sys.exit(3)"], False)],
+                          [("waiting", [sys.executable, "-c", waiter], False)]])
+    log = tmp_path / "waiting.log"
+    assert wait_until(lambda: "loaded" in log.read_text(), 30.0)  # spawned with the first wave, then held
+    t0 = time.monotonic()
+    codes = supervisor.stop()
+    assert codes == {"failing": 3, "waiting": 0} and time.monotonic() - t0 < 5.0, codes
+    assert log.read_text().splitlines() == ["loaded", "no turn"]
+
+
+def test_wait_for_turn_reads_the_supervisor_s_line_and_an_end_of_file_is_no_turn() -> None:
+    from rtc.transport.shell import wait_for_turn
+
+    stop = threading.Event()
+    r, w = os.pipe()
+    os.write(w, b"go")  # a line in two writes
+    threading.Timer(0.3, os.write, (w, b"\n")).start()
+    assert wait_for_turn(stop, r)
+    os.close(w)
+    assert not wait_for_turn(stop, r)  # the supervisor went away: the end of its pipe
+    os.close(r)
+    r, w = os.pipe()
+    stop.set()
+    assert not wait_for_turn(stop, r)  # stopped while waiting
+    os.close(r), os.close(w)

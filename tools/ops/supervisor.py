@@ -1,9 +1,12 @@
 """Supervisor: node processes started in order, watched, restarted, stopped.
 
 Each node runs as ``python -m tools.cli.bench node NAME ...`` in its own
-process group, its output in ``<log_dir>/<name>.log``. ``start`` launches the
-nodes in waves: every node of a wave at once, the next wave once each of them
-announced its liveliness token (``<root>/alive/<name>``); a node that dies afterwards is restarted at once
+process group, its output in ``<log_dir>/<name>.log``. ``start`` launches every
+node at once, and each loads its code (imports, compiled kernels) while the
+nodes before it come up; it joins the bus in its wave, once every node of the
+wave before announced its liveliness token (``<root>/alive/<name>``): the
+supervisor writes a line to its stdin (``rtc.transport.shell.GATE_ENV``). A
+node that dies afterwards is restarted at once
 (``max_restarts`` times at most); ``stop`` sends SIGTERM to every group in
 reverse start order, then SIGKILL to what is left after ``grace_s``.
 """
@@ -22,7 +25,7 @@ from pathlib import Path
 import zenoh
 
 from rtc.transport import keys
-from rtc.transport.shell import STACKS_SIGNAL
+from rtc.transport.shell import GATE_ENV, STACKS_SIGNAL
 
 log = logging.getLogger(__name__)
 POLL_S = 0.02
@@ -104,14 +107,29 @@ class Supervisor:
     def is_alive(self, name: str) -> bool:
         return name in self._alive
 
-    def _spawn(self, node: NodeProcess) -> None:
+    def _spawn(self, node: NodeProcess, gated: bool = False) -> None:
+        """Start the node's process; ``gated``: it waits for :meth:`_release` before it joins the bus."""
         node.announced_before = self._announced.get(node.name, 0)
         logfile = open(self.log_dir / f"{node.name}.log", "ab")  # noqa: SIM115 - owned by the child
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
                "MKL_NUM_THREADS": "1"}
-        node.proc = subprocess.Popen(node.argv, stdout=logfile, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        if gated:
+            env[GATE_ENV] = "stdin"
+        node.proc = subprocess.Popen(node.argv, stdout=logfile, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.PIPE if gated else subprocess.DEVNULL,
                                      env=env, start_new_session=True)
         logfile.close()
+
+    @staticmethod
+    def _release(node: NodeProcess) -> None:
+        """A gated node's turn: it joins the bus (one that died already is reported by ``_wait_alive``)."""
+        if node.proc is None or node.proc.stdin is None:
+            return
+        try:
+            node.proc.stdin.write(b"go\n")
+            node.proc.stdin.close()
+        except (BrokenPipeError, OSError):
+            pass
 
     def _wait_alive(self, node: NodeProcess, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -131,15 +149,20 @@ class Supervisor:
         return " | ".join(last_lines(path, n_lines)) or f"(no output; see {path})"
 
     def start(self, waves: Sequence[Sequence[tuple[str, list[str], bool]]]) -> None:
-        """Start ``(name, argv, restart)`` nodes wave by wave: a wave's nodes at once (their start-up, mostly
-        imports and building their device, runs in parallel), the next wave once every one of them is alive."""
+        """Start ``(name, argv, restart)`` nodes wave by wave: every process at once (imports and compiled
+        code load on both CPUs while the first waves come up), a wave's nodes on the bus together, the next
+        wave once every one of them is alive."""
+        spawned = []
         for wave in waves:
-            started = []
+            spawned.append([])
             for name, argv, restart in wave:
                 node = NodeProcess(name, list(argv), restart)
                 self.nodes[name] = node
-                self._spawn(node)
-                started.append(node)
+                self._spawn(node, gated=True)
+                spawned[-1].append(node)
+        for started in spawned:
+            for node in started:
+                self._release(node)
             for node in started:
                 self._wait_alive(node, self.start_timeout_s)
                 log.info("node %s alive (pid %d)", node.name, node.pid)
