@@ -242,6 +242,47 @@ def test_a_node_that_ignores_sigterm_leaves_its_threads_stacks_in_its_log_before
     assert "stuck_somewhere" in text and "(most recent call first)" in text, text
 
 
+def test_a_node_whose_thread_holds_the_gil_gets_its_native_stacks_read_before_it_is_killed(
+        sessions, tmp_path: Path) -> None:
+    """The flake of 2026-12-25 (a lockstep camera that ignored SIGTERM for 10 s, its main thread waiting in
+    Python): a thread that holds the GIL in C code keeps the node's Python SIGTERM handler from ever running.
+    faulthandler's stacks cannot say which thread holds it; the supervisor's py-spy dump can."""
+    import sys
+
+    from tools.ops.supervisor import NodeProcess, Supervisor
+
+    script = ("import faulthandler, signal, threading, time\n"
+              "from rtc.transport.shell import STACKS_SIGNAL\n"
+              "faulthandler.register(STACKS_SIGNAL, all_threads=True)  # as a node's\n"
+              "stop = threading.Event()\n"
+              "signal.signal(signal.SIGTERM, lambda *_: stop.set())  # as a node's: it needs the GIL to run\n"
+              "def hog():\n"
+              "    sum(range(10**13))  # one C call: the GIL is not given up until it returns\n"
+              "print('up', flush=True)\n"
+              "threading.Thread(target=hog, name='hog', daemon=True).start()\n"
+              "while not stop.wait(0.1):\n"
+              "    pass\n")
+    supervisor = Supervisor(sessions[0], "tgil", tmp_path, grace_s=1.0)
+    node = NodeProcess("hogged", [sys.executable, "-c", script], restart=False)
+    supervisor.nodes[node.name] = node
+    supervisor._spawn(node)
+    log = tmp_path / "hogged.log"
+    assert wait_until(lambda: "up" in log.read_text(), 30.0)
+    time.sleep(0.3)  # the hog has the GIL
+    try:
+        codes = supervisor.stop()
+    finally:
+        if node.proc.poll() is None:
+            node.proc.kill()
+            node.proc.wait(5.0)
+    assert codes == {"hogged": -signal.SIGKILL}
+    text = log.read_text()
+    dump = text[text.index("py-spy dump --native"):]
+    holder = [line for line in dump.splitlines() if line.startswith("Thread ") and "gil" in line]
+    assert len(holder) == 1 and "hog" in holder[0], dump  # the one thread holding the GIL, named
+    assert "MainThread" in dump and "gil" not in next(line for line in dump.splitlines() if "MainThread" in line)
+
+
 def test_a_node_started_ahead_of_its_wave_joins_on_its_turn_and_a_failed_start_stops_it_at_once(
         sessions, tmp_path: Path) -> None:
     """``Supervisor.start`` spawns every wave at once; a later wave's node waits (``wait_for_turn``) until the

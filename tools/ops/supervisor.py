@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -31,6 +33,7 @@ log = logging.getLogger(__name__)
 POLL_S = 0.02
 STACKS_WAIT_S = 0.5  # for a node that ignored SIGTERM to write its threads' stacks, before SIGKILL
 KILL_WAIT_S = 5.0  # after SIGKILL, how long to wait for a node to exit before stopping the others
+NATIVE_STACKS_WAIT_S = 15.0  # for py-spy to attach to a node that ignored SIGTERM and read every thread
 
 
 class NodeStartError(RuntimeError):
@@ -52,6 +55,24 @@ class NodeProcess:
     @property
     def pid(self) -> int | None:
         return None if self.proc is None else self.proc.pid
+
+
+def native_stacks(pid: int, timeout_s: float = NATIVE_STACKS_WAIT_S) -> str:
+    """Every thread of process ``pid`` with its Python and native frames, and which thread holds the GIL
+    (``py-spy dump --native``; py-spy comes with the test extras): what faulthandler's Python stacks cannot
+    say about a node stuck in native code or waiting for the GIL. Why not, where py-spy is missing or
+    cannot attach."""
+    exe = shutil.which("py-spy") or shutil.which("py-spy", path=str(Path(sys.executable).parent))
+    if exe is None:
+        return "py-spy is not installed (pip install py-spy): no native stacks"
+    try:
+        out = subprocess.run([exe, "dump", "--native", "--pid", str(pid)], capture_output=True, text=True,
+                             timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return f"py-spy dump did not finish within {timeout_s:g} s"
+    except OSError as exc:
+        return f"py-spy dump could not run: {exc}"
+    return (out.stdout + out.stderr).strip() or f"py-spy dump said nothing (exit code {out.returncode})"
 
 
 def last_lines(path: Path, n_lines: int) -> list[str]:
@@ -252,6 +273,10 @@ class Supervisor:
                 proc.wait(STACKS_WAIT_S)
             except (ProcessLookupError, subprocess.TimeoutExpired):
                 pass
+            if proc.poll() is None:  # and, for a thread in native code or one holding the GIL, py-spy's view
+                stacks = native_stacks(proc.pid)
+                with open(self.log_dir / f"{node.name}.log", "a") as f:
+                    f.write(f"\nsupervisor: py-spy dump --native --pid {proc.pid}:\n{stacks}\n")
             try:
                 os.killpg(proc.pid, signal.SIGKILL)
             except ProcessLookupError:
