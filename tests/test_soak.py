@@ -34,7 +34,7 @@ def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
     config = tmp_path / "small.toml"
     config.write_text(SMALL)
     traces = tmp_path / "traces"
-    argv = [sys.executable, "-m", "tools.cli.app", "bench", "soak", "--duration", "12", "--interval", "4",
+    argv = [sys.executable, "-m", "tools.cli.app", "bench", "soak", "--duration", "6", "--interval", "2",
             "--rate", "100", "--config", str(config), "--port", str(bus.free_loopback_port()),
             "--root", f"soak{uuid.uuid4().hex[:8]}", "--rows", str(tmp_path / "rows.jsonl"),
             "--trace-memory", str(traces), "--json", "-"]
@@ -49,7 +49,7 @@ def test_a_short_soak_reports_every_interval_and_node(tmp_path: Path) -> None:
         assert nodes <= set(r["rss_mb"]) and all(r["rss_mb"][n] > 10 for n in nodes), r["rss_mb"]
         # the loop ran in every interval; how much of it is load (six traced nodes on two cores), not asserted
         assert r["frames"] > 0 and r["compute_us"]["p50_us"] is not None
-        assert 0 < r["counted_s"] <= 4 + 2, r  # the RTC's counting window: reset to status, inside an interval
+        assert 0 < r["counted_s"] <= 2 + 2, r  # the RTC's counting window: reset to status, inside an interval
         # a node busy writing its tracemalloc snapshot may not answer its state in time: None in that row
         assert all(r["malloc_trim"][n] is None or r["malloc_trim"][n]["period_s"] == 10.0 for n in nodes)
     kept = [json.loads(line) for line in (tmp_path / "rows.jsonl").read_text().splitlines()]
