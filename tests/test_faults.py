@@ -19,6 +19,7 @@ import os
 import signal
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -208,37 +209,46 @@ def test_every_node_killed_in_turn_then_a_dm_that_stops_answering(bench: BenchRu
     assert sum(1 for f in range(min(present), max(present) + 1) if f not in present) < len(present)
 
 
-def test_a_node_that_ignores_sigterm_leaves_its_threads_stacks_in_its_log_before_it_is_killed(
-        sessions, tmp_path: Path) -> None:
-    """The supervisor asks a node that did not stop within its grace for every thread's stack
-    (``STACKS_SIGNAL``, which each node registers with faulthandler), then kills it: the log says where it was."""
+STUCK_PRELUDE = ("import faulthandler, signal, threading, time\n"
+                 "from rtc.transport.shell import STACKS_SIGNAL\n"
+                 "faulthandler.register(STACKS_SIGNAL, all_threads=True)  # as a node's\n")
+
+
+def stopped_stuck_node(sessions, tmp_path: Path, body: str, grace_s: float) -> tuple[dict, str]:
+    """A process (``STUCK_PRELUDE`` + ``body``, which prints 'up') under a supervisor, stopped once it is up:
+    the supervisor's exit codes and the process's log."""
     import sys
 
     from tools.ops.supervisor import NodeProcess, Supervisor
 
-    script = ("import faulthandler, signal, threading, time\n"
-              "from rtc.transport.shell import STACKS_SIGNAL\n"
-              "signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a node stuck where its handler cannot stop it\n"
-              "faulthandler.register(STACKS_SIGNAL, all_threads=True)\n"
-              "def stuck_somewhere():\n"
-              "    time.sleep(60)\n"
-              "threading.Thread(target=stuck_somewhere, daemon=True).start()\n"
-              "print('up', flush=True)\n"
-              "time.sleep(60)\n")
-    supervisor = Supervisor(sessions[0], "tstacks", tmp_path, grace_s=0.5)
-    node = NodeProcess("stuck", [sys.executable, "-c", script], restart=False)
+    supervisor = Supervisor(sessions[0], f"t{uuid.uuid4().hex[:8]}", tmp_path, grace_s=grace_s)
+    node = NodeProcess("stuck", [sys.executable, "-c", STUCK_PRELUDE + body], restart=False)
     supervisor.nodes[node.name] = node
     supervisor._spawn(node)
     log = tmp_path / "stuck.log"
     assert wait_until(lambda: "up" in log.read_text(), 30.0)
+    time.sleep(0.3)  # past the 'up': where the body stays
     try:
         codes = supervisor.stop()
     finally:
         if node.proc.poll() is None:
             node.proc.kill()
             node.proc.wait(5.0)
+    return codes, log.read_text()
+
+
+def test_a_node_that_ignores_sigterm_leaves_its_threads_stacks_in_its_log_before_it_is_killed(
+        sessions, tmp_path: Path) -> None:
+    """The supervisor asks a node that did not stop within its grace for every thread's stack
+    (``STACKS_SIGNAL``, which each node registers with faulthandler), then kills it: the log says where it was."""
+    codes, text = stopped_stuck_node(sessions, tmp_path, (
+        "signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a node stuck where its handler cannot stop it\n"
+        "def stuck_somewhere():\n"
+        "    time.sleep(60)\n"
+        "threading.Thread(target=stuck_somewhere, daemon=True).start()\n"
+        "print('up', flush=True)\n"
+        "time.sleep(60)\n"), grace_s=0.5)
     assert codes == {"stuck": -signal.SIGKILL}
-    text = log.read_text()
     assert "stuck_somewhere" in text and "(most recent call first)" in text, text
 
 
@@ -247,36 +257,16 @@ def test_a_node_whose_thread_holds_the_gil_gets_its_native_stacks_read_before_it
     """The flake of 2026-12-25 (a lockstep camera that ignored SIGTERM for 10 s, its main thread waiting in
     Python): a thread that holds the GIL in C code keeps the node's Python SIGTERM handler from ever running.
     faulthandler's stacks cannot say which thread holds it; the supervisor's py-spy dump can."""
-    import sys
-
-    from tools.ops.supervisor import NodeProcess, Supervisor
-
-    script = ("import faulthandler, signal, threading, time\n"
-              "from rtc.transport.shell import STACKS_SIGNAL\n"
-              "faulthandler.register(STACKS_SIGNAL, all_threads=True)  # as a node's\n"
-              "stop = threading.Event()\n"
-              "signal.signal(signal.SIGTERM, lambda *_: stop.set())  # as a node's: it needs the GIL to run\n"
-              "def hog():\n"
-              "    sum(range(10**13))  # one C call: the GIL is not given up until it returns\n"
-              "print('up', flush=True)\n"
-              "threading.Thread(target=hog, name='hog', daemon=True).start()\n"
-              "while not stop.wait(0.1):\n"
-              "    pass\n")
-    supervisor = Supervisor(sessions[0], "tgil", tmp_path, grace_s=1.0)
-    node = NodeProcess("hogged", [sys.executable, "-c", script], restart=False)
-    supervisor.nodes[node.name] = node
-    supervisor._spawn(node)
-    log = tmp_path / "hogged.log"
-    assert wait_until(lambda: "up" in log.read_text(), 30.0)
-    time.sleep(0.3)  # the hog has the GIL
-    try:
-        codes = supervisor.stop()
-    finally:
-        if node.proc.poll() is None:
-            node.proc.kill()
-            node.proc.wait(5.0)
-    assert codes == {"hogged": -signal.SIGKILL}
-    text = log.read_text()
+    codes, text = stopped_stuck_node(sessions, tmp_path, (
+        "stop = threading.Event()\n"
+        "signal.signal(signal.SIGTERM, lambda *_: stop.set())  # as a node's: it needs the GIL to run\n"
+        "def hog():\n"
+        "    sum(range(10**13))  # one C call: the GIL is not given up until it returns\n"
+        "print('up', flush=True)\n"
+        "threading.Thread(target=hog, name='hog', daemon=True).start()\n"
+        "while not stop.wait(0.1):\n"
+        "    pass\n"), grace_s=1.0)
+    assert codes == {"stuck": -signal.SIGKILL}
     dump = text[text.index("py-spy dump --native"):]
     holder = [line for line in dump.splitlines() if line.startswith("Thread ") and "gil" in line]
     assert len(holder) == 1 and "hog" in holder[0], dump  # the one thread holding the GIL, named
