@@ -212,17 +212,20 @@ def test_a_failed_distributed_run_keeps_its_node_logs(tmp_path: Path) -> None:
         kept.rmdir()
 
 
-def child_pids(pid: int) -> list[int]:
-    """Processes whose parent is ``pid`` (the supervisor's nodes run in their own sessions)."""
-    out = []
+def descendants(pid: int) -> list[int]:
+    """Processes below ``pid``: its children (the fork server) and theirs (the nodes, in sessions of their own)."""
+    parents = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             try:
                 stat = Path(f"/proc/{entry}/stat").read_text()
             except OSError:
                 continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(entry))
+            parents[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out, level = [], [pid]
+    while level:
+        level = [p for p, parent in parents.items() if parent in level]
+        out += level
     return out
 
 
@@ -236,10 +239,10 @@ def test_sigterm_to_a_distributed_campaign_stops_its_nodes(tmp_path: Path) -> No
                             stderr=subprocess.STDOUT, start_new_session=True)
     nodes: list[int] = []
     try:
-        # recorder, dm, slm, wfs, sci, rtc and the lockstep clock
-        assert wait_until(lambda: len(child_pids(proc.pid)) >= 7, 180, 0.2), "the bench's nodes did not start"
+        # the fork server, and the recorder, dm, slm, wfs, sci, rtc and the lockstep clock
+        assert wait_until(lambda: len(descendants(proc.pid)) >= 8, 180, 0.2), "the bench's nodes did not start"
         time.sleep(1.0)  # the clock ticks
-        nodes = child_pids(proc.pid)
+        nodes = descendants(proc.pid)
         proc.send_signal(signal.SIGTERM)
         out = proc.communicate(timeout=60)[0].decode()
         assert proc.returncode == 1, out
@@ -247,7 +250,7 @@ def test_sigterm_to_a_distributed_campaign_stops_its_nodes(tmp_path: Path) -> No
         assert wait_until(lambda: not any(Path(f"/proc/{p}").exists() for p in nodes), 30), "nodes left running"
     finally:
         if proc.poll() is None:
-            nodes += child_pids(proc.pid)
+            nodes += descendants(proc.pid)
         for p in [*nodes, proc.pid]:
             try:
                 os.killpg(p, signal.SIGKILL)

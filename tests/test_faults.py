@@ -315,3 +315,29 @@ def test_wait_for_turn_reads_the_supervisor_s_line_and_an_end_of_file_is_no_turn
     stop.set()
     assert not wait_for_turn(stop, r)  # stopped while waiting
     os.close(r), os.close(w)
+
+
+def test_the_fork_server_runs_a_module_in_a_process_of_its_own_and_says_how_it_ended(tmp_path: Path) -> None:
+    """``tools.ops.zygote`` through the supervisor's client: a forked ``python -m MODULE`` has its own session
+    and log; its exit code, and a kill's signal, come back as ``subprocess`` reports them."""
+    import subprocess
+    import sys
+
+    from tools.ops.supervisor import Zygote, node_env
+
+    zygote = Zygote(["json.tool"], tmp_path / "zygote.log", node_env())
+    try:
+        bad = zygote.spawn([sys.executable, "-m", "json.tool", str(tmp_path / "missing.json")], tmp_path / "bad.log",
+                           node_env(), 60.0)
+        assert bad.wait(30.0) == 2  # argparse's exit code for a file it cannot open
+        assert "missing.json" in (tmp_path / "bad.log").read_text()
+        slow = zygote.spawn([sys.executable, "-m", "timeit", "-n", "1", "import time; time.sleep(60)"],
+                            tmp_path / "slow.log", node_env(), 60.0)
+        assert slow.poll() is None and os.getpgid(slow.pid) == slow.pid != zygote.proc.pid
+        with pytest.raises(subprocess.TimeoutExpired):
+            slow.wait(0.2)
+        os.killpg(slow.pid, signal.SIGKILL)
+        assert slow.wait(30.0) == -signal.SIGKILL
+    finally:
+        zygote.close()
+    assert zygote.proc.returncode == 0  # it ended at the end of its stdin

@@ -152,6 +152,20 @@ FACTORIES: dict[str, Callable[[BenchConfig], Factory]] = {
     "clock": _clock}
 
 
+def preload() -> None:
+    """What every node process loads before it builds anything, once, in the supervisor's fork server
+    (``tools.ops.zygote``): the node classes' modules, numba's registries and the local link's kernels."""
+    import importlib
+
+    from rtc.transport import native
+
+    for module in ("rtc.recording.node", "devices.nodes.dm", "devices.nodes.slm", "devices.nodes.wfs",
+                   "devices.nodes.sci", "devices.nodes.clock", "rtc.node.rtc_node", "rtc.node.policy",
+                   "rtc.laws.policy", "devices.linear_camera"):
+        importlib.import_module(module)
+    native.warm_up("link")
+
+
 def node_context(cfg: BenchConfig, bus: BusConfig, root: str, calibration: Path | None = None, epoch_ns: int = 0,
                  run_s: float | None = None, close_at_s: float | None = None,
                  record: Path | None = None) -> NodeContext:

@@ -12,6 +12,7 @@ reverse start order, then SIGKILL to what is left after ``grace_s``.
 """
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -38,6 +39,110 @@ NATIVE_STACKS_WAIT_S = 15.0  # for py-spy to attach to a node that ignored SIGTE
 
 class NodeStartError(RuntimeError):
     """A node exited or did not announce itself while starting."""
+
+
+def node_env() -> dict[str, str]:
+    """A node process's environment: unbuffered output, one BLAS thread (a fork server must have one thread)."""
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
+            "MKL_NUM_THREADS": "1"}
+
+
+class Zygote:
+    """The client of a fork server (:mod:`tools.ops.zygote`): it preloads ``preload`` (``MODULE[:FUNCTION]``)
+    as soon as it is made, then forks ``python -m MODULE ...`` node processes on :meth:`spawn`."""
+
+    def __init__(self, preload: Sequence[str], log_path: Path, env: dict[str, str]) -> None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(log_path, "ab") as logfile:
+            self.proc = subprocess.Popen([sys.executable, "-m", "tools.ops.zygote", *preload], stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, stderr=logfile, env=env, start_new_session=True)
+        self.log_path = log_path
+        self._cond = threading.Condition()
+        self._pids: dict[int, int] = {}  # request -> pid
+        self._exits: dict[int, int] = {}  # pid -> exit code
+        self._next = 0
+        self._gone = False
+        self._reader = threading.Thread(target=self._read, name="zygote", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            msg = json.loads(line)
+            with self._cond:
+                if "pid" in msg:
+                    self._pids[msg["id"]] = msg["pid"]
+                elif "exit" in msg:
+                    self._exits[msg["exit"]] = msg["code"]
+                self._cond.notify_all()
+        with self._cond:
+            self._gone = True
+            self._cond.notify_all()
+
+    def spawn(self, argv: list[str], log: Path, env: dict[str, str], timeout_s: float) -> ForkedProcess:
+        """Fork ``argv`` (``[python, "-m", MODULE, ...]``), its output appended to ``log``."""
+        with self._cond:
+            k, self._next = self._next, self._next + 1
+        try:
+            assert self.proc.stdin is not None
+            self.proc.stdin.write(json.dumps({"id": k, "argv": argv, "log": str(log), "env": env}).encode() + b"\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            pass  # reported below
+        with self._cond:
+            if not self._cond.wait_for(lambda: k in self._pids or self._gone, timeout_s) or k not in self._pids:
+                raise NodeStartError(f"the fork server did not start {argv[2]} within {timeout_s:.0f} s: "
+                                     f"{' | '.join(last_lines(self.log_path, 3)) or 'no output'}")
+            return ForkedProcess(self._pids.pop(k), self)
+
+    def exit_code(self, pid: int, timeout_s: float | None = 0.0) -> int | None:
+        """``pid``'s exit code once it ended (waiting up to ``timeout_s``, None: for ever), else None."""
+        def ended() -> bool:
+            return pid in self._exits or self._gone
+        with self._cond:
+            if timeout_s is None or timeout_s > 0:
+                self._cond.wait_for(ended, timeout_s)
+            if pid in self._exits:
+                return self._exits[pid]
+            if self._gone and not os.path.exists(f"/proc/{pid}"):
+                return -signal.SIGKILL  # its exit code went with the fork server
+            return None
+
+    def close(self) -> None:
+        """End the fork server (after the nodes stopped)."""
+        try:
+            if self.proc.stdin is not None:
+                self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(KILL_WAIT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(KILL_WAIT_S)
+        self._reader.join(KILL_WAIT_S)
+
+
+class ForkedProcess:
+    """A node forked by a :class:`Zygote`: the part of ``subprocess.Popen`` the supervisor uses."""
+
+    stdin = None
+
+    def __init__(self, pid: int, zygote: Zygote) -> None:
+        self.pid, self._zygote = pid, zygote
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            self.returncode = self._zygote.exit_code(self.pid)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        if self.returncode is None:
+            self.returncode = self._zygote.exit_code(self.pid, timeout)
+        if self.returncode is None:
+            raise subprocess.TimeoutExpired(str(self.pid), timeout or 0.0)
+        return self.returncode
 
 
 @dataclass
@@ -96,12 +201,16 @@ class Supervisor:
         Restarts per node before it is left dead.
     on_event : callable(dict), optional
         Called with ``{"event": "restarted"|"died"|"finished", "node": ...}``.
+    zygote : Zygote, optional
+        Forks the nodes whose argv is ``python -m MODULE ...`` (at their wave's turn, and on a restart);
+        the supervisor ends it when it stops. Without it every node is a ``subprocess.Popen``.
     """
 
     def __init__(self, session: zenoh.Session, root: str, log_dir: Path, *, max_restarts: int = 10,
                  start_timeout_s: float = 60.0, grace_s: float = 10.0,
-                 on_event: Callable[[dict], None] | None = None) -> None:
+                 on_event: Callable[[dict], None] | None = None, zygote: Zygote | None = None) -> None:
         self.session, self.root, self.log_dir = session, root, Path(log_dir)
+        self.zygote = zygote
         self.max_restarts, self.start_timeout_s, self.grace_s = max_restarts, start_timeout_s, grace_s
         self.on_event = on_event
         self.nodes: dict[str, NodeProcess] = {}
@@ -131,15 +240,22 @@ class Supervisor:
     def _spawn(self, node: NodeProcess, gated: bool = False) -> None:
         """Start the node's process; ``gated``: it waits for :meth:`_release` before it joins the bus."""
         node.announced_before = self._announced.get(node.name, 0)
+        env = node_env()
+        if self._forks(node):
+            assert self.zygote is not None
+            node.proc = self.zygote.spawn(node.argv, self.log_dir / f"{node.name}.log", env, self.start_timeout_s)
+            return
         logfile = open(self.log_dir / f"{node.name}.log", "ab")  # noqa: SIM115 - owned by the child
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
-               "MKL_NUM_THREADS": "1"}
         if gated:
             env[GATE_ENV] = "stdin"
         node.proc = subprocess.Popen(node.argv, stdout=logfile, stderr=subprocess.STDOUT,
                                      stdin=subprocess.PIPE if gated else subprocess.DEVNULL,
                                      env=env, start_new_session=True)
         logfile.close()
+
+    def _forks(self, node: NodeProcess) -> bool:
+        """Whether the zygote starts ``node`` (a ``python -m MODULE`` node, with a zygote)."""
+        return self.zygote is not None and node.argv[:2] == [sys.executable, "-m"]
 
     @staticmethod
     def _release(node: NodeProcess) -> None:
@@ -179,11 +295,15 @@ class Supervisor:
             for name, argv, restart in wave:
                 node = NodeProcess(name, list(argv), restart)
                 self.nodes[name] = node
-                self._spawn(node, gated=True)
+                if not self._forks(node):  # a forked node starts at its turn, below, in a few milliseconds
+                    self._spawn(node, gated=True)
                 spawned[-1].append(node)
         for started in spawned:
             for node in started:
-                self._release(node)
+                if self._forks(node):
+                    self._spawn(node)
+                else:
+                    self._release(node)
             for node in started:
                 self._wait_alive(node, self.start_timeout_s)
                 log.info("node %s alive (pid %d)", node.name, node.pid)
@@ -253,6 +373,8 @@ class Supervisor:
                 except subprocess.TimeoutExpired:
                     log.error("node %s (pid %d) still has not exited after SIGKILL", node.name, node.proc.pid)
         self._watcher.undeclare()
+        if self.zygote is not None:
+            self.zygote.close()
         return {n.name: (None if n.proc is None else n.proc.returncode) for n in self.nodes.values()}
 
     def _terminate(self, node: NodeProcess) -> None:

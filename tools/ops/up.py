@@ -31,7 +31,7 @@ from tools.assembly.config import BenchConfig
 from tools.assembly.nodes import START_ORDER, START_WAVES, STOP_ORDER, uses_policy_node
 from tools.ops.router import router_config
 from rtc.transport.runtime import Clock, cube_frames
-from tools.ops.supervisor import Supervisor
+from tools.ops.supervisor import Supervisor, Zygote, node_env
 
 LAST_TICK_WAIT_S = 10.0
 Log = Callable[[str], None]
@@ -39,6 +39,10 @@ Progress = Callable[[str, int, int], None]
 # the state queries that end a run: at 5 kHz a loaded node takes seconds to answer (docs/performance.md); a
 # node that does not answer within this is reported as such, its counters unknown
 STATE_TIMEOUT_S = 10.0
+# every node runs `python -m NODE_MODULE node NAME ...`, forked by the bench's fork server, which loads first
+# what every node loads (tools.ops.zygote)
+NODE_MODULE = "tools.cli.bench"
+NODE_PRELOAD = (NODE_MODULE, "tools.assembly.nodes:preload")
 
 
 class BenchError(RuntimeError):
@@ -110,7 +114,7 @@ class BenchRun:
         self.exit_codes: dict[str, int | None] = {}
 
     def _argv(self, name: str, calibration: Path, epoch_ns: int) -> list[str]:
-        argv = [sys.executable, "-m", "tools.cli.bench", "node", name, "--config", str(self.run_dir / "bench.json"),
+        argv = [sys.executable, "-m", NODE_MODULE, "node", name, "--config", str(self.run_dir / "bench.json"),
                 "--port", str(self.cfg.runtime.bus.port), "--root", self.opts.root,
                 "--calibration", str(calibration), "--epoch-ns", str(epoch_ns)]
         if name == "recorder":
@@ -169,17 +173,23 @@ class BenchRun:
         if self.opts.record is not None:  # --record FILE overwrites FILE (a restarted recorder never does)
             Path(self.opts.record).unlink(missing_ok=True)
         (self.run_dir / "bench.json").write_text(self.cfg.model_dump_json(indent=1))
-        calibration = prepare(self.cfg, self.run_dir, self.opts.calibration, self.progress)
-        port = self.cfg.runtime.bus.port
+        # the nodes' code loads in the fork server while the calibration is prepared
+        zygote = Zygote(NODE_PRELOAD, self.run_dir / "logs" / "zygote.log", node_env())
         try:
-            self.session = zenoh.open(router_config(port, None, self.cfg.runtime.bus.lowlatency))
-        except Exception as exc:  # noqa: BLE001 - zenoh reports a busy port as a generic error
-            raise BenchError(f"cannot listen on 127.0.0.1:{port} ({exc}); another bench running? "
-                             f"set [runtime.bus] port or --port") from None
+            calibration = prepare(self.cfg, self.run_dir, self.opts.calibration, self.progress)
+            port = self.cfg.runtime.bus.port
+            try:
+                self.session = zenoh.open(router_config(port, None, self.cfg.runtime.bus.lowlatency))
+            except Exception as exc:  # noqa: BLE001 - zenoh reports a busy port as a generic error
+                raise BenchError(f"cannot listen on 127.0.0.1:{port} ({exc}); another bench running? "
+                                 f"set [runtime.bus] port or --port") from None
+        except BaseException:
+            zygote.close()
+            raise
         sv = self.cfg.runtime.supervisor
         self.supervisor = Supervisor(self.session, self.opts.root, self.run_dir / "logs",
                                      max_restarts=sv.max_restarts, start_timeout_s=sv.start_timeout_s,
-                                     on_event=self._on_supervisor_event)
+                                     on_event=self._on_supervisor_event, zygote=zygote)
         epoch_ns = time.time_ns()
         try:
             names = self.node_names()
