@@ -1,11 +1,14 @@
 """Supervisor: node processes started in order, watched, restarted, stopped.
 
 Each node runs as ``python -m tools.cli.bench node NAME ...`` in its own
-process group, its output in ``<log_dir>/<name>.log``. ``start`` launches every
-node at once, and each loads its code (imports, compiled kernels) while the
-nodes before it come up; it joins the bus in its wave, once every node of the
-wave before announced its liveliness token (``<root>/alive/<name>``): the
-supervisor writes a line to its stdin (``rtc.transport.shell.GATE_ENV``). A
+process group, its output in ``<log_dir>/<name>.log``. ``start`` starts the
+nodes in waves, the next wave once every node of the last one announced its
+liveliness token (``<root>/alive/<name>``). With a :class:`Zygote` (the
+bench's fork server, ``tools.ops.zygote``), a ``python -m`` node is forked at
+its wave's turn from a process that loaded the nodes' code once. Any other
+node is spawned at once and loads its code (imports, compiled kernels) while
+the nodes before it come up; it joins the bus when the supervisor writes a
+line to its stdin, at its wave's turn (``rtc.transport.shell.GATE_ENV``). A
 node that dies afterwards is restarted at once
 (``max_restarts`` times at most); ``stop`` sends SIGTERM to every group in
 reverse start order, then SIGKILL to what is left after ``grace_s``.
@@ -286,9 +289,9 @@ class Supervisor:
         return " | ".join(last_lines(path, n_lines)) or f"(no output; see {path})"
 
     def start(self, waves: Sequence[Sequence[tuple[str, list[str], bool]]]) -> None:
-        """Start ``(name, argv, restart)`` nodes wave by wave: every process at once (imports and compiled
-        code load on both CPUs while the first waves come up), a wave's nodes on the bus together, the next
-        wave once every one of them is alive."""
+        """Start ``(name, argv, restart)`` nodes wave by wave: a wave's nodes on the bus together, the next
+        wave once every one of them is alive. The zygote forks its nodes at their turn; any other process
+        starts at once (its imports and compiled code load on both CPUs while the first waves come up)."""
         spawned = []
         for wave in waves:
             spawned.append([])
