@@ -341,3 +341,27 @@ def test_the_fork_server_runs_a_module_in_a_process_of_its_own_and_says_how_it_e
     finally:
         zygote.close()
     assert zygote.proc.returncode == 0  # it ended at the end of its stdin
+
+
+def test_the_fork_server_runs_this_checkout_s_code_whatever_the_working_directory(tmp_path: Path,
+                                                                                 monkeypatch) -> None:
+    """``python -m`` puts the working directory first on the path: a bench started from inside another
+    checkout would run that checkout's nodes. The fork server runs the supervisor's own package."""
+    import sys
+
+    from tools.ops.supervisor import Zygote, node_env
+
+    other = tmp_path / "other-checkout"
+    (other / "tools" / "ops").mkdir(parents=True)
+    (other / "tools" / "__init__.py").write_text("")
+    (other / "tools" / "ops" / "__init__.py").write_text("")
+    (other / "tools" / "ops" / "zygote.py").write_text("raise SystemExit('the other checkout ran')\n")
+    monkeypatch.chdir(other)
+    zygote = Zygote(["tools.ops.up"], tmp_path / "zygote.log", node_env())
+    try:
+        probe = zygote.spawn([sys.executable, "-m", "tools.ops.zygote"], tmp_path / "probe.log",
+                             {**node_env(), "GHOST_PROBE": "1"}, 60.0)
+        assert probe.wait(30.0) == 0  # this checkout's zygote module again: it starts and ends at its empty stdin
+    finally:
+        zygote.close()
+    assert "other checkout" not in (tmp_path / "zygote.log").read_text() + (tmp_path / "probe.log").read_text()

@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 POLL_S = 0.02
 STACKS_WAIT_S = 0.5  # for a node that ignored SIGTERM to write its threads' stacks, before SIGKILL
 KILL_WAIT_S = 5.0  # after SIGKILL, how long to wait for a node to exit before stopping the others
+PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # the directory that holds tools/, rtc/, devices/, calibration/
 NATIVE_STACKS_WAIT_S = 15.0  # for py-spy to attach to a node that ignored SIGTERM and read every thread
 
 
@@ -56,9 +57,13 @@ class Zygote:
 
     def __init__(self, preload: Sequence[str], log_path: Path, env: dict[str, str]) -> None:
         log_path.parent.mkdir(parents=True, exist_ok=True)
+        # the nodes run the code this supervisor runs: its package root first on the path, and not the working
+        # directory (``-P``), where ``python -m`` would find another checkout's packages first
+        env = {**env, "PYTHONPATH": os.pathsep.join([str(PACKAGE_ROOT), *filter(None, [env.get("PYTHONPATH")])])}
         with open(log_path, "ab") as logfile:
-            self.proc = subprocess.Popen([sys.executable, "-m", "tools.ops.zygote", *preload], stdin=subprocess.PIPE,
-                                         stdout=subprocess.PIPE, stderr=logfile, env=env, start_new_session=True)
+            self.proc = subprocess.Popen([sys.executable, "-P", "-m", "tools.ops.zygote", *preload],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logfile, env=env,
+                                         start_new_session=True)
         self.log_path = log_path
         self._cond = threading.Condition()
         self._pids: dict[int, int] = {}  # request -> pid
