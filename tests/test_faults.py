@@ -273,48 +273,19 @@ def test_a_node_whose_thread_holds_the_gil_gets_its_native_stacks_read_before_it
     assert "MainThread" in dump and "gil" not in next(line for line in dump.splitlines() if "MainThread" in line)
 
 
-def test_a_node_started_ahead_of_its_wave_joins_on_its_turn_and_a_failed_start_stops_it_at_once(
-        sessions, tmp_path: Path) -> None:
-    """``Supervisor.start`` spawns every wave at once; a later wave's node waits (``wait_for_turn``) until the
-    wave before it is alive. Here the first wave's node dies while starting: the waiting node never gets its
-    turn, and the stop that follows ends it on SIGTERM, well within the grace (no kill)."""
+def test_a_wave_that_fails_to_start_stops_the_start_before_the_next_wave(sessions, tmp_path: Path) -> None:
+    """A node of the first wave dies while starting: ``Supervisor.start`` says which and why, and starts
+    nothing of the next wave."""
     import sys
 
     from tools.ops.supervisor import NodeStartError, Supervisor
 
-    waiter = ("import signal, threading\n"
-              "from rtc.transport.shell import wait_for_turn\n"
-              "stop = threading.Event()\n"
-              "signal.signal(signal.SIGTERM, lambda *_: stop.set())\n"
-              "print('loaded', flush=True)\n"
-              "print('turn' if wait_for_turn(stop) else 'no turn', flush=True)\n")
-    supervisor = Supervisor(sessions[0], "tgate", tmp_path, grace_s=20.0)
+    supervisor = Supervisor(sessions[0], "twave", tmp_path, grace_s=20.0)
     with pytest.raises(NodeStartError, match="exited with code 3"):
         supervisor.start([[("failing", [sys.executable, "-c", "import sys; sys.exit(3)"], False)],
-                          [("waiting", [sys.executable, "-c", waiter], False)]])
-    log = tmp_path / "waiting.log"
-    assert wait_until(lambda: "loaded" in log.read_text(), 30.0)  # spawned with the first wave, then held
-    t0 = time.monotonic()
-    codes = supervisor.stop()
-    assert codes == {"failing": 3, "waiting": 0} and time.monotonic() - t0 < 5.0, codes
-    assert log.read_text().splitlines() == ["loaded", "no turn"]
-
-
-def test_wait_for_turn_reads_the_supervisor_s_line_and_an_end_of_file_is_no_turn() -> None:
-    from rtc.transport.shell import wait_for_turn
-
-    stop = threading.Event()
-    r, w = os.pipe()
-    os.write(w, b"go")  # a line in two writes
-    threading.Timer(0.3, os.write, (w, b"\n")).start()
-    assert wait_for_turn(stop, r)
-    os.close(w)
-    assert not wait_for_turn(stop, r)  # the supervisor went away: the end of its pipe
-    os.close(r)
-    r, w = os.pipe()
-    stop.set()
-    assert not wait_for_turn(stop, r)  # stopped while waiting
-    os.close(r), os.close(w)
+                          [("later", [sys.executable, "-c", "import time; time.sleep(60)"], False)]])
+    assert supervisor.stop() == {"failing": 3}
+    assert not (tmp_path / "later.log").exists()
 
 
 def test_the_fork_server_runs_a_module_in_a_process_of_its_own_and_says_how_it_ended(tmp_path: Path) -> None:

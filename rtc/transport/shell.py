@@ -19,10 +19,7 @@ from __future__ import annotations
 
 import gc
 import logging
-import os
-import select
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -40,10 +37,6 @@ from rtc.transport.runtime import Clock, RuntimeConfig
 # on this signal a node writes every thread's stack to its log (faulthandler): the supervisor sends it to a
 # node that did not stop on SIGTERM before it kills it, so that the log says where the node was
 STACKS_SIGNAL = signal.SIGUSR1
-
-# set by the supervisor in a node it starts ahead of the node's wave: the node loads its code, then waits for a
-# line on stdin (its wave's turn) before it joins the bus (tools.ops.supervisor)
-GATE_ENV = "GHOST_NODE_GATE"
 
 log = logging.getLogger(__name__)
 
@@ -264,31 +257,10 @@ def run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, st
         _run_node(factory, ctx, stop, bus_priority, latency.describe(), built)
 
 
-def wait_for_turn(stop: threading.Event, stdin: int | None = None) -> bool:
-    """Block until the supervisor's line on ``stdin`` (True), or until ``stop`` or an end of file without it
-    (False: the bench stopped, or the supervisor died, before the node's wave came)."""
-    fd = sys.stdin.fileno() if stdin is None else stdin
-    got = b""
-    while not stop.is_set():
-        ready, _, _ = select.select([fd], [], [], 0.1)
-        if not ready:
-            continue
-        chunk = os.read(fd, 64)
-        if not chunk:
-            return False
-        got += chunk
-        if b"\n" in got:
-            return True
-    return False
-
-
 def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, stop: threading.Event,
               bus_priority: int, cpu_latency: str, built: Callable[[], None] | None = None) -> None:
     if ctx.runtime.bus.local_link and not ctx.lockstep:
         native.warm_up("link")  # the link's compiled path compiles here, not on its first call in the loop
-    # started ahead of its wave (the supervisor's start-up): what needs no bus is done, the bus waits for its turn
-    if os.environ.pop(GATE_ENV, None) and not wait_for_turn(stop):
-        return
     session = bus.open_session(ctx.bus)
     raised = sched.set_threads_realtime(bus_priority)
     # what the imports built lives as long as the process: out of the collector's sight, so that a

@@ -5,10 +5,8 @@ process group, its output in ``<log_dir>/<name>.log``. ``start`` starts the
 nodes in waves, the next wave once every node of the last one announced its
 liveliness token (``<root>/alive/<name>``). With a :class:`Zygote` (the
 bench's fork server, ``tools.ops.zygote``), a ``python -m`` node is forked at
-its wave's turn from a process that loaded the nodes' code once. Any other
-node is spawned at once and loads its code (imports, compiled kernels) while
-the nodes before it come up; it joins the bus when the supervisor writes a
-line to its stdin, at its wave's turn (``rtc.transport.shell.GATE_ENV``). A
+its wave's turn from a process that loaded the nodes' code once; any other
+node is a process of its own, started at its wave's turn. A
 node that dies afterwards is restarted at once
 (``max_restarts`` times at most); ``stop`` sends SIGTERM to every group in
 reverse start order, then SIGKILL to what is left after ``grace_s``.
@@ -31,7 +29,7 @@ from pathlib import Path
 import zenoh
 
 from rtc.transport import keys
-from rtc.transport.shell import GATE_ENV, STACKS_SIGNAL
+from rtc.transport.shell import STACKS_SIGNAL
 
 log = logging.getLogger(__name__)
 POLL_S = 0.02
@@ -245,8 +243,7 @@ class Supervisor:
     def is_alive(self, name: str) -> bool:
         return name in self._alive
 
-    def _spawn(self, node: NodeProcess, gated: bool = False) -> None:
-        """Start the node's process; ``gated``: it waits for :meth:`_release` before it joins the bus."""
+    def _spawn(self, node: NodeProcess) -> None:
         node.announced_before = self._announced.get(node.name, 0)
         env = node_env()
         if self._forks(node):
@@ -254,27 +251,13 @@ class Supervisor:
             node.proc = self.zygote.spawn(node.argv, self.log_dir / f"{node.name}.log", env, self.start_timeout_s)
             return
         logfile = open(self.log_dir / f"{node.name}.log", "ab")  # noqa: SIM115 - owned by the child
-        if gated:
-            env[GATE_ENV] = "stdin"
-        node.proc = subprocess.Popen(node.argv, stdout=logfile, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.PIPE if gated else subprocess.DEVNULL,
+        node.proc = subprocess.Popen(node.argv, stdout=logfile, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      env=env, start_new_session=True)
         logfile.close()
 
     def _forks(self, node: NodeProcess) -> bool:
         """Whether the zygote starts ``node`` (a ``python -m MODULE`` node, with a zygote)."""
         return self.zygote is not None and node.argv[:2] == [sys.executable, "-m"]
-
-    @staticmethod
-    def _release(node: NodeProcess) -> None:
-        """A gated node's turn: it joins the bus (one that died already is reported by ``_wait_alive``)."""
-        if node.proc is None or node.proc.stdin is None:
-            return
-        try:
-            node.proc.stdin.write(b"go\n")
-            node.proc.stdin.close()
-        except (BrokenPipeError, OSError):
-            pass
 
     def _wait_alive(self, node: NodeProcess, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -294,24 +277,15 @@ class Supervisor:
         return " | ".join(last_lines(path, n_lines)) or f"(no output; see {path})"
 
     def start(self, waves: Sequence[Sequence[tuple[str, list[str], bool]]]) -> None:
-        """Start ``(name, argv, restart)`` nodes wave by wave: a wave's nodes on the bus together, the next
-        wave once every one of them is alive. The zygote forks its nodes at their turn; any other process
-        starts at once (its imports and compiled code load on both CPUs while the first waves come up)."""
-        spawned = []
+        """Start ``(name, argv, restart)`` nodes wave by wave: a wave's nodes at once (their start-up, mostly
+        building their device, runs in parallel), the next wave once every one of them is alive."""
         for wave in waves:
-            spawned.append([])
+            started = []
             for name, argv, restart in wave:
                 node = NodeProcess(name, list(argv), restart)
                 self.nodes[name] = node
-                if not self._forks(node):  # a forked node starts at its turn, below, in a few milliseconds
-                    self._spawn(node, gated=True)
-                spawned[-1].append(node)
-        for started in spawned:
-            for node in started:
-                if self._forks(node):
-                    self._spawn(node)
-                else:
-                    self._release(node)
+                self._spawn(node)
+                started.append(node)
             for node in started:
                 self._wait_alive(node, self.start_timeout_s)
                 log.info("node %s alive (pid %d)", node.name, node.pid)

@@ -29,11 +29,13 @@ import sys
 import traceback
 
 
-def _child(request: dict, fds: tuple[int, ...]) -> None:
-    """In the forked process: become the node (never returns)."""
+def _child(request: dict, fds: tuple[int, ...], in_session: int) -> None:
+    """In the forked process: become the node (never returns). Once in a session of its own it closes
+    ``in_session``, the pipe the zygote waits on before it names the child's pid."""
     code = 1
     try:
         os.setsid()
+        os.close(in_session)
         signal.set_wakeup_fd(-1)
         signal.signal(signal.SIGCHLD, signal.SIG_DFL)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -105,9 +107,15 @@ def serve(preload: list[str]) -> int:
                 line, pending = pending.split(b"\n", 1)
                 request = json.loads(line)
                 out.flush()
+                in_session_r, in_session_w = os.pipe()
                 pid = os.fork()
                 if pid == 0:
-                    _child(request, fds)
+                    os.close(in_session_r)
+                    _child(request, fds, in_session_w)
+                os.close(in_session_w)
+                # the pid goes out only once it names a process group (the supervisor signals the group)
+                os.read(in_session_r, 1)  # the end of the pipe: the child is in its session, or already gone
+                os.close(in_session_r)
                 children.add(pid)
                 print(json.dumps({"id": request["id"], "pid": pid}), file=out, flush=True)
 
