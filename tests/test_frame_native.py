@@ -343,6 +343,51 @@ def test_the_frame_lock_is_given_up_between_frames(rig: Rig) -> None:
     assert time.monotonic() - t0 < 1.0
 
 
+class Outbox:
+    """A publisher's ``put_json``, kept."""
+
+    def __init__(self) -> None:
+        self.messages: list = []
+
+    def put_json(self, obj) -> None:
+        self.messages.append(obj)
+
+
+def test_the_status_and_the_telemetry_never_take_the_loop_out_of_its_frames(rig: Rig) -> None:
+    """They read the compiled loop's live counters and stamps, and the review's statistics under the review's
+    lock, not the frame lock: the loop serves on while they read (at 5 kHz the telemetry's thread, holding
+    the frame lock while preempted, kept the loop from its frames for up to 150 ms: a DM watchdog trip)."""
+    from types import SimpleNamespace
+
+    from rtc.node.status import Reporter
+
+    telemetry = Outbox()
+    reporter = Reporter(rig.path, SimpleNamespace(calibration_source="test"), rig.native, RtcNodeConfig(), RATE_HZ,
+                        telemetry, Outbox(), lambda name, **f: None, dict)
+    rig.close_loop()
+    asked, wake = [], rig.path.lock.wake  # every taker of the frame lock wakes the loop to have it come out
+    rig.path.lock.wake = lambda: (asked.append(1), wake())
+    for k in range(20):
+        rig.send(rig.frame(), k)
+        rig.command_out()
+    assert wait_until(lambda: reporter.status()["frames"] == 20, WAIT_S)
+    status = reporter.status()
+    reporter.publish_telemetry()
+    assert not asked, "the status or the telemetry took the frame lock"
+    assert (status["commands"], status["frame"], status["loop"]) == (20, 19, "closed")
+    assert status["latency"]["compute"]["n"] == 20  # the loop's stamps, taken from its ring while it serves
+    message = telemetry.messages[-1]
+    assert (message["frames"], message["loop"], message["latency"]["compute"]["n"]) == (20, "closed", 20)
+    rig.path.lock.wake = wake
+    with rig.path.lock:  # a reset zeroes the loop's own counters too: the live ones start again from 0
+        rig.path.reset()
+        reporter.reset()
+    assert reporter.status()["frames"] == 0
+    rig.send(rig.frame(), 20)
+    rig.command_out()
+    assert wait_until(lambda: reporter.status()["frames"] == 1, WAIT_S)
+
+
 def test_a_safety_trip_on_the_review_thread_opens_the_loop_and_sends_the_flat(rig: Rig) -> None:
     # the compiled loop's reviews run on a thread of their own; a trip there must still open the loop, send
     # the flat after the frame's commands, and say why, as the Python path does on the frame thread

@@ -55,6 +55,46 @@ def test_a_real_time_thread_computes_as_an_ordinary_one_and_goes_back():
     assert in_thread(plain) == "other:nice 3"
 
 
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling calls")
+def test_a_lock_s_ceiling_raises_its_holder_and_gives_it_back_its_own_policy_and_nice():
+    from rtc.node.frame_path import FrameLock
+
+    lock = FrameLock()
+    lock.ceiling = 4
+
+    def ordinary() -> tuple[str, str, str, str]:
+        sched.set_normal(3)
+        with lock:
+            during = sched.policy()
+            with lock:  # reentrant: still raised, and back only at the outer release
+                inner = sched.policy()
+            after_inner = sched.policy()
+        return during, inner, after_inner, sched.policy()
+
+    during, inner, after_inner, after = in_thread(ordinary)
+    if during.startswith("other"):
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert (during, inner, after_inner, after) == ("fifo:4", "fifo:4", "fifo:4", "other:nice 3")
+
+    def reviewing() -> tuple[str, str]:
+        sched.set_normal(2)
+        with lock.reviewing():
+            during = sched.policy()
+        return during, sched.policy()
+
+    assert in_thread(reviewing) == ("fifo:4", "other:nice 2")
+
+    def higher() -> tuple[str, str]:  # a thread above the ceiling stays where it is
+        sched.set_realtime(6)
+        with lock:
+            during = sched.policy()
+        return during, sched.policy()
+
+    assert in_thread(higher) == ("fifo:6", "fifo:6")
+    with sched.raised(0):  # no ceiling: nothing changes
+        assert sched.policy() == f"other:nice {os.getpriority(os.PRIO_PROCESS, 0)}"
+
+
 def test_priority_zero_leaves_the_thread_alone():
     assert in_thread(lambda: (sched.set_realtime(0), sched.policy())) == (False, sched.policy())
 

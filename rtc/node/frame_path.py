@@ -34,7 +34,7 @@ from rtc.node import frame_native as fn
 from rtc.node.calibration import BusMeasure
 from rtc.pipeline import Pipeline, StepResult
 from rtc.telemetry import LoopStats
-from rtc.transport import bus, wire
+from rtc.transport import bus, sched, wire
 from rtc.transport.runtime import RtcNodeConfig
 from rtc.transport.shell import CALIBRATION_FRAME0, RTC_LOCAL_FRAME0
 
@@ -57,6 +57,12 @@ class FrameLock:
     took the frame lock first: every thread that takes the frame lock (:meth:`__enter__`) takes this one
     right after it, and so does the loop's own thread when it reviews a frame handed over to Python; the
     review thread takes it alone, and the frame lock only with it released.
+
+    :attr:`ceiling` (the loop's ``SCHED_FIFO`` priority, once a real-time loop is attached) is a priority
+    ceiling: a thread runs at it from asking for the lock to letting go (``sched.raise_to``), and so does
+    a thread in :meth:`reviewing`. An ordinary thread that held the lock was preempted there by the
+    devices' loop threads on a full machine, and the frame loop waited for it up to 150 ms: a DM watchdog
+    trip at 5 kHz (docs/performance.md).
     """
 
     def __init__(self) -> None:
@@ -68,13 +74,16 @@ class FrameLock:
         self._depth = 0
         self._asked = False
         self._reviewing = False  # whether this holder took :attr:`review` too (not the compiled loop)
+        self._saved: Any = None  # the holder's own scheduling, back at the release (``ceiling``)
         self.review = threading.RLock()
+        self.ceiling = 0
 
     def __enter__(self) -> FrameLock:
         me = threading.get_ident()
         if self._owner == me:
             self._depth += 1
             return self
+        saved = sched.raise_to(self.ceiling)
         asked = self.wake is not None
         if asked:
             with self._cv:
@@ -82,15 +91,15 @@ class FrameLock:
             self.wake()
         self._lock.acquire()
         self.review.acquire()  # after the frame lock, as the loop's thread takes it in a hand-over (on_frame)
-        self._owner, self._depth, self._asked, self._reviewing = me, 1, asked, True
+        self._owner, self._depth, self._asked, self._reviewing, self._saved = me, 1, asked, True, saved
         return self
 
     def __exit__(self, *exc: object) -> None:
         self._depth -= 1
         if self._depth:
             return
-        asked = self._asked
-        self._owner = None
+        asked, saved = self._asked, self._saved
+        self._owner, self._saved = None, None
         if self._reviewing:
             self.review.release()
         self._lock.release()
@@ -98,6 +107,18 @@ class FrameLock:
             with self._cv:
                 self.wanted[0] -= 1
                 self._cv.notify_all()
+        sched.restore(saved)
+
+    @contextmanager
+    def reviewing(self) -> Iterator[None]:
+        """:attr:`review` alone, at the :attr:`ceiling` (what the telemetry and the status read: the compiled
+        loop runs on meanwhile)."""
+        saved = sched.raise_to(self.ceiling)
+        try:
+            with self.review:
+                yield
+        finally:
+            sched.restore(saved)
 
     @contextmanager
     def for_loop(self) -> Iterator[None]:
@@ -107,6 +128,7 @@ class FrameLock:
                 self._cv.wait(0.1)
         self._lock.acquire()
         self._owner, self._depth, self._asked, self._reviewing = threading.get_ident(), 1, False, False
+        self._saved = None
         try:
             yield
         finally:
@@ -265,6 +287,7 @@ class FramePath:
         native.warm(self.pipeline.loop_parts(), self.residual_every, self.pipeline.law_parts())
         self.native = native
         self.lock.wake = native.wake
+        self.lock.ceiling = native.realtime
         native.start(self.native_turn, self.native_review)
 
     def native_turn(self, native: Any) -> None:
@@ -357,9 +380,25 @@ class FramePath:
             self.take_stamps()  # the compiled loop's frames, whose commands these may be
             self.latency.applied_many(frames[loop], t_applied[loop])
 
+    def live_counts(self) -> tuple[dict[str, int], int]:
+        """The loop's counters and last frame now, without the frame lock: while the compiled loop serves,
+        its own (``st``), which it copies into :attr:`counts` only when it comes back; in the Python path,
+        :attr:`counts` (``st`` is at most a frame behind them there)."""
+        counts, last = dict(self.counts), self.last_frame
+        native = self.native
+        if native is not None:
+            st = native.st
+            for name, at in fn.COUNTED.items():
+                counts[name] = max(counts[name], int(st[at]))
+            last = max(last, int(st[fn.ST_LAST_FRAME]))
+        return counts, last
+
     def reset(self) -> None:
         """Counters and latency back to zero (the caller holds :attr:`lock`; reject counts are cumulative)."""
         with self.latency_lock:
             self.latency.reset()
         self.counts = dict.fromkeys(self.counts, 0)
+        if self.native is not None:  # the loop is out of serve (the lock): its own counters too
+            for at in fn.COUNTED.values():
+                self.native.st[at] = 0
         self.t0_ns = time.time_ns()

@@ -1,14 +1,21 @@
 """What the RTC says about its loop: the status (``rtc/control/status``, ``rtc/state``) and the telemetry.
 
 One model: :meth:`Reporter.loop` is what both say about the loop (its state,
-settings, counters, rejects and overruns), copied under the frame lock. The
+settings, counters, rejects and overruns). Neither takes the frame lock, so
+the compiled frame loop serves on while they read: the counters are the
+loop's live ones (``FramePath.live_counts``), the statistics are read under
+the review's lock and the latency under its own, each at the loop's
+priority (``FrameLock.reviewing``). At 5 kHz a reader of the frame lock took
+the loop out of its frames for 5-30 ms ten times a second, and once for
+150 ms, a DM watchdog trip (docs/performance.md). The figures of one report
+may be a frame apart from each other. The
 status adds the rest of the node's state and the latency of every frame kept;
 the telemetry (``rtc/telemetry`` at ``runtime.rtc.telemetry_hz``) adds the
 residual of the last window (and once a second the per-mode RMS of that
 second, :data:`MODES_PERIOD_NS`) and the latency of the last second, and the new
 rows of raw stamps go out on ``rtc/latency``. Overrun and reject events are
 aggregated: at most one of each per second on ``rtc/events``. Percentiles
-are computed after the lock is released.
+are computed after the locks are released.
 """
 from __future__ import annotations
 
@@ -74,39 +81,48 @@ class Reporter:
 
     def reset(self) -> None:
         """After the loop's counters were reset (the caller holds the frame lock)."""
-        self._last_rows = 0
+        with self.path.latency_lock:
+            self._last_rows = 0
         self._reported["overruns"] = 0
 
     def loop(self) -> dict[str, Any]:
-        """What status and telemetry both say about the loop (the caller holds the frame lock)."""
+        """What status and telemetry both say about the loop (no lock needed: see the module docstring)."""
         p = self.path
         c = p.pipeline.config
-        return {"loop": p.loop_state, "frame": p.last_frame, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
-                "controller": c.controller, **p.counts, "rejected": self.frames.rejects.as_dict(), "overruns": dict(p.latency.overruns)}
+        counts, last_frame = p.live_counts()
+        with p.latency_lock:
+            overruns = dict(p.latency.overruns)
+        return {"loop": p.loop_state, "frame": last_frame, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
+                "controller": c.controller, **counts, "rejected": self.frames.rejects.as_dict(), "overruns": overruns}
 
     def status(self) -> dict[str, Any]:
         """The whole state of the node: the loop, the law, rates, residuals, scheduling, latency."""
         p = self.path
-        with p.lock:  # copies under the lock, percentiles after it
-            c = p.pipeline.config
-            stamps = p.latency.rows()[1]
+        loop = self.loop()
+        c = p.pipeline.config
+        with p.lock.reviewing():  # the statistics and the law's state: the review's, the loop serves on
             describe = getattr(p.pipeline, "describe", None)
-            status = {**self.loop(), "modal_gains": describe_modal_gains(c), "law": dict(c.law),
-                      "modal_gains_factors": None if c.modal_gains is None else list(c.modal_gains[:c.n_modes]),
-                      "law_state": describe() if callable(describe) else None,
-                      "reconstructor": c.reconstructor.value, "superseded": self.frames.superseded,
-                      "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
-                      "frames_polled": self.frames.polled, "frame_path": p.frame_path,
-                      "frames_before_start": self.frames.queued_at_start,
-                      "reviews_lost": getattr(self.frames, "reviews_lost", 0),
-                      "review_sched": getattr(self.frames, "review_policy", None),
-                      "rate_hz": rate_since(p.counts["frames"], p.t0_ns),
-                      "counted_s": (time.time_ns() - p.t0_ns) / 1e9,  # since the counters' last reset
-                      "wfe_ol": p.stats.ol.mean, "wfe_cl": p.stats.cl.mean,
-                      "n_ol": p.stats.ol.n, "n_cl": p.stats.cl.n,
-                      "budget_us": self.settings.budget.model_dump(),
-                      "calibration": self.control.calibration_source, "frame_sched": self.frames.policy,
-                      **self._shell_state(), "cpus": sched.cpus(), "last_divergence": p.last_divergence}
+            law_state = describe() if callable(describe) else None
+            residuals = {"wfe_ol": p.stats.ol.mean, "wfe_cl": p.stats.cl.mean, "n_ol": p.stats.ol.n,
+                         "n_cl": p.stats.cl.n}
+        with p.latency_lock:  # copies under the lock, percentiles after it
+            p.take_stamps()
+            stamps = p.latency.rows()[1]
+        status = {**loop, "modal_gains": describe_modal_gains(c), "law": dict(c.law),
+                  "modal_gains_factors": None if c.modal_gains is None else list(c.modal_gains[:c.n_modes]),
+                  "law_state": law_state,
+                  "reconstructor": c.reconstructor.value, "superseded": self.frames.superseded,
+                  "frames_via": {"link": self.frames.via_link, "zenoh": self.frames.via_bus},
+                  "frames_polled": self.frames.polled, "frame_path": p.frame_path,
+                  "frames_before_start": self.frames.queued_at_start,
+                  "reviews_lost": getattr(self.frames, "reviews_lost", 0),
+                  "review_sched": getattr(self.frames, "review_policy", None),
+                  "rate_hz": rate_since(loop["frames"], p.t0_ns),
+                  "counted_s": (time.time_ns() - p.t0_ns) / 1e9,  # since the counters' last reset
+                  **residuals,
+                  "budget_us": self.settings.budget.model_dump(),
+                  "calibration": self.control.calibration_source, "frame_sched": self.frames.policy,
+                  **self._shell_state(), "cpus": sched.cpus(), "last_divergence": p.last_divergence}
         status["latency"] = summarise_stamps(stamps)
         return status
 
@@ -114,17 +130,23 @@ class Reporter:
         """One telemetry message, the new latency rows, and overrun/reject events if any."""
         p = self.path
         now = time.time_ns()
-        with p.lock:
+        loop = self.loop()
+        with p.lock.reviewing():  # the review's statistics: the loop serves on
             modes = now - self._modes_ns >= MODES_PERIOD_NS
             if modes:
                 self._modes_ns = now
             wfe_mean, residual_rms, n = p.stats.take_window(modes)
+            last_wfe = p.stats.last_wfe
+        with p.latency_lock:
+            p.take_stamps()
+            if p.latency.n_recorded < self._last_rows:  # the log was reset since the last message
+                self._last_rows = 0
             frames, stamps = p.latency.rows(p.latency.n_recorded - self._last_rows)
             window_stamps = p.latency.rows(self.window)[1]
             final = stamps[:, STAMPS.index("receive")] < now - FINAL_AFTER_NS
             self._last_rows += int(final.sum())
-            message = {**self.loop(), "wfe": p.stats.last_wfe, "wfe_mean": wfe_mean, "n": n,
-                       "residual_rms": residual_rms, "t_publish_ns": now}
+        message = {**loop, "wfe": last_wfe, "wfe_mean": wfe_mean, "n": n, "residual_rms": residual_rms,
+                   "t_publish_ns": now}
         message["latency"] = summarise_stamps(window_stamps)
         self._telemetry.put_json(message)
         if final.any():

@@ -95,6 +95,45 @@ def ordinary(nice: int = 0) -> Iterator[None]:
             _warn_once("restoring SCHED_FIFO", exc, "the worker stays an ordinary thread")
 
 
+def raise_to(priority: int) -> tuple[int, os.sched_param] | None:
+    """The calling thread at ``SCHED_FIFO`` ``priority`` if it runs below that: a priority ceiling for a
+    lock a real-time thread waits on, so that no thread of the loop's priority can preempt its holder (an
+    ordinary thread holding the RTC's frame lock, preempted on a full machine, kept the frame loop from
+    every frame for up to 150 ms: docs/performance.md). Returns what :func:`restore` puts back, or None
+    (``priority`` 0, already that high, refused or not on Linux: the thread is left as it is)."""
+    if priority <= 0 or not hasattr(os, "sched_getscheduler"):
+        return None
+    pol, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    if pol in (os.SCHED_FIFO, os.SCHED_RR) and param.sched_priority >= priority:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        _warn_once(f"SCHED_FIFO priority {priority} (a lock's ceiling)", exc, "the holder keeps its priority")
+        return None
+    return pol, param
+
+
+def restore(saved: tuple[int, os.sched_param] | None) -> None:
+    """Undo :func:`raise_to` (its return value; None: nothing to undo). An ordinary thread keeps its nice."""
+    if saved is None:
+        return
+    try:
+        os.sched_setscheduler(0, *saved)
+    except OSError as exc:
+        _warn_once("restoring the policy after a lock's ceiling", exc, "the thread stays real-time")
+
+
+@contextmanager
+def raised(priority: int) -> Iterator[None]:
+    """:func:`raise_to` ``priority`` inside the block, then back."""
+    saved = raise_to(priority)
+    try:
+        yield
+    finally:
+        restore(saved)
+
+
 def policy() -> str:
     """Scheduling policy and priority of the calling thread, for ``state()`` reports."""
     if not hasattr(os, "sched_getscheduler"):
