@@ -16,7 +16,7 @@ import zenoh
 
 from devices.detector import Detector
 from devices.linear_camera import LinearisedCamera
-from devices.nodes.wfs_native import ST_DM_FRAME, ST_PUBLISHED, WfsNativePath
+from devices.nodes.wfs_native import ST_DM_FRAME, ST_PUBLISHED, ST_SKIPPED, WfsNativePath
 from rtc.transport import bus, keys, local_link, wire
 from waiting import wait_until
 
@@ -75,7 +75,7 @@ def test_the_compiled_frames_are_the_python_cameras_and_carry_their_stamps(rig) 
     thread.start()
     try:
         frames = []
-        while len(frames) < 70:  # past one block of normals: the loop came back to Python for the next
+        while len(frames) < 70:  # past one block of normals (64): the loop draws them frame by frame
             datagram = rtc.recv()
             assert datagram is not None, "no frame on the link"
             frames.append(wire.decode(*local_link.split(datagram), expect=("<u2", (SIDE, SIDE))))
@@ -114,10 +114,37 @@ def test_a_bad_dm_state_is_counted_and_the_last_good_one_kept(rig) -> None:
     assert path.st[ST_DM_FRAME] == -1 and np.all(path.current_commands() == 0.5)
 
 
+def test_a_thread_holding_the_gil_does_not_hold_up_the_exposures(rig) -> None:
+    """The exposure loop comes back to Python only when stopped: a thread that keeps the GIL (the reference
+    worker, an ordinary thread preempted on a full machine) does not stop the frames. Up to 2026-12-25 the
+    loop came back every 64 frames and waited there for the GIL: at 5 kHz the camera fell silent for
+    80-110 ms, and the DM's watchdog tripped."""
+    linear, path, rtc, dm, copies = rig
+    path.set_reference(linear.reference(np.zeros((SIDE, SIDE)), np.full(N_ACT, 0.5, np.float32)))
+    t0 = time.perf_counter()
+    sum(range(1_000_000))
+    n = int(1_000_000 * 0.4 / max(time.perf_counter() - t0, 1e-4))  # about 0.4 s in one C call, GIL held
+    stop = threading.Event()
+    thread = threading.Thread(target=path.run, args=(np.random.default_rng(2), stop))
+    thread.start()
+    try:
+        assert wait_until(lambda: path.st[ST_PUBLISHED] > 100, 5.0)  # past a block of 64, as the old loop
+        before, skipped = int(path.st[ST_PUBLISHED]), int(path.st[ST_SKIPPED])
+        t0 = time.monotonic()
+        sum(range(n))
+        held = time.monotonic() - t0
+        during, missed = int(path.st[ST_PUBLISHED]) - before, int(path.st[ST_SKIPPED]) - skipped
+    finally:
+        stop.set()
+        thread.join(5.0)
+    assert not thread.is_alive() and held > 0.1
+    assert during >= 0.5 * held * RATE_HZ, f"{during} frames while the GIL was held {held:.2f} s ({missed} skipped)"
+
+
 def test_on_the_main_thread_a_signal_handler_stops_the_exposures(rig) -> None:
-    """A node's SIGTERM handler runs on its main thread, where the exposure loop runs: the loop comes back
-    to Python between blocks of normals, so the handler runs and the stop is heard (a loop that never came
-    back had the supervisor kill the camera after its grace period)."""
+    """A node's SIGTERM handler runs on its main thread, which waits for the stop while the exposure loop
+    runs on a thread of its own: the handler runs and the stop is heard (a loop that never let it run had
+    the supervisor kill the camera after its grace period)."""
     linear, path, rtc, dm, copies = rig
     path.set_reference(linear.reference(np.zeros((SIDE, SIDE)), np.full(N_ACT, 0.5, np.float32)))
     stop, heard, forced = threading.Event(), [], []

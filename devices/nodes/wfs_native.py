@@ -10,8 +10,8 @@ writes it straight into its datagram, sends it to the RTC's link and puts it on 
 :class:`rtc.transport.native.Ring` for the Zenoh copies, then draws the next frame's standard normals
 from the camera's own generator (numba's ``Generator.standard_normal``, which gives NumPy's numbers:
 the frames are the Python camera's, bit for bit) before it sleeps until the next deadline. The loop
-comes back to Python every ``devices.linear_camera.NORMAL_BLOCK`` frames, so that the node's signal
-handlers run (it runs on the main thread). A Python thread of their own drew the normals before: on
+runs on a thread of its own and comes back to Python only when stopped (:meth:`WfsNativePath.run`).
+A Python thread of their own drew the normals before: on
 a full machine it fell behind, the exposure thread drew the blocks itself, outside its loop, and it
 skipped exposures meanwhile (docs/performance.md). The reference worker (a Python thread) writes
 each new reference into the slot the loop does not read, then flips ``ref_ctl``. DM states only
@@ -26,7 +26,7 @@ from numba import njit, types
 
 from calibration.matrices import mvm_f32
 from devices.linear_camera import NORMAL_BLOCK, LinearisedCamera, LinearReference, expose_gaussian
-from rtc.transport import local_link, native, wire
+from rtc.transport import local_link, native, sched, wire
 from rtc.transport.inputs import Forwarder
 
 _clock_nanosleep = types.ExternalFunction("clock_nanosleep", types.int32(types.int32, types.int32, types.intp,
@@ -38,6 +38,7 @@ TIMER_ABSTIME = 1
  ST_SINCE_PYTHON, ST_VIA_BUS, ST_Z_READY, ST_IDS) = range(13)
 ST_LEN = 13
 IDS = 64
+EXPOSURE_JOIN_S = 2.0  # the exposure thread ends within a frame of the stop (a far deadline: within 50 ms)
 
 
 @njit(nogil=True, cache=True)
@@ -84,16 +85,16 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
                   bias_adu: float, full_scale_adu: float, out: np.ndarray, frame_shape: np.ndarray, out_fd: int,
                   out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
                   window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray,
-                  sleep_ts: np.ndarray) -> int:
-    """Expose ``NORMAL_BLOCK`` frames, or until ``stop[0]`` is set; how many it exposed. ``z`` holds the next
-    frame's standard normals (n_pix) once ``st[ST_Z_READY]``, drawn from ``rng``."""
+                  sleep_ts: np.ndarray, back_every: int) -> int:
+    """Expose until ``stop[0]`` is set, or ``back_every`` frames at most (0: no limit); how many it exposed.
+    ``z`` holds the next frame's standard normals (n_pix) once ``st[ST_Z_READY]``, drawn from ``rng``."""
     n_pix = e0.shape[1]
     n_act = commands.shape[1]
     pixels = out[native.HEADER:native.HEADER + 2 * n_pix].view(np.uint16)
     exposed = 0
     while stop[0] == 0:
-        if st[ST_SINCE_PYTHON] >= NORMAL_BLOCK:  # back to Python now and then: its signal handlers run on
-            st[ST_SINCE_PYTHON] = 0               # this thread, the node's main one
+        if back_every > 0 and st[ST_SINCE_PYTHON] >= back_every:
+            st[ST_SINCE_PYTHON] = 0
             break
         if st[ST_Z_READY] == 0:  # the first frame's normals
             z[:] = rng.standard_normal(n_pix, dtype=np.float32)
@@ -162,12 +163,15 @@ class WfsNativePath:
         Exposures at ``epoch_ns + k / rate_hz``.
     window_ns : int
         The Zenoh copies' batch window (0: one message per frame).
+    realtime : int
+        ``SCHED_FIFO`` priority of the exposure thread (0: not real-time).
     """
 
     def __init__(self, session, state_key: str, state_link: bytes, frame_publisher, linear: LinearisedCamera,
                  cells: np.ndarray, dm_shape: tuple[int, int], commands: np.ndarray, rate_hz: float, epoch_ns: int,
-                 window_ns: int) -> None:
+                 window_ns: int, realtime: int = 0) -> None:
         self.linear = linear
+        self.realtime = realtime
         d = linear.detector
         self._noise = (bool(d.photon_noise), float(d.read_noise_e), float(d.gain_e_per_adu), float(d.bias_adu),
                        float(d.full_scale_adu))
@@ -230,16 +234,40 @@ class WfsNativePath:
 
     # --- the exposure thread
     def run(self, rng: np.random.Generator, stop) -> None:
-        """Expose until ``stop`` (a threading.Event) is set, with the camera's generator ``rng``."""
+        """Expose until ``stop`` (a threading.Event) is set, with the camera's generator ``rng``.
+
+        The compiled loop runs on a thread of its own (``SCHED_FIFO`` at ``realtime`` where permitted) and
+        never comes back to Python while it exposes; the calling thread, the node's main one, where the
+        signal handlers run, waits for ``stop``. Up to 2026-12-25 the loop ran on the main thread and came
+        back every ``NORMAL_BLOCK`` frames for those handlers: there it needed the GIL, which the reference
+        worker (an ordinary thread) held while preempted on a full machine, and at 5 kHz the camera fell
+        silent for 80-110 ms, long enough for the DM's watchdog (docs/performance.md).
+        """
         self.rng = rng
         self.st[ST_Z_READY] = 0
+        failed: list[BaseException] = []
+
+        def expose() -> None:
+            sched.set_realtime(self.realtime)
+            try:
+                self._expose(0)
+            except BaseException as exc:  # noqa: BLE001 - raised again on the node's main thread
+                failed.append(exc)
+            finally:
+                stop.set()
+
+        thread = threading.Thread(target=expose, name="wfs-exposure", daemon=True)
+        thread.start()
         try:
-            while not stop.is_set():
-                self._expose()
+            while not stop.wait(0.5):
+                pass
         finally:
             self.stop[0] = 1
+            thread.join(EXPOSURE_JOIN_S)
+        if failed:
+            raise failed[0]
 
-    def _expose(self) -> int:
+    def _expose(self, back_every: int = NORMAL_BLOCK) -> int:
         return expose_frames(self.stop, self.period_ns, self.epoch_ns, self.st, self._link.fileno(),
                              self.bus.inbox.fileno(), self.rows, self.fwd_rows, self.dm_shape, self.rejects,
                              self.ids, self.id_ring, self.meta, self.fwd_meta, self.cells,
@@ -247,7 +275,8 @@ class WfsNativePath:
                              self.linear._index, self.dc, self.de, self.z, self.rng, *self._noise, self.out,
                              self.frame_shape,
                              self._out_fd, self._out_address, self.ring.slots, self.ring.lengths, self.ring.ctl,
-                             self.window_ns, self.ring.signal_fd, self.ring.signal_address, self.ts, self.sleep_ts)
+                             self.window_ns, self.ring.signal_fd, self.ring.signal_address, self.ts, self.sleep_ts,
+                             back_every)
 
     def warm_up(self) -> None:
         """Compile (or load from the cache) the loop before the first exposure is due."""
