@@ -302,6 +302,8 @@ def test_the_fork_server_runs_a_module_in_a_process_of_its_own_and_says_how_it_e
                            node_env(), 60.0)
         assert bad.wait(30.0) == 2  # argparse's exit code for a file it cannot open
         assert "missing.json" in (tmp_path / "bad.log").read_text()
+        # the module was preloaded: runpy's warning that it found it imported stays out of the node's log
+        assert "RuntimeWarning" not in (tmp_path / "bad.log").read_text()
         slow = zygote.spawn([sys.executable, "-m", "timeit", "-n", "1", "import time; time.sleep(60)"],
                             tmp_path / "slow.log", node_env(), 60.0)
         assert slow.poll() is None and os.getpgid(slow.pid) == slow.pid != zygote.proc.pid

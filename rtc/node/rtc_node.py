@@ -22,6 +22,7 @@ reason; nothing is half-applied.
 """
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -38,6 +39,8 @@ from rtc.transport import sched
 from rtc.transport.inputs import poll_lead_ns
 from rtc.transport.runtime import isolates_rtc
 from rtc.transport.shell import NodeContext, Shell
+
+log = logging.getLogger(__name__)
 
 POLL_MAX_LEAD = 0.4  # busy-waiting starts at most this fraction of a frame period before a frame is due
 
@@ -133,6 +136,8 @@ class RtcNode:
 
     def _event(self, name: str, **fields: Any) -> None:
         self._events.put_json({"event": name, "t_publish_ns": time.time_ns(), **fields})
+        if name == "loop_opened" and fields.get("reason") != "requested":  # in the node's log too
+            log.warning("the loop opened itself: %s", ", ".join(f"{k} {v}" for k, v in fields.items()))
 
     @property
     def pipeline(self) -> Pipeline:

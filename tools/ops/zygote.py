@@ -27,6 +27,7 @@ import select
 import signal
 import sys
 import traceback
+import warnings
 
 
 def _child(request: dict, fds: tuple[int, ...], in_session: int) -> None:
@@ -51,6 +52,10 @@ def _child(request: dict, fds: tuple[int, ...], in_session: int) -> None:
         os.environ.update(request["env"])
         argv = request["argv"]  # [python, "-m", module, args...]
         sys.argv = [argv[2], *argv[3:]]
+        # the preload imported the module: runpy says so ("found in sys.modules ... unpredictable behaviour"),
+        # in every node's log; it runs as __main__ from its source all the same, as ``python -m`` would
+        warnings.filterwarnings("ignore", message=r".* found in sys\.modules after import of package",
+                                category=RuntimeWarning, module="runpy")
         try:
             runpy.run_module(argv[2], run_name="__main__", alter_sys=True)
             code = 0
