@@ -60,9 +60,10 @@ class FrameLock:
 
     :attr:`ceiling` (the loop's ``SCHED_FIFO`` priority, once a real-time loop is attached) is a priority
     ceiling: a thread runs at it from asking for the lock to letting go (``sched.raise_to``), and so does
-    a thread in :meth:`reviewing`. An ordinary thread that held the lock was preempted there by the
-    devices' loop threads on a full machine, and the frame loop waited for it up to 150 ms: a DM watchdog
-    trip at 5 kHz (docs/performance.md).
+    a thread in :meth:`reviewing`, so that no thread of the loop's priority preempts a holder the loop
+    waits for. (At 5 kHz an ordinary thread reading under the frame lock, the node's state query, once kept
+    the loop waiting 158 ms, a DM watchdog trip; the readers no longer take it: ``rtc.node.status``,
+    docs/performance.md.)
     """
 
     def __init__(self) -> None:

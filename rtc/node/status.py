@@ -4,11 +4,11 @@ One model: :meth:`Reporter.loop` is what both say about the loop (its state,
 settings, counters, rejects and overruns). Neither takes the frame lock, so
 the compiled frame loop serves on while they read: the counters are the
 loop's live ones (``FramePath.live_counts``), the statistics are read under
-the review's lock and the latency under its own, each at the loop's
-priority (``FrameLock.reviewing``). At 5 kHz a reader of the frame lock took
-the loop out of its frames for 5-30 ms ten times a second, and once for
-150 ms, a DM watchdog trip (docs/performance.md). The figures of one report
-may be a frame apart from each other. The
+the review's lock at the loop's priority (``FrameLock.reviewing``), the
+latency under the latency log's own lock. At 5 kHz the telemetry under the
+frame lock took the loop out of its frames for 5-37 ms ten times a second,
+and a state query once for 158 ms, a DM watchdog trip (docs/performance.md).
+The figures of one report may be a frame apart from each other. The
 status adds the rest of the node's state and the latency of every frame kept;
 the telemetry (``rtc/telemetry`` at ``runtime.rtc.telemetry_hz``) adds the
 residual of the last window (and once a second the per-mode RMS of that
