@@ -20,7 +20,7 @@ from rtc.latency import STAMPS
 from rtc.node import frame_native as fn
 from rtc.node.frame_native import RtcNativePath
 from rtc.node.frame_path import FramePath
-from rtc.transport import bus, keys, local_link, wire
+from rtc.transport import bus, keys, local_link, sched, wire
 from rtc.transport.runtime import RtcNodeConfig
 from tools.assembly.build import make_pipeline
 from waiting import wait_until
@@ -386,6 +386,16 @@ def test_the_status_and_the_telemetry_never_take_the_loop_out_of_its_frames(rig:
     rig.send(rig.frame(), 20)
     rig.command_out()
     assert wait_until(lambda: reporter.status()["frames"] == 1, WAIT_S)
+    # the readers hold the latency log's lock, which the loop's thread and Zenoh's take too, at the ceiling
+    permitted = sched.raise_to(3)
+    sched.restore(permitted)
+    rig.path.lock.ceiling = 3
+    try:
+        with rig.path.latency_reading():
+            during = sched.policy()
+    finally:
+        rig.path.lock.ceiling = 0
+    assert during == ("fifo:3" if permitted is not None else sched.policy())
 
 
 def test_a_safety_trip_on_the_review_thread_opens_the_loop_and_sends_the_flat(rig: Rig) -> None:

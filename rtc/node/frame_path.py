@@ -381,6 +381,19 @@ class FramePath:
             self.take_stamps()  # the compiled loop's frames, whose commands these may be
             self.latency.applied_many(frames[loop], t_applied[loop])
 
+    @contextmanager
+    def latency_reading(self) -> Iterator[None]:
+        """:attr:`latency_lock` for a reader (the status, the telemetry), at the frame lock's ceiling: the
+        frame thread takes this lock each time the compiled loop comes back, and Zenoh's thread for every
+        batch of DM states. An ordinary state query holding it while preempted kept the loop's commands from
+        the DM for 118 ms at 5 kHz (its handler took 5 s), a DM watchdog trip."""
+        saved = sched.raise_to(self.lock.ceiling)
+        try:
+            with self.latency_lock:
+                yield
+        finally:
+            sched.restore(saved)
+
     def live_counts(self) -> tuple[dict[str, int], int]:
         """The loop's counters and last frame now, without the frame lock: while the compiled loop serves,
         its own (``st``), which it copies into :attr:`counts` only when it comes back; in the Python path,

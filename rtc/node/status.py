@@ -4,8 +4,8 @@ One model: :meth:`Reporter.loop` is what both say about the loop (its state,
 settings, counters, rejects and overruns). Neither takes the frame lock, so
 the compiled frame loop serves on while they read: the counters are the
 loop's live ones (``FramePath.live_counts``), the statistics are read under
-the review's lock at the loop's priority (``FrameLock.reviewing``), the
-latency under the latency log's own lock. At 5 kHz the telemetry under the
+the review's lock and the latency under the latency log's own, both at the
+loop's priority (``FrameLock.reviewing``, ``FramePath.latency_reading``). At 5 kHz the telemetry under the
 frame lock took the loop out of its frames for 5-37 ms ten times a second,
 and a state query once for 158 ms, a DM watchdog trip (docs/performance.md).
 The figures of one report may be a frame apart from each other. The
@@ -81,7 +81,7 @@ class Reporter:
 
     def reset(self) -> None:
         """After the loop's counters were reset (the caller holds the frame lock)."""
-        with self.path.latency_lock:
+        with self.path.latency_reading():
             self._last_rows = 0
         self._reported["overruns"] = 0
 
@@ -90,7 +90,7 @@ class Reporter:
         p = self.path
         c = p.pipeline.config
         counts, last_frame = p.live_counts()
-        with p.latency_lock:
+        with p.latency_reading():
             overruns = dict(p.latency.overruns)
         return {"loop": p.loop_state, "frame": last_frame, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
                 "controller": c.controller, **counts, "rejected": self.frames.rejects.as_dict(), "overruns": overruns}
@@ -105,7 +105,7 @@ class Reporter:
             law_state = describe() if callable(describe) else None
             residuals = {"wfe_ol": p.stats.ol.mean, "wfe_cl": p.stats.cl.mean, "n_ol": p.stats.ol.n,
                          "n_cl": p.stats.cl.n}
-        with p.latency_lock:  # copies under the lock, percentiles after it
+        with p.latency_reading():  # copies under the lock, percentiles after it
             p.take_stamps()
             stamps = p.latency.rows()[1]
         status = {**loop, "modal_gains": describe_modal_gains(c), "law": dict(c.law),
@@ -137,7 +137,7 @@ class Reporter:
                 self._modes_ns = now
             wfe_mean, residual_rms, n = p.stats.take_window(modes)
             last_wfe = p.stats.last_wfe
-        with p.latency_lock:
+        with p.latency_reading():
             p.take_stamps()
             if p.latency.n_recorded < self._last_rows:  # the log was reset since the last message
                 self._last_rows = 0
