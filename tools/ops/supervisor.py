@@ -268,8 +268,11 @@ class Supervisor:
                                          f"starting: {self.log_tail(node.name)}")
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    raise NodeStartError(f"node {node.name} did not come up within {timeout_s:.0f} s: "
-                                         f"{self.log_tail(node.name)}")
+                    raise NodeStartError(f"node {node.name} did not come up within {timeout_s:.0f} s "
+                                         f"(runtime.supervisor.start_timeout_s; a first start after a checkout "
+                                         f"or an update compiles the nodes' kernels, which on a full machine, "
+                                         f"at 5 kHz, took longer; a second start loads them from numba's "
+                                         f"cache): {self.log_tail(node.name)}")
                 self._cond.wait(min(remaining, 0.1))
 
     def log_tail(self, name: str, n_lines: int = 3) -> str:
