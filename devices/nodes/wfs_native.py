@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit, types
 
 from calibration.matrices import mvm_f32
-from devices.linear_camera import NORMAL_BLOCK, LinearisedCamera, LinearReference, expose_gaussian
+from devices.linear_camera import LinearisedCamera, LinearReference, expose_gaussian
 from rtc.transport import local_link, native, sched, wire
 from rtc.transport.inputs import Forwarder
 
@@ -35,8 +35,8 @@ TIMER_ABSTIME = 1
 
 # st: the loop's state and counters
 (ST_LAST, ST_SKIPPED, ST_PUBLISHED, ST_FLIP, ST_DM_FRAME, ST_DM_T_PUB, ST_VIA_LINK, ST_SUPERSEDED, ST_RECEIVED,
- ST_SINCE_PYTHON, ST_VIA_BUS, ST_Z_READY, ST_IDS) = range(13)
-ST_LEN = 13
+ ST_VIA_BUS, ST_Z_READY, ST_IDS) = range(12)
+ST_LEN = 12
 IDS = 64
 EXPOSURE_JOIN_S = 2.0  # the exposure thread ends within a frame of the stop (a far deadline: within 50 ms)
 
@@ -85,17 +85,14 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
                   bias_adu: float, full_scale_adu: float, out: np.ndarray, frame_shape: np.ndarray, out_fd: int,
                   out_address: np.ndarray, ring_slots: np.ndarray, ring_lengths: np.ndarray, ring_ctl: np.ndarray,
                   window_ns: int, signal_fd: int, signal_address: np.ndarray, ts: np.ndarray,
-                  sleep_ts: np.ndarray, back_every: int) -> int:
-    """Expose until ``stop[0]`` is set, or ``back_every`` frames at most (0: no limit); how many it exposed.
-    ``z`` holds the next frame's standard normals (n_pix) once ``st[ST_Z_READY]``, drawn from ``rng``."""
+                  sleep_ts: np.ndarray) -> int:
+    """Expose until ``stop[0]`` is set; how many it exposed. ``z`` holds the next frame's standard normals
+    (n_pix) once ``st[ST_Z_READY]``, drawn from ``rng``."""
     n_pix = e0.shape[1]
     n_act = commands.shape[1]
     pixels = out[native.HEADER:native.HEADER + 2 * n_pix].view(np.uint16)
     exposed = 0
     while stop[0] == 0:
-        if back_every > 0 and st[ST_SINCE_PYTHON] >= back_every:
-            st[ST_SINCE_PYTHON] = 0
-            break
         if st[ST_Z_READY] == 0:  # the first frame's normals
             z[:] = rng.standard_normal(n_pix, dtype=np.float32)
             st[ST_Z_READY] = 1
@@ -127,7 +124,6 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
         expose_gaussian(e0[r], index, de, scale[r], z, photon_noise, read_noise_e, gain_e_per_adu, bias_adu,
                         full_scale_adu, pixels)
         st[ST_Z_READY] = 0
-        st[ST_SINCE_PYTHON] += 1
         t_readout = native.now_ns(ts)
         sent, t_pub, n = native.send_in_place(out_fd, out_address, out, 2 * n_pix, native.U2, frame_shape, k,
                                               t_exposure, t_readout, max(st[ST_DM_FRAME], 0), ts)
@@ -239,7 +235,7 @@ class WfsNativePath:
         The compiled loop runs on a thread of its own (``SCHED_FIFO`` at ``realtime`` where permitted) and
         never comes back to Python while it exposes; the calling thread, the node's main one, where the
         signal handlers run, waits for ``stop``. Up to 2026-12-25 the loop ran on the main thread and came
-        back every ``NORMAL_BLOCK`` frames for those handlers: there it needed the GIL, which the reference
+        back every ``devices.linear_camera.NORMAL_BLOCK`` frames for those handlers: there it needed the GIL, which the reference
         worker (an ordinary thread) held while preempted on a full machine, and at 5 kHz the camera fell
         silent for 80-110 ms, long enough for the DM's watchdog (docs/performance.md).
         """
@@ -250,7 +246,7 @@ class WfsNativePath:
         def expose() -> None:
             sched.set_realtime(self.realtime)
             try:
-                self._expose(0)
+                self._expose()
             except BaseException as exc:  # noqa: BLE001 - raised again on the node's main thread
                 failed.append(exc)
             finally:
@@ -267,7 +263,7 @@ class WfsNativePath:
         if failed:
             raise failed[0]
 
-    def _expose(self, back_every: int = NORMAL_BLOCK) -> int:
+    def _expose(self) -> int:
         return expose_frames(self.stop, self.period_ns, self.epoch_ns, self.st, self._link.fileno(),
                              self.bus.inbox.fileno(), self.rows, self.fwd_rows, self.dm_shape, self.rejects,
                              self.ids, self.id_ring, self.meta, self.fwd_meta, self.cells,
@@ -275,8 +271,7 @@ class WfsNativePath:
                              self.linear._index, self.dc, self.de, self.z, self.rng, *self._noise, self.out,
                              self.frame_shape,
                              self._out_fd, self._out_address, self.ring.slots, self.ring.lengths, self.ring.ctl,
-                             self.window_ns, self.ring.signal_fd, self.ring.signal_address, self.ts, self.sleep_ts,
-                             back_every)
+                             self.window_ns, self.ring.signal_fd, self.ring.signal_address, self.ts, self.sleep_ts)
 
     def warm_up(self) -> None:
         """Compile (or load from the cache) the loop before the first exposure is due."""

@@ -114,12 +114,8 @@ class FrameLock:
     def reviewing(self) -> Iterator[None]:
         """:attr:`review` alone, at the :attr:`ceiling` (what the telemetry and the status read: the compiled
         loop runs on meanwhile)."""
-        saved = sched.raise_to(self.ceiling)
-        try:
-            with self.review:
-                yield
-        finally:
-            sched.restore(saved)
+        with sched.raised(self.ceiling), self.review:
+            yield
 
     @contextmanager
     def for_loop(self) -> Iterator[None]:
@@ -387,12 +383,8 @@ class FramePath:
         frame thread takes this lock each time the compiled loop comes back, and Zenoh's thread for every
         batch of DM states. An ordinary state query holding it while preempted kept the loop's commands from
         the DM for 118 ms at 5 kHz (its handler took 5 s), a DM watchdog trip."""
-        saved = sched.raise_to(self.lock.ceiling)
-        try:
-            with self.latency_lock:
-                yield
-        finally:
-            sched.restore(saved)
+        with sched.raised(self.lock.ceiling), self.latency_lock:
+            yield
 
     def live_counts(self) -> tuple[dict[str, int], int]:
         """The loop's counters and last frame now, without the frame lock: while the compiled loop serves,
