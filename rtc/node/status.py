@@ -8,7 +8,8 @@ the review's lock and the latency under the latency log's own, both at the
 loop's priority (``FrameLock.reviewing``, ``FramePath.latency_reading``). At 5 kHz the telemetry under the
 frame lock took the loop out of its frames for 5-37 ms ten times a second,
 and a state query once for 158 ms, a DM watchdog trip (docs/performance.md).
-The figures of one report may be a frame apart from each other. The
+The counters and the overruns of a report are those of the same frames
+(:data:`SNAPSHOT_TRIES`); its other figures may be a frame apart. The
 status adds the rest of the node's state and the latency of every frame kept;
 the telemetry (``rtc/telemetry`` at ``runtime.rtc.telemetry_hz``) adds the
 residual of the last window (and once a second the per-mode RMS of that
@@ -39,6 +40,9 @@ FINAL_AFTER_NS = 20_000_000  # latency rows this old have all their stamps (the 
 # others): JSON-encoding its n_modes floats holds the GIL for about a millisecond, which a loop thread that
 # needs Python then waits through (docs/performance.md)
 MODES_PERIOD_NS = 1_000_000_000
+# the loop's counters and its latency log read without the frame lock: every frame handled is in both (its
+# stamps first, then its count), so a report takes both again while they disagree, this many times at most
+SNAPSHOT_TRIES = 5
 
 
 class Reporter:
@@ -89,8 +93,12 @@ class Reporter:
         """What status and telemetry both say about the loop (no lock needed: see the module docstring)."""
         p = self.path
         c = p.pipeline.config
-        counts, last_frame = p.live_counts()
-        with p.latency_reading():
+        with p.latency_reading():  # the counters and the overruns of the same frames
+            for _ in range(SNAPSHOT_TRIES):  # a frame handled between the two reads: read both again
+                p.take_stamps()
+                counts, last_frame = p.live_counts()
+                if counts["frames"] == p.latency.n_recorded:
+                    break
             overruns = dict(p.latency.overruns)
         return {"loop": p.loop_state, "frame": last_frame, "gain": c.gain, "leak": c.leak, "n_modes": c.n_modes,
                 "controller": c.controller, **counts, "rejected": self.frames.rejects.as_dict(), "overruns": overruns}
