@@ -378,3 +378,24 @@ def test_put_many_sends_rows_with_their_own_stamps_in_capped_batches(sessions) -
                for s in got[:40])
     np.testing.assert_array_equal(np.stack([s.array for s in got[:40]]), rows)
     assert sorted(messages) == [1, 8, 16, 16]
+
+
+def test_an_outbox_flush_returns_once_what_was_queued_before_it_is_published() -> None:
+    """The RTC's open and close verbs answer only once their event is out (``JsonOutbox.flush``)."""
+    published: list = []
+
+    class SlowPublisher:
+        def put_json(self, obj) -> None:
+            time.sleep(0.1)
+            published.append(obj)
+
+    outbox = bus.JsonOutbox(SlowPublisher(), "test outbox")
+    try:
+        outbox.put_json({"event": "a"})
+        outbox.put_json({"event": "b"})
+        assert outbox.flush(5.0) and [m["event"] for m in published] == ["a", "b"]
+        outbox.put_json({"event": "c"})
+        assert not outbox.flush(0.01)  # still publishing: the caller is told, not held
+    finally:
+        outbox.close()
+    assert [m["event"] for m in published] == ["a", "b", "c"]

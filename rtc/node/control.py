@@ -78,8 +78,13 @@ class ControlVerbs:
 
     def __init__(self, path: FramePath, event: Event, session: Any, topics: keys.Topics, calibration: Calibration,
                  calibration_source: str, pipeline_for: PipelineFor, plan: Callable[[], BusCalibrationPlan],
-                 bias_adu: float, two_step: bool, on_reset: Callable[[], None]) -> None:
+                 bias_adu: float, two_step: bool, on_reset: Callable[[], None],
+                 flush_events: Callable[[], object] = lambda: None) -> None:
         self.path = path
+        # open and close answer once their event is out: published after the reply, a loop_closed reached the
+        # recorder after the residual of the lockstep tick that followed (a recording's first closed frame
+        # tagged open; CI-like suite run)
+        self._flush_events = flush_events
         self.calibration, self.calibration_source = calibration, calibration_source
         self._event = event
         self._session, self._topics = session, topics
@@ -110,6 +115,7 @@ class ControlVerbs:
                 # 2026-12-17 this one reused it, so two commands shared a frame on the wire)
                 p.send_now(p.pipeline.commands, p.local_frame())
         self._event("loop_opened", frame=p.last_frame, reason="requested")
+        self._flush_events()
         return {"loop": "open", "was_closed": was_closed}
 
     def open_after_watchdog(self, event: dict) -> None:
@@ -150,6 +156,7 @@ class ControlVerbs:
             p.stats.closed()
             self._closed_at_ns = time.time_ns()  # the DM's silence counts from here (open_if_dm_silent)
         self._event("loop_closed", frame=p.last_frame, open_loop_level=level)
+        self._flush_events()
         return {"loop": "closed", "open_loop_level": level}
 
     def set(self, request: dict) -> dict:

@@ -85,7 +85,8 @@ class RtcNode:
         self.path = FramePath(pipeline, frame_shape, ctx.rate_hz, self.settings, ctx.lockstep, command, residual,
                               self._event)
         self.control = ControlVerbs(self.path, self._event, shell.session, t, calibration, calibration_source,
-                                    pipeline_for, plan, bias_adu, two_step, on_reset=lambda: self.reporter.reset())
+                                    pipeline_for, plan, bias_adu, two_step, on_reset=lambda: self.reporter.reset(),
+                                    flush_events=self._events.flush)
         self.path.warm_up(bias_adu)
         native = None
         if shell.links:  # real time on one host: the frame path in compiled code (rtc.node.frame_native)

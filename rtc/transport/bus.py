@@ -699,6 +699,12 @@ class JsonOutbox:
     def put_json(self, obj: Any) -> None:
         self._worker.submit(self._publisher.put_json, obj)
 
+    def flush(self, timeout_s: float = 2.0) -> bool:
+        """Wait until what was queued before this call is published (False: not within ``timeout_s``)."""
+        done = threading.Event()
+        self._worker.submit(done.set)
+        return done.wait(timeout_s)
+
     def close(self, timeout_s: float = 5.0) -> None:
         """Publish what is queued, then stop."""
         self._worker.close(timeout_s)
