@@ -75,46 +75,46 @@ _QUANTILES = np.array(PERCENTILES) / 100.0
 
 
 @njit(nogil=True, cache=True)
-def _summaries(stamps: np.ndarray, cols: np.ndarray, quantiles: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """Per stage (row of ``out``): n, mean, the ``quantiles`` and max of its durations (us), as
-    :func:`summarise_us` computes them (numpy's linear percentiles); in compiled code, holding no GIL."""
-    values = np.empty(stamps.shape[0])
+def _stage_values(stamps: np.ndarray, cols: np.ndarray, values: np.ndarray, counts: np.ndarray) -> None:
+    """Per stage ``s`` (row of ``cols``): its durations (us), in row order, into ``values[s, :counts[s]]``; the
+    rows where one of its two stamps is unset are left out (as :func:`stage_us`). Compiled, holding no GIL."""
     for s in range(cols.shape[0]):
         a, b = cols[s, 0], cols[s, 1]
         n = 0
         for i in range(stamps.shape[0]):
             if stamps[i, a] > 0 and stamps[i, b] > 0:
-                values[n] = (stamps[i, b] - stamps[i, a]) / 1e3
+                values[s, n] = (stamps[i, b] - stamps[i, a]) / 1e3
                 n += 1
-        out[s, 0] = n
-        if n == 0:
-            continue
-        v = np.sort(values[:n])
-        out[s, 1] = v.mean()
-        for k in range(quantiles.size):
-            position = quantiles[k] * (n - 1)
-            lo = int(np.floor(position))
-            hi = min(lo + 1, n - 1)
-            t = position - lo
-            d = v[hi] - v[lo]
-            out[s, 2 + k] = v[hi] - d * (1.0 - t) if t >= 0.5 else v[lo] + d * t  # numpy's _lerp
-        out[s, 2 + quantiles.size] = v[n - 1]
-    return out
+        counts[s] = n
 
 
 def summarise_stamps(stamps: np.ndarray) -> dict[str, dict[str, float | int]]:
-    """Per-stage summaries (:func:`summarise_us`) of the rows of ``stamps`` (n, 7).
+    """Per-stage summaries (:func:`summarise_us`) of the rows of ``stamps`` (n, 7), numpy's linear percentiles.
 
-    Computed in one compiled pass that holds no GIL: the RTC's telemetry asks for it several times a
-    second over the last second of frames, and a loop thread that needs Python meanwhile (a review, a law
-    that runs in Python) waited for numpy's many small calls.
+    The RTC's telemetry asks for it ten times a second over the last second of frames, and its status over
+    every frame kept (up to 131072). The durations are taken in one compiled pass and sorted by numpy
+    (which releases the GIL while it sorts), so the GIL is held for a few dozen small calls, not numpy's
+    many calls per stage; numba's own sort took 8.7 times as long over 131072 rows (docs/performance.md).
     """
-    rows = _summaries(np.ascontiguousarray(stamps, dtype=np.int64), _STAGE_COLS, _QUANTILES,
-                      np.zeros((len(STAGES), 3 + len(PERCENTILES))))
+    stamps = np.ascontiguousarray(stamps, dtype=np.int64)
+    values = np.empty((len(STAGES), stamps.shape[0]))
+    counts = np.zeros(len(STAGES), np.int64)
+    _stage_values(stamps, _STAGE_COLS, values, counts)
     out = {}
-    for stage, (n, mean, p50, p99, p999, top) in zip(STAGES, rows.tolist()):
-        out[stage] = summarise_us(np.zeros(0)) if n == 0 else {
-            "n": int(n), "mean_us": mean, "p50_us": p50, "p99_us": p99, "p999_us": p999, "max_us": top}
+    for stage, row, n in zip(STAGES, values, counts.tolist()):
+        if n == 0:
+            out[stage] = summarise_us(np.zeros(0))
+            continue
+        v = row[:n]
+        v.sort()
+        position = _QUANTILES * (n - 1)
+        lo = np.floor(position).astype(np.int64)
+        hi = np.minimum(lo + 1, n - 1)
+        t = position - lo
+        d = v[hi] - v[lo]
+        p50, p99, p999 = np.where(t >= 0.5, v[hi] - d * (1.0 - t), v[lo] + d * t).tolist()  # numpy's _lerp
+        out[stage] = {"n": n, "mean_us": float(v.mean()), "p50_us": p50, "p99_us": p99, "p999_us": p999,
+                      "max_us": float(v[-1])}
     return out
 
 
@@ -259,8 +259,11 @@ class LatencyLog:
         if last is not None:
             n = min(n, last)
         end = self.n_recorded % self.capacity
-        idx = (np.arange(end - n, end) + self.capacity) % self.capacity
-        return self._frames[idx].copy(), self._t[idx].copy()
+        start = end - n  # negative: the rows wrap around the ring's end (two slices, no index array)
+        if start >= 0:
+            return self._frames[start:end].copy(), self._t[start:end].copy()
+        return (np.concatenate((self._frames[start:], self._frames[:end])),
+                np.concatenate((self._t[start:], self._t[:end])))
 
     def stats(self, last: int | None = None) -> dict[str, dict[str, float | int]]:
         """Per-stage summaries over the last ``last`` frames (see :func:`summarise_us`)."""

@@ -249,6 +249,19 @@ def test_latency_log_percentiles_and_overruns_match_the_raw_stamps() -> None:
     assert log.n_recorded == 0 and log.stats()["compute"]["n"] == 0
 
 
+@pytest.mark.parametrize("recorded", [0, 5, 63, 64, 65, 100, 128, 130])
+def test_the_latency_rings_rows_are_the_newest_oldest_first_across_its_end(recorded: int) -> None:
+    # rows() copies two slices when they wrap around the ring's end (the status copies every row kept)
+    log = LatencyLog(capacity=64)
+    frames = np.arange(recorded, dtype=np.int64)
+    log.record_many(frames, 10**18 + np.outer(frames, np.ones(6, np.int64)))
+    for last in (None, 0, 1, 10, 63, 64, 1000):
+        want = frames[max(0, recorded - min(64, recorded if last is None else last)):]
+        got_frames, got_stamps = log.rows(last)
+        assert list(got_frames) == list(want)
+        assert np.array_equal(got_stamps[:, 0], 10**18 + want) and np.all(got_stamps[:, 6] == 0)
+
+
 def test_batched_latency_records_are_frame_by_frame_ones_and_a_frames_first_applied_stamp_counts() -> None:
     # record_many / applied_many run compiled (the RTC calls them from Zenoh's thread for every batch of DM
     # states): the same rows, slots, overruns and worst cases as record(), frame by frame
