@@ -29,7 +29,7 @@ import zenoh
 from numba import njit
 
 from devices.dm import apply_to_grid
-from rtc.transport import local_link, native, wire
+from rtc.transport import local_link, native, shared_ring, wire
 from rtc.transport.inputs import Forwarder
 
 # st: the loop's state and counters
@@ -45,6 +45,9 @@ _STALE = len(native.REASONS)
 # serve()'s return: why it came back
 STOPPED, SILENT = 0, 1
 IDS = 64  # identities of the last datagrams, for the Zenoh thread's claims
+# the states' ring (native.Ring, shared with the RTC: rtc.transport.shared_ring): 1024 states, 0.2 s at 5 kHz,
+# for a reader that looks every 20 ms
+STATE_SLOTS = 1024
 
 
 @njit(nogil=True, cache=True)
@@ -210,7 +213,12 @@ class DmNativePath:
         self._state_address = native.sockaddr(link.address if link is not None else b"\0ghost-none")
         self.out = np.zeros(native.HEADER + 4 * self.grid.size, np.uint8)
         zpub = state_publisher.zenoh
-        self.ring = native.Ring(lambda p, a: zpub.put(p, attachment=a), "dm/state", self.out.size, window_ns)
+        # the states' ring in shared memory: the RTC reads their applied stamps from it (rtc.node.dm_states)
+        self._shared = shared_ring.SharedArrays("dm-state", STATE_SLOTS, self.out.size)
+        self.ring = native.Ring(lambda p, a: zpub.put(p, attachment=a), "dm/state", self.out.size, window_ns,
+                                slots=STATE_SLOTS, memory=self._shared.arrays)
+        self._ring_server = (shared_ring.RingServer(self._shared, shared_ring.ring_address(link.address))
+                             if link is not None else None)
         self.window_ns = window_ns
         self.mailbox = np.zeros(4, np.int64)
         self.mailbox_commands = np.zeros(n_act, np.float32)
@@ -283,5 +291,8 @@ class DmNativePath:
         self._link.wake()
         self._thread.join(2.0)
         self.bus.close()
+        if self._ring_server is not None:
+            self._ring_server.close()
         self.ring.close()
+        self._shared.close()
         self._link.close()

@@ -172,6 +172,8 @@ class FramePath:
         self.last_frame = -1
         self._local_frames = 0
         self.last_dm_state_ns = 0  # when a DM state last arrived (the DM is alive and applying)
+        # when the DM last applied, by its own stamp, where the RTC can read it at once (rtc.node.dm_states)
+        self.dm_applied_ns: Callable[[], int] = lambda: 0
         self.last_divergence: dict[str, Any] | None = None  # frame and reason of the last self-opening
         self.measure: BusMeasure | None = None  # set while a calibration takes the frames
         self.calibrating = False

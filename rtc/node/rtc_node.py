@@ -31,11 +31,12 @@ from typing import Any
 from calibration.two_step import Calibration
 from rtc.node.calibration import BusCalibrationPlan
 from rtc.node.control import ControlVerbs, PipelineFor
+from rtc.node.dm_states import DmStates
 from rtc.node.frame_native import RtcNativePath
 from rtc.node.frame_path import FramePath
 from rtc.node.status import Reporter
 from rtc.pipeline import Pipeline
-from rtc.transport import sched
+from rtc.transport import bus, sched, shared_ring
 from rtc.transport.inputs import poll_lead_ns
 from rtc.transport.runtime import isolates_rtc
 from rtc.transport.shell import NodeContext, Shell
@@ -98,10 +99,16 @@ class RtcNode:
         else:
             frames = shell.queue(t.wfs_frame, self.path.on_frame, reject_nonfinite=True, check=self.path.check,
                                  realtime=ctx.runtime.sched.rt_priority)  # lockstep, or no local link
+        # the DM's applied states: from its shared ring where it serves one (real time, one host), else Zenoh
+        ring = shared_ring.ring_address(shell.link_address(t.dm_state)) if shell.links else None
+        self.dm_states = shell.track(DmStates(
+            self.path.on_dm_states, lambda callback: bus.subscribe_stamps(shell.session, t.dm_state, callback),
+            ring, priority=max(0, ctx.runtime.sched.bus_priority - 1)))
+        self.path.dm_applied_ns = self.dm_states.newest_applied_ns
         self.reporter = Reporter(self.path, self.control, frames, self.settings, ctx.rate_hz, telemetry, latency,
                                  self._event, lambda: {"bus_sched": shell.bus_sched,
-                                                       "cpu_latency": shell.cpu_latency})
-        shell.subscribe_stamps(t.dm_state, self.path.on_dm_states)
+                                                       "cpu_latency": shell.cpu_latency,
+                                                       "dm_states": self.dm_states.describe()})
         # the verbs' thread runs below the loop and Zenoh's threads, above every ordinary thread: on a
         # full CPU an ordinary thread waited for a CPU far longer than the change took (docs/performance.md)
         worker = shell.worker("rtc-control", priority=max(0, ctx.runtime.sched.bus_priority - 1))
@@ -120,7 +127,11 @@ class RtcNode:
             # a DM process that ended (its liveliness token gone) opens the loop at once: a DM restarted
             # within the silence test's second was back before that test could see it, and the loop stayed
             # closed against a mirror that had started again from its flat (tests/test_faults.py)
-            shell.on_node_gone("dm", lambda: worker.submit(self.control.open_after_dm_lost))
+            def on_dm_gone() -> None:
+                self.dm_states.dm_gone()
+                worker.submit(self.control.open_after_dm_lost)
+
+            shell.on_node_gone("dm", on_dm_gone)
         # the status takes the frame lock: answered on a thread of its own, never on Zenoh's (frame_path)
         shell.serve(t.control("rtc", "status"), lambda _k, _req: self.reporter.status(),
                     worker=shell.worker("rtc-status", priority=max(0, ctx.runtime.sched.bus_priority - 1)))

@@ -408,8 +408,10 @@ class Subscription:
         self.rejects = rejects
 
     def close(self) -> None:
-        """Undeclare the subscriber."""
-        self._sub.undeclare()
+        """Undeclare the subscriber (once: again does nothing)."""
+        sub, self._sub = self._sub, None
+        if sub is not None:
+            sub.undeclare()
 
 
 def _call(callback: Callable[..., None], rejects: wire.RejectCounter, *args: Any) -> None:

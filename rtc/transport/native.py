@@ -567,14 +567,19 @@ class Ring:
     window), wakes the publisher with an empty datagram on a socket of the ring's own. The publisher
     (:meth:`run`) publishes what was put since its last turn as one batch message (one sample: a message of
     its own), and on its own every ``window_ns`` or 20 ms, what a stream that went quiet left. Samples the
-    publisher fell more than ``len(slots)`` behind on are lost and counted in ``dropped``.
+    publisher fell more than ``len(slots)`` behind on are lost and counted in ``dropped``. ``memory``: the
+    three arrays (``ctl``, ``lengths``, ``slots``) to use, e.g. shared ones another process reads
+    (:class:`rtc.transport.shared_ring.SharedArrays`).
     """
 
-    def __init__(self, publish, name: str, slot_bytes: int, window_ns: int, slots: int = 256) -> None:
+    def __init__(self, publish, name: str, slot_bytes: int, window_ns: int, slots: int = 256,
+                 memory: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         self.publish, self.name, self.window_ns = publish, name, window_ns
-        self.slots = np.zeros((slots, slot_bytes), np.uint8)
-        self.lengths = np.zeros(slots, np.int64)
-        self.ctl = np.zeros(4, np.int64)
+        if memory is None:
+            self.ctl, self.lengths, self.slots = (np.zeros(4, np.int64), np.zeros(slots, np.int64),
+                                                  np.zeros((slots, slot_bytes), np.uint8))
+        else:  # (ctl, lengths, slots) where another process may read them (rtc.transport.shared_ring)
+            self.ctl, self.lengths, self.slots = memory
         self.messages = self.samples = self.dropped = 0
         self._done = 0
         self._waker = Waker(f"ring:{name}", max(window_ns / 1e9, 0.02))

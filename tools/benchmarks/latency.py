@@ -152,6 +152,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "dm_commands_via": after.get("dm", {}).get("commands_via"),
         "dm_commands_polled": after.get("dm", {}).get("commands_polled"),
         "last_divergence": status.get("last_divergence"),
+        "rtc_dm_states": status.get("dm_states"),
         "wfe_cl": status["wfe_cl"], "latency": status["latency"],
         "rss_mb": {n: {"start": rss_start[n], "end": rss_end[n]} for n in pids},
         "loadavg": {"start": load_start, "end": _loadavg()}, "run_dir": str(run.run_dir),
