@@ -226,11 +226,21 @@ class DmNode:
         timeout_ns = self.settings.watchdog_ms * 1e6
         tripped_at = -1
         while not stop.wait(self.settings.watchdog_ms / 4e3):
-            last = max(self._last_command(), self._closed_at_ns)
-            silence = time.time_ns() - last
-            if self.loop_closed and last and silence > timeout_ns and tripped_at != last:
-                tripped_at = last
-                self._watchdog_fired(silence / 1e6)
+            tripped_at = self._watch(timeout_ns, tripped_at)
+
+    def _watch(self, timeout_ns: float, tripped_at: int) -> int:
+        """One look of the watchdog: fire if the loop is closed and no command came for ``timeout_ns`` (once per
+        silence: ``tripped_at`` is the last command the previous trip was for); returns it."""
+        # the clock first, the last command after it: this thread (an ordinary one, needing the GIL) may be
+        # held up between the two reads, and read the other way round that delay counted as the DM's silence.
+        # At 5 kHz it fired for 104 ms while the DM applied every command within 0.3 ms (docs/performance.md)
+        now = time.time_ns()
+        last = max(self._last_command(), self._closed_at_ns)
+        silence = now - last
+        if self.loop_closed and last and silence > timeout_ns and tripped_at != last:
+            self._watchdog_fired(silence / 1e6)
+            return last
+        return tripped_at
 
     def describe(self) -> dict[str, Any]:
         return {"n_act": self.dm.n_act, "n_side": self.dm.n_side, "stroke_nm": self.dm.stroke_nm,

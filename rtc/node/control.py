@@ -131,9 +131,12 @@ class ControlVerbs:
         """No DM state for ``silent_ns`` while closed (a dead or stopped DM): open the loop, so the integrator
         does not wind up against a mirror that does not move, and a restarted DM starts from a loop open."""
         p = self.path
+        # the clock first, the DM's last state after it: a delay of this thread between the two reads then
+        # shortens the silence it sees instead of lengthening it (the DM's watchdog fired on its own delays)
+        now = time.time_ns()
         last = max(p.last_dm_state_ns, p.dm_applied_ns())  # the DM's own stamp: its states' ring, if mapped
-        if p.pipeline.closed and last and time.time_ns() - max(last, self._closed_at_ns) > silent_ns:
-            self._open_for("dm_silent", silence_ms=(time.time_ns() - last) / 1e6)
+        if p.pipeline.closed and last and now - max(last, self._closed_at_ns) > silent_ns:
+            self._open_for("dm_silent", silence_ms=(now - last) / 1e6)
 
     def _open_for(self, reason: str, **fields: Any) -> None:
         p = self.path
