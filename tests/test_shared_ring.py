@@ -118,7 +118,27 @@ def test_the_rtc_takes_the_dm_states_from_the_ring_once_it_is_served_and_from_ze
         assert came.wait(2.0)
         assert got == [(7, 777)] and states.newest_applied_ns() == 777
         assert states.describe() == {"source": "shared ring", "from_ring": 1, "ring_lost": 0}
+        # a DM restarted without its end reaching the RTC: a new ring at the same address; the reader maps
+        # it once the old one has been silent for a second
         server.close()
+        shared2, ring2 = _ring("dm2", slots=64)
+        server = shared_ring.RingServer(shared2, _address("dm"))
+        try:
+            frames = iter(range(8, 10**6))
+
+            def a_new_state_came() -> bool:  # the DM applies on: a state every pass until one comes
+                f = next(frames)
+                _put(ring2, f, 1000 + f)
+                return any(g >= 8 for g, _ in got)
+
+            assert _until(a_new_state_came, 8.0) and states.attached >= 2
+            f = next(frames)
+            _put(ring2, f, 1000 + f)
+            assert _until(lambda: states.newest_applied_ns() == 1000 + f and (f, 1000 + f) in got, 2.0)
+        finally:
+            server.close()
+            ring2.close()
+            shared2.close()
         states.dm_gone()
         assert states.source == "zenoh" and states.newest_applied_ns() == 0
         assert _until(lambda: len(subs) == 3, 5.0)

@@ -94,6 +94,7 @@ class DmStates:
         if self.priority:
             sched.set_realtime(self.priority)
         next_attach = 0.0
+        stalled_since: float | None = None
         while not self._stop.wait(PERIOD_S):
             if self._resubscribe.is_set():
                 self._resubscribe.clear()
@@ -117,6 +118,23 @@ class DmStates:
                     zenoh_sub.close()
                 log.info("DM states: from the DM's shared ring (Zenoh's copies no longer subscribed to)")
             frames, t_applied = reader.take()
+            if frames.size:
+                stalled_since = None
+            elif stalled_since is None:
+                stalled_since = time.monotonic()
+            elif time.monotonic() - stalled_since > ATTACH_EVERY_S and time.monotonic() >= next_attach:
+                # nothing for a second: a DM restarted without its end reaching this node (its liveliness),
+                # whose ring is a new one, or a stopped DM (whose server does not answer either)
+                next_attach = time.monotonic() + ATTACH_EVERY_S
+                fresh = RingReader.attach(self.address)
+                if fresh is not None:
+                    with self._lock:
+                        if self._reader is reader:
+                            self._lost += reader.lost
+                            self._reader = fresh
+                    self.attached += 1
+                    log.debug("DM states: the DM's ring was silent for a second; mapped the one it serves now")
+                continue
             if frames.size:
                 self.from_ring += int(frames.size)
                 try:
