@@ -160,12 +160,6 @@ class RtcNode:
         # twice the DM's own watchdog, and 1 s at least: right after a closing, on a loaded machine, the first
         # DM state has taken longer than 200 ms (CI's clean-clone run)
         silent_ns = max(2e6 * self.ctx.runtime.dm.watchdog_ms, 1e9)
-        if not self.ctx.lockstep:
-            # the telemetry JSON-encodes a second's latency rows ten times a second, holding the GIL about a
-            # millisecond each time: as an ordinary thread, preempted by the loop's real-time threads while it
-            # held it, it kept the node's other Python threads (the DM states' reader, the queries) waiting
-            # for up to seconds at 5 kHz; it runs just below Zenoh's threads, as the verbs do
-            sched.set_realtime(max(0, self.ctx.runtime.sched.bus_priority - 1))
         while not stop.wait(period):
             self.reporter.publish_telemetry()
             if not self.ctx.lockstep:

@@ -280,10 +280,8 @@ def _run_node(factory: Callable[[NodeContext, Shell], Node], ctx: NodeContext, s
             built()
         trimmer = memory.Trimmer(ctx.runtime.malloc_trim_s, node.name)
         # on a thread of the node's, not Zenoh's: a node's state may wait for a lock its loop thread holds
-        # while that thread publishes (rtc.node.frame_path). In the loop's nodes (real time) it runs just
-        # below Zenoh's threads, as the RTC's verbs do: an ordinary thread there waits behind the loop's
-        # real-time threads for a CPU, at 5 kHz past a client's 10 s (docs/performance.md)
-        queries = shell.worker(f"{node.name}-queries", priority=max(0, bus_priority - 1) if not ctx.lockstep else 0)
+        # while that thread publishes (rtc.node.frame_path)
+        queries = shell.worker(f"{node.name}-queries")
         # the config answer also names every queryable of the node (``ghost topic list``)
         shell.serve(ctx.topics.config(node.name), lambda _k, _r: {**node.describe(), "serves": sorted(shell.served)},
                     worker=queries)
