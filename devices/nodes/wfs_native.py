@@ -235,9 +235,9 @@ class WfsNativePath:
         The compiled loop runs on a thread of its own (``SCHED_FIFO`` at ``realtime`` where permitted) and
         never comes back to Python while it exposes; the calling thread, the node's main one, where the
         signal handlers run, waits for ``stop``. Up to 2026-12-25 the loop ran on the main thread and came
-        back every ``devices.linear_camera.NORMAL_BLOCK`` frames for those handlers: there it needed the GIL, which the reference
-        worker (an ordinary thread) held while preempted on a full machine, and at 5 kHz the camera fell
-        silent for 80-110 ms, long enough for the DM's watchdog (docs/performance.md).
+        back every ``devices.linear_camera.NORMAL_BLOCK`` frames for those handlers: there it needed the
+        GIL, which the reference worker (an ordinary thread) held while preempted on a full machine, and at
+        5 kHz the camera fell silent for 80-110 ms, long enough for the DM's watchdog (docs/performance.md).
         """
         self.rng = rng
         self.st[ST_Z_READY] = 0

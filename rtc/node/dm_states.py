@@ -104,19 +104,10 @@ class DmStates:
                 next_attach = time.monotonic() + ATTACH_EVERY_S
             reader = self._reader
             if reader is None:
-                if time.monotonic() < next_attach:
-                    continue
-                next_attach = time.monotonic() + ATTACH_EVERY_S
-                reader = RingReader.attach(self.address)
-                if reader is None:
-                    continue
-                with self._lock:
-                    self._reader = reader
-                    zenoh_sub, self._zenoh = self._zenoh, None
-                self.attached += 1
-                if zenoh_sub is not None:
-                    zenoh_sub.close()
-                log.info("DM states: from the DM's shared ring (Zenoh's copies no longer subscribed to)")
+                if time.monotonic() >= next_attach:
+                    next_attach = time.monotonic() + ATTACH_EVERY_S
+                    self._map(None)
+                continue
             frames, t_applied = reader.take()
             if frames.size:
                 stalled_since = None
@@ -126,21 +117,31 @@ class DmStates:
                 # nothing for a second: a DM restarted without its end reaching this node (its liveliness),
                 # whose ring is a new one, or a stopped DM (whose server does not answer either)
                 next_attach = time.monotonic() + ATTACH_EVERY_S
-                fresh = RingReader.attach(self.address)
-                if fresh is not None:
-                    with self._lock:
-                        if self._reader is reader:
-                            self._lost += reader.lost
-                            self._reader = fresh
-                    self.attached += 1
-                    log.debug("DM states: the DM's ring was silent for a second; mapped the one it serves now")
-                continue
+                self._map(reader)
             if frames.size:
                 self.from_ring += int(frames.size)
                 try:
                     self._on_states(frames, t_applied)
                 except Exception:  # noqa: BLE001 - the next pass tries again
                     log.exception("taking the DM's states failed")
+
+    def _map(self, replacing: RingReader | None) -> None:
+        """Map the ring the DM serves now in place of ``replacing`` (None: Zenoh's), if it serves one and
+        ``replacing`` is still the reader (``dm_gone`` may have dropped it meanwhile)."""
+        fresh = RingReader.attach(self.address)
+        if fresh is None:
+            return
+        with self._lock:
+            if self._reader is not replacing:
+                return
+            if replacing is not None:
+                self._lost += replacing.lost
+            self._reader = fresh
+            zenoh_sub, self._zenoh = self._zenoh, None
+        self.attached += 1
+        if zenoh_sub is not None:
+            zenoh_sub.close()
+            log.info("DM states: from the DM's shared ring (Zenoh's copies no longer subscribed to)")
 
     def dm_gone(self) -> None:
         """The DM's process ended, and its ring with it: Zenoh again (subscribed to by this object's thread,

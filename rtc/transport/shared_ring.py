@@ -166,11 +166,6 @@ class RingReader:
             os.close(fd)
         return cls(buffer, slots, slot_bytes)
 
-    @property
-    def put(self) -> int:
-        """Datagrams the sender has put so far."""
-        return int(self.ctl[native.RING_SEQ])
-
     def newest_t_aux(self) -> int:
         """``t_aux`` of the newest datagram put (0 if none): for the DM's states, when it last applied."""
         seq = int(self.ctl[native.RING_SEQ])
