@@ -378,3 +378,18 @@ def test_a_node_counter_whose_state_query_failed_is_unknown_not_a_difference() -
     assert counter_change(end, start, "wfs", "skipped") is None
     assert counter_change(start, end, "dm", "watchdog") == 2
     assert counter_change(start, {}, "dm", "watchdog") is None
+
+
+def test_the_latency_bench_says_how_much_of_a_stream_the_recorder_itself_dropped() -> None:
+    from tools.benchmarks.latency import kept
+
+    summary = {"topics": {"g/wfs/frame": {"expected": 1000, "missing": 30, "missing_fraction": 0.03},
+                          "g/slm/phase": {"expected": 100, "missing": 2, "missing_fraction": 0.02},
+                          "g/rtc/events": {"count": 3}}}
+    recorder = {"dropped_json": '{"g/wfs/frame": 20}', "unwritten_json": '{"g/wfs/frame": 4}'}
+    out = kept(summary, recorder)
+    assert set(out) == {"g/wfs/frame", "g/slm/phase"}  # the loop streams, which have frame counters
+    assert out["g/wfs/frame"] == {"expected": 1000, "missing": 30, "kept_fraction": 0.97, "recorder_dropped": 24,
+                                  "never_reached_recorder": 6}
+    assert out["g/slm/phase"]["recorder_dropped"] == 0 and out["g/slm/phase"]["never_reached_recorder"] == 2
+    assert "recorder_dropped" not in kept(summary)["g/wfs/frame"]  # no metadata: not said

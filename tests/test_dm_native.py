@@ -154,8 +154,8 @@ def test_a_ring_that_falls_behind_counts_what_it_lost() -> None:
         for i in range(20):  # no wake within the window: the publisher does not run meanwhile
             native.ring_put(ring.slots, ring.lengths, ring.ctl, src, 64 + i, 10**9, 1, ring.signal_fd,
                             ring.signal_address)
-        ring.flush()
-        assert ring.dropped == 12 and ring.samples == 8
-        assert len(published) == 1 and len(published[0]) == 8 * 64
+        ring.flush()  # the 7 newest; the oldest slot left is the one the sender writes next, maybe being written
+        assert ring.dropped == 13 and ring.samples == 7
+        assert len(published) == 1 and len(published[0]) == 7 * 64
     finally:
         ring.close()

@@ -115,7 +115,7 @@ def test_record_and_read_back_is_lossless(sessions, tmp_path: Path) -> None:
     assert info[events_key].schema == "ghost.Json"
     assert rec.metadata() == {"bench": {"loop_rate_hz": "350", "gain": "0.8"},  # and what the recorder lost
                               "recorder": {"dropped_json": "{}", "unwritten_json": "{}",
-                                           "rejected_json": '{"bad_header": 1}'},
+                                           "rejected_json": '{"bad_header": 1}', "rings_json": "{}"},
                               "software": software()}
     assert rec.attachments() == {"cm.fits": fits}
     assert not rec.truncated

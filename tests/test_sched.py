@@ -187,6 +187,38 @@ def test_the_rtc_gets_a_cpu_of_its_own_and_the_other_nodes_the_rest():
     assert sched.cpu_plan("rtc", True, 4096) is None  # not a CPU of this machine: left alone
 
 
+def test_the_loop_threads_share_one_cpu_and_every_other_thread_has_the_rest():
+    available = os.sched_getaffinity(0)
+    if len(available) < 2:
+        assert sched.cpu_plan("rtc", False, share_loop=True) is None and sched.loop_cpus(True) is None
+        return
+    top = max(available)
+    assert sched.cpu_plan("slm", False, share_loop=True) == available - {top}  # at the loop's priority
+    for node in ("rtc", "dm", "wfs", "recorder", "sci"):  # left alone: the loop's threads preempt theirs
+        assert sched.cpu_plan(node, False, share_loop=True) is None
+    assert sched.cpu_plan("rtc", True, share_loop=True) == {top}  # an isolated RTC keeps its CPU
+    assert sched.loop_cpus(True) == {top} and sched.loop_cpus(False) is None
+    assert sched.loop_cpus(True, 4096) is None  # not a CPU of this machine: left where the process runs
+
+
+def test_a_node_pinned_to_the_rest_moves_its_loop_thread_to_the_loop_cpu():
+    import subprocess
+
+    available = os.sched_getaffinity(0)
+    if len(available) < 2:
+        pytest.skip("one CPU: nothing to share")
+    top = max(available)
+    code = ("import threading, os; from rtc.transport import sched\n"
+            "assert sched.pin_process(sched.cpu_plan('slm', False, share_loop=True))\n"
+            "cpus = sched.loop_cpus(True)\n"  # asked after the process was pinned: still the top CPU
+            "seen = []\n"
+            "t = threading.Thread(target=lambda: (sched.pin_thread(cpus), seen.append(sched.cpus()))); t.start()\n"
+            "t.join(); print(sched.cpus(), seen[0])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    process_cpus, thread_cpus = out.stdout.split()
+    assert thread_cpus == str(top) and str(top) not in process_cpus.replace("-", ",").split(",")
+
+
 def test_pinning_moves_every_thread_of_the_process(tmp_path):
     import subprocess
 
@@ -198,3 +230,18 @@ def test_pinning_moves_every_thread_of_the_process(tmp_path):
             "print(sched.cpus(), os.sched_getaffinity(t.native_id), late[0])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.split() == [str(cpu), f"{{{cpu}}}", str(cpu)]
+
+
+def test_the_loop_threads_share_a_cpu_only_where_the_rtc_is_not_isolated_and_recordings_compress_up_to_1_khz():
+    from rtc.transport.runtime import (Compression, Isolation, RecorderNodeConfig, SchedConfig,
+                                       recording_compression, shares_loop_cpu)
+
+    auto = SchedConfig()
+    assert not shares_loop_cpu(auto, 350.0) and not shares_loop_cpu(auto, 1000.0)  # the RTC is isolated there
+    assert shares_loop_cpu(auto, 5000.0)
+    assert not shares_loop_cpu(SchedConfig(share_loop_cpu=Isolation.off), 5000.0)
+    assert shares_loop_cpu(SchedConfig(isolate_rtc=Isolation.off), 350.0)
+    assert not shares_loop_cpu(SchedConfig(isolate_rtc=Isolation.on, share_loop_cpu=Isolation.on), 5000.0)
+    assert recording_compression(RecorderNodeConfig(), 350.0) == "lz4"
+    assert recording_compression(RecorderNodeConfig(), 5000.0) == "none"
+    assert recording_compression(RecorderNodeConfig(compression=Compression.zstd), 5000.0) == "zstd"

@@ -38,7 +38,8 @@ def test_a_reader_maps_the_senders_ring_and_takes_the_stamps_put_after_it_came()
     try:
         _put(ring, 1, 1001)  # before the reader: not its
         reader = shared_ring.RingReader.attach(_address("a"))
-        assert reader is not None and server.handed == 1
+        assert reader is not None
+        assert _until(lambda: server.handed == 1, 2.0)  # counted by the server's thread after it sent the fd
         assert reader.newest_t_aux() == 1001
         for f in range(2, 7):
             _put(ring, f, 1000 + f)
@@ -46,10 +47,10 @@ def test_a_reader_maps_the_senders_ring_and_takes_the_stamps_put_after_it_came()
         assert list(frames) == [2, 3, 4, 5, 6] and list(t_aux) == [1002, 1003, 1004, 1005, 1006]
         assert reader.take()[0].size == 0 and reader.lost == 0
         assert reader.newest_t_aux() == 1006
-        for f in range(7, 27):  # 20 puts into 8 slots: the 12 oldest are gone before the reader looks
-            _put(ring, f, 1000 + f)
+        for f in range(7, 27):  # 20 puts into 8 slots: the 12 oldest are gone before the reader looks,
+            _put(ring, f, 1000 + f)  # and the slot the sender writes next may be being written: not taken
         frames, _ = reader.take()
-        assert list(frames) == list(range(19, 27)) and reader.lost == 12
+        assert list(frames) == list(range(20, 27)) and reader.lost == 13
         ring.slots[(ring.ctl[native.RING_SEQ]) % 8, :4] = 0  # a slot put next without the wire's magic
         ring.ctl[native.RING_SEQ] += 1
         _put(ring, 28, 1028)
@@ -145,5 +146,51 @@ def test_the_rtc_takes_the_dm_states_from_the_ring_once_it_is_served_and_from_ze
         assert subs == ["subscribed", "closed", "subscribed"]
     finally:
         states.close()
+        ring.close()
+        shared.close()
+
+
+def test_a_served_ring_holds_seconds_of_its_stream() -> None:
+    assert shared_ring.slots_for(200_000) == 16384  # 5 kHz: 3.3 s
+    assert shared_ring.slots_for(1_000_000) == 4096  # 1 kHz: 4.1 s
+    assert shared_ring.slots_for(int(1e9 / 350)) == 2048  # 350 Hz: 5.9 s
+    assert shared_ring.slots_for(10**8) == shared_ring.MIN_SLOTS  # 10 Hz: never fewer than 1024
+    assert shared_ring.slots_for(0) == shared_ring.MIN_SLOTS  # no period given
+    assert shared_ring.slots_for(1_000) == shared_ring.MAX_SLOTS  # 1 MHz: never more than 32768
+    for period_ns in (100_000, 200_000, 1_000_000, 2_857_143, 10**8):
+        n = shared_ring.slots_for(period_ns)
+        assert n & (n - 1) == 0 and n * period_ns >= shared_ring.HOLD_S * 1e9
+
+
+def test_whole_datagrams_are_taken_a_limit_at_a_time_and_after_a_publish_stamp() -> None:
+    shared, ring = _ring("d", slots=16)
+    server = shared_ring.RingServer(shared, _address("d"))
+    try:
+        sent = []
+        for f in range(6):
+            payload, header = wire.encode(np.full(4, f, np.float32), f, 10, 20, 100 + f)
+            d = np.frombuffer(header + payload, np.uint8).copy()
+            native.ring_put(ring.slots, ring.lengths, ring.ctl, d, d.size, 10**9, 1, ring.signal_fd,
+                            ring.signal_address)
+            sent.append((payload, header))
+        reader = shared_ring.RingReader.attach(_address("d"), from_oldest=True)
+        assert reader.pending == 6
+        payload, headers, n, newest = reader.take_datagrams(limit=3, after_ns=100)  # frames 0-2, of them 1-2
+        assert (n, newest) == (2, 102) and reader.pending == 3
+        assert [s.frame for s in (wire.decode(p, a) for p, a in wire.split(payload, headers))] == [1, 2]
+        payload, headers, n, newest = reader.take_datagrams()
+        assert (payload, headers) == (b"".join(p for p, _ in sent[3:]), b"".join(h for _, h in sent[3:]))
+        assert (n, newest, reader.pending) == (3, 105, 0)
+        assert reader.take_datagrams() == (b"", b"", 0, 0)
+        assert shared_ring.RingReader.attach(_address("d"), same_as=reader) is reader  # the same ring
+        other, ring2 = _ring("e", slots=16)
+        server.close()
+        server = shared_ring.RingServer(other, _address("d"))  # a new sender at the address
+        fresh = shared_ring.RingReader.attach(_address("d"), same_as=reader)
+        assert fresh is not None and fresh is not reader
+        ring2.close()
+        other.close()
+    finally:
+        server.close()
         ring.close()
         shared.close()

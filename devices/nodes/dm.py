@@ -115,7 +115,7 @@ class DmNode:
                 shell.session, t.dm_command, shell.link_address(t.dm_command), self._state, self.dm.n_act,
                 self._cells, self.dm.layout.shape, self._max_age_ns or 0, period_ns,
                 poll_lead_ns(ctx.runtime.sched.dm_poll_us, period_ns), shell.batch_ns,
-                ctx.runtime.sched.rt_priority))
+                ctx.runtime.sched.rt_priority, cpus=ctx.loop_cpus))
         else:
             self._commands = shell.queue(t.dm_command, self._on_command, expect=("<f4", (self.dm.n_act,)),
                                          reject_nonfinite=True, check=self._fresh,

@@ -45,9 +45,6 @@ _STALE = len(native.REASONS)
 # serve()'s return: why it came back
 STOPPED, SILENT = 0, 1
 IDS = 64  # identities of the last datagrams, for the Zenoh thread's claims
-# the states' ring (native.Ring, shared with the RTC: rtc.transport.shared_ring): 1024 states, 0.2 s at 5 kHz,
-# for a reader that looks every 20 ms
-STATE_SLOTS = 1024
 
 
 @njit(nogil=True, cache=True)
@@ -183,11 +180,14 @@ class DmNativePath:
         The Zenoh copies' batch window (0: one message per state).
     realtime : int
         ``SCHED_FIFO`` priority of the command thread.
+    cpus : set of int, optional
+        The CPU the command thread moves to (``NodeContext.loop_cpus``: the loop's threads sharing one); None:
+        where the process runs.
     """
 
     def __init__(self, session: zenoh.Session, command_key: str, command_link: bytes, state_publisher, n_act: int,
                  cells: np.ndarray, state_shape: tuple[int, int], max_age_ns: int, period_ns: int, lead_ns: int,
-                 window_ns: int, realtime: int, start_thread=None) -> None:
+                 window_ns: int, realtime: int, start_thread=None, cpus: set[int] | None = None) -> None:
         from rtc.transport import sched  # noqa: PLC0415 - the node's scheduling helpers
         self._sched = sched
         self.key = command_key
@@ -213,12 +213,11 @@ class DmNativePath:
         self._state_address = native.sockaddr(link.address if link is not None else b"\0ghost-none")
         self.out = np.zeros(native.HEADER + 4 * self.grid.size, np.uint8)
         zpub = state_publisher.zenoh
-        # the states' ring in shared memory: the RTC reads their applied stamps from it (rtc.node.dm_states)
-        self._shared = shared_ring.SharedArrays("dm-state", STATE_SLOTS, self.out.size)
-        self.ring = native.Ring(lambda p, a: zpub.put(p, attachment=a), "dm/state", self.out.size, window_ns,
-                                slots=STATE_SLOTS, memory=self._shared.arrays)
-        self._ring_server = (shared_ring.RingServer(self._shared, shared_ring.ring_address(link.address))
-                             if link is not None else None)
+        # the states' ring in shared memory: the RTC reads their applied stamps from it (rtc.node.dm_states),
+        # the recorder the states (rtc.recording.rings)
+        self._served = shared_ring.ServedRing(lambda p, a: zpub.put(p, attachment=a), "dm/state", self.out.size,
+                                              window_ns, period_ns, link.address if link is not None else None)
+        self.ring = self._served.ring
         self.window_ns = window_ns
         self.mailbox = np.zeros(4, np.int64)
         self.mailbox_commands = np.zeros(n_act, np.float32)
@@ -227,7 +226,7 @@ class DmNativePath:
         self.ts = np.zeros(2, np.int64)
         self._ts_local = np.zeros(2, np.int64)
         self.max_age_ns, self.period_ns, self.lead_ns = max_age_ns, period_ns, lead_ns
-        self.realtime = realtime
+        self.realtime, self.cpus = realtime, cpus
         self.policy = "other"
         self._running = threading.Event()
         self.bus = Forwarder(session, command_key, command_link, self.id_ring)  # what only Zenoh brings
@@ -241,6 +240,7 @@ class DmNativePath:
     def _run(self) -> None:
         if self.realtime:
             self._sched.set_realtime(self.realtime)
+        self._sched.pin_thread(self.cpus)
         self.policy = self._sched.policy()
         self._running.set()
         while self.stop[0] == 0:
@@ -291,8 +291,5 @@ class DmNativePath:
         self._link.wake()
         self._thread.join(2.0)
         self.bus.close()
-        if self._ring_server is not None:
-            self._ring_server.close()
-        self.ring.close()
-        self._shared.close()
+        self._served.close()
         self._link.close()

@@ -113,7 +113,7 @@ class WfsNode:
             self._native = shell.track(WfsNativePath(
                 shell.session, t.dm_state, shell.link_address(t.dm_state), self._pub, linear,
                 np.flatnonzero(self.dm.layout), self.dm.layout.shape, self._dm[1], self.rate_hz,
-                self._pacer.epoch_ns, shell.batch_ns, realtime=ctx.runtime.sched.rt_priority))
+                self._pacer.epoch_ns, shell.batch_ns, realtime=ctx.runtime.sched.rt_priority, cpus=ctx.loop_cpus))
             self._native.warm_up()
         else:  # the state as each exposure starts: by the local link, read by the exposure thread itself
             self._dm_in = shell.pulled(t.dm_state, expect=dm_expect, reject_nonfinite=True)

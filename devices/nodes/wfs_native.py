@@ -22,16 +22,12 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-from numba import njit, types
+from numba import njit
 
 from calibration.matrices import mvm_f32
 from devices.linear_camera import LinearisedCamera, LinearReference, expose_gaussian
-from rtc.transport import local_link, native, sched, wire
+from rtc.transport import local_link, native, sched, shared_ring, wire
 from rtc.transport.inputs import Forwarder
-
-_clock_nanosleep = types.ExternalFunction("clock_nanosleep", types.int32(types.int32, types.int32, types.intp,
-                                                                         types.intp))
-TIMER_ABSTIME = 1
 
 # st: the loop's state and counters
 (ST_LAST, ST_SKIPPED, ST_PUBLISHED, ST_FLIP, ST_DM_FRAME, ST_DM_T_PUB, ST_VIA_LINK, ST_SUPERSEDED, ST_RECEIVED,
@@ -39,13 +35,6 @@ TIMER_ABSTIME = 1
 ST_LEN = 12
 IDS = 64
 EXPOSURE_JOIN_S = 2.0  # the exposure thread ends within a frame of the stop (a far deadline: within 50 ms)
-
-
-@njit(nogil=True, cache=True)
-def _sleep_until(t_ns: int, ts: np.ndarray) -> None:
-    ts[0] = t_ns // 1_000_000_000
-    ts[1] = t_ns % 1_000_000_000
-    _clock_nanosleep(native.CLOCK_REALTIME, TIMER_ABSTIME, ts.ctypes.data, 0)
 
 
 @njit(nogil=True, cache=True)
@@ -105,10 +94,10 @@ def expose_frames(stop: np.ndarray, period_ns: int, epoch_ns: int, st: np.ndarra
         st[ST_LAST] = k
         due = epoch_ns + k * period_ns
         while due - now > 50_000_000 and stop[0] == 0:  # a far deadline (the bench's epoch): stop is heard
-            _sleep_until(now + 50_000_000, sleep_ts)
+            native.sleep_until(now + 50_000_000, sleep_ts)
             now = native.now_ns(ts)
         if due > now:
-            _sleep_until(due, sleep_ts)
+            native.sleep_until(due, sleep_ts)
         if stop[0] != 0:
             break
         t_exposure = native.now_ns(ts)
@@ -161,13 +150,16 @@ class WfsNativePath:
         The Zenoh copies' batch window (0: one message per frame).
     realtime : int
         ``SCHED_FIFO`` priority of the exposure thread (0: not real-time).
+    cpus : set of int, optional
+        The CPU the exposure thread moves to (``NodeContext.loop_cpus``: the loop's threads sharing one); None:
+        where the process runs.
     """
 
     def __init__(self, session, state_key: str, state_link: bytes, frame_publisher, linear: LinearisedCamera,
                  cells: np.ndarray, dm_shape: tuple[int, int], commands: np.ndarray, rate_hz: float, epoch_ns: int,
-                 window_ns: int, realtime: int = 0) -> None:
+                 window_ns: int, realtime: int = 0, cpus: set[int] | None = None) -> None:
         self.linear = linear
-        self.realtime = realtime
+        self.realtime, self.cpus = realtime, cpus
         d = linear.detector
         self._noise = (bool(d.photon_noise), float(d.read_noise_e), float(d.gain_e_per_adu), float(d.bias_adu),
                        float(d.full_scale_adu))
@@ -205,9 +197,12 @@ class WfsNativePath:
         self._out_fd = link.fileno() if link is not None else -1
         self._out_address = native.sockaddr(link.address if link is not None else b"\0ghost-none")
         zpub = frame_publisher.zenoh
-        self.ring = native.Ring(lambda p, a: zpub.put(p, attachment=a), "wfs/frame", self.out.size, window_ns)
-        self.window_ns = window_ns
         self.period_ns, self.epoch_ns = int(round(1e9 / rate_hz)), epoch_ns
+        # the frames' ring in shared memory, which the recorder reads (rtc.recording.rings)
+        self._served = shared_ring.ServedRing(lambda p, a: zpub.put(p, attachment=a), "wfs/frame", self.out.size,
+                                              window_ns, self.period_ns, link.address if link is not None else None)
+        self.ring = self._served.ring
+        self.window_ns = window_ns
         self.stop = np.zeros(1, np.int64)
         self.ts, self.sleep_ts = np.zeros(2, np.int64), np.zeros(2, np.int64)
         self._ref_lock = threading.Lock()
@@ -245,6 +240,7 @@ class WfsNativePath:
 
         def expose() -> None:
             sched.set_realtime(self.realtime)
+            sched.pin_thread(self.cpus)
             try:
                 self._expose()
             except BaseException as exc:  # noqa: BLE001 - raised again on the node's main thread
@@ -285,7 +281,7 @@ class WfsNativePath:
     def close(self) -> None:
         self.stop[0] = 1
         self.bus.close()
-        self.ring.close()
+        self._served.close()
         self._link.close()
 
     @property

@@ -128,9 +128,9 @@ class DmStates:
     def _map(self, replacing: RingReader | None) -> None:
         """Map the ring the DM serves now in place of ``replacing`` (None: Zenoh's), if it serves one and
         ``replacing`` is still the reader (``dm_gone`` may have dropped it meanwhile)."""
-        fresh = RingReader.attach(self.address)
-        if fresh is None:
-            return
+        fresh = RingReader.attach(self.address, same_as=replacing)
+        if fresh is None or fresh is replacing:
+            return  # nobody serves one, or the same ring (a DM that only went quiet)
         with self._lock:
             if self._reader is not replacing:
                 return

@@ -47,7 +47,7 @@ from numba.extending import overload
 
 from rtc import kernels
 from rtc.laws import predictive
-from rtc.transport import local_link, native, sched, wire
+from rtc.transport import local_link, native, sched, shared_ring, wire
 from rtc.transport.inputs import Forwarder
 
 log = logging.getLogger(__name__)
@@ -448,11 +448,14 @@ class RtcNativePath:
         ``SCHED_FIFO`` priority of the frame thread.
     stamp_rows : int
         Frames' latency stamps kept until Python takes them.
+    cpus : set of int, optional
+        The CPU the frame thread moves to (``NodeContext.loop_cpus``: the loop's threads sharing one); None:
+        where the process runs.
     """
 
     def __init__(self, session, frame_key: str, frame_link: bytes, command, frame_shape: tuple[int, ...],
                  n_act: int, period_ns: int, lead_ns: int, window_ns: int, realtime: int,
-                 stamp_rows: int = 8192) -> None:
+                 stamp_rows: int = 8192, cpus: set[int] | None = None) -> None:
         self.key = frame_key
         self._link = local_link.LinkReceiver(frame_link, timeout_s=0.02)
         self.rows = np.zeros((2, 1 << 16), np.uint8)
@@ -476,12 +479,17 @@ class RtcNativePath:
         self.cmd_shape[0], self.cmd_shape[1] = 1, n_act
         self.cmd_out = np.zeros(native.HEADER + 4 * n_act, np.uint8)
         zpub = command.zenoh
-        self.ring = native.Ring(lambda p, a: zpub.put(p, attachment=a), "dm/command", self.cmd_out.size, window_ns)
+        # the commands' ring in shared memory, which the recorder reads (rtc.recording.rings)
+        self._served = shared_ring.ServedRing(lambda p, a: zpub.put(p, attachment=a), "dm/command",
+                                              self.cmd_out.size, window_ns, period_ns,
+                                              link.address if link is not None else None)
+        self.ring = self._served.ring
         self.window_ns = window_ns
         self.stop = np.zeros(1, np.int64)
         self.ts = np.zeros(2, np.int64)
         self._ts_python = np.zeros(2, np.int64)
-        self.period_ns, self.lead_ns, self.realtime = period_ns, lead_ns, realtime
+        self.period_ns, self.lead_ns, self.realtime, self.cpus = period_ns, lead_ns, realtime, cpus
+        self.thread_cpus: str | None = None  # the CPUs the frame thread runs on (set by it)
         self.policy = "other"
         self.reviews = Reviews(n_act)
         self.bus = Forwarder(session, frame_key, frame_link, self.id_ring)  # what only Zenoh brings
@@ -559,7 +567,8 @@ class RtcNativePath:
         def run() -> None:
             if self.realtime:
                 sched.set_realtime(self.realtime)
-            self.policy = sched.policy()
+            sched.pin_thread(self.cpus)
+            self.policy, self.thread_cpus = sched.policy(), sched.cpus()
             while self.stop[0] == 0:
                 try:
                     turn(self)
@@ -670,5 +679,5 @@ class RtcNativePath:
             self._thread.join(2.0)
         self.reviews.close()
         self.bus.close()
-        self.ring.close()
+        self._served.close()
         self._link.close()

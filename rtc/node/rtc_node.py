@@ -95,7 +95,7 @@ class RtcNode:
             native = frames = shell.track(RtcNativePath(
                 shell.session, t.wfs_frame, shell.link_address(t.wfs_frame), command, frame_shape,
                 int(calibration.flat.size), period_ns, self._poll_lead_ns(), shell.batch_ns,
-                ctx.runtime.sched.rt_priority))
+                ctx.runtime.sched.rt_priority, cpus=ctx.loop_cpus))
         else:
             frames = shell.queue(t.wfs_frame, self.path.on_frame, reject_nonfinite=True, check=self.path.check,
                                  realtime=ctx.runtime.sched.rt_priority)  # lockstep, or no local link

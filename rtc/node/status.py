@@ -130,6 +130,7 @@ class Reporter:
                   **residuals,
                   "budget_us": self.settings.budget.model_dump(),
                   "calibration": self.control.calibration_source, "frame_sched": self.frames.policy,
+                  "frame_cpus": getattr(self.frames, "thread_cpus", None),
                   **self._shell_state(), "cpus": sched.cpus(), "last_divergence": p.last_divergence}
         status["latency"] = summarise_stamps(stamps)
         return status

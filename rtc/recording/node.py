@@ -17,7 +17,8 @@ from typing import Any
 from rtc.recording.storage import RecordingWriter
 
 from rtc.recording.recorder import Recorder
-from rtc.transport import sched
+from rtc.transport import sched, shared_ring
+from rtc.transport.runtime import recording_compression
 from rtc.transport.shell import NodeContext, Shell, rate_since
 
 
@@ -50,9 +51,14 @@ class RecorderNode:
             raise ValueError("the recorder node needs a recording path")
         self.ctx = ctx
         self.path = free_path(ctx.record)
-        self.recorder = Recorder(RecordingWriter(self.path), flush_interval_s=0.5)
+        compression = recording_compression(ctx.runtime.recorder, ctx.rate_hz)
+        self.recorder = Recorder(RecordingWriter(self.path, compression=compression), flush_interval_s=0.5)
         toml = config_toml
-        self.recorder.start(shell.session, [shell.topics.everything])
+        t = shell.topics
+        # the loop's compiled streams from their senders' shared rings, where they go by local links
+        rings = [(key, shared_ring.ring_address(shell.link_address(key)))
+                 for key in (t.wfs_frame, t.dm_command, t.dm_state)] if shell.links else []
+        self.recorder.start(shell.session, [t.everything], rings=rings)
         self.recorder.add_metadata("bench", {"config_json": config_json, "config_toml": toml,
                                              "root": ctx.root, "clock": ctx.runtime.clock.value,
                                              "loop_rate_hz": repr(ctx.rate_hz),
@@ -67,7 +73,8 @@ class RecorderNode:
         stop.wait()
 
     def describe(self) -> dict[str, Any]:
-        return {"path": str(self.path), "keys": [self.ctx.topics.everything]}
+        return {"path": str(self.path), "keys": [self.ctx.topics.everything],
+                "compression": self.recorder.writer.compression}
 
     def state(self) -> dict[str, Any]:
         stats = self.recorder.stats()

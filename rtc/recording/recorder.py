@@ -12,6 +12,13 @@ publishers dropped samples for it). The writer thread also owns every file
 operation (metadata and attachments are queued too) and ends the current
 chunk every ``flush_interval_s``, which bounds what a SIGKILL can lose.
 
+On one host the loop's three compiled streams (WFS frames, DM commands, DM
+states) are taken from their senders' shared rings instead, once served
+(``rings`` of :meth:`Recorder.start`, :mod:`rtc.recording.rings`): their
+Zenoh copies came on threads a 5 kHz loop starves, and were lost by the
+thousand before they reached this queue. The rings' batches go through the
+same queue and writer; a ring waits while the queue is full instead of dropping.
+
 The queue is bounded (``max_queued`` samples, a batch counting as its
 samples, about 2 s of every stream at 5 kHz, and what is queued at a stop
 is written within seconds): a writer that cannot keep up (at 5 kHz on two
@@ -47,6 +54,7 @@ from typing import Any
 import zenoh
 
 from rtc.transport import bus, keys, wire
+from rtc.recording.rings import RingTaps
 from rtc.recording.storage import RecordingWriter
 
 log = logging.getLogger(__name__)
@@ -122,15 +130,21 @@ class Recorder:
         self._stopping = False
         self._thread: threading.Thread | None = None
         self._closed = False
+        self._rings: RingTaps | None = None
 
-    def start(self, session: zenoh.Session, key_exprs: Sequence[str] = (keys.ALL,)) -> None:
-        """Open the file, start the writer thread and subscribe to ``key_exprs``."""
+    def start(self, session: zenoh.Session, key_exprs: Sequence[str] = (keys.ALL,),
+              rings: Sequence[tuple[str, bytes]] = ()) -> None:
+        """Open the file, start the writer thread and subscribe to ``key_exprs``; ``rings``: the streams
+        (key, shared ring's address) to take from their senders' shared rings once served
+        (:mod:`rtc.recording.rings`)."""
         if self._thread is not None or self._closed:
             raise RuntimeError("recorder already started")
         self.writer.open()
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._thread.start()
         self._session = session
+        if rings:
+            self._rings = RingTaps(rings, self._queue_batch, self._room, time.time_ns())
         for key_expr in key_exprs:
             sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(self.capacity))
             thread = threading.Thread(target=self._receive, args=(sub,), name=f"recorder-receive {key_expr}",
@@ -149,14 +163,30 @@ class Recorder:
             if zs.kind == zenoh.SampleKind.PUT:
                 att = zs.attachment
                 att = None if att is None else att.to_bytes()
+                key = str(zs.key_expr)
                 n = samples_of(att)
+                tap = self._rings.get(key) if self._rings is not None and att is not None else None
+                if tap is not None:
+                    with tap.lock:
+                        if not tap.admit(att):
+                            continue  # its shared ring is recorded instead
                 if att is not None and self._queued >= self.max_queued:
                     # a stream's sample or batch; JSON (events, telemetry) is always kept
-                    self._drop(str(zs.key_expr), n)
+                    self._drop(key, n)
                     continue
                 with self._count_lock:
                     self._queued += n
-                self._queue.put((_SAMPLE, str(zs.key_expr), zs.payload.to_bytes(), att, t_recv))
+                self._queue.put((_SAMPLE, key, zs.payload.to_bytes(), att, t_recv))
+
+    def _queue_batch(self, key: str, payload: bytes, headers: bytes, n: int, log_ns: int) -> None:
+        """Queue ``n`` samples of a shared ring as one batch (their log times: their ``t_pub``)."""
+        with self._count_lock:
+            self._queued += n
+        self._queue.put((_SAMPLE, key, payload, headers, log_ns))
+
+    def _room(self) -> int:
+        """How many more samples the queue takes before the receivers drop."""
+        return self.max_queued - self._queued
 
     def _drop(self, key: str, n: int = 1) -> None:
         """A message of ``n`` samples the full queue cannot take: counted per key, logged at most every 5 s."""
@@ -193,7 +223,8 @@ class Recorder:
                 self.writer.add_metadata("recorder", {
                     "dropped_json": json.dumps(dict(sorted(self.dropped.items()))),
                     "unwritten_json": json.dumps(dict(sorted(self.unwritten.items()))),
-                    "rejected_json": json.dumps(self.rejects.as_dict())})
+                    "rejected_json": json.dumps(self.rejects.as_dict()),
+                    "rings_json": json.dumps(self._rings.describe() if self._rings is not None else {})})
             except Exception:  # noqa: BLE001 - the file must still be finished
                 log.exception("could not write the recorder's counts")
             self.writer.close()
@@ -263,7 +294,8 @@ class Recorder:
         """Counts of received, written and rejected messages, and the queue depth."""
         return {"received": self.received, "written": self.written, "queued": self._queued,
                 "dropped": dict(sorted(self.dropped.items())), "unwritten": dict(sorted(self.unwritten.items())),
-                "rejected": self.rejects.as_dict()}
+                "rejected": self.rejects.as_dict(),
+                "rings": self._rings.describe() if self._rings is not None else {}}
 
     def close(self, drain_s: float = DRAIN_S) -> None:
         """Stop subscribing, write what is queued for at most ``drain_s``, count the rest, finish the file."""
@@ -276,6 +308,11 @@ class Recorder:
             if not thread.is_alive():
                 sub.undeclare()
         self._subscribers.clear()
+        if self._rings is not None:
+            self._rings.close()  # a last pass: what the rings still hold is queued
+            for key, tap in self._rings.describe().items():
+                if tap["lost"]:  # overwritten before the recorder read them: it fell behind
+                    self.dropped[key] = self.dropped.get(key, 0) + int(tap["lost"])
         self._closed = True
         if self._thread is not None:
             self._drain_deadline = time.monotonic() + drain_s

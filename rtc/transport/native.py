@@ -43,6 +43,9 @@ _sendto = types.ExternalFunction("sendto", types.intp(types.int32, types.intp, t
                                                       types.intp, types.uint32))
 _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
 _ppoll = types.ExternalFunction("ppoll", types.int32(types.intp, types.uint64, types.intp, types.intp))
+_clock_nanosleep = types.ExternalFunction("clock_nanosleep", types.int32(types.int32, types.int32, types.intp,
+                                                                         types.intp))
+TIMER_ABSTIME = 1
 
 MSG_DONTWAIT = 0x40
 CLOCK_REALTIME = 0
@@ -70,6 +73,14 @@ _MAGIC = np.frombuffer(wire.MAGIC, np.uint8).copy()
 META_SIZE, META_CODE, META_NDIM, META_SHAPE, META_FRAME, META_T_EXP, META_T_READ, META_T_PUB, META_T_AUX = (
     0, 1, 2, 3, 7, 8, 9, 10, 11)
 META_LEN = 12
+
+
+@njit(nogil=True, cache=True)
+def sleep_until(t_ns: int, ts: np.ndarray) -> None:
+    """Sleep until the wall-clock time ``t_ns`` (CLOCK_REALTIME, absolute), ``ts`` an int64 pair to use."""
+    ts[0] = t_ns // 1_000_000_000
+    ts[1] = t_ns % 1_000_000_000
+    _clock_nanosleep(CLOCK_REALTIME, TIMER_ABSTIME, ts.ctypes.data, 0)
 
 
 @njit(nogil=True, cache=True)
@@ -502,6 +513,7 @@ def unseen(att: np.ndarray, id_ring: np.ndarray, out: np.ndarray) -> int:
 # --- the Zenoh copies of a stream sent in compiled code: a ring the sender writes, a thread that publishes it
 
 RING_SEQ, RING_SIGNALLED, RING_T_FIRST = 0, 1, 2  # Ring.ctl: samples put, put when last signalled, first since
+COPIES_DEPTH = 256  # the most samples one turn of a ring's publisher sends as Zenoh copies
 
 
 @njit(nogil=True, cache=True)
@@ -567,12 +579,14 @@ class Ring:
     window), wakes the publisher with an empty datagram on a socket of the ring's own. The publisher
     (:meth:`run`) publishes what was put since its last turn as one batch message (one sample: a message of
     its own), and on its own every ``window_ns`` or 20 ms, what a stream that went quiet left. Samples the
-    publisher fell more than ``len(slots)`` behind on are lost and counted in ``dropped``. ``memory``: the
-    three arrays (``ctl``, ``lengths``, ``slots``) to use, e.g. shared ones another process reads
-    (:class:`rtc.transport.shared_ring.SharedArrays`).
+    publisher fell more than ``depth`` samples behind on are lost to the copies and counted in ``dropped``
+    (``depth``: ``len(slots)`` or :data:`COPIES_DEPTH`, whichever is less, so that a publisher starved for a
+    while sends no batch larger than that). ``memory``: the three arrays (``ctl``, ``lengths``, ``slots``) to
+    use, e.g. shared ones another process reads (:class:`rtc.transport.shared_ring.SharedArrays`), which may
+    hold many more samples than the copies need.
     """
 
-    def __init__(self, publish, name: str, slot_bytes: int, window_ns: int, slots: int = 256,
+    def __init__(self, publish, name: str, slot_bytes: int, window_ns: int, slots: int = COPIES_DEPTH,
                  memory: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
         self.publish, self.name, self.window_ns = publish, name, window_ns
         if memory is None:
@@ -609,13 +623,13 @@ class Ring:
         if seq == self._done or quiet_ns and time.time_ns() - int(self.ctl[RING_T_FIRST]) < quiet_ns:
             return
         k = len(self.slots)
-        start = max(self._done, seq - k)
+        start = max(self._done, seq - min(k, COPIES_DEPTH))
         items = []
         for s in range(start, seq):
             slot = s % k
             n = int(self.lengths[slot])
             items.append((self.slots[slot, HEADER:n].tobytes(), self.slots[slot, :HEADER].tobytes()))
-        overwritten = max(0, int(self.ctl[RING_SEQ]) - k - start)  # put again while being copied
+        overwritten = max(0, int(self.ctl[RING_SEQ]) + 1 - k - start)  # put again (or being put) while copied
         self.dropped += start - self._done + overwritten
         items = items[overwritten:]
         self._done = seq

@@ -111,6 +111,38 @@ class SciNodeConfig(_Frozen):
                                 description="wavefronts integrated per second (real time; lockstep: every tick)")
 
 
+class Compression(str, Enum):
+    """The recording's chunk compression (``runtime.recorder.compression``)."""
+
+    auto = "auto"
+    lz4 = "lz4"
+    zstd = "zstd"
+    none = "none"
+
+
+AUTO_COMPRESSION_MAX_HZ = 1000.0
+
+
+class RecorderNodeConfig(_Frozen):
+    """How the recorder node writes.
+
+    ``compression``: ``auto`` is lz4 at loop rates up to :data:`AUTO_COMPRESSION_MAX_HZ` and none above.
+    On the loop's streams (photon-noise frames, float32 commands and states) lz4 saves about a quarter of
+    the file and costs 1.6 times the writer's time per sample; at 5 kHz on two cores that time decides
+    whether the recorder keeps every frame (docs/performance.md).
+    """
+
+    compression: Compression = Field(Compression.auto, description="chunk compression: auto (lz4 up to 1 kHz, "
+                                                                   "none above), lz4, zstd or none")
+
+
+def recording_compression(recorder: RecorderNodeConfig, rate_hz: float) -> str:
+    """The compression a recording at loop rate ``rate_hz`` is written with."""
+    if recorder.compression is Compression.auto:
+        return "lz4" if rate_hz <= AUTO_COMPRESSION_MAX_HZ else "none"
+    return recorder.compression.value
+
+
 class SupervisorConfig(_Frozen):
     open_loop_s: float = Field(2.0, ge=0.0, description="open loop before closing (--loop closed)")
     start_timeout_s: float = Field(60.0, gt=0.0, description="longest wait for a node's liveliness")
@@ -118,7 +150,8 @@ class SupervisorConfig(_Frozen):
 
 
 class Isolation(str, Enum):
-    """Whether the RTC gets a CPU of its own (``SchedConfig.isolate_rtc``).
+    """Whether the RTC gets a CPU of its own (``SchedConfig.isolate_rtc``); also whether the loop's threads
+    share one (``SchedConfig.share_loop_cpu``).
 
     ``auto`` isolates it at loop rates up to :data:`AUTO_ISOLATION_MAX_HZ`. On
     2 CPUs the other nodes then share one. Measured on the 2-CPU development
@@ -142,6 +175,13 @@ def isolates_rtc(sched: SchedConfig, rate_hz: float) -> bool:
     """Whether the RTC runs on a CPU of its own at this loop rate."""
     return sched.isolate_rtc is Isolation.on or (sched.isolate_rtc is Isolation.auto
                                                  and rate_hz <= AUTO_ISOLATION_MAX_HZ)
+
+
+def shares_loop_cpu(sched: SchedConfig, rate_hz: float) -> bool:
+    """Whether the loop's three compiled threads share one CPU at this loop rate (never with the RTC isolated)."""
+    if isolates_rtc(sched, rate_hz):
+        return False
+    return sched.share_loop_cpu is Isolation.on or sched.share_loop_cpu is Isolation.auto
 
 
 class SchedConfig(_Frozen):
@@ -181,6 +221,17 @@ class SchedConfig(_Frozen):
     ``cyclictest`` and real-time tuning profiles do, at the cost of idle CPUs
     running hot while the bench is up.
 
+    With ``share_loop_cpu`` (at rates where the RTC is not isolated) the
+    loop's three compiled threads, the WFS exposure, the RTC's frame thread
+    and the DM's command thread, run together on ``rtc_cpu``. They hand each
+    frame on in turn (frame, command, state), so they need one CPU, not
+    three; on one CPU each hand-over wakes a thread there instead of
+    interrupting another CPU, which on this kind of virtual machine is much
+    of a hand-over's cost. The SLM, whose thread runs at the loop's priority,
+    runs on the other CPUs; every other thread may use the loop CPU's idle
+    time, which the loop's threads take back at once. At 5 kHz on 2 CPUs that
+    left the recorder enough CPU to keep the loop's streams (docs/performance.md).
+
     With ``recorder_idle`` the recorder runs ``SCHED_IDLE`` on every CPU,
     the RTC's included: it takes only CPU time no other thread of the
     machine wants, and it uses the idle time an isolated RTC leaves on its
@@ -198,7 +249,12 @@ class SchedConfig(_Frozen):
     isolate_rtc: Isolation = Field(Isolation.auto, description="the RTC process alone on rtc_cpu, every other "
                                                                "node on the other CPUs (auto: at loop rates up "
                                                                "to 1 kHz)")
-    rtc_cpu: int = Field(-1, ge=-1, description="CPU of the RTC when isolated; -1 = the highest one")
+    share_loop_cpu: Isolation = Field(Isolation.auto, description="where the RTC is not isolated: the loop's "
+                                                                  "three compiled threads together on rtc_cpu, "
+                                                                  "the SLM on the other CPUs (auto: on; off: "
+                                                                  "every thread on every CPU)")
+    rtc_cpu: int = Field(-1, ge=-1, description="CPU of the RTC when isolated, and of the loop's threads when "
+                                                "they share one; -1 = the highest one")
     rtc_poll_us: int = Field(400, ge=0, le=100_000,
                              description="RTC isolated: busy-wait for each WFS frame from this long before "
                                          "it is due (at most 40 % of a period), keeping the command "
@@ -224,6 +280,7 @@ class RuntimeConfig(_Frozen):
     dm: DmNodeConfig = DmNodeConfig()
     wfs: WfsNodeConfig = WfsNodeConfig()
     sci: SciNodeConfig = SciNodeConfig()
+    recorder: RecorderNodeConfig = RecorderNodeConfig()
     supervisor: SupervisorConfig = SupervisorConfig()
     sched: SchedConfig = SchedConfig()
     malloc_trim_s: float = Field(10.0, ge=0.0, description="every this many seconds each node hands its freed "

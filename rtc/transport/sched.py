@@ -150,23 +150,67 @@ def policy() -> str:
 ZENOH_THREAD_PREFIXES = ("app-", "acc-", "tx-", "rx-", "net-")
 
 
-def cpu_plan(node: str, isolate_rtc: bool, rtc_cpu: int = -1) -> set[int] | None:
-    """The CPUs node ``node`` runs on when the RTC has a CPU of its own; None to leave it alone.
+# the CPUs this process could use when it started (a node pins itself to some of them, then asks where its
+# loop's threads go: chosen_cpu)
+_STARTED_ON = frozenset(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else frozenset()
 
-    The RTC gets ``rtc_cpu`` (-1: the highest CPU this process may use), every other node the
-    rest. None where isolation is off, impossible (fewer than 2 CPUs) or ``rtc_cpu`` is not usable.
-    """
-    if not isolate_rtc or not hasattr(os, "sched_getaffinity"):
+
+def chosen_cpu(rtc_cpu: int = -1) -> int | None:
+    """The CPU set apart for the RTC or the loop's threads: ``rtc_cpu`` (-1: the highest CPU this process
+    could use when it started); None where that is impossible (fewer than 2 CPUs) or ``rtc_cpu`` is not
+    usable."""
+    if not _STARTED_ON:
         return None
-    available = os.sched_getaffinity(0)
+    available = _STARTED_ON
     chosen = rtc_cpu if rtc_cpu >= 0 else max(available)
     if len(available) < 2 or chosen not in available:
         if "rtc_cpu" not in _warned:
             _warned.add("rtc_cpu")
-            log.warning("no CPU of its own for the RTC (CPU %d of %s): every node shares every CPU",
+            log.warning("no CPU of its own for the RTC or the loop (CPU %d of %s): every node shares every CPU",
                         chosen, sorted(available))
         return None
-    return {chosen} if node == "rtc" else available - {chosen}
+    return chosen
+
+
+OFF_LOOP_CPU = ("slm",)  # nodes whose own threads run at the loop threads' priority
+
+
+def cpu_plan(node: str, isolate_rtc: bool, rtc_cpu: int = -1, share_loop: bool = False) -> set[int] | None:
+    """The CPUs node ``node`` runs on; None to leave it alone.
+
+    With ``isolate_rtc`` the RTC gets :func:`chosen_cpu`, every other node the rest. With ``share_loop``
+    (and the RTC not isolated) the loop's threads move to the chosen CPU themselves (:func:`loop_cpus`,
+    :func:`pin_thread`); the nodes of :data:`OFF_LOOP_CPU`, whose threads run at the loop's priority and so
+    would hold that CPU when a loop thread wakes, get the rest; every other thread may use the chosen CPU's
+    idle time, since the loop's threads take it from them at once. None where neither is on, for a node
+    left alone, or where :func:`chosen_cpu` is.
+    """
+    if not (isolate_rtc or share_loop):
+        return None
+    chosen = chosen_cpu(rtc_cpu)
+    if chosen is None:
+        return None
+    if isolate_rtc:
+        return {chosen} if node == "rtc" else set(_STARTED_ON) - {chosen}
+    return set(_STARTED_ON) - {chosen} if node in OFF_LOOP_CPU else None
+
+
+def loop_cpus(share_loop: bool, rtc_cpu: int = -1) -> set[int] | None:
+    """The CPU the loop's compiled threads run on together (``share_loop``); None: where their process runs."""
+    chosen = chosen_cpu(rtc_cpu) if share_loop else None
+    return None if chosen is None else {chosen}
+
+
+def pin_thread(cpus: set[int] | None) -> bool:
+    """The calling thread on ``cpus`` only (None: left alone); False if refused."""
+    if not cpus or not hasattr(os, "sched_setaffinity"):
+        return False
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError as exc:
+        _warn_once(f"CPU affinity {sorted(cpus)}", exc, "running where its process runs")
+        return False
+    return True
 
 
 def pin_process(cpus: set[int]) -> bool:

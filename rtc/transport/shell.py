@@ -32,7 +32,7 @@ import zenoh
 
 from rtc.transport import bus, keys, local_link, memory, native, sched, wire
 from rtc.transport.inputs import LatestSample, PulledLink, SampleQueue
-from rtc.transport.runtime import Clock, RuntimeConfig
+from rtc.transport.runtime import Clock, RuntimeConfig, shares_loop_cpu
 
 # on this signal a node writes every thread's stack to its log (faulthandler): the supervisor sends it to a
 # node that did not stop on SIGTERM before it kills it, so that the log says where the node was
@@ -96,6 +96,15 @@ class NodeContext:
     @property
     def lockstep(self) -> bool:
         return self.runtime.clock is Clock.lockstep
+
+    @property
+    def loop_cpus(self) -> set[int] | None:
+        """The CPU the loop's compiled threads move to (``runtime.sched.share_loop_cpu``); None: they stay
+        where their process runs."""
+        if self.lockstep:
+            return None
+        s = self.runtime.sched
+        return sched.loop_cpus(shares_loop_cpu(s, self.rate_hz), s.rtc_cpu)
 
 
 class Node(Protocol):

@@ -22,7 +22,7 @@ from pathlib import Path
 from calibration.fits import CalibrationFileError
 from devices.config import make_wfs_optics
 from rtc.transport.bus import NODE_RUNTIME, BusConfig
-from rtc.transport.runtime import cube_frames, isolates_rtc, use_linear_camera
+from rtc.transport.runtime import cube_frames, isolates_rtc, shares_loop_cpu, use_linear_camera
 from rtc.transport.sched import cpu_plan, pin_process, set_idle, set_nice
 from rtc.transport.shell import STACKS_SIGNAL, Node, NodeContext, Shell, run_node
 from tools.assembly import build, memtrace
@@ -183,7 +183,8 @@ def node_main(name: str, cfg: BenchConfig, ctx: NodeContext, threads: int = 1) -
     blas_threads(threads)
     os.environ.setdefault("ZENOH_RUNTIME", NODE_RUNTIME)  # read when the session opens; the user's wins
     sched = cfg.runtime.sched
-    cpus = cpu_plan(name, isolates_rtc(sched, cfg.loop.rate_hz), sched.rtc_cpu)
+    cpus = cpu_plan(name, isolates_rtc(sched, cfg.loop.rate_hz), sched.rtc_cpu,
+                    shares_loop_cpu(sched, cfg.loop.rate_hz) and not ctx.lockstep)
     if name == "recorder" and sched.recorder_idle:
         cpus = None  # every CPU, the RTC's too, at SCHED_IDLE (set below)
     if cpus is not None:

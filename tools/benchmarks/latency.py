@@ -17,11 +17,16 @@ host; each rate carries its figures as ``ratios`` to that floor. With
 and ``recording`` gives, per loop stream, the fraction of its frames the
 recording kept (``ghost info``'s table). With ``monitor`` a ``ghost monitor``
 and headless Chromium on its page run beside each rate, and the DM's
-watchdog trips are counted (``dm_watchdog_trips``). Prints JSON.
+watchdog trips are counted (``dm_watchdog_trips``). Through each measured
+window a compiled thread at the top real-time priority watches the loop's
+CPU for the host's stalls (:mod:`tools.benchmarks.stalls`): ``host_stalls``
+says how many and how long, and which of the frames not handled and of the
+compute overruns they explain, from the window's ``rtc/latency`` rows. Prints JSON.
 """
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 import threading
@@ -30,15 +35,20 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from rtc.transport import bus
+import numpy as np
+
+from rtc.transport import bus, sched
+from rtc.transport.runtime import isolates_rtc, shares_loop_cpu
 
 from tools.benchmarks.floor import measure_floor, ratios
 from tools.benchmarks.jitter import measure_wakeups
+from tools.benchmarks.stalls import StallWatch, attribute
 from tools.benchmarks.monitor_load import MonitorUnavailable, attached_monitor
 from tools.assembly.config import BenchConfig
 from tools.ops.up import STATE_TIMEOUT_S, BenchRun, Progress, UpOptions, counter_change, rss_mb, state_errors
 
 Log = Callable[[str], None]
+FINAL_ROWS_S = 0.5  # after the window, the wait for its last rtc/latency rows (published once final)
 
 
 def integrator_limit(rate_hz: float, chain_s: float) -> float:
@@ -68,13 +78,22 @@ def _loadavg() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def kept(summary: dict[str, Any]) -> dict[str, Any]:
-    """Per loop stream of a recording's summary: frames expected, kept, and the fraction kept."""
+def kept(summary: dict[str, Any], recorder: dict[str, str] | None = None) -> dict[str, Any]:
+    """Per loop stream of a recording's summary: frames expected, missing, and the fraction kept; with the
+    recording's ``recorder`` metadata, how many of the missing the recorder itself dropped (it fell behind,
+    or stopped writing at the end) and how many never reached it (never sent, or lost on the way)."""
+    lost: dict[str, int] = {}
+    for name in ("dropped_json", "unwritten_json"):
+        for key, n in json.loads((recorder or {}).get(name, "{}")).items():
+            lost[key] = lost.get(key, 0) + int(n)
     out = {}
     for topic, entry in summary["topics"].items():
         if "expected" in entry:
             out[topic] = {"expected": entry["expected"], "missing": entry["missing"],
                           "kept_fraction": 1.0 - entry["missing_fraction"]}
+            if recorder is not None:
+                dropped = min(lost.get(topic, 0), entry["missing"])
+                out[topic] |= {"recorder_dropped": dropped, "never_reached_recorder": entry["missing"] - dropped}
     return out
 
 
@@ -86,13 +105,23 @@ def _ask(run: BenchRun, verb: str, tries: int = 3, timeout_s: float = 10.0) -> A
     return run.control(verb, timeout_s=timeout_s)
 
 
+def stall_cpu(cfg: BenchConfig, rate_hz: float) -> int | None:
+    """The CPU the host-stall watch runs on: the isolated RTC's, or the loop threads' (None: any)."""
+    s = cfg.runtime.sched
+    if isolates_rtc(s, rate_hz) or shares_loop_cpu(s, rate_hz):
+        return sched.chosen_cpu(s.rtc_cpu)
+    return None
+
+
 def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: float, stop: threading.Event,
                  root: str, log: Log, progress: Progress | None = None,
-                 record: Path | None = None, monitor: bool = False) -> dict[str, Any]:
+                 record: Path | None = None, monitor: bool = False, stall_watch: bool = True) -> dict[str, Any]:
     """One rate: the bench up, loop closed, ``duration_s`` measured after ``warmup_s``.
 
     ``monitor``: ``ghost monitor`` and headless Chromium on its page run through the warm-up and
-    the measured window (:mod:`tools.benchmarks.monitor_load`).
+    the measured window (:mod:`tools.benchmarks.monitor_load`). ``stall_watch``: the host's stalls
+    watched on the loop's CPU through the window, and the misses and overruns they explain counted apart
+    (:mod:`tools.benchmarks.stalls`).
     """
     gain = stable_gain(rate_hz, cfg.loop.gain)
     c = cfg.with_changes(loop={"rate_hz": rate_hz, "gain": gain}, runtime={"clock": "realtime"})
@@ -110,27 +139,49 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         if opened_in_warmup:  # it diverged (reported below); measure the closed loop anyway
             _ask(run, "close")
         _ask(run, "reset")
+        rows: list[list[int]] = []  # the frames' stamps (rtc/latency), for what the host's stalls explain
+        t_window_ns = time.time_ns()
+
+        def on_rows(message: bus.JsonMessage | None, _reason: Any) -> None:
+            value = message.value if message is not None else None
+            if isinstance(value, dict) and isinstance(value.get("rows"), list):
+                rows.extend(value["rows"])
+
+        latency_rows = bus.subscribe_json(run.session, run.topics.rtc_latency, on_rows)
         pids = run.pids()
         # states first: a node's first reply to the supervisor's session grows its RSS once (~10 MB
         # for the DM, zenoh's buffers for that link), which is not the run's memory behaviour
         before, t0 = run.states(timeout_s=STATE_TIMEOUT_S), time.monotonic()
         rss_start = {n: rss_mb(p) for n, p in pids.items()}
         load_start = _loadavg()
+        watch = StallWatch(stall_cpu(c, rate_hz)).start() if stall_watch else None
         stop.wait(duration_s)
+        if watch is not None:
+            watch.stop()
         status = _ask(run, "status")
         after, dt = run.states(timeout_s=STATE_TIMEOUT_S), time.monotonic() - t0
         rss_end = {n: rss_mb(p) for n, p in pids.items()}
+        stop.wait(FINAL_ROWS_S)  # the window's last rows (published once final)
+        latency_rows.close()
         run.finish()  # the loop opened before the nodes stop: the camera stops first, and the DM's watchdog
         # would fire in closed loop (a trip at the end of every run's log and recording)
     # the frames the RTC counted since its reset, against the time it counted them over (its own clock): the
     # window between the two state queries here is longer or shorter by their replies' times
     counted_s = status.get("counted_s") or dt
     expected = rate_hz * counted_s
+    stalls = None
+    if watch is not None:
+        period_ns = int(round(1e9 / rate_hz))
+        window = [r for r in rows if len(r) == 8 and r[4] >= t_window_ns and r[4] <= t_window_ns + dt * 1e9]
+        stalls = {**watch.describe(period_ns),
+                  **attribute(watch, np.array(window, np.int64), period_ns, status["budget_us"]["compute_us"])}
     recording = None
     if record is not None:
+        from rtc.recording.storage import open_recording
         from tools.replay.info import summarise_recording
 
-        recording = {"path": str(record), "streams": kept(summarise_recording(record))}
+        recording = {"path": str(record),
+                     "streams": kept(summarise_recording(record), open_recording(record).metadata().get("recorder"))}
     failed = {f"{when} {name}": error for when, states in (("start", before), ("end", after))
               for name, error in state_errors(states).items()}
     return {
@@ -138,12 +189,14 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "superseded_frames": status.get("superseded"),
         "achieved_rate_hz": status["frames"] / counted_s, "expected_frames": int(round(expected)),
         "handled_frames": status["frames"], "handled_fraction": status["frames"] / expected,
+        "host_stalls": stalls,
         "frames_dropped": max(0, int(round(expected)) - status["frames"]),
         "wfs_skipped": counter_change(before, after, "wfs", "skipped"),
         "rtc_missed": status["missed"], "rtc_stale": status["stale"],
         "rejected": status["rejected"], "overruns": status["overruns"], "budget_us": status["budget_us"],
         "loop": status["loop"], "divergences": status["divergences"], "opened_in_warmup": opened_in_warmup,
         "rtc_frame_thread": status.get("frame_sched"),
+        "rtc_frame_cpus": status.get("frame_cpus"),
         "rtc_bus_threads": status.get("bus_sched"),
         "cpu_latency_limit": status.get("cpu_latency"),
         "rtc_cpus": status.get("cpus"),
@@ -168,7 +221,7 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
                       duration_s: float = 10.0, warmup_s: float = 2.0, stop: threading.Event | None = None,
                       root: str = "ghostlat", log: Log = print, progress: Progress | None = None,
                       jitter_probe_s: float = 3.0, record_dir: Path | None = None,
-                      floor: bool = True, monitor: bool = False) -> dict[str, Any]:
+                      floor: bool = True, monitor: bool = False, stall_watch: bool = True) -> dict[str, Any]:
     """All rates, one after the other (see module docstring); ``jitter_probe_s`` 0 skips the probe.
 
     ``record_dir``: record each rate to ``latency-<rate>Hz.mcap`` there. ``floor``: measure the floor.
@@ -193,7 +246,7 @@ def run_latency_bench(cfg: BenchConfig, rates: tuple[float, ...] = (350.0, 1000.
         record = None if record_dir is None else Path(record_dir) / f"latency-{rate:g}Hz.mcap"
         try:
             r = measure_rate(cfg, rate, duration_s, warmup_s, stop, f"{root}{int(rate)}", log, progress, record,
-                             monitor)
+                             monitor, stall_watch)
         except (TimeoutError, bus.RemoteError, MonitorUnavailable) as exc:  # say so, go on with the next rate
             what = ("the monitor could not be attached" if isinstance(exc, MonitorUnavailable)
                     else "the RTC did not answer its control queries")

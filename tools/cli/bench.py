@@ -132,6 +132,8 @@ def bench_latency(json_out: Optional[str] = JSON_OUT,
                                              "report every rate as ratios to it"),
                   monitor: bool = typer.Option(False, "--monitor", help="run ghost monitor and headless Chromium on "
                                                "its page beside each rate (a user watching the bench)"),
+                  stall_watch: bool = typer.Option(True, help="watch the loop's CPU for the host's stalls and "
+                                                   "count the misses and overruns they explain apart"),
                   controller: Optional[str] = typer.Option(None, "--controller", help="the control law timed "
                                                            "(rtc/controllers.py's names or 'module:Class')"),
                   law: Optional[list[str]] = typer.Option(None, "--law", help="a parameter of the law, KEY=VALUE "
@@ -161,7 +163,8 @@ def bench_latency(json_out: Optional[str] = JSON_OUT,
     stop = stop_on_signals()
     with progress_bar(console, transient=True) as bar:
         out = run_latency_bench(cfg, tuple(rates), duration, warmup, stop, log=console.log,
-                                progress=StageProgress(bar), record_dir=record, floor=floor, monitor=monitor)
+                                progress=StageProgress(bar), record_dir=record, floor=floor, monitor=monitor,
+                                stall_watch=stall_watch)
     print_latency_bench(out)
     text = json.dumps(out, indent=2)
     if json_out != "-":  # a benchmark prints its JSON; --json - prints it once

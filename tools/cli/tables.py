@@ -127,6 +127,16 @@ def print_latency_bench(result: dict[str, Any]) -> None:
         rss = ", ".join(f"{n} {v['start']:.0f}->{v['end']:.0f}" for n, v in r["rss_mb"].items()
                         if v["start"] is not None and v["end"] is not None)
         out.print(f"RSS [MB]: {rss}")
+        s = r.get("host_stalls")
+        if s:
+            line = (f"host stalls ({s['watch']}, later than {s['threshold_us']:g} us): {s['count']} "
+                    f"({s['per_s']:.1f}/s, longest {s['longest_us']:.0f} us, {s['stalled_ms']:.1f} ms in all)")
+            if "frames_missed_outside_stalls" in s:
+                line += (f"; frames not handled {s['frames_missed_in_stalls']} in them, "
+                         f"{s['frames_missed_outside_stalls']} outside "
+                         f"({100 * s['handled_fraction_outside_stalls']:.2f} % handled outside); compute overruns "
+                         f"{s['compute_overruns_in_stalls']} in them, {s['compute_overruns_outside_stalls']} outside")
+            out.print(line)
         if r.get("monitor"):
             trips = r.get("dm_watchdog_trips")
             out.print(f"monitor and browser attached ({r['monitor']['page']}): DM watchdog trips "
