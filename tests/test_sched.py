@@ -245,3 +245,16 @@ def test_the_loop_threads_share_a_cpu_only_where_the_rtc_is_not_isolated_and_rec
     assert recording_compression(RecorderNodeConfig(), 350.0) == "lz4"
     assert recording_compression(RecorderNodeConfig(), 5000.0) == "none"
     assert recording_compression(RecorderNodeConfig(compression=Compression.zstd), 5000.0) == "zstd"
+
+
+def test_the_zenoh_copies_batch_window_is_2_ms_up_to_1_khz_and_20_ms_above_unless_set():
+    import pydantic
+
+    from rtc.transport.runtime import BusSection, batch_window_us
+
+    assert batch_window_us(BusSection(), 350.0) == 2000 and batch_window_us(BusSection(), 1000.0) == 2000
+    assert batch_window_us(BusSection(), 5000.0) == 20000
+    assert batch_window_us(BusSection(batch_us=6000), 5000.0) == 6000
+    assert batch_window_us(BusSection(batch_us=0), 5000.0) == 0
+    with pytest.raises(pydantic.ValidationError):
+        BusSection(batch_us=-1)

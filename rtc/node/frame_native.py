@@ -67,7 +67,7 @@ STOPPED, SILENT, WANTED, HANDOVER = range(4)
 # a review snapshot's stamps and state (Reviews.meta's columns)
 RV_FRAME, RV_T_EXP, RV_T_READ, RV_T_DONE, RV_CLOSED, RV_CLIPPED, RV_GENERATION = range(7)
 RV_LEN = 7
-REVIEW_SLOTS = 256  # snapshots the review thread may fall behind by before one is lost (256 ms at 1 kHz)
+REVIEW_SLOTS = 1024  # snapshots the review thread may fall behind by before one is lost (0.2 s at 5 kHz)
 REVIEW_PRIORITY_BELOW = 2  # the review thread's SCHED_FIFO priority: the frame thread's less this
 IDS = 64  # identities noted per read of a socket
 # identities of the last frames the link brought, which the Zenoh forwarder drops the copies of: at 5 kHz,

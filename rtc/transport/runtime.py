@@ -9,8 +9,9 @@ from __future__ import annotations
 import math
 from enum import Enum
 from pathlib import Path
+from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from rtc.latency import LatencyBudget
 
@@ -67,10 +68,13 @@ class BusSection(_Frozen):
     queries and streams between them are lost: off by default.
 
     ``batch_us``: where the link carries a stream, Zenoh's copy only feeds
-    the other subscribers (recorder, monitor, science camera); at rates
+    the other subscribers (the monitor, a recorder on another host); at rates
     whose period is at most half this window those copies go as batches
     (``rtc.transport.bus.Batch``), one Zenoh message per window instead of
-    one per frame (docs/performance.md, "Batched Zenoh copies").
+    one per frame (docs/performance.md, "Batched Zenoh copies"). ``auto``
+    (:func:`batch_window_us`) is 2 ms up to 1 kHz and 20 ms above: at 5 kHz
+    the copies' publishers, the hub and their receivers woke 500 times a
+    second per stream for 10 samples each, the CPU a recording needs.
     """
 
     port: int = Field(7447, ge=1024, le=65535, description="TCP port on 127.0.0.1 of the bench hub")
@@ -78,9 +82,27 @@ class BusSection(_Frozen):
     lowlatency: bool = Field(False, description="zenoh low-latency transport (QoS off); same on every node")
     local_link: bool = Field(True, description="real time: WFS frames and DM commands also go as Unix "
                                                "datagrams between nodes on one host (rtc.transport.local_link)")
-    batch_us: int = Field(2000, ge=0, le=100_000,
-                          description="real time: the Zenoh copies of the linked streams go in batches of this "
-                                      "window where it holds two frames or more (0: every sample at once)")
+    batch_us: int | Literal["auto"] = Field("auto", description="real time: the Zenoh copies of the linked "
+                                            "streams go in batches of this window [us] where it holds two frames "
+                                            "or more (0: every sample at once; auto: 2000 up to 1 kHz, 20000 "
+                                            "above)")
+
+    @field_validator("batch_us")
+    @classmethod
+    def _batch_range(cls, v: int | str) -> int | str:
+        if v != "auto" and not 0 <= v <= 100_000:
+            raise ValueError("batch_us must be 'auto' or 0 to 100000")
+        return v
+
+
+AUTO_BATCH_US, AUTO_BATCH_FAST_US, AUTO_BATCH_SLOW_MAX_HZ = 2000, 20000, 1000.0
+
+
+def batch_window_us(bus_section: BusSection, rate_hz: float) -> int:
+    """The linked streams' Zenoh copies' batch window at loop rate ``rate_hz`` (``batch_us``, or auto's)."""
+    if bus_section.batch_us == "auto":
+        return AUTO_BATCH_US if rate_hz <= AUTO_BATCH_SLOW_MAX_HZ else AUTO_BATCH_FAST_US
+    return int(bus_section.batch_us)
 
 
 class RtcNodeConfig(_Frozen):

@@ -32,7 +32,7 @@ import zenoh
 
 from rtc.transport import bus, keys, local_link, memory, native, sched, wire
 from rtc.transport.inputs import LatestSample, PulledLink, SampleQueue
-from rtc.transport.runtime import Clock, RuntimeConfig, shares_loop_cpu
+from rtc.transport.runtime import Clock, RuntimeConfig, batch_window_us, shares_loop_cpu
 
 # on this signal a node writes every thread's stack to its log (faulthandler): the supervisor sends it to a
 # node that did not stop on SIGTERM before it kills it, so that the log says where the node was
@@ -171,7 +171,7 @@ class Shell:
     def batch_ns(self) -> int:
         """The batch window of linked streams' Zenoh copies: ``runtime.bus.batch_us`` where it holds two
         frames or more, else 0 (``rtc.transport.bus.Batch``)."""
-        window_ns = self.ctx.runtime.bus.batch_us * 1000
+        window_ns = batch_window_us(self.ctx.runtime.bus, self.ctx.rate_hz) * 1000
         return window_ns if window_ns >= 2e9 / self.ctx.rate_hz else 0
 
     def outbox(self, key: str) -> bus.JsonOutbox:
