@@ -32,7 +32,7 @@ from rtc.transport.shared_ring import RingReader
 
 log = logging.getLogger(__name__)
 
-PERIOD_S = 0.02  # how often the ring is read (the DM's ring holds 0.2 s of states at 5 kHz)
+PERIOD_S = 0.02  # how often the ring is read (the DM's ring holds 3.3 s of states at 5 kHz: shared_ring.slots_for)
 ATTACH_EVERY_S = 1.0  # how often a ring not found yet is asked for
 
 
@@ -49,7 +49,7 @@ class DmStates:
         Where the DM serves its states' ring (``shared_ring.ring_address``); None: Zenoh only.
     priority : int
         ``SCHED_FIFO`` priority of the thread that reads the ring (0: ordinary). It does little (a pass every
-        :data:`PERIOD_S`); as an ordinary thread it lost the ring's 0.2 s of states in some 5 kHz runs.
+        :data:`PERIOD_S`); as an ordinary thread it fell behind by the whole ring (then 0.2 s) in some 5 kHz runs.
     """
 
     def __init__(self, on_states: Callable[[np.ndarray, np.ndarray], None],

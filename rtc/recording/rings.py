@@ -39,13 +39,11 @@ PERIOD_S = 0.02  # how often the rings are read
 ATTACH_EVERY_S = 1.0  # how often a ring not mapped yet is asked for
 SILENT_S = 1.0  # a mapped ring silent this long is asked for again (or given up for Zenoh)
 MAX_TAKE = 2048  # samples per queued batch
-_T_PUB = 48  # offset of t_pub in a wire header
 
 
 def last_t_pub(attachment: bytes) -> int:
     """``t_pub`` of the last sample of a bus message's headers (one header, or a batch's)."""
-    at = len(attachment) - wire.HEADER_SIZE + _T_PUB
-    return int.from_bytes(attachment[at:at + 8], "little", signed=True)
+    return wire.identity(attachment[-wire.HEADER_SIZE:])[1]
 
 
 class Tap:

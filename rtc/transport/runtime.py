@@ -201,9 +201,7 @@ def isolates_rtc(sched: SchedConfig, rate_hz: float) -> bool:
 
 def shares_loop_cpu(sched: SchedConfig, rate_hz: float) -> bool:
     """Whether the loop's three compiled threads share one CPU at this loop rate (never with the RTC isolated)."""
-    if isolates_rtc(sched, rate_hz):
-        return False
-    return sched.share_loop_cpu is Isolation.on or sched.share_loop_cpu is Isolation.auto
+    return sched.share_loop_cpu is not Isolation.off and not isolates_rtc(sched, rate_hz)
 
 
 class SchedConfig(_Frozen):

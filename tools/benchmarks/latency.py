@@ -147,7 +147,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
             if isinstance(value, dict) and isinstance(value.get("rows"), list):
                 rows.extend(value["rows"])
 
-        latency_rows = bus.subscribe_json(run.session, run.topics.rtc_latency, on_rows)
+        latency_rows = bus.subscribe_json(run.session, run.topics.rtc_latency, on_rows) if stall_watch else None
         pids = run.pids()
         # states first: a node's first reply to the supervisor's session grows its RSS once (~10 MB
         # for the DM, zenoh's buffers for that link), which is not the run's memory behaviour
@@ -161,8 +161,9 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         status = _ask(run, "status")
         after, dt = run.states(timeout_s=STATE_TIMEOUT_S), time.monotonic() - t0
         rss_end = {n: rss_mb(p) for n, p in pids.items()}
-        stop.wait(FINAL_ROWS_S)  # the window's last rows (published once final)
-        latency_rows.close()
+        if latency_rows is not None:
+            stop.wait(FINAL_ROWS_S)  # the window's last rows (published once final)
+            latency_rows.close()
         run.finish()  # the loop opened before the nodes stop: the camera stops first, and the DM's watchdog
         # would fire in closed loop (a trip at the end of every run's log and recording)
     # the frames the RTC counted since its reset, against the time it counted them over (its own clock): the

@@ -20,6 +20,7 @@ falls in it: a compute overrun "outside stalls" may still be a short one.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -79,8 +80,6 @@ class StallWatch:
         self._t0_ns = self._t1_ns = 0
 
     def start(self) -> StallWatch:
-        import time  # noqa: PLC0415
-
         ts = np.zeros(2, np.int64)
         _watch(np.ones(1, np.int64), self.period_ns, 0, self._starts[:0], self._lates[:0], np.zeros(3, np.int64),
                ts, np.zeros(2, np.int64))  # compiled (or loaded) before the window starts: returns at once
@@ -102,8 +101,6 @@ class StallWatch:
         return self
 
     def stop(self) -> None:
-        import time  # noqa: PLC0415
-
         self._stop[0] = 1
         if self._thread is not None:
             self._thread.join(2.0)
