@@ -10,7 +10,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from rtc.controllers import DEFAULT_CONTROLLER, resolve
-from rtc.kernels import MatrixStorage
+from rtc.kernels import MatrixStorage, storage_at
 from rtc.latency import LatencyBudget
 from rtc.reconstructors import ReconstructorKind
 from rtc.safety import SafetyConfig
@@ -37,9 +37,15 @@ class LoopConfig(BaseModel):
         ReconstructorKind.linear, description="ZWFS reconstruction before the MVM: linear (the paper's), arcsin "
         "(exact inversion of Eq. 1) or second-order (N'Diaye et al. 2013); see rtc/reconstructors.py")
     matrix: MatrixStorage = Field(
-        MatrixStorage.float32, description="command matrix in the frame path: float32 (BLAS), or int8 rows with "
-        "float32 scales and float32 accumulation (a quarter of the memory traffic); see rtc/kernels.py")
+        MatrixStorage.auto, description="command matrix in the frame path: float32, or int8 rows with float32 "
+        "scales and float32 accumulation (a quarter of the memory traffic); auto: float32 up to 1 kHz, int8 above; "
+        "see rtc/kernels.py")
     safety: SafetyConfig = SafetyConfig()
+
+    @property
+    def storage(self) -> MatrixStorage:
+        """The command matrix's storage at this loop's rate (``matrix``, ``auto`` resolved): float32 or int8."""
+        return storage_at(self.matrix, self.rate_hz)
 
     @field_validator("controller")
     @classmethod

@@ -8,7 +8,10 @@ pass over its pixels and one over the command matrix. The same kernel runs
 in the RTC node and in the in-process lockstep loop, so both runtimes keep
 agreeing frame for frame.
 
-The command matrix is stored one of two ways (``loop.matrix``):
+The command matrix is stored one of two ways (``loop.matrix``; ``auto``, the
+default, picks float32 at loop rates up to :data:`AUTO_INT8_ABOVE_HZ` and int8
+above, where the loop's threads share one CPU and the matrix's bytes are the
+largest part of the RTC's frame: docs/performance.md):
 
 * ``float32``: the MVM is a float32 loop four rows at a time
   (``calibration.matrices.mvm_f32``: as fast as BLAS sgemv here, and it brings
@@ -37,6 +40,17 @@ class MatrixStorage(str, Enum):
 
     float32 = "float32"
     int8 = "int8"
+    auto = "auto"
+
+
+AUTO_INT8_ABOVE_HZ = 1000.0  # loop.matrix = auto: int8 above this loop rate
+
+
+def storage_at(matrix: MatrixStorage, rate_hz: float) -> MatrixStorage:
+    """The storage ``matrix`` (``loop.matrix``) means at loop rate ``rate_hz``: float32 or int8."""
+    if matrix is MatrixStorage.auto:
+        return MatrixStorage.int8 if rate_hz > AUTO_INT8_ABOVE_HZ else MatrixStorage.float32
+    return matrix
 
 
 @njit(nogil=True, cache=True)

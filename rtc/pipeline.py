@@ -183,7 +183,7 @@ class Pipeline:
             ref = transform.apply(self.reference.astype(np.float32)).astype(np.float64)
         # linear: folded into the MVM, y = k (CM v - bias CM 1) - CM ref, k = n / sum(v - bias)
         cm32 = np.ascontiguousarray(cm_act, dtype=np.float32)
-        if config.matrix is MatrixStorage.int8:
+        if config.storage is MatrixStorage.int8:
             matrix, scale = kernels.quantise_rows(cm32)
             stored = matrix.astype(np.float64) * scale[:, None]  # bias and reference terms of the stored matrix
         else:

@@ -391,6 +391,7 @@ def test_out_of_range_control_requests_are_refused_and_nothing_half_applied(live
                                                    "reconstructor": "linear"}
     assert control(live, "set", {"reconstructor": "arcsin"})["reconstructor"] == "arcsin"
     assert control(live, "status")["reconstructor"] == "arcsin"
+    assert control(live, "status")["matrix"] == live.cfg.loop.storage.value  # loop.matrix at this rate
     assert control(live, "set", {"gain": 0.4, "reconstructor": "linear"})["gain"] == 0.4
     ensure_closed(live)
     # the DM learns of the closing from the RTC's event, after the close request returned: wait for it (and

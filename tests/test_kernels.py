@@ -10,7 +10,8 @@ from rtc.controllers import AveragingIntegrator
 from rtc.pipeline import Pipeline
 
 
-def bench_like(n_valid=200, n_act=60, n_modes=40, bias=100.0, matrix="float32", leak=0.95, gain=0.6, cls=Pipeline):
+def bench_like(n_valid=200, n_act=60, n_modes=40, bias=100.0, matrix="float32", leak=0.95, gain=0.6, cls=Pipeline,
+               rate_hz=350.0):
     """A pipeline of realistic shape and scale: a 16x16 frame, ``n_valid`` valid pixels, random IM."""
     rng = np.random.default_rng(3)
     valid = np.zeros(256, bool)
@@ -18,7 +19,7 @@ def bench_like(n_valid=200, n_act=60, n_modes=40, bias=100.0, matrix="float32", 
     im = rng.normal(size=(n_valid, n_modes))
     m2c = rng.normal(size=(n_act, n_modes)) * 0.02
     ref = 1.0 + 0.05 * rng.normal(size=n_valid)
-    cfg = LoopConfig(gain=gain, leak=leak, n_modes=n_modes, matrix=matrix)
+    cfg = LoopConfig(gain=gain, leak=leak, n_modes=n_modes, matrix=matrix, rate_hz=rate_hz)
     return cls(valid.reshape(16, 16), ref, im, m2c, np.full(n_act, 0.5), cfg, bias_adu=bias), valid, ref
 
 
@@ -131,6 +132,20 @@ def test_int8_storage_error_is_the_quantisation_bound():
     bound = 0.5 * np.abs(p8._control.scale[:, None] * np.ones_like(s)).sum(axis=1) * (s.size / s.sum()) * np.abs(s).max()
     assert np.all(np.abs(p8._y - p32._y) <= bound)
     assert np.abs(p8._y - p32._y).max() < 0.02 * np.abs(p32._y).max()
+
+
+def test_matrix_storage_auto_is_float32_up_to_1khz_and_int8_above():
+    """``loop.matrix = auto`` (the default) stores the command matrix as float32 at loop rates up to 1 kHz and
+    as int8 rows above; an explicit choice holds at every rate."""
+    assert LoopConfig().matrix is kernels.MatrixStorage.auto
+    for rate, stored in ((350.0, np.float32), (1000.0, np.float32), (1000.5, np.int8), (5000.0, np.int8)):
+        assert LoopConfig(rate_hz=rate).storage is kernels.MatrixStorage(np.dtype(stored).name)
+        pipe, _, _ = bench_like(matrix="auto", rate_hz=rate)
+        assert pipe._control.matrix.dtype == stored
+        assert (pipe._control.scale is None) == (stored is np.float32)
+    for rate in (350.0, 5000.0):
+        assert LoopConfig(rate_hz=rate, matrix="float32").storage is kernels.MatrixStorage.float32
+        assert LoopConfig(rate_hz=rate, matrix="int8").storage is kernels.MatrixStorage.int8
 
 
 def test_bare_reference_kernel_is_a_leaky_integrator():

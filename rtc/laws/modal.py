@@ -96,7 +96,7 @@ class ModalLaw(Pipeline):
             ref, bias = control.transform.apply(self.reference.astype(np.float32)).astype(np.float64), 0.0
         scales = {}
         stored = modal.astype(np.float64)
-        if config.matrix is MatrixStorage.int8:  # both products, as the integrator's matrix (rtc.kernels)
+        if config.storage is MatrixStorage.int8:  # both products, as the integrator's matrix (rtc.kernels)
             modal, scales["modal_scale"] = kernels.quantise_rows(modal)
             m2c32, scales["m2c_scale"] = kernels.quantise_rows(m2c32)
             stored = modal.astype(np.float64) * scales["modal_scale"][:, None]  # bias and reference terms of it

@@ -198,6 +198,7 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
         "loop": status["loop"], "divergences": status["divergences"], "opened_in_warmup": opened_in_warmup,
         "rtc_frame_thread": status.get("frame_sched"),
         "rtc_frame_cpus": status.get("frame_cpus"),
+        "rtc_matrix": status.get("matrix"),
         "rtc_bus_threads": status.get("bus_sched"),
         "cpu_latency_limit": status.get("cpu_latency"),
         "rtc_cpus": status.get("cpus"),
