@@ -288,6 +288,32 @@ def test_a_wave_that_fails_to_start_stops_the_start_before_the_next_wave(session
     assert not (tmp_path / "later.log").exists()
 
 
+def test_a_node_that_keeps_a_cpu_busy_while_starting_gets_more_time_an_idle_one_does_not(sessions, tmp_path: Path,
+                                                                                          monkeypatch) -> None:
+    """At its start timeout a node that has not announced itself fails if it is idle (blocked, hung), and is
+    waited for longer while it keeps a CPU busy (numba compiling, on a first start), up to a cap."""
+    import sys
+
+    from tools.ops import supervisor as sv
+
+    monkeypatch.setattr(sv, "BUSY_START_MORE_S", 0.5)
+    monkeypatch.setattr(sv, "BUSY_START_MAX", 4.0)
+    supervisor = sv.Supervisor(sessions[0], "tbusy", tmp_path, start_timeout_s=1.0, grace_s=5.0)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(sv.NodeStartError, match="did not come up within 1 s"):
+            supervisor.start([[("idle", [sys.executable, "-c", "import time; time.sleep(60)"], False)]])
+        idle_s = time.monotonic() - t0
+        t0 = time.monotonic()
+        with pytest.raises(sv.NodeStartError, match="did not come up within 4 s"):
+            supervisor.start([[("busy", [sys.executable, "-c", "while True: pass"], False)]])
+        busy_s = time.monotonic() - t0
+    finally:
+        supervisor.stop()
+    assert idle_s < 2.5, idle_s
+    assert 3.5 < busy_s < 6.0, busy_s
+
+
 def test_the_fork_server_runs_a_module_in_a_process_of_its_own_and_says_how_it_ended(tmp_path: Path) -> None:
     """``tools.ops.zygote`` through the supervisor's client: a forked ``python -m MODULE`` has its own session
     and log; its exit code, and a kill's signal, come back as ``subprocess`` reports them."""

@@ -167,7 +167,8 @@ def recording_compression(recorder: RecorderNodeConfig, rate_hz: float) -> str:
 
 class SupervisorConfig(_Frozen):
     open_loop_s: float = Field(2.0, ge=0.0, description="open loop before closing (--loop closed)")
-    start_timeout_s: float = Field(60.0, gt=0.0, description="longest wait for a node's liveliness")
+    start_timeout_s: float = Field(60.0, gt=0.0, description="longest wait for a node's liveliness (up to 5 times "
+                                   "longer while the node keeps a CPU busy: compiling, on a first start)")
     max_restarts: int = Field(10, ge=0, description="restarts per node before giving up")
 
 

@@ -36,6 +36,12 @@ POLL_S = 0.02
 STACKS_WAIT_S = 0.5  # for a node that ignored SIGTERM to write its threads' stacks, before SIGKILL
 KILL_WAIT_S = 5.0  # after SIGKILL, how long to wait for a node to exit before stopping the others
 PACKAGE_ROOT = Path(__file__).resolve().parents[2]  # the directory that holds tools/, rtc/, devices/, calibration/
+# a node still starting at its start timeout that used at least BUSY_START_CPU of a CPU since the last look
+# (numba compiling its kernels: a first start after a checkout or an update) is given BUSY_START_MORE_S more,
+# up to BUSY_START_MAX times the timeout in all; an idle or blocked one fails at the timeout
+BUSY_START_CPU = 0.25
+BUSY_START_MORE_S = 10.0
+BUSY_START_MAX = 5.0
 NATIVE_STACKS_WAIT_S = 15.0  # for py-spy to attach to a node that ignored SIGTERM and read every thread
 
 
@@ -168,6 +174,18 @@ class NodeProcess:
         return None if self.proc is None else self.proc.pid
 
 
+def cpu_seconds(pid: int | None) -> float | None:
+    """CPU time (user and system, seconds) process ``pid`` used so far; None if it cannot be read."""
+    if pid is None:
+        return None
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def native_stacks(pid: int, timeout_s: float = NATIVE_STACKS_WAIT_S) -> str:
     """Every thread of process ``pid`` with its Python and native frames, and which thread holds the GIL
     (``py-spy dump --native``; py-spy comes with the test extras): what faulthandler's Python stacks cannot
@@ -260,20 +278,33 @@ class Supervisor:
         return self.zygote is not None and node.argv[:2] == [sys.executable, "-m"]
 
     def _wait_alive(self, node: NodeProcess, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
+        """Wait until ``node`` announced itself, for ``timeout_s``; longer while it keeps a CPU busy
+        (:data:`BUSY_START_CPU`: compiling, most likely), up to :data:`BUSY_START_MAX` times that."""
+        start = time.monotonic()
+        deadline, cap = start + timeout_s, start + BUSY_START_MAX * timeout_s
+        looked, cpu_then, told = start, cpu_seconds(node.pid), False
         with self._cond:
             while self._announced.get(node.name, 0) <= node.announced_before:
                 if node.proc is not None and node.proc.poll() is not None:
                     raise NodeStartError(f"node {node.name} exited with code {node.proc.returncode} while "
                                          f"starting: {self.log_tail(node.name)}")
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise NodeStartError(f"node {node.name} did not come up within {timeout_s:.0f} s "
-                                         f"(runtime.supervisor.start_timeout_s; a first start after a checkout "
-                                         f"or an update compiles the nodes' kernels, which on a full machine, "
-                                         f"at 5 kHz, took longer; a second start loads them from numba's "
-                                         f"cache): {self.log_tail(node.name)}")
-                self._cond.wait(min(remaining, 0.1))
+                now = time.monotonic()
+                if now >= deadline:
+                    cpu_now = cpu_seconds(node.pid)
+                    busy = None if cpu_now is None or cpu_then is None else (cpu_now - cpu_then) / (now - looked)
+                    if busy is not None and busy >= BUSY_START_CPU and now < cap:
+                        if not told:
+                            log.warning("node %s is still starting after %.0f s and busy (%.0f %% of a CPU: most "
+                                        "likely numba compiling its kernels, as on a first start after a checkout "
+                                        "or an update); waiting up to %.0f s in all", node.name, now - start,
+                                        100 * busy, cap - start)
+                            told = True
+                        deadline, looked, cpu_then = min(now + BUSY_START_MORE_S, cap), now, cpu_now
+                        continue
+                    raise NodeStartError(f"node {node.name} did not come up within {now - start:.0f} s "
+                                         f"(runtime.supervisor.start_timeout_s, longer while the node kept a CPU "
+                                         f"busy, up to {BUSY_START_MAX:g} times that): {self.log_tail(node.name)}")
+                self._cond.wait(min(deadline - now, 0.1))
 
     def log_tail(self, name: str, n_lines: int = 3) -> str:
         path = self.log_dir / f"{name}.log"
