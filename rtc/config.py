@@ -38,8 +38,8 @@ class LoopConfig(BaseModel):
         "(exact inversion of Eq. 1) or second-order (N'Diaye et al. 2013); see rtc/reconstructors.py")
     matrix: MatrixStorage = Field(
         MatrixStorage.auto, description="command matrix in the frame path: float32, or int8 rows with float32 "
-        "scales and float32 accumulation (a quarter of the memory traffic); auto: float32 up to 1 kHz, int8 above; "
-        "see rtc/kernels.py")
+        "scales and float32 accumulation (a quarter of the memory traffic); auto: float32 up to the "
+        "paper's 350 Hz, int8 above; see rtc/kernels.py")
     safety: SafetyConfig = SafetyConfig()
 
     @property

@@ -9,9 +9,10 @@ in the RTC node and in the in-process lockstep loop, so both runtimes keep
 agreeing frame for frame.
 
 The command matrix is stored one of two ways (``loop.matrix``; ``auto``, the
-default, picks float32 at loop rates up to :data:`AUTO_INT8_ABOVE_HZ` and int8
-above, where the loop's threads share one CPU and the matrix's bytes are the
-largest part of the RTC's frame: docs/performance.md):
+default, picks float32 at loop rates up to the paper's :data:`AUTO_INT8_ABOVE_HZ`,
+so that its experiments keep the arithmetic they were measured with, and int8
+above, where the matrix's bytes are the largest part of the RTC's frame and
+int8 handled more frames at 1 and 5 kHz: docs/performance.md):
 
 * ``float32``: the MVM is a float32 loop four rows at a time
   (``calibration.matrices.mvm_f32``: as fast as BLAS sgemv here, and it brings
@@ -43,7 +44,7 @@ class MatrixStorage(str, Enum):
     auto = "auto"
 
 
-AUTO_INT8_ABOVE_HZ = 1000.0  # loop.matrix = auto: int8 above this loop rate
+AUTO_INT8_ABOVE_HZ = 350.0  # loop.matrix = auto: int8 above this loop rate (the paper's)
 
 
 def storage_at(matrix: MatrixStorage, rate_hz: float) -> MatrixStorage:

@@ -134,11 +134,11 @@ def test_int8_storage_error_is_the_quantisation_bound():
     assert np.abs(p8._y - p32._y).max() < 0.02 * np.abs(p32._y).max()
 
 
-def test_matrix_storage_auto_is_float32_up_to_1khz_and_int8_above():
-    """``loop.matrix = auto`` (the default) stores the command matrix as float32 at loop rates up to 1 kHz and
-    as int8 rows above; an explicit choice holds at every rate."""
+def test_matrix_storage_auto_is_float32_up_to_350_hz_and_int8_above():
+    """``loop.matrix = auto`` (the default) stores the command matrix as float32 at loop rates up to the
+    paper's 350 Hz and as int8 rows above; an explicit choice holds at every rate."""
     assert LoopConfig().matrix is kernels.MatrixStorage.auto
-    for rate, stored in ((350.0, np.float32), (1000.0, np.float32), (1000.5, np.int8), (5000.0, np.int8)):
+    for rate, stored in ((100.0, np.float32), (350.0, np.float32), (351.0, np.int8), (1000.0, np.int8), (5000.0, np.int8)):
         assert LoopConfig(rate_hz=rate).storage is kernels.MatrixStorage(np.dtype(stored).name)
         pipe, _, _ = bench_like(matrix="auto", rate_hz=rate)
         assert pipe._control.matrix.dtype == stored
