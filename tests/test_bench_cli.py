@@ -386,8 +386,8 @@ def test_the_latency_bench_says_how_much_of_a_stream_the_recorder_itself_dropped
     summary = {"topics": {"g/wfs/frame": {"expected": 1000, "missing": 30, "missing_fraction": 0.03},
                           "g/slm/phase": {"expected": 100, "missing": 2, "missing_fraction": 0.02},
                           "g/rtc/events": {"count": 3}}}
-    recorder = {"dropped_json": '{"g/wfs/frame": 20}', "unwritten_json": '{"g/wfs/frame": 4}'}
-    out = kept(summary, recorder)
+    recorder = {"dropped": {"g/wfs/frame": 20}, "unwritten": {"g/wfs/frame": 4}}  # summarise_recording's
+    out = kept({**summary, "recorder": recorder})
     assert set(out) == {"g/wfs/frame", "g/slm/phase"}  # the loop streams, which have frame counters
     assert out["g/wfs/frame"] == {"expected": 1000, "missing": 30, "kept_fraction": 0.97, "recorder_dropped": 24,
                                   "never_reached_recorder": 6}

@@ -45,7 +45,7 @@ from rtc.transport import native, wire
 log = logging.getLogger(__name__)
 
 CTL_LEN = 4
-_FRAME, _T_AUX = 24, 56  # offsets of the frame counter and t_aux in a datagram's wire header
+_FRAME, _T_PUB, _T_AUX = 24, 48, 56  # offsets of the frame counter, t_pub and t_aux in a datagram's wire header
 _INFO_MAX = 256
 _MAGIC = np.frombuffer(wire.MAGIC, np.uint8)
 
@@ -53,7 +53,6 @@ _MAGIC = np.frombuffer(wire.MAGIC, np.uint8)
 HOLD_S = 3.0  # at least this much of its stream a served ring holds (its readers may be held up that long)
 MIN_SLOTS = 1024
 MAX_SLOTS = 1 << 15  # 6.5 s at 5 kHz; about 90 MB of WFS frames, touched when the ring is made
-_T_PUB = 48  # offset of t_pub in a datagram's wire header
 
 
 def slots_for(period_ns: int, hold_s: float = HOLD_S) -> int:

@@ -26,7 +26,6 @@ compute overruns they explain, from the window's ``rtc/latency`` rows. Prints JS
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import os
 import threading
@@ -78,13 +77,15 @@ def _loadavg() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def kept(summary: dict[str, Any], recorder: dict[str, str] | None = None) -> dict[str, Any]:
-    """Per loop stream of a recording's summary: frames expected, missing, and the fraction kept; with the
-    recording's ``recorder`` metadata, how many of the missing the recorder itself dropped (it fell behind,
-    or stopped writing at the end) and how many never reached it (never sent, or lost on the way)."""
+def kept(summary: dict[str, Any]) -> dict[str, Any]:
+    """Per loop stream of a recording's summary (``summarise_recording``): frames expected, missing, and the
+    fraction kept; where the summary has the recorder's counts, how many of the missing the recorder itself
+    dropped (it fell behind, or stopped writing at the end) and how many never reached it (never sent, or
+    lost on the way)."""
+    recorder = summary.get("recorder")
     lost: dict[str, int] = {}
-    for name in ("dropped_json", "unwritten_json"):
-        for key, n in json.loads((recorder or {}).get(name, "{}")).items():
+    for name in ("dropped", "unwritten"):
+        for key, n in ((recorder or {}).get(name) or {}).items():
             lost[key] = lost.get(key, 0) + int(n)
     out = {}
     for topic, entry in summary["topics"].items():
@@ -178,11 +179,9 @@ def measure_rate(cfg: BenchConfig, rate_hz: float, duration_s: float, warmup_s: 
                   **attribute(watch, np.array(window, np.int64), period_ns, status["budget_us"]["compute_us"])}
     recording = None
     if record is not None:
-        from rtc.recording.storage import open_recording
         from tools.replay.info import summarise_recording
 
-        recording = {"path": str(record),
-                     "streams": kept(summarise_recording(record), open_recording(record).metadata().get("recorder"))}
+        recording = {"path": str(record), "streams": kept(summarise_recording(record))}
     failed = {f"{when} {name}": error for when, states in (("start", before), ("end", after))
               for name, error in state_errors(states).items()}
     return {
